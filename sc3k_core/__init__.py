@@ -1,0 +1,5 @@
+"""sc3k_core: framework-free SC3K (network, losses, trainer, metrics, estimator).
+
+Imports numpy, scipy, torch and light I/O libraries only; never rclpy or ROS message packages.
+"""
+__version__ = "0.1.0"

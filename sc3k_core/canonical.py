@@ -1,0 +1,126 @@
+"""SO(3) canonicalisation front-end: principal axes + template disambiguation + ICP.
+
+Why: the plain network does not learn rotation consistency in a CPU budget (DESIGN.md s.3).
+Principal axes make the frame rotation-equivariant, but their signs and order are ambiguous
+and flip between instances of near-symmetric shapes. We resolve them without labels: among the
+24 signed axis permutations of the principal frame, pick the one whose cloud is closest
+(Chamfer) to a template fitted on the training clouds, then refine with a few ICP steps
+against the template. Every step is a function of the cloud's own geometry, so rotating the
+input rotates the frame with it, and all instances land in one consistent frame.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .geometry import procrustes, signed_permutations
+
+_CANDIDATES = torch.from_numpy(signed_permutations()).float()  # (24, 3, 3)
+
+
+def principal_frames(x: torch.Tensor) -> torch.Tensor:
+    """Principal axes of centred clouds, x: (B, N, 3) -> (B, 3, 3), columns by decreasing
+    variance, det +1."""
+    cov = x.double().transpose(1, 2) @ x.double() / x.shape[1]
+    cov = cov + torch.diag_embed(torch.tensor([3e-9, 2e-9, 1e-9], dtype=cov.dtype,
+                                              device=cov.device).expand(x.shape[0], 3))
+    _, vecs = torch.linalg.eigh(cov)  # ascending
+    frame = vecs.flip(-1)
+    det = torch.linalg.det(frame)
+    frame[:, :, 2] = frame[:, :, 2] * torch.where(det < 0, -1.0, 1.0).to(frame.dtype)[:, None]
+    return frame.to(x.dtype)
+
+
+def _chamfer(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Symmetric mean squared Chamfer distance, a: (B, n, 3), b: (B or 1, m, 3) -> (B,)."""
+    d = torch.cdist(a, b.expand(a.shape[0], -1, -1)) ** 2
+    return d.min(2).values.mean(1) + d.min(1).values.mean(1)
+
+
+def _subsample(x: torch.Tensor, n: int) -> torch.Tensor:
+    """Evenly strided subset of the points, (B, N, 3) -> (B, min(n, N), 3)."""
+    if x.shape[1] <= n:
+        return x
+    idx = torch.linspace(0, x.shape[1] - 1, n, device=x.device).long()
+    return x[:, idx]
+
+
+def candidate_frames(x: torch.Tensor) -> torch.Tensor:
+    """The 24 signed axis permutations of the principal frame, (B, N, 3) -> (B, 24, 3, 3)."""
+    return principal_frames(x)[:, None] @ _CANDIDATES.to(x)[None]
+
+
+def nearest_candidate(cands: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
+    """Index (B,) of the candidate frame (B, 24, 3, 3) closest to rotation R (B, 3, 3)."""
+    rel = cands.transpose(-1, -2) @ R[:, None]
+    return torch.diagonal(rel, dim1=-2, dim2=-1).sum(-1).argmax(1)  # max trace = min angle
+
+
+@torch.no_grad()
+def template_choice(x: torch.Tensor, cands: torch.Tensor, template: torch.Tensor,
+                    score_points: int = 128) -> torch.Tensor:
+    """Index (B,) of the candidate frame whose cloud is closest (Chamfer) to the template."""
+    B = x.shape[0]
+    sub = _subsample(x, score_points)  # (B,n,3)
+    moved = torch.einsum("bnj,bcjk->bcnk", sub, cands)  # (B,24,n,3)
+    scores = _chamfer(moved.reshape(B * 24, -1, 3), template[None]).reshape(B, 24)
+    return scores.argmin(1)
+
+
+@torch.no_grad()
+def icp_refine(x: torch.Tensor, Q: torch.Tensor, template: torch.Tensor, points: int = 256,
+               iters: int = 3) -> torch.Tensor:
+    """A few rotation-only ICP steps of ``x @ Q`` (B, N, 3) towards the template -> Q'."""
+    B = x.shape[0]
+    tmpl = template[None].expand(B, -1, -1)
+    sub = _subsample(x, points)
+    for _ in range(iters):
+        y = sub @ Q
+        nn = torch.cdist(y, tmpl).argmin(2)  # (B,n)
+        target = torch.gather(tmpl, 1, nn[..., None].expand(-1, -1, 3))
+        # Rotation-only update about the origin: the clouds are already centred.
+        step = procrustes(y, target, centered=False).R  # target ~= y @ step.T
+        Q = Q @ step.transpose(1, 2)
+    return Q
+
+
+@torch.no_grad()
+def canonical_rotation(x: torch.Tensor, template: torch.Tensor, score_points: int = 128,
+                       icp_iters: int = 3) -> torch.Tensor:
+    """Rotation Q (B, 3, 3) such that ``x @ Q`` is x in the template's frame (unsupervised).
+
+    x: (B, N, 3) centred, unit-scale clouds.  template: (M, 3) in the canonical frame.
+    """
+    B = x.shape[0]
+    cands = candidate_frames(x)
+    Q = cands[torch.arange(B), template_choice(x, cands, template, score_points)]
+    return icp_refine(x, Q, template, 2 * score_points, icp_iters)
+
+
+def fit_template(clouds: list[np.ndarray], n_points: int = 512, rounds: int = 3,
+                 score_points: int = 256, icp_iters: int = 3, seed: int = 0) -> np.ndarray:
+    """Unsupervised consensus frame for a set of clouds (each (N, 3), centred, unit scale).
+
+    Starts from one cloud in its principal frame, aligns every cloud to the current template
+    and rebuilds the template as a farthest-point sample of the union of the aligned clouds;
+    a few rounds converge to a mean shape in a frame shared by the instances. Returns (M, 3).
+    """
+    from .preprocess import decimate
+    rng = np.random.default_rng(seed)
+    subs = torch.from_numpy(np.stack([decimate(c, score_points, "fps", rng) for c in clouds]))
+    frame0 = principal_frames(subs[:1])[0]
+    template = subs[0] @ frame0
+    for _ in range(rounds):
+        Q = canonical_rotation(subs, template, score_points, icp_iters)
+        aligned = (subs @ Q).reshape(-1, 3).numpy()
+        template = torch.from_numpy(decimate(aligned, n_points, "fps", rng))
+    return template.numpy().astype(np.float32)
+
+
+def aligned_template(clouds: np.ndarray, n_points: int = 256, seed: int = 0) -> np.ndarray:
+    """Template for clouds that already share a canonical frame (e.g. ShapeNet's alignment):
+    a uniform random sample of their union, so dense common parts dominate. (R, N, 3) ->
+    (n_points, 3)."""
+    rng = np.random.default_rng(seed)
+    union = clouds.reshape(-1, 3)
+    return union[rng.choice(len(union), n_points, replace=False)].astype(np.float32)

@@ -1,0 +1,142 @@
+"""Command-line entry points: sc3k-train, sc3k-eval (sc3k-bench lives in bench.py).
+
+User mistakes (bad config, missing data, bad checkpoint) end with one clear error line and a
+non-zero exit, never a traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from .checkpoint import CheckpointError
+from .config import ConfigError
+from .data import DataError
+from .preprocess import InputError
+
+USER_ERRORS = (CheckpointError, ConfigError, DataError, InputError)
+
+
+def run_cli(name: str, fn, argv=None) -> int:
+    """Call fn(argv); map the package's error types to one line on stderr and exit code 2."""
+    from .trainer import TrainingError
+    try:
+        return int(fn(argv) or 0)
+    except USER_ERRORS + (TrainingError,) as exc:
+        print(f"{name}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{name}: interrupted", file=sys.stderr)
+        return 130
+
+
+def _train(argv) -> int:
+    from .config import load_config
+    from .trainer import train
+    ap = argparse.ArgumentParser(prog="sc3k-train", description="Self-supervised SC3K training. "
+                                 "Overrides: section.key=value (e.g. train.epochs=50).")
+    ap.add_argument("--config", help="YAML config file")
+    ap.add_argument("--resume", action="store_true", help="continue from OUT_DIR/last.safetensors")
+    ap.add_argument("--quiet", action="store_true", help="no progress bar / epoch lines")
+    ap.add_argument("overrides", nargs="*", help="section.key=value")
+    args = ap.parse_args(argv)
+    cfg = load_config(args.config, args.overrides)
+    best = train(cfg, resume=args.resume, show_progress=not args.quiet)
+    print(f"best checkpoint: {best}")
+    return 0
+
+
+def _eval(argv) -> int:
+    from .data import load_records
+    from .estimator import KeypointEstimator
+    from .evaluate import DECIMATION_LEVELS, NOISE_LEVELS, evaluate, markdown_table
+    from .plots import plot_curves, plot_keypoints
+    ap = argparse.ArgumentParser(prog="sc3k-eval", description="Evaluate a checkpoint.")
+    ap.add_argument("--model", default=None, help="checkpoint (default: bundled model)")
+    ap.add_argument("--data", default="../shared/data/keypointnet", help="dataset root, folder "
+                    "of clouds or bag")
+    ap.add_argument("--source", default="keypointnet", choices=["keypointnet", "folder", "bag"])
+    ap.add_argument("--category", default="bathtub")
+    ap.add_argument("--split", default="test")
+    ap.add_argument("--topic", default="", help="bag topic")
+    ap.add_argument("--limit", type=int, default=0, help="evaluate the first N clouds only")
+    ap.add_argument("--rotations", type=int, default=4, help="rotations per object and protocol")
+    ap.add_argument("--sweeps", default="", help="comma list: noise,decimation,partial (or all)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--out", default="out/eval", help="folder for results.json and pictures")
+    ap.add_argument("--pictures", type=int, default=4, help="objects drawn in keypoints.png")
+    ap.add_argument("--quiet", action="store_true")
+    args = ap.parse_args(argv)
+    if args.rotations < 2:
+        raise InputError("--rotations must be >= 2 (matching and pose errors need pairs)")
+    sweeps = ("noise", "decimation", "partial") if args.sweeps == "all" else \
+        tuple(s for s in args.sweeps.split(",") if s)
+    unknown = set(sweeps) - {"noise", "decimation", "partial"}
+    if unknown:
+        raise InputError(f"unknown sweep(s): {', '.join(sorted(unknown))}")
+    est = KeypointEstimator(args.model, device=args.device)
+    records = load_records(args.source, args.data, args.split, args.category, args.topic,
+                           args.limit)
+    up_axis = int(est.meta.get("config", {}).get("augment", {}).get("up_axis", 1))
+    results = evaluate(est, records, args.rotations, sweeps, args.seed, up_axis,
+                       progress=not args.quiet)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    report = {"model": str(est.model_path), "model_meta": {k: est.meta.get(k) for k in
+                                                           ("config", "epoch", "data", "reference")},
+              "dataset": {"source": args.source, "root": args.data, "category": args.category,
+                          "split": args.split, "objects": len(records)},
+              "rotations_per_object": args.rotations, "seed": args.seed, "results": results}
+    (out / "results.json").write_text(json.dumps(report, indent=2))
+    table = markdown_table(results)
+    (out / "results.md").write_text(table + "\n")
+    print(table)
+    _eval_pictures(est, records[:args.pictures], out, plot_keypoints)
+    if "noise" in sweeps:
+        plot_curves(list(NOISE_LEVELS), _series(results, "so3_noise_", NOISE_LEVELS, "{:g}"),
+                    "noise sigma", out / "robustness_noise.png", "so3 rotations + Gaussian noise")
+    if "decimation" in sweeps:
+        plot_curves(list(DECIMATION_LEVELS), _series(results, "so3_points_", DECIMATION_LEVELS,
+                                                     "{}"), "points", out / "robustness_points.png",
+                    "so3 rotations + FPS decimation", logx=True)
+    print(f"wrote {out / 'results.json'}, {out / 'results.md'} and pictures in {out}")
+    return 0
+
+
+def _series(results: dict, prefix: str, levels, fmt: str) -> dict:
+    keys = [("inclusivity_0.1", "Inc@0.1"), ("coverage", "Cov"), ("das_das", "DAS"),
+            ("me_mean", "ME"), ("pose_err_median_deg", "pose median (deg)")]
+    out = {}
+    for key, label in keys:
+        ys = [results.get(prefix + fmt.format(v), {}).get(key) for v in levels]
+        if all(y is not None for y in ys):
+            out[label] = ys
+    return out
+
+
+def _eval_pictures(est, records, out: Path, plot_keypoints) -> None:
+    import numpy as np
+    from .preprocess import normalization_of
+    clouds, kps, titles = [], [], []
+    for rec in records:
+        norm = normalization_of(rec.points)
+        result = est(rec.points)
+        clouds.append(norm.apply(rec.points))
+        kps.append(norm.apply(result.keypoints))
+        titles.append(rec.name[:12])
+    if clouds:
+        plot_keypoints(clouds, [np.asarray(k) for k in kps], titles, out / "keypoints.png")
+
+
+def train_main(argv=None) -> int:
+    return run_cli("sc3k-train", _train, argv)
+
+
+def eval_main(argv=None) -> int:
+    return run_cli("sc3k-eval", _eval, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(train_main())

@@ -1,0 +1,186 @@
+"""One typed configuration for training, evaluation and inference.
+
+Loaded from YAML, overridable from the command line with ``section.key=value`` pairs, and
+saved (as plain JSON) into every checkpoint so a model always carries how it was made.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+
+class ConfigError(ValueError):
+    """A configuration file or override that cannot be used (message names the key)."""
+
+
+@dataclass
+class ModelConfig:
+    arch: str = "fast"  # "paper" (PointNet + T-Nets + residual blocks) | "fast"
+    num_keypoints: int = 10
+    num_points: int = 2048
+    # "none": the paper's plain path; "pca_template": principal axes, 24-way choice by Chamfer
+    # to an unsupervised template; "pca_learned": the choice learned from aligned training data
+    canonicalizer: str = "pca_learned"
+    template_points: int = 256
+    icp_iters: int = 3
+    score_points: int = 128
+
+
+@dataclass
+class LossConfig:
+    w_sep: float = 0.5
+    w_shape: float = 6.0
+    w_vol: float = 1.0
+    w_ovr: float = 0.07
+    w_con: float = 1.0
+    w_pose: float = 0.05
+    tau_overlap: float = 0.05
+    min_separation: float = 0.01
+    w_frame: float = 1.0  # pca_learned: cross-entropy of the frame head
+
+
+@dataclass
+class AugmentConfig:
+    rotation: str = "so3"  # "so3" | "upright" | "none"
+    up_axis: int = 1  # ShapeNet / KeypointNet: y is up
+    elevation_deg: tuple = (20.0, 32.0)
+    noise_sigma: float = 0.01
+    noise_prob: float = 1.0
+    partial_prob: float = 0.0
+    decimate_prob: float = 0.0
+    decimate_min_points: int = 256
+    canon_jitter_deg: float = 8.0
+
+
+@dataclass
+class DataConfig:
+    source: str = "keypointnet"  # "keypointnet" | "folder" | "bag"
+    root: str = "../shared/data/keypointnet"
+    category: str = "bathtub"
+    train_split: str = "train"
+    val_split: str = "val"
+    bag_topic: str = ""
+    val_fraction: float = 0.1  # for folder / bag data that has no split files
+    aligned: bool = True  # clouds share a canonical pose (KeypointNet / ShapeNet do)
+    reference_cloud: str = ""  # optional: one cloud (path or model id) that defines the pose reference
+
+
+@dataclass
+class TrainConfig:
+    epochs: int = 100
+    batch_size: int = 32
+    lr: float = 1e-3
+    seed: int = 0
+    device: str = "auto"
+    threads: int = 0  # 0: leave PyTorch's default
+    out_dir: str = "runs/default"
+    max_minutes: float = 0.0  # 0: no wall-clock limit; >0 stops after the epoch that passes it
+    max_bad_steps: int = 20  # consecutive non-finite steps before the run stops
+    max_train_samples: int = 0  # 0: all (small values make CI runs short)
+    max_val_samples: int = 0
+
+
+@dataclass
+class Config:
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def to_dict(self) -> dict:
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    @classmethod
+    def from_dict(cls, raw: dict | None) -> "Config":
+        cfg = cls()
+        for section, values in (raw or {}).items():
+            if not hasattr(cfg, section) or not dataclasses.is_dataclass(getattr(cfg, section)):
+                raise ConfigError(f"unknown config section '{section}'")
+            if not isinstance(values, dict):
+                raise ConfigError(f"config section '{section}' must be a mapping")
+            for key, value in values.items():
+                _set_field(getattr(cfg, section), section, key, value)
+        cfg.validate()
+        return cfg
+
+    def validate(self) -> None:
+        m, t, a = self.model, self.train, self.augment
+        checks = [
+            (m.arch in ("paper", "fast"), "model.arch must be 'paper' or 'fast'"),
+            (m.canonicalizer in ("none", "pca_template", "pca_learned"),
+             "model.canonicalizer must be 'none', 'pca_template' or 'pca_learned'"),
+            (1 <= m.num_keypoints <= 256, "model.num_keypoints must be in [1, 256]"),
+            (16 <= m.num_points <= 65536, "model.num_points must be in [16, 65536]"),
+            (a.rotation in ("so3", "upright", "none"),
+             "augment.rotation must be 'so3', 'upright' or 'none'"),
+            (a.up_axis in (0, 1, 2), "augment.up_axis must be 0, 1 or 2"),
+            (t.epochs >= 1, "train.epochs must be >= 1"),
+            (t.batch_size >= 1, "train.batch_size must be >= 1"),
+            (t.lr > 0, "train.lr must be > 0"),
+            (t.device in ("auto", "cpu", "cuda") or t.device.startswith("cuda:"),
+             "train.device must be auto, cpu, cuda or cuda:N"),
+            (self.data.source in ("keypointnet", "folder", "bag"),
+             "data.source must be keypointnet, folder or bag"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ConfigError(message)
+
+
+def _set_field(section_obj: Any, section: str, key: str, value: Any) -> None:
+    names = {f.name: f for f in dataclasses.fields(section_obj)}
+    if key not in names:
+        raise ConfigError(f"unknown config key '{section}.{key}'")
+    current = getattr(section_obj, key)
+    try:
+        if isinstance(current, bool):
+            if isinstance(value, str):
+                if value.lower() not in ("true", "false", "1", "0", "yes", "no"):
+                    raise ValueError(value)
+                value = value.lower() in ("true", "1", "yes")
+            value = bool(value)
+        elif isinstance(current, int):
+            value = int(value)
+        elif isinstance(current, float):
+            value = float(value)
+        elif isinstance(current, tuple):
+            if isinstance(value, str):
+                value = yaml.safe_load(value)
+            value = tuple(float(v) for v in value)
+        else:
+            value = str(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"config key '{section}.{key}' expects {type(current).__name__}, "
+                          f"got {value!r}") from None
+    setattr(section_obj, key, value)
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
+    """Read a YAML config (optional) and apply ``section.key=value`` overrides."""
+    raw: dict = {}
+    if path:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"config file not found: {p}")
+        try:
+            raw = yaml.safe_load(p.read_text()) or {}
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"config file {p} is not valid YAML: {exc}") from None
+        if not isinstance(raw, dict):
+            raise ConfigError(f"config file {p} must contain a mapping")
+    for item in overrides or []:
+        if "=" not in item or "." not in item.split("=", 1)[0]:
+            raise ConfigError(f"override '{item}' must look like section.key=value")
+        dotted, value = item.split("=", 1)
+        section, key = dotted.split(".", 1)
+        raw.setdefault(section, {})
+        if not isinstance(raw[section], dict):
+            raise ConfigError(f"config section '{section}' must be a mapping")
+        raw[section][key] = yaml.safe_load(value) if value else value
+    return Config.from_dict(raw)

@@ -1,0 +1,97 @@
+"""Preprocessing shared by training and inference: finite filter, decimation, normalisation."""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import fpsample
+import numpy as np
+
+DECIMATION_METHODS = ("fps", "voxel_fps", "random")
+
+
+class InputError(ValueError):
+    """A cloud that cannot be used (too few points, degenerate, ...); the message says why."""
+
+
+class Normalization(NamedTuple):
+    """points_normalised = (points - centre) / scale; keeps the inverse."""
+    centre: np.ndarray  # (3,) float64
+    scale: float
+
+    def apply(self, points: np.ndarray) -> np.ndarray:
+        return ((np.asarray(points, np.float64) - self.centre) / self.scale).astype(np.float32)
+
+    def invert(self, points: np.ndarray) -> np.ndarray:
+        return np.asarray(points, np.float64) * self.scale + self.centre
+
+
+def finite_points(points: np.ndarray) -> np.ndarray:
+    """(N, >=3) array -> (M, 3) float32 rows whose x, y, z are all finite."""
+    pts = np.asarray(points)
+    if pts.ndim != 2 or pts.shape[1] < 3:
+        raise InputError(f"expected an (N, 3) array, got shape {pts.shape}")
+    pts = pts[:, :3]
+    return np.ascontiguousarray(pts[np.isfinite(pts).all(1)], dtype=np.float32)
+
+
+def farthest_point_sample(points: np.ndarray, n: int, rng: np.random.Generator | None = None
+                          ) -> np.ndarray:
+    """Indices (n,) of a farthest point sample of points (N, 3); N >= n.
+
+    Uses fpsample's bucket (QuickFPS) sampler, exact FPS in ~O(N log N).
+    """
+    start = 0 if rng is None else int(rng.integers(len(points)))
+    if n >= len(points):
+        return np.arange(len(points))
+    height = 3 if len(points) < 4096 else (5 if len(points) < 65536 else 7)
+    # fpsample works in float32/float64 and cannot handle huge magnitudes well; points here
+    # are already finite.
+    idx = fpsample.bucket_fps_kdline_sampling(points, n, h=height, start_idx=start)
+    return np.asarray(idx, dtype=np.int64)
+
+
+def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
+    """Indices of one point per occupied voxel (the first seen), (M,)."""
+    keys = np.floor((points - points.min(0)) / voxel).astype(np.int64)
+    _, idx = np.unique(keys, axis=0, return_index=True)
+    return np.sort(idx)
+
+
+def decimate(points: np.ndarray, n: int, method: str = "fps",
+             rng: np.random.Generator | None = None) -> np.ndarray:
+    """(N, 3) -> (n, 3) float32.
+
+    Fewer than n points are padded by resampling existing points (the network needs exactly
+    n). fps: farthest point sampling; voxel_fps: a voxel grid first brings large clouds
+    to about 4n points, then FPS (faster on 100k+ clouds); random: uniform subset.
+    """
+    rng = rng if rng is not None else np.random.default_rng(0)
+    pts = np.asarray(points, dtype=np.float32)
+    N = len(pts)
+    if N == 0:
+        raise InputError("cannot decimate an empty cloud")
+    if N < n:
+        extra = rng.integers(0, N, n - N)
+        return np.concatenate([pts, pts[extra]], 0)
+    if method == "random":
+        return pts[rng.choice(N, n, replace=False)]
+    if method == "voxel_fps" and N > 4 * n:
+        extent = float(np.max(pts.max(0) - pts.min(0)))
+        # Voxel size chosen so a surface of this extent leaves about 4n occupied cells.
+        voxel = extent / np.sqrt(4.0 * n) if extent > 0 else 1.0
+        keep = voxel_downsample(pts, voxel)
+        if len(keep) >= n:
+            pts = pts[keep]
+    elif method not in DECIMATION_METHODS:
+        raise InputError(f"unknown decimation method '{method}' (use one of {DECIMATION_METHODS})")
+    return pts[farthest_point_sample(pts, n, rng)]
+
+
+def normalization_of(points: np.ndarray, min_extent: float = 1e-9) -> Normalization:
+    """Centre (mean) and unit-sphere scale of a cloud (N, 3); rejects degenerate clouds."""
+    pts = np.asarray(points, dtype=np.float64)
+    centre = pts.mean(0)
+    radius = float(np.sqrt(((pts - centre) ** 2).sum(1).max()))
+    if not np.isfinite(radius) or radius <= min_extent * max(1.0, float(np.abs(centre).max())):
+        raise InputError("degenerate cloud: all points coincide")
+    return Normalization(centre, radius)

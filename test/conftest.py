@@ -1,0 +1,33 @@
+"""Shared test set-up: an own ROS_DOMAIN_ID per run, localhost discovery, real fixtures."""
+from __future__ import annotations
+
+import os
+import random
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+FIXTURES = Path(__file__).resolve().parent / "fixtures"
+KEYPOINTNET = FIXTURES / "keypointnet"
+
+# Every test run gets its own DDS domain and stays on this host, so parallel runs never meet.
+os.environ.setdefault("ROS_DOMAIN_ID", str(random.Random(os.getpid()).randint(1, 200)))
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+os.environ.setdefault("OMP_NUM_THREADS", "2")
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+
+@pytest.fixture(scope="session")
+def bathtub_records():
+    from sc3k_core.data import read_keypointnet
+    return read_keypointnet(KEYPOINTNET, "bathtub", "test")
+
+
+@pytest.fixture(scope="session")
+def bundled_model_path():
+    from sc3k_core.estimator import DEFAULT_MODEL
+    assert DEFAULT_MODEL.is_file(), f"bundled model missing: {DEFAULT_MODEL}"
+    return DEFAULT_MODEL

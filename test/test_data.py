@@ -1,0 +1,129 @@
+"""Readers on real data: KeypointNet fixture, a folder of PCD/PLY/NPY, ROS 2 bags (sqlite3 and
+mcap) written with rosbags and read back."""
+import numpy as np
+import pytest
+
+from conftest import KEYPOINTNET
+from sc3k_core.augment import hidden_point_removal, single_view_partial
+from sc3k_core.data import DataError, read_bag, read_cloud_file, read_folder, read_keypointnet
+from sc3k_core.preprocess import (InputError, decimate, farthest_point_sample, finite_points,
+                                  normalization_of)
+
+
+def test_keypointnet_reader_matches_annotations(bathtub_records):
+    assert len(bathtub_records) == 8
+    for rec in bathtub_records:
+        assert rec.points.shape == (2048, 3) and rec.points.dtype == np.float32
+        assert len(rec.keypoints) == len(rec.semantic_ids) >= 8
+        # KeypointNet's README: pcd[point_index] equals xyz within 1e-6
+        d = np.linalg.norm(rec.points[:, None] - rec.keypoints[None], axis=2).min(0)
+        assert d.max() < 1e-5
+
+
+def test_keypointnet_reader_errors(tmp_path):
+    with pytest.raises(DataError, match="annotation file not found"):
+        read_keypointnet(KEYPOINTNET, "teapot", "test")
+    with pytest.raises(DataError, match="split file not found"):
+        read_keypointnet(KEYPOINTNET, "bathtub", "nosuchsplit")
+
+
+def _real_cloud():
+    return read_cloud_file(sorted((KEYPOINTNET / "pcds" / "02808440").glob("*.pcd"))[0])
+
+
+def test_folder_of_pcd_ply_npy(tmp_path):
+    from plyfile import PlyData, PlyElement
+    from pypcd4 import PointCloud
+    pts = _real_cloud()
+    PointCloud.from_xyz_points(pts).save(tmp_path / "a.pcd")
+    vertex = np.array([tuple(p) for p in pts], dtype=[("x", "f4"), ("y", "f4"), ("z", "f4")])
+    PlyData([PlyElement.describe(vertex, "vertex")]).write(str(tmp_path / "b.ply"))
+    with_nan = pts.copy()
+    with_nan[:10] = np.nan
+    np.save(tmp_path / "c.npy", with_nan)
+    (tmp_path / "notes.txt").write_text("ignored")
+    records = read_folder(tmp_path)
+    assert [r.name for r in records] == ["a.pcd", "b.ply", "c.npy"]
+    np.testing.assert_allclose(records[0].points, pts, atol=1e-6)
+    np.testing.assert_allclose(records[1].points, pts)
+    assert len(records[2].points) == len(pts) - 10
+
+
+def test_folder_errors_name_the_file(tmp_path):
+    (tmp_path / "broken.pcd").write_text("not a pcd")
+    with pytest.raises(DataError, match="broken.pcd"):
+        read_folder(tmp_path)
+    with pytest.raises(DataError, match="not a folder"):
+        read_folder(tmp_path / "missing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DataError, match="no .pcd"):
+        read_folder(tmp_path / "empty")
+
+
+@pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
+def test_bag_round_trip(tmp_path, storage):
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    PointCloud2 = ts.types["sensor_msgs/msg/PointCloud2"]
+    PointField = ts.types["sensor_msgs/msg/PointField"]
+    Header = ts.types["std_msgs/msg/Header"]
+    Time = ts.types["builtin_interfaces/msg/Time"]
+    pts = _real_cloud()
+    clouds = [pts, pts[:1000] * 2.0, pts[::3] + 1.0]
+    path = tmp_path / f"bag_{storage}"
+    plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+    with Writer(path, version=9, storage_plugin=plugin) as writer:
+        conn = writer.add_connection("/camera/object_cloud", PointCloud2.__msgtype__, typestore=ts)
+        other = writer.add_connection("/other", PointCloud2.__msgtype__, typestore=ts)
+        for i, c in enumerate(clouds):
+            data = np.ascontiguousarray(c, np.float32).view(np.uint8).reshape(-1)
+            fields = [PointField(name=n, offset=4 * k, datatype=7, count=1)
+                      for k, n in enumerate("xyz")]
+            msg = PointCloud2(header=Header(stamp=Time(sec=i, nanosec=0), frame_id="cam"),
+                              height=1, width=len(c), fields=fields, is_bigendian=False,
+                              point_step=12, row_step=12 * len(c), data=data, is_dense=True)
+            writer.write(conn, i, ts.serialize_cdr(msg, PointCloud2.__msgtype__))
+        writer.write(other, 99, ts.serialize_cdr(msg, PointCloud2.__msgtype__))
+    records = read_bag(path, "/camera/object_cloud")
+    assert len(records) == 3
+    for rec, c in zip(records, clouds):
+        np.testing.assert_array_equal(rec.points, c)
+    assert len(read_bag(path)) == 4  # no topic: every PointCloud2 topic
+    with pytest.raises(DataError, match="no PointCloud2 topic"):
+        read_bag(path, "/missing")
+
+
+def test_preprocessing_shared_by_training_and_inference():
+    pts = _real_cloud()
+    idx = farthest_point_sample(pts, 256)
+    assert len(np.unique(idx)) == 256
+    # FPS spreads points: its minimum spacing beats a random subset's
+    rand = pts[np.random.default_rng(0).choice(len(pts), 256, replace=False)]
+    def spacing(p):
+        d = np.linalg.norm(p[:, None] - p[None], axis=2) + np.eye(len(p)) * 9
+        return d.min()
+    assert spacing(pts[idx]) > spacing(rand)
+    padded = decimate(pts[:100], 256)
+    assert padded.shape == (256, 3)
+    assert set(map(tuple, padded)) <= set(map(tuple, pts[:100]))
+    big = np.random.default_rng(1).normal(size=(60000, 3)).astype(np.float32)
+    for method in ("fps", "voxel_fps", "random"):
+        assert decimate(big, 2048, method).shape == (2048, 3)
+    norm = normalization_of(pts * 1e6 + 5e6)
+    local = norm.apply(pts * 1e6 + 5e6)
+    assert abs(np.linalg.norm(local, axis=1).max() - 1.0) < 1e-5
+    np.testing.assert_allclose(norm.invert(local), pts * 1e6 + 5e6, rtol=1e-6)
+    with pytest.raises(InputError, match="degenerate"):
+        normalization_of(np.ones((10, 3)))
+    assert finite_points(np.array([[1, 2, np.nan], [1, 2, 3]])).shape == (1, 3)
+
+
+def test_single_view_partial_hides_the_far_side():
+    pts = _real_cloud()
+    pts = normalization_of(pts).apply(pts)
+    part = single_view_partial(pts, np.random.default_rng(0))
+    assert 0.1 * len(pts) < len(part) < 0.9 * len(pts)
+    # a viewpoint on +x sees mostly the +x side
+    seen = pts[hidden_point_removal(pts, np.array([3.0, 0, 0]))]
+    assert seen[:, 0].mean() > pts[:, 0].mean()

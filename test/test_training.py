@@ -1,0 +1,134 @@
+"""Real (short) trainings on the real KeypointNet fixture: logs, checkpoints, resume, two-process
+DDP on gloo, SIGKILL at random moments, and the estimator loading the result."""
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from conftest import KEYPOINTNET, ROOT
+from sc3k_core.checkpoint import CheckpointError
+from sc3k_core.config import load_config
+from sc3k_core.estimator import KeypointEstimator
+from sc3k_core.model_io import load_model
+from sc3k_core.trainer import TrainingError, train
+
+pytestmark = pytest.mark.timeout(900)
+
+TINY = [f"data.root={KEYPOINTNET}", "model.num_points=256", "train.batch_size=4",
+        "train.max_train_samples=8", "train.max_val_samples=4", "train.threads=1"]
+
+
+def _cli(args, **kw):
+    code = "import sys; from sc3k_core.cli import train_main; sys.exit(train_main(sys.argv[1:]))"
+    return subprocess.run([sys.executable, "-c", code] + args, cwd=ROOT, capture_output=True,
+                          text=True, timeout=600, **kw)
+
+
+def test_train_resume_and_load(tmp_path):
+    out = tmp_path / "run"
+    cfg = load_config(None, TINY + ["train.epochs=2", f"train.out_dir={out}"])
+    best = train(cfg, show_progress=False)
+    log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in log] == [1, 2]
+    for r in log:
+        assert {"total", "sep", "shape", "vol", "ovr", "con", "pose", "frame"} <= set(r["train"])
+        assert {"total", "con", "pose", "frame_acc"} <= set(r["val"])
+        assert all(np.isfinite(v) for v in r["train"].values())
+    model, ref, meta, optim = load_model(out / "last.safetensors")
+    assert meta["epoch"] == 2 and optim is not None and len(optim["state"]) > 0
+    assert meta["config"]["train"]["epochs"] == 2  # the config travels with the model
+    # resume continues with the same optimiser state and epoch counter
+    cfg2 = load_config(None, TINY + ["train.epochs=3", f"train.out_dir={out}"])
+    train(cfg2, resume=True, show_progress=False)
+    log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in log] == [1, 2, 3]
+    _, _, meta3, optim3 = load_model(out / "last.safetensors")
+    step = lambda o: int(next(iter(o["state"].values()))["step"])  # noqa: E731
+    assert step(optim3) == step(optim) + 2  # 8 samples / batch 4: two more steps
+    # the best checkpoint carries the pose reference and loads in the estimator
+    est = KeypointEstimator(best, device="cpu")
+    cloud = next(iter((KEYPOINTNET / "pcds" / "02808440").glob("*.pcd")))
+    from sc3k_core.data import read_cloud_file
+    r = est(read_cloud_file(cloud))
+    assert r.keypoints.shape == (10, 3) and np.isfinite(r.pose.R).all()
+    assert "reference" in est.meta
+
+
+def test_cli_progress_and_one_line_errors(tmp_path):
+    out = _cli(["--quiet", "train.epochs=0", f"train.out_dir={tmp_path}"])
+    assert out.returncode == 2 and "train.epochs must be >= 1" in out.stderr
+    assert "Traceback" not in out.stderr
+    out = _cli(["data.root=/nonexistent", f"train.out_dir={tmp_path}"])
+    assert out.returncode == 2 and "annotation file not found" in out.stderr
+    out = _cli(["model.arch=resnet"])
+    assert out.returncode == 2 and "model.arch" in out.stderr
+    cfg_file = tmp_path / "c.yaml"
+    cfg_file.write_text("train:\n  epochs: 1\n  bogus: 3\n")
+    out = _cli(["--config", str(cfg_file)])
+    assert out.returncode == 2 and "train.bogus" in out.stderr
+
+
+def test_pca_learned_needs_aligned_data(tmp_path):
+    cfg = load_config(None, TINY + ["data.aligned=false", f"train.out_dir={tmp_path}"])
+    with pytest.raises(TrainingError, match="pca_template"):
+        train(cfg, show_progress=False)
+
+
+def test_two_process_ddp_on_gloo(tmp_path):
+    out = tmp_path / "ddp"
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    proc = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+         "-m", "sc3k_core.cli", "--quiet", "train.epochs=2", "train.device=cpu",
+         f"train.out_dir={out}"] + TINY, cwd=ROOT, capture_output=True, text=True, timeout=600,
+        env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in log] == [1, 2]  # rank 0 alone writes
+    model, ref, meta, _ = load_model(out / "best.safetensors")
+    assert ref.shape == (10, 3)
+    KeypointEstimator(out / "best.safetensors", device="cpu")
+
+
+def test_sigkill_at_random_moments_then_resume(tmp_path):
+    out = tmp_path / "crash"
+    rng = random.Random(1234)
+    args = ["--quiet", "train.epochs=400", f"train.out_dir={out}", "train.max_val_samples=2",
+            "train.max_train_samples=4"] + TINY[:3] + ["train.threads=1"]
+    completed_epochs = []
+    for attempt in range(6):
+        resume = ["--resume"] if attempt else []
+        proc = subprocess.Popen([sys.executable, "-c",
+                                 "import sys; from sc3k_core.cli import train_main; "
+                                 "sys.exit(train_main(sys.argv[1:]))"] + resume + args,
+                                cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        # wait until the run is writing checkpoints, then kill at a random moment
+        end = time.monotonic() + 120
+        while not (out / "last.safetensors").exists() and time.monotonic() < end:
+            time.sleep(0.05)
+        time.sleep(rng.uniform(0.0, 1.5))
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        # what is where a checkpoint is expected is always complete and loadable
+        for name in ("last.safetensors", "best.safetensors"):
+            if (out / name).exists():
+                try:
+                    _, _, meta, _ = load_model(out / name)
+                except CheckpointError as exc:
+                    pytest.fail(f"attempt {attempt}: {name} unreadable after SIGKILL: {exc}")
+        _, _, meta, _ = load_model(out / "last.safetensors")
+        completed_epochs.append(meta["epoch"])
+    # every resume continued where the last complete checkpoint left off
+    assert completed_epochs == sorted(completed_epochs) and completed_epochs[-1] > 1
+    final = _cli(["--resume"] + args[:1] + [f"train.epochs={completed_epochs[-1] + 1}"]
+                 + args[2:])
+    assert final.returncode == 0, final.stderr
+    assert not list(out.glob(".*.tmp"))
+    log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    assert log[-1]["epoch"] == completed_epochs[-1] + 1
