@@ -1,0 +1,6 @@
+"""ROS message <-> numpy conversions (no torch, no node machinery).
+
+``cloud_decode`` is pure numpy and works on any object shaped like sensor_msgs/PointCloud2
+(rclpy messages, rosbags messages); ``builders`` creates ROS messages.
+"""
+from .cloud_decode import CloudFormatError, DecodedCloud, cloud_to_xyz  # noqa: F401

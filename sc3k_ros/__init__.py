@@ -1,0 +1,1 @@
+"""sc3k_ros: the rclpy wiring around sc3k_core's KeypointEstimator."""

@@ -1,0 +1,83 @@
+"""KeypointEstimator on the bundled checkpoint and real clouds: equivariance, pose, and
+degenerate inputs (a sensible result or a clear rejection, never NaN)."""
+import numpy as np
+import pytest
+
+from sc3k_core.estimator import KeypointEstimator
+from sc3k_core.geometry import random_rotations
+from sc3k_core.preprocess import InputError
+
+
+@pytest.fixture(scope="module")
+def est(bundled_model_path):
+    return KeypointEstimator(device="cpu")
+
+
+def test_bundled_model_is_found_without_a_path(est, bundled_model_path):
+    assert est.model_path == bundled_model_path
+    assert est.num_keypoints == 10 and est.num_points == 2048
+    assert "config" in est.meta and "reference" in est.meta
+
+
+def test_rotating_the_input_rotates_the_keypoints(est, bathtub_records):
+    rng = np.random.default_rng(0)
+    for rec in bathtub_records[:3]:
+        base = est(rec.points)
+        for R in random_rotations(3, "so3", rng):
+            t = rng.normal(size=3) * 5
+            moved = est((rec.points.astype(np.float64) @ R.T + t).astype(np.float32))
+            np.testing.assert_allclose(moved.keypoints, base.keypoints @ R.T + t, atol=2e-3)
+            # pose changes by exactly the applied transform
+            R_rel = moved.pose.R @ base.pose.R.T
+            assert np.degrees(np.arccos(np.clip((np.trace(R_rel @ R.T) - 1) / 2, -1, 1))) < 0.5
+            np.testing.assert_allclose(moved.pose.t, R @ base.pose.t + t, atol=2e-3)
+
+
+def test_keypoints_follow_scale_and_pose_reports_it(est, bathtub_records):
+    pts = bathtub_records[0].points
+    base = est(pts)
+    for s in (1e-6, 1e6):
+        big = est(pts * s)
+        np.testing.assert_allclose(big.keypoints, base.keypoints * s, rtol=1e-3,
+                                   atol=2e-3 * s)
+        assert abs(big.pose.scale / base.pose.scale - s) / s < 1e-3
+        assert np.isfinite(big.pose.residual)
+
+
+def test_timings_and_outputs(est, bathtub_records):
+    r = est(bathtub_records[1].points)
+    assert set(r.timings_ms) == {"preprocess", "decimate", "network", "pose", "total"}
+    assert r.keypoints.shape == (10, 3) and r.num_input_points == 2048
+    assert np.allclose(r.pose.R @ r.pose.R.T, np.eye(3), atol=1e-6)
+    assert abs(np.linalg.det(r.pose.R) - 1) < 1e-6
+
+
+@pytest.mark.parametrize("cloud,outcome", [
+    (np.zeros((0, 3)), "reject"),
+    (np.ones((1, 3)), "reject"),
+    (np.array([[0, 0, 0], [1, 1, 1]], float), "reject"),
+    (np.ones((500, 3)), "reject"),
+    (np.full((500, 3), np.nan), "reject"),
+    (np.linspace(0, 1, 500)[:, None] * np.array([1.0, 2.0, 3.0]), "finite"),
+    (np.c_[np.random.default_rng(0).uniform(size=(500, 2)), np.zeros(500)], "finite"),
+    (np.random.default_rng(1).normal(size=(500, 3)) * 1e6 + 1e6, "finite"),
+    (np.random.default_rng(2).normal(size=(500, 3)) * 1e-6, "finite"),
+])
+def test_degenerate_clouds_give_a_result_or_a_clear_rejection(est, cloud, outcome):
+    if outcome == "reject":
+        with pytest.raises(InputError):
+            est(cloud)
+        return
+    r = est(cloud.astype(np.float32))
+    assert np.isfinite(r.keypoints).all()
+    assert np.isfinite(r.pose.R).all() and np.isfinite(r.pose.t).all()
+
+
+def test_set_reference_makes_pose_identity(bathtub_records):
+    e = KeypointEstimator(device="cpu")
+    pts = bathtub_records[2].points
+    e.set_reference(e(pts).keypoints)
+    r = e(pts)
+    assert np.allclose(r.pose.R, np.eye(3), atol=1e-5) and np.allclose(r.pose.t, 0, atol=1e-5)
+    with pytest.raises(InputError):
+        e.set_reference(np.zeros((3, 3)))
