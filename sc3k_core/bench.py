@@ -61,6 +61,18 @@ def bench_network(arch: str, sizes=(512, 1024, 2048, 4096), repeats: int = 20,
     return out
 
 
+def bench_keypoint_count(arch: str = "fast", counts=(5, 10, 20, 40), n: int = 2048,
+                         repeats: int = 20) -> dict:
+    """Forward latency at batch 1 as the number of keypoints K grows."""
+    out = {}
+    with torch.inference_mode():
+        for K in counts:
+            net = build_network(arch, K).eval()
+            x = torch.randn(1, n, 3)
+            out[str(K)] = timed(lambda: net(x), repeats)
+    return out
+
+
 def bench_train_step(arch: str, batch: int = 32, repeats: int = 3, canonicalizer: str =
                      "pca_learned") -> dict:
     """One optimiser step on `batch` rotation pairs with all losses (random clouds)."""

@@ -12,6 +12,15 @@ import numpy as np  # noqa: E402
 VIEWS = ((20, -60), (20, 120))  # (elevation, azimuth) degrees: front-ish and back-ish
 
 
+def _save(fig, path: str | Path) -> Path:
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def keypoint_colors(k: int) -> np.ndarray:
     """One stable colour per keypoint id, (k, 4) RGBA (the same map the node's markers use)."""
     return plt.get_cmap("tab10" if k <= 10 else "tab20")(np.arange(k) % (10 if k <= 10 else 20))
@@ -37,12 +46,7 @@ def plot_keypoints(clouds: list[np.ndarray], keypoints: list[np.ndarray], titles
             ax.set_xlim(-lim, lim), ax.set_ylim(-lim, lim), ax.set_zlim(-lim, lim)
             ax.set_axis_off()
             ax.set_title(f"{title} (view {j + 1})", fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def plot_curves(x: list, series: dict, xlabel: str, path: str | Path, title: str = "",
@@ -59,9 +63,4 @@ def plot_curves(x: list, series: dict, xlabel: str, path: str | Path, title: str
             ax.set_xscale("log", base=2)
     if title:
         fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)

@@ -6,7 +6,7 @@ from typing import NamedTuple
 import fpsample
 import numpy as np
 
-DECIMATION_METHODS = ("fps", "voxel_fps", "random")
+DECIMATION_METHODS = ("fps", "random_fps", "voxel_fps", "random")
 
 
 class InputError(ValueError):
@@ -52,8 +52,11 @@ def farthest_point_sample(points: np.ndarray, n: int, rng: np.random.Generator |
 
 def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     """Indices of one point per occupied voxel (the first seen), (M,)."""
-    keys = np.floor((points - points.min(0)) / voxel).astype(np.int64)
-    _, idx = np.unique(keys, axis=0, return_index=True)
+    cells = np.floor((points - points.min(0)) / voxel).astype(np.int64)
+    dims = cells.max(0) + 1
+    # One integer key per cell: 1-D unique is ~10x faster than unique over rows.
+    keys = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
+    _, idx = np.unique(keys, return_index=True)
     return np.sort(idx)
 
 
@@ -62,8 +65,9 @@ def decimate(points: np.ndarray, n: int, method: str = "fps",
     """(N, 3) -> (n, 3) float32.
 
     Fewer than n points are padded by resampling existing points (the network needs exactly
-    n). fps: farthest point sampling; voxel_fps: a voxel grid first brings large clouds
-    to about 4n points, then FPS (faster on 100k+ clouds); random: uniform subset.
+    n). fps: exact farthest point sampling; random_fps: FPS on a uniform subset of 4n points;
+    voxel_fps: a voxel grid first brings large clouds to about 4n points (evens out the
+    density of near and far surfaces), then FPS; random: uniform subset.
     """
     rng = rng if rng is not None else np.random.default_rng(0)
     pts = np.asarray(points, dtype=np.float32)
@@ -75,6 +79,10 @@ def decimate(points: np.ndarray, n: int, method: str = "fps",
         return np.concatenate([pts, pts[extra]], 0)
     if method == "random":
         return pts[rng.choice(N, n, replace=False)]
+    if method == "random_fps" and N > 4 * n:
+        # Exact FPS on a uniform 4n subset: on dense sensor clouds nearly the same spread as
+        # FPS on everything, at a fraction of the cost (the benchmark measures both).
+        pts = pts[rng.choice(N, 4 * n, replace=False)]
     if method == "voxel_fps" and N > 4 * n:
         extent = float(np.max(pts.max(0) - pts.min(0)))
         # Voxel size chosen so a surface of this extent leaves about 4n occupied cells.

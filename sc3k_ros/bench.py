@@ -136,6 +136,27 @@ def surface_cloud(n: int, seed: int = 0) -> np.ndarray:
     return pts.astype(np.float32)
 
 
+def decimation_quality(est, pts: np.ndarray, seeds: int = 5) -> dict:
+    """Does random_fps change the keypoints? Mean keypoint distance (unit-sphere units) between
+    fps and random_fps decimations of the same 50k-point cloud, next to the spread that
+    fps alone shows across random start points."""
+    from sc3k_core.preprocess import normalization_of
+    scale = normalization_of(pts).scale
+    kps = {}
+    for method in ("fps", "random_fps"):
+        est.decimation = method
+        kps[method] = []
+        for seed in range(seeds):
+            est._seed = seed
+            kps[method].append(est(pts).keypoints)
+    est._seed = 0
+    cross = np.mean([np.linalg.norm(a - b, axis=1).mean() for a in kps["fps"]
+                     for b in kps["random_fps"]]) / scale
+    within = np.mean([np.linalg.norm(a - b, axis=1).mean() for i, a in enumerate(kps["fps"])
+                      for b in kps["fps"][i + 1:]]) / scale
+    return {"fps_vs_random_fps": float(cross), "fps_vs_fps_other_start": float(within)}
+
+
 def run(args) -> dict:
     import torch
     from sc3k_core.estimator import KeypointEstimator
@@ -152,6 +173,8 @@ def run(args) -> dict:
     sizes = (512, 2048) if quick else (512, 1024, 2048, 4096)
     res["network"] = {a: core.bench_network(a, sizes, reps, batch=4 if quick else 32)
                       for a in ("paper", "fast")}
+    res["keypoint_count_fast_2048"] = core.bench_keypoint_count(
+        "fast", (5, 10) if quick else (5, 10, 20, 40), 2048, reps)
     f, p = res["network"]["fast"], res["network"]["paper"]
     res["ratios"] = {"forward_2048_paper_over_fast": p["forward_batch1"]["2048"]["p50_ms"] /
                      f["forward_batch1"]["2048"]["p50_ms"],
@@ -169,7 +192,12 @@ def run(args) -> dict:
     clouds = {"2048": surface_cloud(2048), "50000": surface_cloud(50_000)}
     if not quick:
         clouds["200000"] = surface_cloud(200_000)
-    res["estimator"] = core.bench_estimator(est, clouds, reps)
+    res["estimator"] = {}
+    for method in ("fps", "random_fps"):
+        est.decimation = method
+        res["estimator"][method] = core.bench_estimator(est, clouds, reps)
+    res["decimation_quality"] = decimation_quality(est, clouds["50000"])
+    est.decimation = "random_fps"
     if not args.no_node:
         res["node"] = bench_node(args, clouds, quick)
     return res
@@ -244,12 +272,18 @@ def markdown(res: dict) -> str:
         for m, t in r.items():
             L.append(f"| {n} points | {m} | {t['p50_ms']:.2f} | {t['p95_ms']:.2f} | "
                      f"{t['p99_ms']:.2f} |")
-    L += ["", "| estimator end to end | p50 ms | p95 ms | p99 ms | stages p50 (ms) |",
-          "|---|---|---|---|---|"]
-    for n, t in res["estimator"].items():
-        stages = ", ".join(f"{k} {v:.1f}" for k, v in t["stage_p50_ms"].items() if k != "total")
-        L.append(f"| {n} points | {t['p50_ms']:.1f} | {t['p95_ms']:.1f} | {t['p99_ms']:.1f} | "
-                 f"{stages} |")
+    L += ["", "| estimator end to end | decimation | p50 ms | p95 ms | p99 ms | stages p50 (ms) |",
+          "|---|---|---|---|---|---|"]
+    for method, r in res["estimator"].items():
+        for n, t in r.items():
+            stages = ", ".join(f"{k} {v:.1f}" for k, v in t["stage_p50_ms"].items()
+                               if k != "total")
+            L.append(f"| {n} points | {method} | {t['p50_ms']:.1f} | {t['p95_ms']:.1f} | "
+                     f"{t['p99_ms']:.1f} | {stages} |")
+    q = res["decimation_quality"]
+    L += ["", f"Keypoints, fps vs random_fps on a 50k-point cloud: mean distance "
+          f"{q['fps_vs_random_fps']:.4f} (unit sphere); fps vs fps from another start point: "
+          f"{q['fps_vs_fps_other_start']:.4f}."]
     if "node" in res:
         nd = res["node"]
         L += ["", "| node over DDS: publish -> keypoints | p50 ms | p95 ms | p99 ms | lost |",
@@ -297,8 +331,37 @@ def main(argv=None) -> int:
     (out / "bench.json").write_text(json.dumps(res, indent=2))
     table = markdown(res)
     (out / "bench.md").write_text(table + "\n")
+    scaling_plot(res, out / "scaling.png")
     print(table)
     return 0
+
+
+def scaling_plot(res: dict, path: Path) -> None:
+    """How cost grows with N (per architecture), K and the input cloud size."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, 3, figsize=(11, 3.2))
+    for arch, r in res["network"].items():
+        ns = [int(n) for n in r["forward_batch1"]]
+        axes[0].plot(ns, [t["p50_ms"] for t in r["forward_batch1"].values()], "o-", label=arch)
+    axes[0].set(xscale="log", yscale="log", xlabel="points N", ylabel="forward p50 (ms)",
+                title="network, batch 1")
+    axes[0].legend()
+    ks = res["keypoint_count_fast_2048"]
+    axes[1].plot([int(k) for k in ks], [t["p50_ms"] for t in ks.values()], "o-")
+    axes[1].set(xlabel="keypoints K", ylabel="forward p50 (ms)", title="fast network, N=2048")
+    est = res["estimator"]["random_fps"]
+    axes[2].plot([int(n) for n in est], [t["p50_ms"] for t in est.values()], "o-", label="total")
+    axes[2].plot([int(n) for n in est], [t["stage_p50_ms"]["decimate"] for t in est.values()],
+                 "s--", label="decimation")
+    axes[2].set(xscale="log", xlabel="input points", ylabel="p50 (ms)", title="estimator")
+    axes[2].legend()
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 if __name__ == "__main__":

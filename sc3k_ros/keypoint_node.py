@@ -57,7 +57,8 @@ PARAMETERS = {
                    True),
     "num_points": (0, "points fed to the network after decimation; 0 = the model's own", 
                    {"integer_range": _int_range(0, 65536)}, False),
-    "decimation": ("fps", f"decimation method: {', '.join(DECIMATION_METHODS)}", {}, False),
+    "decimation": ("random_fps", f"decimation method: {', '.join(DECIMATION_METHODS)}", {},
+                   False),
     "min_points": (32, "clouds with fewer finite points are rejected",
                    {"integer_range": _int_range(3, 1_000_000)}, False),
     "max_points": (2_000_000, "clouds with more points (width*height) are rejected before "

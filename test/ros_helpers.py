@@ -58,12 +58,15 @@ def ros2_run_executable(env: dict, package: str, executable: str) -> Path:
 class NodeProcess:
     """keypoint_node started as its own process."""
 
-    def __init__(self, exe: Path, env: dict, params: dict | None = None, name: str = ""):
+    def __init__(self, exe: Path, env: dict, params: dict | None = None, name: str = "",
+                 namespace: str = ""):
         args = [str(exe), "--ros-args"]
         for k, v in (params or {}).items():
             args += ["-p", f"{k}:={v}"]
         if name:
             args += ["-r", f"__node:={name}"]
+        if namespace:  # own topics: a client never talks to another test's node by mistake
+            args += ["-r", f"__ns:={namespace}"]
         self.proc = subprocess.Popen(args, env=env, stdout=subprocess.PIPE,
                                      stderr=subprocess.PIPE, text=True)
 
@@ -86,10 +89,10 @@ class Client:
     """A test-side rclpy node: publishes clouds, collects keypoints, poses and diagnostics."""
 
     def __init__(self, name: str = "sc3k_test_client", reliable_input: bool = False,
-                 node_name: str = "keypoint_node"):
+                 node_name: str = "keypoint_node", namespace: str = ""):
         if not rclpy.ok():
             rclpy.init()
-        self.node = Node(name)
+        self.node = Node(name, namespace=namespace or None)
         self.keypoints: dict = {}
         self.poses: dict = {}
         self.diagnostics: list = []

@@ -108,7 +108,7 @@ def test_preprocessing_shared_by_training_and_inference():
     assert padded.shape == (256, 3)
     assert set(map(tuple, padded)) <= set(map(tuple, pts[:100]))
     big = np.random.default_rng(1).normal(size=(60000, 3)).astype(np.float32)
-    for method in ("fps", "voxel_fps", "random"):
+    for method in ("fps", "random_fps", "voxel_fps", "random"):
         assert decimate(big, 2048, method).shape == (2048, 3)
     norm = normalization_of(pts * 1e6 + 5e6)
     local = norm.apply(pts * 1e6 + 5e6)

@@ -40,8 +40,8 @@ def cloud():
 @pytest.fixture(scope="module")
 def live(node_exe, install_env):
     """A node with default parameters (sensor-data QoS input, bundled model)."""
-    node = NodeProcess(node_exe, install_env, {"diagnostics_period": 0.2})
-    client = Client()
+    node = NodeProcess(node_exe, install_env, {"diagnostics_period": 0.2}, namespace="/live")
+    client = Client(namespace="/live")
     client.wait_for_subscriber()
     yield node, client
     client.close()
@@ -100,7 +100,7 @@ def test_rigid_transform_moves_pose_and_keypoints_with_it(live, cloud):
 
 def test_set_reference_makes_the_next_pose_identity(live, cloud):
     node, client = live
-    srv = client.node.create_client(Trigger, "/keypoint_node/set_reference")
+    srv = client.node.create_client(Trigger, "/live/keypoint_node/set_reference")
     assert srv.wait_for_service(timeout_sec=10)
     future = srv.call_async(Trigger.Request())
     end = time.monotonic() + 10
@@ -152,46 +152,147 @@ def malformed_messages(cloud, client):
     return out
 
 
-def test_malformed_burst_is_counted_and_the_node_answers_the_next_cloud(node_exe, install_env,
-                                                                        cloud):
+@pytest.fixture(scope="module")
+def strict(node_exe, install_env):
+    """A node with reliable input QoS and a deep queue, so every message sent is received and
+    the diagnostics counts can be compared exactly."""
     node = NodeProcess(node_exe, install_env, {"input_reliability": "reliable",
                                                "input_depth": 100, "diagnostics_period": 0.2,
                                                "warn_throttle_sec": 60.0},
-                       name="strict_node")
-    client = Client("burst_client", reliable_input=True, node_name="strict_node")
-    try:
-        client.wait_for_subscriber()
-        bad = malformed_messages(cloud, client)
-        for _ in range(3):
-            for msg in bad.values():
-                client.pub.publish(msg)
-                client.spin(0.01)
-        kp, pose = client.exchange(xyz_to_cloud(cloud, client.header("good_after_burst")),
-                                   resend=False)
-        assert kp.width == 10
-        n_bad = 3 * len(bad)
-        end = time.monotonic() + 15
-        diag = {}
-        while time.monotonic() < end and int(diag.get("received", -1)) < n_bad + 1:
-            client.spin(0.2)
-            diag = client.latest_diagnostics()
-        assert node.alive()
-        assert int(diag["received"]) == n_bad + 1
-        # every malformed message is rejected on arrival (exact count), none displaces a cloud
-        assert int(diag["rejected"]) == n_bad
-        assert int(diag["dropped"]) == 0
-        assert int(diag["processed"]) == 1
-        assert int(diag["errors"]) == 0
-        assert int(diag["rejected_format"]) > 0 and int(diag["rejected_input"]) > 0
-    finally:
-        client.close()
-        rc, out, err = node.stop()
+                       name="strict_node", namespace="/strict")
+    client = Client("strict_client", reliable_input=True, node_name="strict_node",
+                    namespace="/strict")
+    client.wait_for_subscriber()
+    yield node, client
+    client.close()
+    rc, out, err = node.stop()
     assert "Traceback" not in err
+
+
+def _counts_after(client, received_target, timeout=20.0):
+    end = time.monotonic() + timeout
+    diag = {}
+    while time.monotonic() < end and int(diag.get("received", -1)) < received_target:
+        client.spin(0.2)
+        diag = client.latest_diagnostics()
+    return {k: int(v) for k, v in diag.items() if v.lstrip("-").isdigit()}
+
+
+def _baseline(client):
+    client.spin(0.5)
+    d = client.latest_diagnostics()
+    return {k: int(v) for k, v in d.items() if v.lstrip("-").isdigit()}
+
+
+def test_malformed_burst_is_counted_and_the_node_answers_the_next_cloud(strict, cloud):
+    node, client = strict
+    before = _baseline(client)
+    bad = malformed_messages(cloud, client)
+    for _ in range(3):
+        for msg in bad.values():
+            client.pub.publish(msg)
+            client.spin(0.01)
+    kp, pose = client.exchange(xyz_to_cloud(cloud, client.header("good_after_burst")),
+                               resend=False)
+    assert kp.width == 10
+    n_bad = 3 * len(bad)
+    after = _counts_after(client, before.get("received", 0) + n_bad + 1)
+    assert node.alive()
+    delta = {k: after.get(k, 0) - before.get(k, 0) for k in after}
+    assert delta["received"] == n_bad + 1
+    # every malformed message is rejected on arrival (exact count), none displaces a cloud
+    assert delta["rejected"] == n_bad
+    assert delta["dropped"] == 0 and delta["processed"] == 1 and delta["errors"] == 0
+    assert delta["rejected_format"] > 0 and delta["rejected_input"] > 0
+
+
+def _mutants(cloud, client, rng, n):
+    """n messages that are certainly unusable: random mutations of a valid cloud, each checked
+    against msg_tools before it is sent."""
+    from msg_tools.cloud_decode import CloudFormatError
+    kinds = list(malformed_messages(cloud, client).values())
+    out = []
+    while len(out) < n:
+        base = xyz_to_cloud(cloud[rng.integers(0, len(cloud), 200)], client.header("fuzz"))
+        k = rng.integers(0, 8)
+        if k == 0:
+            base.data = bytes(base.data)[:int(rng.integers(0, len(base.data)))]
+        elif k == 1:
+            base.width = int(base.width + rng.integers(1, 10 ** 6))
+        elif k == 2:
+            base.fields[int(rng.integers(0, 3))].datatype = int(rng.choice([0, 9, 77, 255]))
+        elif k == 3:
+            base.fields[int(rng.integers(0, 3))].offset = int(rng.integers(9, 2 ** 31))
+        elif k == 4:
+            base.row_step = int(rng.integers(0, base.row_step))
+        elif k == 5:
+            base.fields = [f for f in base.fields if f.name != "xyz"[int(rng.integers(0, 3))]]
+        elif k == 6:
+            base.height = int(rng.integers(2, 2 ** 16))
+        else:
+            base = kinds[int(rng.integers(0, len(kinds)))]
+        try:
+            xyz = cloud_to_xyz(base).xyz
+            usable = len(xyz) >= 32 and np.ptp(xyz, axis=0).max() > 0
+        except CloudFormatError:
+            usable = False
+        if not usable:
+            out.append(base)
+    return out
+
+
+def test_1000_malformed_messages_interleaved_with_valid_clouds(strict, cloud):
+    node, client = strict
+    rng = np.random.default_rng(99)
+    before = _baseline(client)
+    sent_bad, answered = 0, 0
+    for round_ in range(20):
+        for msg in _mutants(cloud, client, rng, 50):
+            client.pub.publish(msg)
+            sent_bad += 1
+        client.spin(0.05)
+        good = (cloud @ random_rotations(1, "so3", rng)[0].T).astype(np.float32)
+        kp, pose = client.exchange(xyz_to_cloud(good, client.header(f"fuzz_good_{round_}")),
+                                   resend=False, timeout=20)
+        assert np.isfinite(cloud_to_xyz(kp).xyz).all()
+        answered += 1
+    after = _counts_after(client, before.get("received", 0) + sent_bad + answered)
+    delta = {k: after.get(k, 0) - before.get(k, 0) for k in after}
+    assert node.alive() and answered == 20 and sent_bad == 1000
+    assert delta["received"] == 1020
+    assert delta["rejected"] == 1000  # exactly the malformed ones
+    assert delta["processed"] == 20 and delta["errors"] == 0
+
+
+@pytest.mark.parametrize("name,points", [
+    ("one_point", np.array([[1.0, 2.0, 3.0]])),
+    ("two_points", np.array([[0.0, 0, 0], [1, 1, 1]])),
+    ("coincident", np.ones((300, 3))),
+    ("collinear", np.linspace(0, 1, 300)[:, None] * np.array([1.0, 2.0, 3.0])),
+    ("planar", np.c_[np.random.default_rng(0).uniform(size=(300, 2)), np.zeros(300)]),
+    ("huge", np.random.default_rng(1).normal(size=(300, 3)) + 1e6),
+    ("tiny", np.random.default_rng(2).normal(size=(300, 3)) * 1e-6),
+])
+def test_degenerate_clouds_never_publish_nan(strict, name, points):
+    node, client = strict
+    before = _baseline(client)
+    msg = xyz_to_cloud(points.astype(np.float32), client.header(f"degenerate_{name}"))
+    try:
+        kp, pose = client.exchange(msg, resend=False, timeout=5)
+    except AssertionError:
+        after = _counts_after(client, before.get("received", 0) + 1)
+        assert after["rejected"] == before.get("rejected", 0) + 1, f"{name}: neither answered "\
+            "nor rejected"
+        return
+    assert np.isfinite(cloud_to_xyz(kp).xyz).all() and cloud_to_xyz(kp).xyz.shape == (10, 3)
+    R, t = pose_matrix(pose)
+    assert np.isfinite(R).all() and np.isfinite(t).all()
+    assert name not in ("one_point", "two_points", "coincident")
 
 
 def test_parameters_are_validated_at_runtime(live):
     node, client = live
-    srv = client.node.create_client(SetParameters, "/keypoint_node/set_parameters")
+    srv = client.node.create_client(SetParameters, "/live/keypoint_node/set_parameters")
     assert srv.wait_for_service(timeout_sec=10)
 
     def set_param(name, value):
@@ -222,7 +323,7 @@ def test_parameters_are_validated_at_runtime(live):
     ({"decimation": "magic"}, "decimation must be one of"),
 ])
 def test_bad_start_up_ends_with_one_clear_line(node_exe, install_env, params, expected):
-    node = NodeProcess(node_exe, install_env, params, name="doomed")
+    node = NodeProcess(node_exe, install_env, params, name="doomed", namespace="/doomed")
     try:
         node.proc.wait(60)
     except subprocess.TimeoutExpired:
@@ -235,8 +336,8 @@ def test_bad_start_up_ends_with_one_clear_line(node_exe, install_env, params, ex
 
 
 def test_sigterm_shuts_down_cleanly(node_exe, install_env, cloud):
-    node = NodeProcess(node_exe, install_env, name="term_node")
-    client = Client("term_client", node_name="term_node")
+    node = NodeProcess(node_exe, install_env, name="term_node", namespace="/term")
+    client = Client("term_client", node_name="term_node", namespace="/term")
     try:
         client.wait_for_subscriber()
         client.exchange(xyz_to_cloud(cloud, client.header("before_term")))
