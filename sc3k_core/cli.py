@@ -13,9 +13,10 @@ from pathlib import Path
 from .checkpoint import CheckpointError
 from .config import ConfigError
 from .data import DataError
+from .device import DeviceError
 from .preprocess import InputError
 
-USER_ERRORS = (CheckpointError, ConfigError, DataError, InputError)
+USER_ERRORS = (CheckpointError, ConfigError, DataError, DeviceError, InputError)
 
 
 def run_cli(name: str, fn, argv=None) -> int:
@@ -58,7 +59,7 @@ def _eval(argv) -> int:
                     "of clouds or bag")
     ap.add_argument("--source", default="keypointnet", choices=["keypointnet", "folder", "bag"])
     ap.add_argument("--category", default="bathtub")
-    ap.add_argument("--split", default="test")
+    ap.add_argument("--split", default="test", help="train, val, test or all")
     ap.add_argument("--topic", default="", help="bag topic")
     ap.add_argument("--limit", type=int, default=0, help="evaluate the first N clouds only")
     ap.add_argument("--rotations", type=int, default=4, help="rotations per object and protocol")
@@ -84,8 +85,8 @@ def _eval(argv) -> int:
                        progress=not args.quiet)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    report = {"model": str(est.model_path), "model_meta": {k: est.meta.get(k) for k in
-                                                           ("config", "epoch", "data", "reference")},
+    meta_keys = ("config", "epoch", "data", "reference")
+    report = {"model": str(est.model_path), "model_meta": {k: est.meta.get(k) for k in meta_keys},
               "dataset": {"source": args.source, "root": args.data, "category": args.category,
                           "split": args.split, "objects": len(records)},
               "rotations_per_object": args.rotations, "seed": args.seed, "results": results}

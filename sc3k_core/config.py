@@ -67,7 +67,7 @@ class DataConfig:
     bag_topic: str = ""
     val_fraction: float = 0.1  # for folder / bag data that has no split files
     aligned: bool = True  # clouds share a canonical pose (KeypointNet / ShapeNet do)
-    reference_cloud: str = ""  # optional: one cloud (path or model id) that defines the pose reference
+    reference_cloud: str = ""  # optional: the cloud (path or model id) defining the pose reference
 
 
 @dataclass

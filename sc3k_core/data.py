@@ -70,7 +70,8 @@ def read_split(root: Path, split: str) -> list[tuple[str, str]]:
 def read_keypointnet(root: str | Path, category: str, split: str,
                      limit: int = 0) -> list[CloudRecord]:
     """KeypointNet layout (see shared/data/keypointnet/README.md) -> records of one category
-    and split, with annotations attached (used for evaluation only, never for training)."""
+    and split ("train", "val", "test" or "all"), with annotations attached (used for evaluation
+    only, never for training)."""
     root = Path(root)
     ann_path = root / "annotations" / f"{category}.json"
     if not ann_path.is_file():
@@ -81,7 +82,9 @@ def read_keypointnet(root: str | Path, category: str, split: str,
         raise DataError(f"{ann_path}: malformed annotations: {exc}") from None
     class_ids = {a["class_id"] for a in annotations.values()}
     records = []
-    for class_id, model_id in read_split(root, split):
+    entries = ([e for name in ("train", "val", "test") for e in read_split(root, name)]
+               if split == "all" else read_split(root, split))
+    for class_id, model_id in entries:
         if class_id not in class_ids or model_id not in annotations:
             continue
         pts = read_cloud_file(root / "pcds" / class_id / f"{model_id}.pcd")

@@ -14,8 +14,9 @@ import torch
 
 from .geometry import procrustes
 from .model_io import load_model
-from .preprocess import DECIMATION_METHODS, InputError, decimate, finite_points, normalization_of
-from .trainer import resolve_device
+from .preprocess import (DECIMATION_METHODS, InputError, decimate, finite_points,
+                         normalization_of)
+from .device import resolve_device
 
 DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "sc3k_bathtub.safetensors"
 

@@ -25,6 +25,7 @@ from .canonical import aligned_template, fit_template
 from .checkpoint import CheckpointError
 from .config import Config
 from .data import CloudRecord, load_records
+from .device import DeviceError, resolve_device
 from .geometry import random_rotations, small_rotations
 from .losses import sc3k_loss  # noqa: F401  (pair_loss wraps it)
 from .model import KeypointModel
@@ -32,16 +33,14 @@ from .model_io import load_model, save_model
 from .preprocess import decimate, normalization_of
 
 
+# The best checkpoint is the one with the lowest validation SC3K loss (the paper's terms). The
+# frame head's cross-entropy is left out: it overfits early (train 0.2 vs val 1.1 on the
+# bathtubs) and would otherwise pick an early epoch whose keypoints are worse.
+SELECTION = "val_sc3k_loss"
+
+
 class TrainingError(RuntimeError):
     """Training cannot go on; the message says why."""
-
-
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise TrainingError(f"device '{name}' requested but CUDA is not available")
-    return torch.device(name)
 
 
 def prepare_clouds(records: list[CloudRecord], num_points: int, seed: int) -> np.ndarray:
@@ -111,7 +110,10 @@ def train(cfg: Config, resume: bool = False, show_progress: bool = True) -> Path
     """Run training; returns the path of the best checkpoint."""
     t = cfg.train
     distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
-    device = resolve_device(t.device)
+    try:
+        device = resolve_device(t.device)
+    except DeviceError as exc:
+        raise TrainingError(str(exc)) from None
     if distributed:
         backend = "nccl" if device.type == "cuda" else "gloo"
         dist.init_process_group(backend)
@@ -137,7 +139,7 @@ def train(cfg: Config, resume: bool = False, show_progress: bool = True) -> Path
         train_clouds = prepare_clouds(train_recs, cfg.model.num_points, t.seed)
         val_clouds = prepare_clouds(val_recs, cfg.model.num_points, t.seed + 1)
         model = KeypointModel(cfg.model)
-        start_epoch, best_val, history_meta = 0, math.inf, {}
+        start_epoch, best_val = 0, math.inf
         optimizer = torch.optim.Adam(model.parameters(), lr=t.lr)
         if resume and last_path.is_file():
             model, _, meta, optim_state = load_model(last_path)
@@ -145,8 +147,8 @@ def train(cfg: Config, resume: bool = False, show_progress: bool = True) -> Path
             if optim_state is not None:
                 optimizer.load_state_dict(optim_state)
             start_epoch = int(meta.get("epoch", 0))
-            best_val = float(meta.get("best_val_loss", math.inf))
-            history_meta = meta
+            same_metric = meta.get("selection") == SELECTION
+            best_val = float(meta.get("best_val_loss", math.inf)) if same_metric else math.inf
             if rank == 0 and log_path.is_file():
                 kept = [line for line in log_path.read_text().splitlines()
                         if line.strip() and json.loads(line).get("epoch", 0) <= start_epoch]
@@ -177,7 +179,8 @@ def train(cfg: Config, resume: bool = False, show_progress: bool = True) -> Path
         else:
             sampler = RandomSampler(train_set, generator=torch.Generator().manual_seed(t.seed))
         bs = max(1, t.batch_size // world)
-        loader = DataLoader(train_set, batch_size=bs, sampler=sampler, drop_last=len(train_set) > bs)
+        loader = DataLoader(train_set, batch_size=bs, sampler=sampler,
+                            drop_last=len(train_set) > bs)
         val_loader = DataLoader(val_set, batch_size=bs,
                                 sampler=DistributedSampler(val_set, world, rank, shuffle=False)
                                 if distributed else None)
@@ -231,13 +234,15 @@ def train(cfg: Config, resume: bool = False, show_progress: bool = True) -> Path
             val_terms = _validate(net, model, val_loader, val_set, epoch, cfg, device, distributed)
             elapsed = time.monotonic() - started
             if rank == 0:
-                improved = val_terms["total"] < best_val
-                best_val = min(best_val, val_terms["total"])
+                score = val_terms["sc3k"]
+                improved = score < best_val
+                best_val = min(best_val, score)
                 record = {"epoch": epoch, "train": train_terms, "val": val_terms,
                           "skipped_steps": skipped, "seconds": round(elapsed, 1)}
                 out_dir.mkdir(parents=True, exist_ok=True)
                 ref = _reference_keypoints(model, train_clouds, device)
-                meta = {"epoch": epoch, "best_val_loss": best_val, "val": val_terms,
+                meta = {"epoch": epoch, "best_val_loss": best_val, "selection": SELECTION,
+                        "val": val_terms,
                         "train": train_terms, "data": _data_meta(cfg, train_recs, val_recs)}
                 if improved:
                     save_model(best_path, model, cfg, ref, dict(meta, best_epoch=epoch))
@@ -288,6 +293,11 @@ def _validate(net, model, loader, dataset, epoch, cfg, device, distributed) -> d
     sums, count = {}, 0
     for batch in loader:
         va, vb, Ra, Rb, Ja, Jb = (x.to(device) for x in batch)
+        keep = torch.isfinite(va).all(2).all(1) & torch.isfinite(vb).all(2).all(1)
+        if not keep.all():  # non-finite views are skipped here as in training
+            va, vb, Ra, Rb = va[keep], vb[keep], Ra[keep], Rb[keep]
+            if len(va) == 0:
+                continue
         # No teacher forcing: the validation loss scores the pipeline as it runs at inference.
         oa, ob = model(va, None, Ra), model(vb, None, Rb)
         loss = pair_loss(oa, ob, Ra, Rb, cfg)
@@ -299,11 +309,17 @@ def _validate(net, model, loader, dataset, epoch, cfg, device, distributed) -> d
         for k, v in [("total", loss.total)] + list(loss.terms.items()):
             sums[k] = sums.get(k, 0.0) + float(v) * n
         count += n
-    keys = sorted(sums)
-    vec = torch.tensor([sums[k] for k in keys] + [count], dtype=torch.float64, device=device)
+    keys = sorted(set(sums) | {"total", "sep", "shape", "vol", "ovr", "con", "pose"})
+    vec = torch.tensor([sums.get(k, 0.0) for k in keys] + [count], dtype=torch.float64,
+                       device=device)
     if distributed:
         dist.all_reduce(vec)
-    return {k: float(vec[i] / vec[-1].clamp_min(1)) for i, k in enumerate(keys)}
+    if vec[-1] == 0:  # every validation view was non-finite
+        out = {k: float("nan") for k in keys}
+    else:
+        out = {k: float(vec[i] / vec[-1]) for i, k in enumerate(keys)}
+    out["sc3k"] = out["total"] - cfg.loss.w_frame * out.get("frame", 0.0)
+    return out
 
 
 def _data_meta(cfg: Config, train_recs, val_recs) -> dict:

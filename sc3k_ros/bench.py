@@ -253,9 +253,11 @@ def markdown(res: dict) -> str:
     L += ["| network forward, batch 1 | N | p50 ms | p95 ms | p99 ms |", "|---|---|---|---|---|"]
     for arch, r in res["network"].items():
         for n, t in r["forward_batch1"].items():
-            L.append(f"| {arch} | {n} | {t['p50_ms']:.2f} | {t['p95_ms']:.2f} | {t['p99_ms']:.2f} |")
+            L.append(f"| {arch} | {n} | {t['p50_ms']:.2f} | {t['p95_ms']:.2f} | "
+                     f"{t['p99_ms']:.2f} |")
     L += ["", "| architecture | GMAC / cloud (2048) | GFLOP/s batch 1 | GFLOP/s batch "
-          f"{res['network']['fast']['throughput_batch']} | clouds/s batched |", "|---|---|---|---|---|"]
+          f"{res['network']['fast']['throughput_batch']} | clouds/s batched |",
+          "|---|---|---|---|---|"]
     for arch, r in res["network"].items():
         L.append(f"| {arch} | {r['macs_per_cloud_2048'] / 1e9:.3f} | "
                  f"{r['achieved_gflops_batch1_2048'] or 0:.1f} | "

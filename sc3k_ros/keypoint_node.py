@@ -33,7 +33,7 @@ from msg_tools.cloud_decode import CloudFormatError, cloud_to_xyz
 from sc3k_core.checkpoint import CheckpointError
 from sc3k_core.estimator import KeypointEstimator
 from sc3k_core.preprocess import DECIMATION_METHODS, InputError
-from sc3k_core.trainer import TrainingError
+from sc3k_core.device import DeviceError
 
 DEVICES = ("auto", "cpu", "cuda")
 RELIABILITY = ("best_effort", "reliable")
@@ -55,7 +55,7 @@ def _float_range(lo: float, hi: float) -> list:
 PARAMETERS = {
     "model_path": ("", "sc3k checkpoint (.safetensors); empty = the bundled bathtub model", {},
                    True),
-    "num_points": (0, "points fed to the network after decimation; 0 = the model's own", 
+    "num_points": (0, "points fed to the network after decimation; 0 = the model's own",
                    {"integer_range": _int_range(0, 65536)}, False),
     "decimation": ("random_fps", f"decimation method: {', '.join(DECIMATION_METHODS)}", {},
                    False),
@@ -293,7 +293,7 @@ def main(args=None) -> int:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except (CheckpointError, TrainingError, ParameterValueError, ValueError,
+    except (CheckpointError, DeviceError, ParameterValueError, ValueError,
             InvalidParameterTypeException, InvalidParameterValueException,
             ParameterException) as exc:
         print(f"keypoint_node: error: {exc}", file=sys.stderr)

@@ -5,7 +5,8 @@ import sys
 from conftest import ROOT
 
 CORE_MODULES = ["sc3k_core." + m for m in (
-    "augment", "canonical", "checkpoint", "cli", "config", "data", "estimator", "evaluate",
+    "augment", "canonical", "checkpoint", "cli", "config", "data", "device", "estimator",
+    "evaluate",
     "geometry", "losses", "metrics", "model", "model_io", "network", "plots", "preprocess",
     "trainer", "bench")]
 MSG_MODULES = ["msg_tools", "msg_tools.cloud_decode", "msg_tools.builders", "msg_tools.colors",
@@ -37,3 +38,10 @@ def test_msg_tools_does_not_import_torch():
 def test_msg_tools_does_not_use_node_machinery():
     loaded = _loaded_after_import(MSG_MODULES)
     assert "rclpy.node" not in loaded
+
+
+def test_node_runs_without_training_code():
+    loaded = _loaded_after_import(["sc3k_ros.keypoint_node"])
+    assert "sc3k_core.estimator" in loaded
+    assert not [m for m in loaded if m in ("sc3k_core.trainer", "sc3k_core.losses",
+                                                  "sc3k_core.augment")]

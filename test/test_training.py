@@ -132,3 +132,25 @@ def test_sigkill_at_random_moments_then_resume(tmp_path):
     assert not list(out.glob(".*.tmp"))
     log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
     assert log[-1]["epoch"] == completed_epochs[-1] + 1
+
+
+def test_non_finite_steps_are_skipped_and_a_run_that_keeps_them_stops(tmp_path):
+    # infinite augmentation noise makes every input non-finite
+    cfg = load_config(None, TINY + ["augment.noise_sigma=.inf", "train.max_bad_steps=3",
+                                    "train.epochs=3", f"train.out_dir={tmp_path}"])
+    with pytest.raises(TrainingError, match="3 consecutive training steps had non-finite"):
+        train(cfg, show_progress=False)
+    if (tmp_path / "last.safetensors").exists():  # what was saved holds finite weights
+        load_model(tmp_path / "last.safetensors")
+
+
+def test_occasional_non_finite_steps_are_counted_in_the_log(tmp_path):
+    # noise on half the views: inf sigma with probability 0.5 -> some steps skipped, some not
+    cfg = load_config(None, TINY + ["augment.noise_sigma=.inf", "augment.noise_prob=0.12",
+                                    "train.epochs=2", "train.max_train_samples=8",
+                                    "train.batch_size=1", "train.max_bad_steps=50",
+                                    f"train.out_dir={tmp_path}"])
+    train(cfg, show_progress=False)
+    log = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert sum(r["skipped_steps"] for r in log) > 0
+    _, _, meta, _ = load_model(tmp_path / "last.safetensors")  # weights stayed finite
