@@ -3,11 +3,11 @@ keypoint_node:
   ros__parameters:
     model_path: ""            # empty: the bundled bathtub model
     num_points: 0             # 0: the model's own (2048)
-    decimation: random_fps    # fps | random_fps | voxel_fps | random
+    decimation: fps           # fps | random_fps | voxel_fps | random
     min_points: 32
     max_points: 2000000
     device: auto              # auto | cpu | cuda
-    threads: 0
+    threads: 1                # 0: torch default (one per core)
     input_reliability: best_effort   # sensor-data QoS; 'reliable' for reliable publishers
     input_depth: 1
     publish_markers: true

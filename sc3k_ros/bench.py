@@ -31,13 +31,17 @@ class NodeHarness:
     def __init__(self, model: str | None, params: dict | None = None):
         import rclpy
         from rclpy.node import Node
-        from rclpy.qos import qos_profile_sensor_data
+        from rclpy.qos import QoSProfile, QoSReliabilityPolicy
         from sensor_msgs.msg import PointCloud2
+        # Reliable input: with Fast DDS's default 512 KB shared-memory segment, best-effort
+        # samples of 50k+ point clouds travel as UDP fragments and many are lost, which would
+        # measure the transport's losses instead of the node.
         args = [sys.executable, "-m", "sc3k_ros.keypoint_node", "--ros-args",
-                "-p", "publish_markers:=false", "-p", "diagnostics_period:=0.5"]
+                "-p", "publish_markers:=false", "-p", "diagnostics_period:=0.5",
+                "-p", "input_reliability:=reliable"]
         if model:
             args += ["-p", f"model_path:={model}"]
-        for k, v in (params or {}).items():
+        for k, v in (params or {}).items():  # e.g. threads; the node's defaults otherwise
             args += ["-p", f"{k}:={v}"]
         self.proc = subprocess.Popen(args, stderr=subprocess.PIPE, text=True)
         if not rclpy.ok():
@@ -49,7 +53,8 @@ class NodeHarness:
         self.node.create_subscription(PointCloud2, "keypoints", self._on_kp, 100)
         from diagnostic_msgs.msg import DiagnosticArray
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 10)
-        self.pub = self.node.create_publisher(PointCloud2, "cloud_in", qos_profile_sensor_data)
+        self.pub = self.node.create_publisher(
+            PointCloud2, "cloud_in", QoSProfile(depth=1, reliability=QoSReliabilityPolicy.RELIABLE))
         end = time.monotonic() + 60
         while self.pub.get_subscription_count() == 0:
             if self.proc.poll() is not None:
@@ -187,6 +192,12 @@ def run(args) -> dict:
                              "paper": core.bench_train_step("paper", b, 1 if quick else 2)}
         res["ratios"]["train_step_paper_over_fast"] = (res["train_step"]["paper"]["p50_ms"] /
                                                       res["train_step"]["fast"]["p50_ms"])
+        # Without the canonicaliser and frame scorer (shared by both architectures).
+        res["train_step_plain"] = {
+            "fast": core.bench_train_step("fast", b, 2 if quick else 3, "none"),
+            "paper": core.bench_train_step("paper", b, 1 if quick else 2, "none")}
+        res["ratios"]["train_step_plain_paper_over_fast"] = (
+            res["train_step_plain"]["paper"]["p50_ms"] / res["train_step_plain"]["fast"]["p50_ms"])
     dec_sizes = (10_000,) if quick else (10_000, 50_000, 200_000)
     res["decimation_to_2048"] = core.bench_decimation(dec_sizes, 2048, reps)
     clouds = {"2048": surface_cloud(2048), "50000": surface_cloud(50_000)}
@@ -267,6 +278,10 @@ def markdown(res: dict) -> str:
         L += ["", f"| training step ({ts['batch_pairs']} rotation pairs, all losses) | p50 ms |",
               "|---|---|", f"| fast | {ts['fast']['p50_ms']:.0f} |",
               f"| paper | {ts['paper']['p50_ms']:.0f} |"]
+        if "train_step_plain" in res:
+            tp = res["train_step_plain"]
+            L += [f"| fast, no canonicaliser | {tp['fast']['p50_ms']:.0f} |",
+                  f"| paper, no canonicaliser | {tp['paper']['p50_ms']:.0f} |"]
     L += ["", "| ratio (same run) | value |", "|---|---|"]
     L += [f"| {k} | {v:.1f}x |" for k, v in res["ratios"].items()]
     L += ["", "| decimation to 2048 | method | p50 ms | p95 ms | p99 ms |", "|---|---|---|---|---|"]

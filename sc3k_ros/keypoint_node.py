@@ -57,14 +57,15 @@ PARAMETERS = {
                    True),
     "num_points": (0, "points fed to the network after decimation; 0 = the model's own",
                    {"integer_range": _int_range(0, 65536)}, False),
-    "decimation": ("random_fps", f"decimation method: {', '.join(DECIMATION_METHODS)}", {},
-                   False),
+    "decimation": ("fps", f"decimation method: {', '.join(DECIMATION_METHODS)}", {}, False),
     "min_points": (32, "clouds with fewer finite points are rejected",
                    {"integer_range": _int_range(3, 1_000_000)}, False),
     "max_points": (2_000_000, "clouds with more points (width*height) are rejected before "
                    "conversion", {"integer_range": _int_range(1, 100_000_000)}, False),
     "device": ("auto", "torch device: auto, cpu or cuda", {}, True),
-    "threads": (0, "torch intra-op threads; 0 = torch default",
+    # 1 by default: the DDS, executor and inference threads share the cores; on 2 cores torch's
+    # default (one thread per core) doubled the 2048-point round trip (measured 53 -> 27 ms).
+    "threads": (1, "torch intra-op threads; 0 = torch default (one per core)",
                 {"integer_range": _int_range(0, 256)}, True),
     "input_reliability": ("best_effort", "cloud_in QoS reliability: best_effort (sensor data) "
                           "or reliable", {}, True),
