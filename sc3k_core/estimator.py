@@ -14,8 +14,8 @@ import torch
 
 from .geometry import procrustes
 from .model_io import load_model
-from .preprocess import (DECIMATION_METHODS, InputError, decimate, finite_points,
-                         normalization_of)
+from .preprocess import (DECIMATION_METHODS, InputError, Normalization, decimate,
+                         finite_points, normalization_of)
 from .device import resolve_device
 
 DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "sc3k_bathtub.safetensors"
@@ -34,6 +34,7 @@ class Estimate(NamedTuple):
     pose: Pose
     num_input_points: int  # finite points before decimation
     timings_ms: dict  # stage -> milliseconds
+    normalization: Normalization  # the cloud's centre and scale (pose_for reuses it)
 
 
 class KeypointEstimator:
@@ -91,8 +92,24 @@ class KeypointEstimator:
             kp_local = self.model(x).keypoints[0].double().cpu().numpy()
         t3 = time.perf_counter()
         keypoints = norm.invert(kp_local)
-        # Align in the normalised frame (well-conditioned whatever the input units), then map
-        # the similarity to the input frame: kp = scale * kp_local + centre.
+        pose = self._pose(kp_local, norm)
+        t4 = time.perf_counter()
+        if not (np.isfinite(keypoints).all() and np.isfinite(pose.R).all()
+                and np.isfinite(pose.t).all() and np.isfinite(pose.scale)):
+            raise InputError("non-finite result (degenerate cloud)")
+        timings = {"preprocess": 1e3 * (t1 - t0), "decimate": 1e3 * (t2 - t1),
+                   "network": 1e3 * (t3 - t2), "pose": 1e3 * (t4 - t3), "total": 1e3 * (t4 - t0)}
+        return Estimate(keypoints, pose, len(pts), timings, norm)
+
+    def pose_for(self, estimate: Estimate) -> Pose:
+        """The pose of an earlier estimate against the current reference (no new inference)."""
+        return self._pose(estimate.normalization.apply(estimate.keypoints).astype(np.float64),
+                          estimate.normalization)
+
+    def _pose(self, kp_local: np.ndarray, norm) -> Pose:
+        """Similarity Procrustes of the reference onto keypoints kp_local (K, 3), given in the
+        cloud's normalised frame (well-conditioned whatever the input units), mapped to the
+        input frame: keypoints = scale * kp_local + centre."""
         ref_local = (self.reference.astype(np.float64) if self._reference_is_object_frame
                      else (self.reference.astype(np.float64) - norm.centre) / norm.scale)
         fit = procrustes(torch.from_numpy(ref_local), torch.from_numpy(kp_local), with_scale=True)
@@ -102,11 +119,4 @@ class KeypointEstimator:
         else:  # reference in the input frame (set_reference): undo its normalisation too
             scale = float(fit.s)
             t = norm.scale * fit.T.numpy() + norm.centre - scale * (fit.R.numpy() @ norm.centre)
-        pose = Pose(fit.R.numpy(), t, scale, float(fit.residual))
-        t4 = time.perf_counter()
-        if not (np.isfinite(keypoints).all() and np.isfinite(pose.R).all()
-                and np.isfinite(pose.t).all() and np.isfinite(pose.scale)):
-            raise InputError("non-finite result (degenerate cloud)")
-        timings = {"preprocess": 1e3 * (t1 - t0), "decimate": 1e3 * (t2 - t1),
-                   "network": 1e3 * (t3 - t2), "pose": 1e3 * (t4 - t3), "total": 1e3 * (t4 - t0)}
-        return Estimate(keypoints, pose, len(pts), timings)
+        return Pose(fit.R.numpy(), t, scale, float(fit.residual))

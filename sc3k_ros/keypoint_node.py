@@ -241,7 +241,7 @@ class KeypointNode(Node):
             return
         if take_reference:
             self.estimator.set_reference(result.keypoints)
-            result = self.estimator(xyz)
+            result = result._replace(pose=self.estimator.pose_for(result))
             with self._lock:
                 self._take_reference = False
             self.get_logger().info("pose reference set from the current cloud")

@@ -76,8 +76,10 @@ def test_degenerate_clouds_give_a_result_or_a_clear_rejection(est, cloud, outcom
 def test_set_reference_makes_pose_identity(bathtub_records):
     e = KeypointEstimator(device="cpu")
     pts = bathtub_records[2].points
-    e.set_reference(e(pts).keypoints)
-    r = e(pts)
-    assert np.allclose(r.pose.R, np.eye(3), atol=1e-5) and np.allclose(r.pose.t, 0, atol=1e-5)
+    first = e(pts)
+    e.set_reference(first.keypoints)
+    for r in (e(pts), first._replace(pose=e.pose_for(first))):
+        assert np.allclose(r.pose.R, np.eye(3), atol=1e-5)
+        assert np.allclose(r.pose.t, 0, atol=1e-5) and abs(r.pose.scale - 1) < 1e-6
     with pytest.raises(InputError):
         e.set_reference(np.zeros((3, 3)))
