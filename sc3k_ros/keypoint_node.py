@@ -32,7 +32,7 @@ from msg_tools.builders import keypoints_to_cloud, keypoints_to_markers, pose_to
 from msg_tools.cloud_decode import CloudFormatError, cloud_to_xyz
 from sc3k_core.checkpoint import CheckpointError
 from sc3k_core.estimator import KeypointEstimator
-from sc3k_core.preprocess import DECIMATION_METHODS, InputError
+from sc3k_core.preprocess import DECIMATION_METHODS, InputError, normalization_of
 from sc3k_core.device import DeviceError
 
 DEVICES = ("auto", "cpu", "cuda")
@@ -186,10 +186,10 @@ class KeypointNode(Node):
             self._reject("input", f"{len(xyz)} finite points, fewer than min_points="
                          f"{self.p['min_points']}")
             return
-        extent = float(np.max(xyz.max(0) - xyz.min(0)))
-        scale = max(1.0, float(np.abs(xyz).max()))
-        if not extent > 1e-9 * scale:
-            self._reject("input", "degenerate cloud: all points coincide")
+        try:
+            normalization_of(xyz)  # the estimator's own degeneracy test, applied on arrival
+        except InputError as exc:
+            self._reject("input", str(exc))
             return
         with self._lock:
             if self._pending is not None:
