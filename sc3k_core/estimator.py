@@ -15,7 +15,7 @@ import torch
 from .geometry import procrustes
 from .model_io import load_model
 from .preprocess import (DECIMATION_METHODS, InputError, Normalization, decimate,
-                         finite_points, normalization_of)
+                         finite_points, normalize)
 from .device import resolve_device
 
 DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "sc3k_bathtub.safetensors"
@@ -37,9 +37,16 @@ class Estimate(NamedTuple):
     normalization: Normalization  # the cloud's centre and scale (pose_for reuses it)
 
 
+class PreparedCloud(NamedTuple):
+    """A usable cloud: finite, enough points, not degenerate, in its unit sphere."""
+    points: np.ndarray  # (M, 3) float32, (input - centre) / scale
+    normalization: Normalization
+    prepare_ms: float
+
+
 class KeypointEstimator:
     def __init__(self, model_path: str | Path | None = None, device: str = "auto",
-                 num_points: int | None = None, decimation: str = "fps", min_points: int = 32,
+                 num_points: int | None = None, decimation: str = "random_fps", min_points: int = 32,
                  threads: int = 0, seed: int = 0):
         self.model_path = Path(model_path) if model_path else DEFAULT_MODEL
         self.device = resolve_device(device)
@@ -74,15 +81,23 @@ class KeypointEstimator:
             x = torch.as_tensor(np.asarray(clouds, np.float32), device=self.device)
             return self.model(x).keypoints.double().cpu().numpy()
 
-    def __call__(self, points: np.ndarray) -> Estimate:
+    def prepare(self, points: np.ndarray) -> PreparedCloud:
+        """Finite filter, size check and normalisation of an (N, 3) cloud (any frame, any
+        units). Raises InputError for a cloud that cannot be used. The node calls this on
+        arrival, so rejections are counted exactly and the worker does not repeat the work."""
         t0 = time.perf_counter()
         pts = finite_points(points)
         if len(pts) < self.min_points:
             raise InputError(f"cloud has {len(pts)} finite points, fewer than min_points="
                              f"{self.min_points}")
-        norm = normalization_of(pts)
         # Normalise before sampling so huge coordinates (1e6) keep float32 precision.
-        local = norm.apply(pts)
+        local, norm = normalize(pts)
+        return PreparedCloud(local, norm, 1e3 * (time.perf_counter() - t0))
+
+    def __call__(self, points: np.ndarray | PreparedCloud) -> Estimate:
+        """Keypoints and pose of one cloud: (N, 3) points or an already prepared cloud."""
+        prepared = points if isinstance(points, PreparedCloud) else self.prepare(points)
+        local, norm = prepared.points, prepared.normalization
         t1 = time.perf_counter()
         sample = decimate(local, self.num_points, self.decimation,
                           np.random.default_rng(self._seed))
@@ -97,9 +112,10 @@ class KeypointEstimator:
         if not (np.isfinite(keypoints).all() and np.isfinite(pose.R).all()
                 and np.isfinite(pose.t).all() and np.isfinite(pose.scale)):
             raise InputError("non-finite result (degenerate cloud)")
-        timings = {"preprocess": 1e3 * (t1 - t0), "decimate": 1e3 * (t2 - t1),
-                   "network": 1e3 * (t3 - t2), "pose": 1e3 * (t4 - t3), "total": 1e3 * (t4 - t0)}
-        return Estimate(keypoints, pose, len(pts), timings, norm)
+        timings = {"preprocess": prepared.prepare_ms, "decimate": 1e3 * (t2 - t1),
+                   "network": 1e3 * (t3 - t2), "pose": 1e3 * (t4 - t3),
+                   "total": prepared.prepare_ms + 1e3 * (t4 - t1)}
+        return Estimate(keypoints, pose, len(local), timings, norm)
 
     def pose_for(self, estimate: Estimate) -> Pose:
         """The pose of an earlier estimate against the current reference (no new inference)."""

@@ -31,8 +31,8 @@ from visualization_msgs.msg import MarkerArray
 from msg_tools.builders import keypoints_to_cloud, keypoints_to_markers, pose_to_msg
 from msg_tools.cloud_decode import CloudFormatError, cloud_to_xyz
 from sc3k_core.checkpoint import CheckpointError
-from sc3k_core.estimator import KeypointEstimator
-from sc3k_core.preprocess import DECIMATION_METHODS, InputError, normalization_of
+from sc3k_core.estimator import KeypointEstimator, PreparedCloud
+from sc3k_core.preprocess import DECIMATION_METHODS, InputError
 from sc3k_core.device import DeviceError
 
 DEVICES = ("auto", "cpu", "cuda")
@@ -57,7 +57,11 @@ PARAMETERS = {
                    True),
     "num_points": (0, "points fed to the network after decimation; 0 = the model's own",
                    {"integer_range": _int_range(0, 65536)}, False),
-    "decimation": ("fps", f"decimation method: {', '.join(DECIMATION_METHODS)}", {}, False),
+    # random_fps: exact FPS up to 4 x num_points input points, FPS on a uniform 4n subset
+    # above; same quality as exact FPS on dense clouds (sc3k-eval --sweeps dense), 3-10x
+    # faster at 50k-200k points (sc3k-bench).
+    "decimation": ("random_fps", f"decimation method: {', '.join(DECIMATION_METHODS)}", {},
+                   False),
     "min_points": (32, "clouds with fewer finite points are rejected",
                    {"integer_range": _int_range(3, 1_000_000)}, False),
     "max_points": (2_000_000, "clouds with more points (width*height) are rejected before "
@@ -181,20 +185,17 @@ class KeypointNode(Node):
         except CloudFormatError as exc:
             self._reject("format", str(exc))
             return
-        xyz = decoded.xyz
-        if len(xyz) < self.p["min_points"]:
-            self._reject("input", f"{len(xyz)} finite points, fewer than min_points="
-                         f"{self.p['min_points']}")
-            return
         try:
-            normalization_of(xyz)  # the estimator's own degeneracy test, applied on arrival
+            # The estimator's own checks (finite, min_points, degenerate) and normalisation,
+            # done once, on arrival.
+            prepared = self.estimator.prepare(decoded.xyz)
         except InputError as exc:
             self._reject("input", str(exc))
             return
         with self._lock:
             if self._pending is not None:
                 self.stats["dropped"] += 1
-            self._pending = (msg.header, xyz, stamp)
+            self._pending = (msg.header, prepared, stamp)
             self._wake.notify()
 
     def _on_set_reference(self, request, response):
@@ -221,9 +222,9 @@ class KeypointNode(Node):
                     self._wake.wait(0.5)
                 if not self._running:
                     return
-                (header, xyz, stamp), self._pending = self._pending, None
+                (header, prepared, stamp), self._pending = self._pending, None
             try:
-                self._process(header, xyz, stamp)
+                self._process(header, prepared, stamp)
             except Exception as exc:  # never let one message kill the node
                 if not self.context.ok() or not self._running:
                     return  # shutting down: the publishers are gone, nothing to report
@@ -231,11 +232,11 @@ class KeypointNode(Node):
                     self.stats["errors"] += 1
                 self._reject("internal_error", f"{type(exc).__name__}: {exc}")
 
-    def _process(self, header, xyz: np.ndarray, stamp: float) -> None:
+    def _process(self, header, prepared: PreparedCloud, stamp: float) -> None:
         try:
             with self._lock:
                 take_reference = self._take_reference
-            result = self.estimator(xyz)
+            result = self.estimator(prepared)
         except InputError as exc:
             self._reject("input", str(exc))
             return

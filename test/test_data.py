@@ -7,7 +7,7 @@ from conftest import KEYPOINTNET
 from sc3k_core.augment import hidden_point_removal, single_view_partial
 from sc3k_core.data import DataError, read_bag, read_cloud_file, read_folder, read_keypointnet
 from sc3k_core.preprocess import (InputError, decimate, farthest_point_sample, finite_points,
-                                  normalization_of)
+                                  normalization_of, normalize)
 
 
 def test_keypointnet_reader_matches_annotations(bathtub_records):
@@ -117,6 +117,24 @@ def test_preprocessing_shared_by_training_and_inference():
     with pytest.raises(InputError, match="degenerate"):
         normalization_of(np.ones((10, 3)))
     assert finite_points(np.array([[1, 2, np.nan], [1, 2, 3]])).shape == (1, 3)
+    with pytest.raises(InputError, match="empty"):
+        normalization_of(np.zeros((0, 3), np.float32))
+
+
+def test_float32_sensor_clouds_are_not_copied_and_normalize_matches_float64():
+    pts = _real_cloud().astype(np.float32) * 1e3 + np.float32(2e5)  # mm, far from the origin
+    assert np.shares_memory(finite_points(pts), pts)
+    with_nan = pts.copy()
+    with_nan[::7, 1] = np.nan
+    assert len(finite_points(with_nan)) == len(pts) - len(pts[::7])
+    local, norm = normalize(pts)
+    ref = pts.astype(np.float64)
+    centre = ref.mean(0)
+    radius = np.linalg.norm(ref - centre, axis=1).max()
+    np.testing.assert_allclose(norm.centre, centre, atol=0.02)  # float32 rounding at 2e5
+    assert abs(norm.scale - radius) / radius < 1e-5
+    np.testing.assert_allclose(local, norm.apply(pts), atol=1e-5)
+    assert abs(np.linalg.norm(local, axis=1).max() - 1.0) < 1e-5
 
 
 def test_single_view_partial_hides_the_far_side():

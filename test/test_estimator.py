@@ -52,6 +52,17 @@ def test_timings_and_outputs(est, bathtub_records):
     assert abs(np.linalg.det(r.pose.R) - 1) < 1e-6
 
 
+def test_a_prepared_cloud_gives_the_same_estimate(est, bathtub_records):
+    pts = bathtub_records[2].points
+    prepared = est.prepare(pts)
+    assert prepared.points.dtype == np.float32 and len(prepared.points) == len(pts)
+    a, b = est(pts), est(prepared)
+    np.testing.assert_array_equal(a.keypoints, b.keypoints)
+    np.testing.assert_array_equal(a.pose.R, b.pose.R)
+    with pytest.raises(InputError, match="min_points"):
+        est.prepare(pts[:5])
+
+
 @pytest.mark.parametrize("cloud,outcome", [
     (np.zeros((0, 3)), "reject"),
     (np.ones((1, 3)), "reject"),
