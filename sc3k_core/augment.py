@@ -14,6 +14,14 @@ def add_noise(points: np.ndarray, sigma: float, rng: np.random.Generator) -> np.
     return (points + rng.normal(0.0, sigma, points.shape)).astype(np.float32)
 
 
+def dense_resample(points: np.ndarray, n: int, sigma: float, rng: np.random.Generator
+                   ) -> np.ndarray:
+    """A denser cloud (n, 3) of the same surface: points drawn with replacement, each moved by
+    Gaussian noise sigma (so no two coincide), like a depth sensor's dense, noisy sampling."""
+    return (points[rng.integers(0, len(points), n)] + rng.normal(0.0, sigma, (n, 3))
+            ).astype(np.float32)
+
+
 def hidden_point_removal(points: np.ndarray, viewpoint: np.ndarray,
                          radius_factor: float = 100.0) -> np.ndarray:
     """Indices of the points visible from viewpoint (Katz et al. 2007, spherical flipping).

@@ -51,7 +51,7 @@ def _train(argv) -> int:
 def _eval(argv) -> int:
     from .data import load_records
     from .estimator import KeypointEstimator
-    from .evaluate import DECIMATION_LEVELS, NOISE_LEVELS, evaluate, markdown_table
+    from .evaluate import DECIMATION_LEVELS, NOISE_LEVELS, SWEEPS, evaluate, markdown_table
     from .plots import plot_curves, plot_keypoints
     ap = argparse.ArgumentParser(prog="sc3k-eval", description="Evaluate a checkpoint.")
     ap.add_argument("--model", default=None, help="checkpoint (default: bundled model)")
@@ -63,7 +63,7 @@ def _eval(argv) -> int:
     ap.add_argument("--topic", default="", help="bag topic")
     ap.add_argument("--limit", type=int, default=0, help="evaluate the first N clouds only")
     ap.add_argument("--rotations", type=int, default=4, help="rotations per object and protocol")
-    ap.add_argument("--sweeps", default="", help="comma list: noise,decimation,partial (or all)")
+    ap.add_argument("--sweeps", default="", help="comma list: noise,decimation,partial,dense (or all)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--out", default="out/eval", help="folder for results.json and pictures")
@@ -72,9 +72,8 @@ def _eval(argv) -> int:
     args = ap.parse_args(argv)
     if args.rotations < 2:
         raise InputError("--rotations must be >= 2 (matching and pose errors need pairs)")
-    sweeps = ("noise", "decimation", "partial") if args.sweeps == "all" else \
-        tuple(s for s in args.sweeps.split(",") if s)
-    unknown = set(sweeps) - {"noise", "decimation", "partial"}
+    sweeps = SWEEPS if args.sweeps == "all" else tuple(s for s in args.sweeps.split(",") if s)
+    unknown = set(sweeps) - set(SWEEPS)
     if unknown:
         raise InputError(f"unknown sweep(s): {', '.join(sorted(unknown))}")
     est = KeypointEstimator(args.model, device=args.device)

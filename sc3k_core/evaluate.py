@@ -12,15 +12,20 @@ from typing import Callable
 import numpy as np
 from tqdm import tqdm
 
-from .augment import add_noise, single_view_partial
+from .augment import add_noise, dense_resample, single_view_partial
 from .data import CloudRecord
 from .estimator import KeypointEstimator
 from .geometry import random_rotations
 from . import metrics
-from .preprocess import decimate, normalization_of
+from .preprocess import DECIMATION_METHODS, decimate, normalization_of
 
 NOISE_LEVELS = (0.0, 0.02, 0.04, 0.06)
 DECIMATION_LEVELS = (2048, 1024, 512, 256, 128, 64)
+# The dense sweep: each test cloud resampled to this many points (jitter in unit-sphere units)
+# and brought back to the model's size by each decimation method -- the quality check behind
+# the choice of the node's default sampler.
+DENSE_POINTS, DENSE_JITTER = 50_000, 0.003
+SWEEPS = ("noise", "decimation", "partial", "dense")
 
 
 def prepare_eval_set(records: list[CloudRecord], num_points: int, seed: int = 0):
@@ -95,6 +100,13 @@ def evaluate(est: KeypointEstimator, records: list[CloudRecord], rotations: int 
                  for n in DECIMATION_LEVELS]
     if "partial" in sweeps:
         jobs += [("so3_partial", "so3", rotations, lambda c, rng: single_view_partial(c, rng))]
+    if "dense" in sweeps:
+        # Every rotation gets its own resampling, so ME here also measures stability across
+        # sensor-like resamplings of the same object, not only across rotations.
+        jobs += [(f"so3_dense_{m}", "so3", rotations,
+                  (lambda m: lambda c, rng: decimate(dense_resample(c, DENSE_POINTS, DENSE_JITTER,
+                                                                    rng), est.num_points, m, rng)
+                   )(m)) for m in DECIMATION_METHODS]
     results = {}
     for k, (name, protocol, n_rot, fn) in enumerate(tqdm(jobs, desc="evaluating",
                                                           disable=not progress)):

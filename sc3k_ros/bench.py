@@ -134,32 +134,10 @@ class NodeHarness:
 def surface_cloud(n: int, seed: int = 0) -> np.ndarray:
     """A real KeypointNet bathtub resampled to n points on its surface (jittered copies)."""
     from sc3k_ros.demo import SAMPLES
+    from sc3k_core.augment import dense_resample
     from sc3k_core.data import read_cloud_file
     base = read_cloud_file(sorted(SAMPLES.glob("*.pcd"))[0])
-    rng = np.random.default_rng(seed)
-    pts = base[rng.integers(0, len(base), n)] + rng.normal(0, 0.003, (n, 3))
-    return pts.astype(np.float32)
-
-
-def decimation_quality(est, pts: np.ndarray, seeds: int = 5) -> dict:
-    """Does random_fps change the keypoints? Mean keypoint distance (unit-sphere units) between
-    fps and random_fps decimations of the same 50k-point cloud, next to the spread that
-    fps alone shows across random start points."""
-    from sc3k_core.preprocess import normalization_of
-    scale = normalization_of(pts).scale
-    kps = {}
-    for method in ("fps", "random_fps"):
-        est.decimation = method
-        kps[method] = []
-        for seed in range(seeds):
-            est._seed = seed
-            kps[method].append(est(pts).keypoints)
-    est._seed = 0
-    cross = np.mean([np.linalg.norm(a - b, axis=1).mean() for a in kps["fps"]
-                     for b in kps["random_fps"]]) / scale
-    within = np.mean([np.linalg.norm(a - b, axis=1).mean() for i, a in enumerate(kps["fps"])
-                      for b in kps["fps"][i + 1:]]) / scale
-    return {"fps_vs_random_fps": float(cross), "fps_vs_fps_other_start": float(within)}
+    return dense_resample(base, n, 0.003, np.random.default_rng(seed))
 
 
 def run(args) -> dict:
@@ -207,7 +185,6 @@ def run(args) -> dict:
     for method in ("fps", "random_fps"):
         est.decimation = method
         res["estimator"][method] = core.bench_estimator(est, clouds, reps)
-    res["decimation_quality"] = decimation_quality(est, clouds["50000"])
     est.decimation = "random_fps"
     if not args.no_node:
         res["node"] = bench_node(args, clouds, quick)
@@ -297,10 +274,8 @@ def markdown(res: dict) -> str:
                                if k != "total")
             L.append(f"| {n} points | {method} | {t['p50_ms']:.1f} | {t['p95_ms']:.1f} | "
                      f"{t['p99_ms']:.1f} | {stages} |")
-    q = res["decimation_quality"]
-    L += ["", f"Keypoints, fps vs random_fps on a 50k-point cloud: mean distance "
-          f"{q['fps_vs_random_fps']:.4f} (unit sphere); fps vs fps from another start point: "
-          f"{q['fps_vs_fps_other_start']:.4f}."]
+    L += ["", "Quality of each sampler on dense clouds: `sc3k-eval --sweeps dense` "
+          "(docs/PERFORMANCE.md)."]
     if "node" in res:
         nd = res["node"]
         L += ["", "| node over DDS: publish -> keypoints | p50 ms | p95 ms | p99 ms | lost |",

@@ -27,7 +27,6 @@ def test_bench_quick_writes_json_and_markdown(tmp_path):
     assert res["train_step"]["fast"]["p50_ms"] > 0
     assert set(res["decimation_to_2048"]["10000"]) == {"fps", "random_fps", "voxel_fps", "random"}
     assert res["estimator"]["random_fps"]["50000"]["stage_p50_ms"]["network"] > 0
-    assert res["decimation_quality"]["fps_vs_random_fps"] >= 0
     node = res["node"]
     assert node["round_trip"]["2048"]["lost"] < 3 and node["rss_mb_peak"] > 0
     assert node["stream_30hz"]["sent"] == 60 and node["stream_30hz"]["answered"] > 0

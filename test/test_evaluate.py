@@ -10,7 +10,7 @@ def test_eval_command_writes_numbers_tables_and_pictures(tmp_path):
     out = tmp_path / "eval"
     code = "import sys; from sc3k_core.cli import eval_main; sys.exit(eval_main(sys.argv[1:]))"
     proc = subprocess.run([sys.executable, "-c", code, "--data", str(KEYPOINTNET), "--split",
-                           "test", "--rotations", "2", "--sweeps", "noise,partial", "--out",
+                           "test", "--rotations", "2", "--sweeps", "noise,partial,dense", "--out",
                            str(out), "--pictures", "2", "--quiet"],
                           cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
@@ -19,6 +19,9 @@ def test_eval_command_writes_numbers_tables_and_pictures(tmp_path):
     res = report["results"]
     assert report["dataset"]["objects"] == 8
     assert {"canonical", "upright", "so3", "so3_noise_0.06", "so3_partial"} <= set(res)
+    # dense sweep: every sampler on 50k-point resamplings still puts keypoints on the object
+    for method in ("fps", "random_fps", "voxel_fps", "random"):
+        assert res[f"so3_dense_{method}"]["inclusivity_0.1"] > 80
     for name in ("upright", "so3"):
         r = res[name]
         for key in ("inclusivity_0.05", "inclusivity_0.1", "coverage", "das_das", "das_forward",
