@@ -23,34 +23,44 @@ def summarize(samples_s: list[float]) -> dict:
             "p99_ms": float(np.percentile(ms, 99)), "mean_ms": float(ms.mean()), "n": len(ms)}
 
 
-def timed(fn, repeats: int, warmup: int = 2) -> dict:
+CPU = torch.device("cpu")
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":  # kernels are asynchronous: wait for them inside the timing
+        torch.cuda.synchronize(device)
+
+
+def timed(fn, repeats: int, warmup: int = 2, device: torch.device = CPU) -> dict:
     for _ in range(warmup):
         fn()
+    _sync(device)
     samples = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         fn()
+        _sync(device)
         samples.append(time.perf_counter() - t0)
     return summarize(samples)
 
 
-def matmul_peak_flops(size: int = 1024, repeats: int = 10) -> float:
+def matmul_peak_flops(size: int = 1024, repeats: int = 10, device: torch.device = CPU) -> float:
     """Best float32 matmul rate of this machine (FLOP/s), torch's threads as configured."""
-    a, b = torch.randn(size, size), torch.randn(size, size)
-    best = timed(lambda: a @ b, repeats)["p50_ms"] / 1e3
+    a, b = torch.randn(size, size, device=device), torch.randn(size, size, device=device)
+    best = timed(lambda: a @ b, repeats, device=device)["p50_ms"] / 1e3
     return 2.0 * size ** 3 / best
 
 
 def bench_network(arch: str, sizes=(512, 1024, 2048, 4096), repeats: int = 20,
-                  batch: int = 32, K: int = 10) -> dict:
-    net = build_network(arch, K).eval()
+                  batch: int = 32, K: int = 10, device: torch.device = CPU) -> dict:
+    net = build_network(arch, K).eval().to(device)
     out = {"forward_batch1": {}, "throughput_batch": batch}
     with torch.inference_mode():
         for n in sizes:
-            x = torch.randn(1, n, 3)
-            out["forward_batch1"][str(n)] = timed(lambda: net(x), repeats)
-        xb = torch.randn(batch, 2048, 3)
-        t = timed(lambda: net(xb), max(3, repeats // 5), warmup=1)
+            x = torch.randn(1, n, 3, device=device)
+            out["forward_batch1"][str(n)] = timed(lambda: net(x), repeats, device=device)
+        xb = torch.randn(batch, 2048, 3, device=device)
+        t = timed(lambda: net(xb), max(3, repeats // 5), warmup=1, device=device)
     out["throughput_clouds_per_s"] = batch / (t["p50_ms"] / 1e3)
     out["macs_per_cloud_2048"] = macs_per_cloud(arch, K, 2048)
     p50 = out["forward_batch1"]["2048"]["p50_ms"] / 1e3 if "2048" in out["forward_batch1"] \
@@ -62,30 +72,31 @@ def bench_network(arch: str, sizes=(512, 1024, 2048, 4096), repeats: int = 20,
 
 
 def bench_keypoint_count(arch: str = "fast", counts=(5, 10, 20, 40), n: int = 2048,
-                         repeats: int = 20) -> dict:
+                         repeats: int = 20, device: torch.device = CPU) -> dict:
     """Forward latency at batch 1 as the number of keypoints K grows."""
     out = {}
     with torch.inference_mode():
         for K in counts:
-            net = build_network(arch, K).eval()
-            x = torch.randn(1, n, 3)
-            out[str(K)] = timed(lambda: net(x), repeats)
+            net = build_network(arch, K).eval().to(device)
+            x = torch.randn(1, n, 3, device=device)
+            out[str(K)] = timed(lambda: net(x), repeats, device=device)
     return out
 
 
 def bench_train_step(arch: str, batch: int = 32, repeats: int = 3, canonicalizer: str =
-                     "pca_learned") -> dict:
+                     "pca_learned", device: torch.device = CPU) -> dict:
     """One optimiser step on `batch` rotation pairs with all losses (random clouds)."""
     from .trainer import pair_loss
     cfg = Config()
     cfg.model.arch, cfg.model.canonicalizer = arch, canonicalizer
-    model = KeypointModel(cfg.model)
+    model = KeypointModel(cfg.model).to(device)
     model.template.normal_(0, 0.3)
     opt = torch.optim.Adam(model.parameters(), 1e-3)
     rng = np.random.default_rng(0)
-    va, vb = torch.randn(batch, 2048, 3) * 0.4, torch.randn(batch, 2048, 3) * 0.4
-    Ra = torch.from_numpy(random_rotations(batch, "so3", rng)).float()
-    Rb = torch.from_numpy(random_rotations(batch, "so3", rng)).float()
+    va = torch.randn(batch, 2048, 3, device=device) * 0.4
+    vb = torch.randn(batch, 2048, 3, device=device) * 0.4
+    Ra = torch.from_numpy(random_rotations(batch, "so3", rng)).float().to(device)
+    Rb = torch.from_numpy(random_rotations(batch, "so3", rng)).float().to(device)
 
     def step():
         oa, ob = model(va, None, Ra, True), model(vb, None, Rb, True)
@@ -93,7 +104,34 @@ def bench_train_step(arch: str, batch: int = 32, repeats: int = 3, canonicalizer
         opt.zero_grad()
         loss.total.backward()
         opt.step()
-    return timed(step, repeats, warmup=1)
+    return timed(step, repeats, warmup=1, device=device)
+
+
+def bench_kernels(n: int = 2048, repeats: int = 30, device: torch.device = CPU) -> dict:
+    """The two kernel choices behind the networks' layout, side by side at batch 1: a per-point
+    layer as oneDNN's kernel-1 Conv1d on (1, C, N) vs a GEMM (F.linear) on channel-last
+    (1, N, C), for FastNet's layer sizes; and the max over points with indices vs amax."""
+    out = {"pointwise_layer": {}, "max_over_points": {}}
+    with torch.inference_mode():
+        for c_in, c_out in ((64, 128), (128, 256), (448, 128)):
+            conv = torch.nn.Conv1d(c_in, c_out, 1).eval().to(device)
+            x_cn = torch.randn(1, c_in, n, device=device)
+            x_nc = torch.randn(1, n, c_in, device=device)
+            w = conv.weight[:, :, 0]
+            conv_t = timed(lambda: conv(x_cn), repeats, device=device)
+            gemm_t = timed(lambda: torch.nn.functional.linear(x_nc, w, conv.bias), repeats,
+                           device=device)
+            out["pointwise_layer"][f"{c_in}->{c_out}"] = {
+                "conv1d_p50_ms": conv_t["p50_ms"], "gemm_p50_ms": gemm_t["p50_ms"],
+                "conv1d_over_gemm": conv_t["p50_ms"] / gemm_t["p50_ms"]}
+        for shape in ((1, n, 256), (24, 256, 256)):  # network, frame scorer (24 candidates)
+            x = torch.randn(*shape, device=device)
+            mx = timed(lambda: x.max(1).values, repeats, device=device)
+            am = timed(lambda: x.amax(1), repeats, device=device)
+            out["max_over_points"]["x".join(map(str, shape))] = {
+                "max_p50_ms": mx["p50_ms"], "amax_p50_ms": am["p50_ms"],
+                "max_over_amax": mx["p50_ms"] / am["p50_ms"]}
+    return out
 
 
 def bench_decimation(sizes=(10_000, 50_000, 200_000), target: int = 2048, repeats: int = 10

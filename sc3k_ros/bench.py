@@ -152,12 +152,14 @@ def run(args) -> dict:
                        "cpus": os.cpu_count(), "torch": torch.__version__,
                        "torch_threads": torch.get_num_threads(), "device": str(est.device)},
            "quick": quick}
-    res["matmul_peak_gflops"] = core.matmul_peak_flops(256 if quick else 1024) / 1e9
+    dev = est.device  # --device: every core measurement runs there (cuda when asked)
+    res["matmul_peak_gflops"] = core.matmul_peak_flops(256 if quick else 1024, device=dev) / 1e9
     sizes = (512, 2048) if quick else (512, 1024, 2048, 4096)
-    res["network"] = {a: core.bench_network(a, sizes, reps, batch=4 if quick else 32)
+    res["network"] = {a: core.bench_network(a, sizes, reps, batch=4 if quick else 32, device=dev)
                       for a in ("paper", "fast")}
+    res["kernels"] = core.bench_kernels(2048, reps, device=dev)
     res["keypoint_count_fast_2048"] = core.bench_keypoint_count(
-        "fast", (5, 10) if quick else (5, 10, 20, 40), 2048, reps)
+        "fast", (5, 10) if quick else (5, 10, 20, 40), 2048, reps, device=dev)
     f, p = res["network"]["fast"], res["network"]["paper"]
     res["ratios"] = {"forward_2048_paper_over_fast": p["forward_batch1"]["2048"]["p50_ms"] /
                      f["forward_batch1"]["2048"]["p50_ms"],
@@ -166,14 +168,16 @@ def run(args) -> dict:
     if not args.skip_train_step:
         b = 2 if quick else 32
         res["train_step"] = {"batch_pairs": b,
-                             "fast": core.bench_train_step("fast", b, 2 if quick else 3),
-                             "paper": core.bench_train_step("paper", b, 1 if quick else 2)}
+                             "fast": core.bench_train_step("fast", b, 2 if quick else 3,
+                                                           device=dev),
+                             "paper": core.bench_train_step("paper", b, 1 if quick else 2,
+                                                            device=dev)}
         res["ratios"]["train_step_paper_over_fast"] = (res["train_step"]["paper"]["p50_ms"] /
                                                       res["train_step"]["fast"]["p50_ms"])
         # Without the canonicaliser and frame scorer (shared by both architectures).
         res["train_step_plain"] = {
-            "fast": core.bench_train_step("fast", b, 2 if quick else 3, "none"),
-            "paper": core.bench_train_step("paper", b, 1 if quick else 2, "none")}
+            "fast": core.bench_train_step("fast", b, 2 if quick else 3, "none", dev),
+            "paper": core.bench_train_step("paper", b, 1 if quick else 2, "none", dev)}
         res["ratios"]["train_step_plain_paper_over_fast"] = (
             res["train_step_plain"]["paper"]["p50_ms"] / res["train_step_plain"]["fast"]["p50_ms"])
     dec_sizes = (10_000,) if quick else (10_000, 50_000, 200_000)
@@ -194,7 +198,8 @@ def run(args) -> dict:
 def bench_node(args, clouds: dict, quick: bool) -> dict:
     os.environ.setdefault("ROS_DOMAIN_ID", str(random.Random(os.getpid()).randint(1, 200)))
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    h = NodeHarness(args.model, {"threads": args.threads} if args.threads else None)
+    params = {"device": args.device, **({"threads": args.threads} if args.threads else {})}
+    h = NodeHarness(args.model, params)
     out = {"round_trip": {}, "rss_mb_start": h.rss_mb()}
     try:
         for name, pts in clouds.items():
@@ -216,7 +221,24 @@ def bench_node(args, clouds: dict, quick: bool) -> dict:
             out["soak"] = soak(h, clouds["2048"], args.soak_minutes)
     finally:
         h.close()
+    if not quick:  # the node's thread default, justified side by side
+        out["threads_compare"] = {str(t): node_latency_and_rate(args, clouds["50000"], t)
+                                  for t in (1, 2)}
     return out
+
+
+def node_latency_and_rate(args, pts: np.ndarray, threads: int) -> dict:
+    """A fresh node with `threads` torch threads: 50k-point round trip and 30 Hz stream."""
+    h = NodeHarness(args.model, {"threads": threads, "device": args.device})
+    try:
+        lat = [t for i in range(args.repeats)
+               if (t := h.round_trip(h.message(pts, f"thr{threads}_{i}"))) is not None]
+        s = h.stream(pts, 30.0, args.stream_seconds, f"thr{threads}_s")
+    finally:
+        h.close()
+    return {"round_trip": core.summarize(lat) if lat else {},
+            "stream_processed_per_s": s["processed_per_s"],
+            "stream_p99_ms": (s["latency"] or {}).get("p99_ms")}
 
 
 def soak(h: NodeHarness, pts: np.ndarray, minutes: float) -> dict:
@@ -259,6 +281,14 @@ def markdown(res: dict) -> str:
             tp = res["train_step_plain"]
             L += [f"| fast, no canonicaliser | {tp['fast']['p50_ms']:.0f} |",
                   f"| paper, no canonicaliser | {tp['paper']['p50_ms']:.0f} |"]
+    kn = res["kernels"]
+    L += ["", "| kernel (batch 1, same run) | p50 ms | p50 ms | ratio |", "|---|---|---|---|"]
+    for size, r in kn["pointwise_layer"].items():
+        L.append(f"| per-point layer {size}, N=2048: Conv1d vs GEMM | {r['conv1d_p50_ms']:.3f} "
+                 f"| {r['gemm_p50_ms']:.3f} | {r['conv1d_over_gemm']:.1f}x |")
+    for shape, r in kn["max_over_points"].items():
+        L.append(f"| max over points {shape}: max vs amax | {r['max_p50_ms']:.3f} | "
+                 f"{r['amax_p50_ms']:.3f} | {r['max_over_amax']:.1f}x |")
     L += ["", "| ratio (same run) | value |", "|---|---|"]
     L += [f"| {k} | {v:.1f}x |" for k, v in res["ratios"].items()]
     L += ["", "| decimation to 2048 | method | p50 ms | p95 ms | p99 ms |", "|---|---|---|---|---|"]
@@ -292,6 +322,15 @@ def markdown(res: dict) -> str:
               f"{(s['latency'] or {}).get('p50_ms', float('nan')):.1f} ms, p99 "
               f"{(s['latency'] or {}).get('p99_ms', float('nan')):.1f} ms. "
               f"Node RSS: start {nd['rss_mb_start']:.0f} MB, peak {nd['rss_mb_peak']:.0f} MB."]
+        if "threads_compare" in nd:
+            L += ["", "| node torch threads (50k points) | round trip p50 ms | p99 ms | "
+                  "30 Hz: processed/s | 30 Hz: p99 ms |", "|---|---|---|---|---|"]
+            for t, r in nd["threads_compare"].items():
+                rt = r["round_trip"]
+                L.append(f"| {t} | {rt.get('p50_ms', float('nan')):.1f} | "
+                         f"{rt.get('p99_ms', float('nan')):.1f} | "
+                         f"{r['stream_processed_per_s']:.1f} | "
+                         f"{r['stream_p99_ms'] or float('nan'):.1f} |")
         if "soak" in nd:
             so = nd["soak"]
             L += ["", f"Soak: {len(so['per_minute'])} min at 30 Hz, RSS growth "

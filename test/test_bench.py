@@ -25,6 +25,8 @@ def test_bench_quick_writes_json_and_markdown(tmp_path):
         10 * res["network"]["fast"]["macs_per_cloud_2048"]
     assert res["ratios"]["forward_2048_paper_over_fast"] > 0
     assert res["train_step"]["fast"]["p50_ms"] > 0
+    for r in res["kernels"]["pointwise_layer"].values():
+        assert r["conv1d_p50_ms"] > 0 and r["gemm_p50_ms"] > 0 and r["conv1d_over_gemm"] > 0
     assert set(res["decimation_to_2048"]["10000"]) == {"fps", "random_fps", "voxel_fps", "random"}
     assert res["estimator"]["random_fps"]["50000"]["stage_p50_ms"]["network"] > 0
     node = res["node"]
