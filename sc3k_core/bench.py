@@ -148,6 +148,33 @@ def bench_decimation(sizes=(10_000, 50_000, 200_000), target: int = 2048, repeat
     return out
 
 
+def bench_model_stages(model, n: int = 2048, repeats: int = 20) -> dict:
+    """Where the model's forward time goes at batch 1 (eval, inference mode): the principal
+    frames and 24 candidates, the frame scorer (24 x score points), the ICP refinement, the
+    keypoint network, and the whole forward for reference."""
+    from .canonical import _subsample, candidate_frames, icp_refine
+    dev = model.template.device
+    x = torch.randn(1, n, 3, device=dev)
+    x = x / x.norm(dim=2).amax()
+    cfg = model.cfg
+    out = {}
+    with torch.inference_mode():
+        out["whole_forward"] = timed(lambda: model(x), repeats, device=dev)
+        if model.canonicalizes:
+            cands = candidate_frames(x)
+            out["candidate_frames"] = timed(lambda: candidate_frames(x), repeats, device=dev)
+            if model.frame_head is not None:
+                moved = torch.einsum("bnj,bcjk->bcnk", _subsample(x, 2 * cfg.score_points),
+                                     cands)
+                out["frame_scorer"] = timed(lambda: model.frame_head(moved), repeats,
+                                            device=dev)
+            out["icp_refine"] = timed(lambda: icp_refine(x, cands[:, 0], model.template,
+                                                         2 * cfg.score_points, cfg.icp_iters),
+                                      repeats, device=dev)
+        out["keypoint_network"] = timed(lambda: model.network(x), repeats, device=dev)
+    return {k: v["p50_ms"] for k, v in out.items()}
+
+
 def bench_estimator(estimator, clouds: dict, repeats: int = 20) -> dict:
     """clouds: name -> (N, 3). End to end: array in, keypoints + pose out; per-stage p50."""
     out = {}

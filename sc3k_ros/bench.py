@@ -185,6 +185,7 @@ def run(args) -> dict:
     clouds = {"2048": surface_cloud(2048), "50000": surface_cloud(50_000)}
     if not quick:
         clouds["200000"] = surface_cloud(200_000)
+    res["model_stages_2048_p50_ms"] = core.bench_model_stages(est.model, 2048, reps)
     res["estimator"] = {}
     for method in ("fps", "random_fps"):
         est.decimation = method
@@ -304,6 +305,9 @@ def markdown(res: dict) -> str:
                                if k != "total")
             L.append(f"| {n} points | {method} | {t['p50_ms']:.1f} | {t['p95_ms']:.1f} | "
                      f"{t['p99_ms']:.1f} | {stages} |")
+    st = res["model_stages_2048_p50_ms"]
+    L += ["", "Bundled model forward, 2048 points, batch 1 (p50 ms): " +
+          ", ".join(f"{k.replace('_', ' ')} {v:.2f}" for k, v in st.items()) + "."]
     L += ["", "Quality of each sampler on dense clouds: `sc3k-eval --sweeps dense` "
           "(docs/PERFORMANCE.md)."]
     if "node" in res:
