@@ -26,4 +26,4 @@ eval: setup
 	$(VENV)/bin/sc3k-eval --split test --sweeps all --out docs/results
 
 bench: setup
-	$(VENV)/bin/sc3k-bench --out docs/bench
+	$(VENV)/bin/sc3k-bench --soak-minutes 10 --out docs/bench

@@ -3,7 +3,7 @@ keypoint_node:
   ros__parameters:
     model_path: ""            # empty: the bundled bathtub model
     num_points: 0             # 0: the model's own (2048)
-    decimation: fps           # fps | random_fps | voxel_fps | random
+    decimation: random_fps    # random_fps | fps | voxel_fps | random
     min_points: 32
     max_points: 2000000
     device: auto              # auto | cpu | cuda
