@@ -382,15 +382,19 @@ def scaling_plot(res: dict, path: Path) -> None:
         axes[0].plot(ns, [t["p50_ms"] for t in r["forward_batch1"].values()], "o-", label=arch)
     axes[0].set(xscale="log", yscale="log", xlabel="points N", ylabel="forward p50 (ms)",
                 title="network, batch 1")
+    axes[0].set_xticks(ns, [str(n) for n in ns])  # plain labels: log ticks overlap here
+    axes[0].minorticks_off()
     axes[0].legend()
     ks = res["keypoint_count_fast_2048"]
     axes[1].plot([int(k) for k in ks], [t["p50_ms"] for t in ks.values()], "o-")
-    axes[1].set(xlabel="keypoints K", ylabel="forward p50 (ms)", title="fast network, N=2048")
+    axes[1].set(xlabel="keypoints K", ylabel="forward p50 (ms)", title="fast network, N=2048",
+                ylim=(0, 1.3 * max(t["p50_ms"] for t in ks.values())))  # from 0: noise looks small
     est = res["estimator"]["random_fps"]
     axes[2].plot([int(n) for n in est], [t["p50_ms"] for t in est.values()], "o-", label="total")
     axes[2].plot([int(n) for n in est], [t["stage_p50_ms"]["decimate"] for t in est.values()],
                  "s--", label="decimation")
-    axes[2].set(xscale="log", xlabel="input points", ylabel="p50 (ms)", title="estimator")
+    axes[2].set(xscale="log", xlabel="input points", ylabel="p50 (ms)",
+                title="estimator (random_fps)", ylim=(0, None))
     axes[2].legend()
     for ax in axes:
         ax.grid(alpha=0.3)
