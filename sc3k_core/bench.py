@@ -152,7 +152,7 @@ def bench_model_stages(model, n: int = 2048, repeats: int = 20) -> dict:
     """Where the model's forward time goes at batch 1 (eval, inference mode): the principal
     frames and 24 candidates, the frame scorer (24 x score points), the ICP refinement, the
     keypoint network, and the whole forward for reference."""
-    from .canonical import _subsample, candidate_frames, icp_refine
+    from .canonical import candidate_clouds, candidate_frames, icp_refine
     dev = model.template.device
     x = torch.randn(1, n, 3, device=dev)
     x = x / x.norm(dim=2).amax()
@@ -164,8 +164,7 @@ def bench_model_stages(model, n: int = 2048, repeats: int = 20) -> dict:
             cands = candidate_frames(x)
             out["candidate_frames"] = timed(lambda: candidate_frames(x), repeats, device=dev)
             if model.frame_head is not None:
-                moved = torch.einsum("bnj,bcjk->bcnk", _subsample(x, 2 * cfg.score_points),
-                                     cands)
+                moved = candidate_clouds(x, cands, 2 * cfg.score_points)
                 out["frame_scorer"] = timed(lambda: model.frame_head(moved), repeats,
                                             device=dev)
             out["icp_refine"] = timed(lambda: icp_refine(x, cands[:, 0], model.template,

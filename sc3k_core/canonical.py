@@ -50,6 +50,12 @@ def candidate_frames(x: torch.Tensor) -> torch.Tensor:
     return principal_frames(x)[:, None] @ _CANDIDATES.to(x)[None]
 
 
+def candidate_clouds(x: torch.Tensor, cands: torch.Tensor, n: int) -> torch.Tensor:
+    """An evenly strided n-point subset of x (B, N, 3) seen in each candidate frame
+    (B, 24, 3, 3) -> (B, 24, min(n, N), 3): what the template score and the frame scorer rate."""
+    return torch.einsum("bnj,bcjk->bcnk", _subsample(x, n), cands)
+
+
 def nearest_candidate(cands: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
     """Index (B,) of the candidate frame (B, 24, 3, 3) closest to rotation R (B, 3, 3)."""
     rel = cands.transpose(-1, -2) @ R[:, None]
@@ -61,8 +67,7 @@ def template_choice(x: torch.Tensor, cands: torch.Tensor, template: torch.Tensor
                     score_points: int = 128) -> torch.Tensor:
     """Index (B,) of the candidate frame whose cloud is closest (Chamfer) to the template."""
     B = x.shape[0]
-    sub = _subsample(x, score_points)  # (B,n,3)
-    moved = torch.einsum("bnj,bcjk->bcnk", sub, cands)  # (B,24,n,3)
+    moved = candidate_clouds(x, cands, score_points)  # (B,24,n,3)
     scores = _chamfer(moved.reshape(B * 24, -1, 3), template[None]).reshape(B, 24)
     return scores.argmin(1)
 

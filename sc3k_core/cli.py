@@ -63,7 +63,8 @@ def _eval(argv) -> int:
     ap.add_argument("--topic", default="", help="bag topic")
     ap.add_argument("--limit", type=int, default=0, help="evaluate the first N clouds only")
     ap.add_argument("--rotations", type=int, default=4, help="rotations per object and protocol")
-    ap.add_argument("--sweeps", default="", help="comma list: noise,decimation,partial,dense (or all)")
+    ap.add_argument("--sweeps", default="",
+                    help="comma list: noise,decimation,partial,dense (or all)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--out", default="out/eval", help="folder for results.json and pictures")

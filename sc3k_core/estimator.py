@@ -46,8 +46,8 @@ class PreparedCloud(NamedTuple):
 
 class KeypointEstimator:
     def __init__(self, model_path: str | Path | None = None, device: str = "auto",
-                 num_points: int | None = None, decimation: str = "random_fps", min_points: int = 32,
-                 threads: int = 0, seed: int = 0):
+                 num_points: int | None = None, decimation: str = "random_fps",
+                 min_points: int = 32, threads: int = 0, seed: int = 0):
         self.model_path = Path(model_path) if model_path else DEFAULT_MODEL
         self.device = resolve_device(device)
         if threads > 0:

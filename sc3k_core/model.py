@@ -10,7 +10,7 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
-from .canonical import (_subsample, candidate_frames, icp_refine, nearest_candidate,
+from .canonical import (candidate_clouds, candidate_frames, icp_refine, nearest_candidate,
                         template_choice)
 from .config import ModelConfig
 from .network import FrameScorer, build_network
@@ -58,8 +58,7 @@ class KeypointModel(nn.Module):
         else:
             cands = candidate_frames(x)  # (B,24,3,3)
             if self.frame_head is not None:
-                sub = _subsample(x, 2 * self.cfg.score_points)
-                logits = self.frame_head(torch.einsum("bnj,bcjk->bcnk", sub, cands))
+                logits = self.frame_head(candidate_clouds(x, cands, 2 * self.cfg.score_points))
                 choice = logits.argmax(1)
                 if true_rotation is not None:
                     target = nearest_candidate(cands, true_rotation)

@@ -34,9 +34,10 @@ def finite_points(points: np.ndarray) -> np.ndarray:
     if pts.ndim != 2 or pts.shape[1] < 3:
         raise InputError(f"expected an (N, 3) array, got shape {pts.shape}")
     pts = np.ascontiguousarray(pts[:, :3], dtype=np.float32)
-    if np.isfinite(pts).all():  # flat test first: 50x cheaper than the per-row mask
+    finite = np.isfinite(pts)
+    if finite.all():  # flat test first: 50x cheaper than the per-row reduction
         return pts
-    return pts[np.isfinite(pts).all(1)]
+    return pts[finite.all(1)]
 
 
 def farthest_point_sample(points: np.ndarray, n: int, rng: np.random.Generator | None = None
@@ -111,7 +112,7 @@ def normalize(points: np.ndarray, min_extent: float = 1e-9) -> tuple[np.ndarray,
     if len(pts) == 0:
         raise InputError("empty cloud")
     # Column by column: a float64 sum over a strided column is ~7x faster than mean(axis=0).
-    centre = np.array([pts[:, k].sum(dtype=np.float64) for k in range(3)]) / max(len(pts), 1)
+    centre = np.array([pts[:, k].sum(dtype=np.float64) for k in range(3)]) / len(pts)
     centre = centre.astype(np.float32)
     local = pts - centre
     radius = float(np.sqrt(np.einsum("ij,ij->i", local, local).max()))
