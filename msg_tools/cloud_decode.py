@@ -98,6 +98,8 @@ def cloud_to_xyz(msg, max_points: int | None = None) -> DecodedCloud:
                           strides=(row_step, point_step))
         columns.append(view.reshape(-1))
     with np.errstate(over="ignore", invalid="ignore"):
-        xyz = np.stack(columns, 1).astype(np.float32)
-    xyz = xyz[np.isfinite(xyz).all(1)]
+        xyz = np.stack(columns, 1).astype(np.float32, copy=False)  # stack already copied
+    finite = np.isfinite(xyz)
+    if not finite.all():  # the flat test first: the per-row reduction costs 50x more
+        xyz = xyz[finite.all(1)]
     return DecodedCloud(np.ascontiguousarray(xyz), n, tuple(names))
