@@ -94,6 +94,12 @@ class NodeHarness:
                 return self.received.pop(frame) - t0
         return None
 
+    def round_trips(self, pts: np.ndarray, count: int, tag: str) -> dict:
+        """count clouds one at a time -> latency summary of the answered ones, plus `lost`."""
+        lat = [t for i in range(count)
+               if (t := self.round_trip(self.message(pts, f"{tag}_{i}"))) is not None]
+        return dict(core.summarize(lat) if lat else {}, lost=count - len(lat))
+
     def stream(self, pts: np.ndarray, rate_hz: float, seconds: float, tag: str) -> dict:
         """Publish at rate_hz for seconds; -> latencies of answered clouds, counts, RSS."""
         period = 1.0 / rate_hz
@@ -187,10 +193,11 @@ def run(args) -> dict:
         clouds["200000"] = surface_cloud(200_000)
     res["model_stages_2048_p50_ms"] = core.bench_model_stages(est.model, 2048, reps)
     res["estimator"] = {}
+    default_method = est.decimation
     for method in ("fps", "random_fps"):
         est.decimation = method
         res["estimator"][method] = core.bench_estimator(est, clouds, reps)
-    est.decimation = "random_fps"
+    est.decimation = default_method
     if not args.no_node:
         res["node"] = bench_node(args, clouds, quick)
     return res
@@ -204,12 +211,8 @@ def bench_node(args, clouds: dict, quick: bool) -> dict:
     out = {"round_trip": {}, "rss_mb_start": h.rss_mb()}
     try:
         for name, pts in clouds.items():
-            lat, lost = [], 0
-            for i in range(3 if quick else args.repeats):
-                t = h.round_trip(h.message(pts, f"rt_{name}_{i}"))
-                lat.append(t) if t is not None else None
-                lost += t is None
-            out["round_trip"][name] = dict(core.summarize(lat) if lat else {}, lost=lost)
+            out["round_trip"][name] = h.round_trips(pts, 3 if quick else args.repeats,
+                                                    f"rt_{name}")
         seconds = 2.0 if quick else args.stream_seconds
         size = "2048" if quick else "50000"
         out["stream_30hz"] = dict(h.stream(clouds[size], 30.0, seconds, "s30"), cloud=size)
@@ -232,12 +235,11 @@ def node_latency_and_rate(args, pts: np.ndarray, threads: int) -> dict:
     """A fresh node with `threads` torch threads: 50k-point round trip and 30 Hz stream."""
     h = NodeHarness(args.model, {"threads": threads, "device": args.device})
     try:
-        lat = [t for i in range(args.repeats)
-               if (t := h.round_trip(h.message(pts, f"thr{threads}_{i}"))) is not None]
+        rt = h.round_trips(pts, args.repeats, f"thr{threads}")
         s = h.stream(pts, 30.0, args.stream_seconds, f"thr{threads}_s")
     finally:
         h.close()
-    return {"round_trip": core.summarize(lat) if lat else {},
+    return {"round_trip": rt,
             "stream_processed_per_s": s["processed_per_s"],
             "stream_p99_ms": (s["latency"] or {}).get("p99_ms")}
 
