@@ -123,14 +123,22 @@ class Config:
             (t.epochs >= 1, "train.epochs must be >= 1"),
             (t.batch_size >= 1, "train.batch_size must be >= 1"),
             (t.lr > 0, "train.lr must be > 0"),
-            (t.device in ("auto", "cpu", "cuda") or t.device.startswith("cuda:"),
-             "train.device must be auto, cpu, cuda or cuda:N"),
+            (_device_name_ok(t.device), "train.device must be auto, cpu, cuda or cuda:N"),
             (self.data.source in ("keypointnet", "folder", "bag"),
              "data.source must be keypointnet, folder or bag"),
         ]
         for ok, message in checks:
             if not ok:
                 raise ConfigError(message)
+
+
+def _device_name_ok(name: str) -> bool:
+    from .device import DeviceError, check_device_name
+    try:
+        check_device_name(name)
+    except DeviceError:
+        return False
+    return True
 
 
 def _set_field(section_obj: Any, section: str, key: str, value: Any) -> None:

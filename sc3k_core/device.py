@@ -1,4 +1,5 @@
-"""Torch device selection shared by the estimator and the trainer."""
+"""Torch device and thread settings: one validation of device names (config, node,
+estimator, trainer), one place that sets the process-wide thread count."""
 from __future__ import annotations
 
 import torch
@@ -8,13 +9,31 @@ class DeviceError(ValueError):
     """A device that cannot be used here (e.g. cuda without a GPU)."""
 
 
+DEVICE_NAMES = "auto, cpu, cuda or cuda:N"
+
+
+def check_device_name(name: str) -> None:
+    """Raise DeviceError unless name is auto, cpu, cuda or cuda:N (no hardware check)."""
+    name = str(name)
+    if name in ("auto", "cpu", "cuda"):
+        return
+    if name.startswith("cuda:") and name[5:].isdigit():
+        return
+    raise DeviceError(f"unknown device '{name}' (use {DEVICE_NAMES})")
+
+
 def resolve_device(name: str) -> torch.device:
     """'auto' -> cuda when available, else cpu; 'cpu', 'cuda', 'cuda:N' checked."""
+    check_device_name(name)
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name.startswith("cuda") and not torch.cuda.is_available():
         raise DeviceError(f"device '{name}' requested but CUDA is not available")
-    try:
-        return torch.device(name)
-    except RuntimeError:
-        raise DeviceError(f"unknown device '{name}' (use auto, cpu, cuda or cuda:N)") from None
+    return torch.device(name)
+
+
+def set_torch_threads(threads: int) -> None:
+    """Process-wide torch intra-op thread count; 0 keeps torch's default (one per core).
+    Called by process entry points (node, CLIs, benchmark), never by library objects."""
+    if threads > 0:
+        torch.set_num_threads(int(threads))

@@ -1,24 +1,59 @@
 """KeypointEstimator: the one inference pipeline (node, evaluation, benchmark and demo use it).
 
-(N, 3) points in any frame -> finite filter -> decimation -> normalisation -> model ->
-keypoints in the input frame -> similarity Procrustes against the reference keypoints.
+(N, 3) points in any frame -> preprocess.model_input (finite filter, normalisation,
+decimation) -> model -> keypoints in the input frame -> similarity Procrustes against the pose
+reference. Many clouds (several objects of one camera frame) go through one batched forward.
 """
 from __future__ import annotations
 
+import dataclasses
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 import torch
 
+from .device import resolve_device
 from .geometry import procrustes
 from .model_io import load_model
-from .preprocess import (DECIMATION_METHODS, InputError, Normalization, decimate,
-                         finite_points, normalize)
-from .device import resolve_device
+from .preprocess import (DECIMATION_METHODS, InputError, ModelInput, Normalization,
+                         PreparedCloud, model_input, prepare_cloud)
 
 DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "sc3k_bathtub.safetensors"
+
+
+class SettingsError(ValueError):
+    """An estimator setting out of range; the message names it."""
+
+
+@dataclass(frozen=True)
+class EstimatorSettings:
+    """What a caller may change at run time. Immutable: a change swaps the whole object, so a
+    call that started with one settings object finishes with it (no lock needed)."""
+    num_points: int = 0  # points fed to the network; 0 = the model's own
+    decimation: str = "random_fps"  # one of preprocess.DECIMATION_METHODS
+    min_points: int = 32  # fewer finite points: InputError
+    seed: int = 0  # decimation rng seed: the same cloud always gives the same answer
+
+    def validate(self) -> "EstimatorSettings":
+        if self.decimation not in DECIMATION_METHODS:
+            raise SettingsError(f"decimation must be one of {', '.join(DECIMATION_METHODS)}")
+        if self.num_points != 0 and not 16 <= self.num_points <= 65536:
+            raise SettingsError("num_points must be 0 (model default) or in [16, 65536]")
+        if self.min_points < 3:
+            raise SettingsError("min_points must be >= 3")
+        return self
+
+
+class PoseReference(NamedTuple):
+    """The keypoints whose pose is the identity.
+
+    frame "object": the checkpoint's reference, in the normalised object frame (unit sphere);
+    frame "input": keypoints taught from a cloud (set_reference), in the sensor frame."""
+    keypoints: np.ndarray  # (K, 3) float64
+    frame: str
 
 
 class Pose(NamedTuple):
@@ -33,106 +68,122 @@ class Estimate(NamedTuple):
     keypoints: np.ndarray  # (K, 3) float64, input frame, keypoint order fixed by the model
     pose: Pose
     num_input_points: int  # finite points before decimation
-    timings_ms: dict  # stage -> milliseconds
+    timings_ms: dict  # stage -> milliseconds (per batch for estimate_many)
     normalization: Normalization  # the cloud's centre and scale (pose_for reuses it)
-
-
-class PreparedCloud(NamedTuple):
-    """A usable cloud: finite, enough points, not degenerate, in its unit sphere."""
-    points: np.ndarray  # (M, 3) float32, (input - centre) / scale
-    normalization: Normalization
-    prepare_ms: float
 
 
 class KeypointEstimator:
     def __init__(self, model_path: str | Path | None = None, device: str = "auto",
-                 num_points: int | None = None, decimation: str = "random_fps",
-                 min_points: int = 32, threads: int = 0, seed: int = 0):
+                 settings: EstimatorSettings | None = None):
         self.model_path = Path(model_path) if model_path else DEFAULT_MODEL
         self.device = resolve_device(device)
-        if threads > 0:
-            torch.set_num_threads(threads)
-        self.model, self.reference, self.meta, _ = load_model(self.model_path, self.device)
-        self.num_points = int(num_points or self.model.cfg.num_points)
-        if decimation not in DECIMATION_METHODS:
-            raise ValueError(f"decimation must be one of {DECIMATION_METHODS}")
-        self.decimation = decimation
-        self.min_points = max(3, int(min_points))
-        # The checkpoint's reference lives in the normalised object frame; set_reference()
-        # replaces it with keypoints in the input frame.
-        self._reference_is_object_frame = True
-        self._seed = seed
+        loaded = load_model(self.model_path, self.device)
+        self.model, self.meta = loaded.model, loaded.meta
+        self.checkpoint_reference = PoseReference(loaded.reference.astype(np.float64), "object")
+        self.reference = self.checkpoint_reference
+        self.settings = (settings or EstimatorSettings()).validate()
+
+    # --- settings and reference -------------------------------------------------------------
+    def configure(self, **changes) -> EstimatorSettings:
+        """Validate and apply setting changes (EstimatorSettings field names) at once."""
+        try:
+            new = dataclasses.replace(self.settings, **changes).validate()
+        except TypeError as exc:
+            raise SettingsError(str(exc)) from None
+        self.settings = new
+        return new
+
+    @property
+    def num_points(self) -> int:
+        return int(self.settings.num_points or self.model.cfg.num_points)
 
     @property
     def num_keypoints(self) -> int:
         return self.model.cfg.num_keypoints
 
     def set_reference(self, keypoints: np.ndarray) -> None:
-        """Make these keypoints (K, 3), in any frame, the pose reference (pose = identity)."""
+        """Make these keypoints (K, 3), in the input frame, the pose reference (pose = I)."""
         kp = np.asarray(keypoints, np.float64)
         if kp.shape != (self.num_keypoints, 3) or not np.isfinite(kp).all():
             raise InputError(f"reference must be ({self.num_keypoints}, 3) finite")
-        self.reference = kp
-        self._reference_is_object_frame = False
+        self.reference = PoseReference(kp, "input")
 
-    def keypoints_batch(self, clouds: np.ndarray) -> np.ndarray:
-        """Already decimated clouds (B, n, 3) -> keypoints (B, K, 3), same frames (no pose)."""
-        with torch.inference_mode():
-            x = torch.as_tensor(np.asarray(clouds, np.float32), device=self.device)
-            return self.model(x).keypoints.double().cpu().numpy()
+    def reset_reference(self) -> None:
+        self.reference = self.checkpoint_reference
 
+    # --- inference --------------------------------------------------------------------------
     def prepare(self, points: np.ndarray) -> PreparedCloud:
         """Finite filter, size check and normalisation of an (N, 3) cloud (any frame, any
         units). Raises InputError for a cloud that cannot be used. The node calls this on
         arrival, so rejections are counted exactly and the worker does not repeat the work."""
-        t0 = time.perf_counter()
-        pts = finite_points(points)
-        if len(pts) < self.min_points:
-            raise InputError(f"cloud has {len(pts)} finite points, fewer than min_points="
-                             f"{self.min_points}")
-        # Normalise before sampling so huge coordinates (1e6) keep float32 precision.
-        local, norm = normalize(pts)
-        return PreparedCloud(local, norm, 1e3 * (time.perf_counter() - t0))
+        return prepare_cloud(points, self.settings.min_points)
+
+    def model_input(self, cloud: np.ndarray | PreparedCloud,
+                    settings: EstimatorSettings | None = None) -> ModelInput:
+        """The network's input for one cloud, exactly as this estimator builds it."""
+        s = settings or self.settings
+        prepared = cloud if isinstance(cloud, PreparedCloud) else prepare_cloud(cloud,
+                                                                                 s.min_points)
+        n = int(s.num_points or self.model.cfg.num_points)
+        return model_input(prepared, n, s.decimation, np.random.default_rng(s.seed))
+
+    def keypoints_batch(self, clouds: np.ndarray) -> np.ndarray:
+        """Model inputs (B, n, 3), each in its unit sphere -> keypoints (B, K, 3), same frames."""
+        with torch.inference_mode():
+            x = torch.as_tensor(np.asarray(clouds, np.float32), device=self.device)
+            return self.model(x).keypoints.double().cpu().numpy()
 
     def __call__(self, points: np.ndarray | PreparedCloud) -> Estimate:
         """Keypoints and pose of one cloud: (N, 3) points or an already prepared cloud."""
-        prepared = points if isinstance(points, PreparedCloud) else self.prepare(points)
-        local, norm = prepared.points, prepared.normalization
+        return self.estimate_many([points])[0]
+
+    def estimate_many(self, clouds: list) -> list[Estimate]:
+        """Keypoints and poses of several clouds ((N_i, 3) arrays or PreparedClouds, e.g. the
+        objects of one camera frame) in one batched forward pass. Raises InputError if any
+        cloud is unusable; callers that must skip bad clouds prepare them first."""
+        s, reference = self.settings, self.reference
+        prepared = [c if isinstance(c, PreparedCloud) else prepare_cloud(c, s.min_points)
+                    for c in clouds]
         t1 = time.perf_counter()
-        sample = decimate(local, self.num_points, self.decimation,
-                          np.random.default_rng(self._seed))
+        inputs = [self.model_input(p, s) for p in prepared]
         t2 = time.perf_counter()
-        with torch.inference_mode():
-            x = torch.as_tensor(sample[None], device=self.device)
-            kp_local = self.model(x).keypoints[0].double().cpu().numpy()
+        kp_local = self.keypoints_batch(np.stack([m.points for m in inputs]))
         t3 = time.perf_counter()
-        keypoints = norm.invert(kp_local)
-        pose = self._pose(kp_local, norm)
+        out = []
+        for p, kp in zip(prepared, kp_local):
+            keypoints = p.normalization.invert(kp)
+            pose = self._pose(kp, p.normalization, reference)
+            if not (np.isfinite(keypoints).all() and np.isfinite(pose.R).all()
+                    and np.isfinite(pose.t).all() and np.isfinite(pose.scale)):
+                raise InputError("non-finite result (degenerate cloud)")
+            out.append([keypoints, pose, len(p.points), p])
         t4 = time.perf_counter()
-        if not (np.isfinite(keypoints).all() and np.isfinite(pose.R).all()
-                and np.isfinite(pose.t).all() and np.isfinite(pose.scale)):
-            raise InputError("non-finite result (degenerate cloud)")
-        timings = {"preprocess": prepared.prepare_ms, "decimate": 1e3 * (t2 - t1),
-                   "network": 1e3 * (t3 - t2), "pose": 1e3 * (t4 - t3),
-                   "total": prepared.prepare_ms + 1e3 * (t4 - t1)}
-        return Estimate(keypoints, pose, len(local), timings, norm)
+        timings = {"decimate": 1e3 * (t2 - t1), "network": 1e3 * (t3 - t2),
+                   "pose": 1e3 * (t4 - t3)}
+        return [Estimate(kp, pose, n, dict(timings, preprocess=p.prepare_ms,
+                                           total=p.prepare_ms + 1e3 * (t4 - t1)),
+                         p.normalization)
+                for kp, pose, n, p in out]
 
     def pose_for(self, estimate: Estimate) -> Pose:
         """The pose of an earlier estimate against the current reference (no new inference)."""
-        return self._pose(estimate.normalization.apply(estimate.keypoints).astype(np.float64),
-                          estimate.normalization)
+        norm = estimate.normalization
+        return self._pose(norm.apply(estimate.keypoints).astype(np.float64), norm,
+                          self.reference)
 
-    def _pose(self, kp_local: np.ndarray, norm) -> Pose:
+    @staticmethod
+    def _pose(kp_local: np.ndarray, norm: Normalization, reference: PoseReference) -> Pose:
         """Similarity Procrustes of the reference onto keypoints kp_local (K, 3), given in the
         cloud's normalised frame (well-conditioned whatever the input units), mapped to the
         input frame: keypoints = scale * kp_local + centre."""
-        ref_local = (self.reference.astype(np.float64) if self._reference_is_object_frame
-                     else (self.reference.astype(np.float64) - norm.centre) / norm.scale)
+        in_object_frame = reference.frame == "object"
+        ref_local = reference.keypoints if in_object_frame else \
+            (reference.keypoints - norm.centre) / norm.scale
         fit = procrustes(torch.from_numpy(ref_local), torch.from_numpy(kp_local), with_scale=True)
-        if self._reference_is_object_frame:
+        if in_object_frame:
             scale = float(fit.s) * norm.scale
             t = norm.scale * fit.T.numpy() + norm.centre
-        else:  # reference in the input frame (set_reference): undo its normalisation too
+        else:  # reference in the input frame: undo its normalisation too
             scale = float(fit.s)
             t = norm.scale * fit.T.numpy() + norm.centre - scale * (fit.R.numpy() @ norm.centre)
         return Pose(fit.R.numpy(), t, scale, float(fit.residual))

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -12,6 +13,13 @@ from .config import Config, ConfigError
 from .model import KeypointModel
 
 _OPTIM_PREFIX = "optim/"
+
+
+class LoadedModel(NamedTuple):
+    model: KeypointModel  # in eval mode, on the requested device
+    reference: np.ndarray  # (K, 3) float32 pose reference keypoints, normalised object frame
+    meta: dict  # checkpoint metadata (config, epoch, data, ...)
+    optimizer_state: dict | None  # for --resume; None in checkpoints saved without it
 
 
 def save_model(path: str | Path, model: KeypointModel, cfg: Config,
@@ -31,9 +39,8 @@ def save_model(path: str | Path, model: KeypointModel, cfg: Config,
     save_checkpoint(path, tensors, json.loads(json.dumps(info)))
 
 
-def load_model(path: str | Path, device: str | torch.device = "cpu"):
-    """-> (model in eval mode, reference keypoints (K, 3) float32, metadata dict,
-    optimiser state dict or None). Raises CheckpointError on any mismatch."""
+def load_model(path: str | Path, device: str | torch.device = "cpu") -> LoadedModel:
+    """Read an sc3k checkpoint. Raises CheckpointError on any mismatch."""
     tensors, meta = load_checkpoint(path)
     try:
         cfg = Config.from_dict(meta.get("config"))
@@ -68,4 +75,4 @@ def load_model(path: str | Path, device: str | torch.device = "cpu"):
                 state.setdefault(int(idx), {})[name] = value
         optim_state = {"state": state, "param_groups": meta["optimizer_param_groups"]}
     model.to(device).eval()
-    return model, ref_kp.numpy().astype(np.float32), meta, optim_state
+    return LoadedModel(model, ref_kp.numpy().astype(np.float32), meta, optim_state)

@@ -1,4 +1,11 @@
-"""Preprocessing shared by training and inference: finite filter, decimation, normalisation."""
+"""The one path from a raw cloud to the model's input, shared by training, inference,
+evaluation, the CLI and the demo: finite filter -> size check -> normalisation -> decimation.
+
+``prepare_cloud`` does the part that depends on the cloud only (the node runs it on arrival so
+rejections are counted exactly); ``model_input`` adds the decimation to the model's size. The
+normalisation is kept with the result so keypoints can be mapped back to the input frame
+(docs/ARCHITECTURE.md, "The data path").
+"""
 from __future__ import annotations
 
 from typing import NamedTuple
@@ -120,6 +127,43 @@ def normalize(points: np.ndarray, min_extent: float = 1e-9) -> tuple[np.ndarray,
         raise InputError("degenerate cloud: all points coincide")
     local *= np.float32(1.0 / radius)
     return local, Normalization(centre.astype(np.float64), radius)
+
+
+class PreparedCloud(NamedTuple):
+    """A usable cloud: finite, enough points, not degenerate, in its unit sphere."""
+    points: np.ndarray  # (M, 3) float32, (input - centre) / scale
+    normalization: Normalization
+    prepare_ms: float  # time spent in prepare_cloud
+
+
+class ModelInput(NamedTuple):
+    """What the network is fed for one cloud."""
+    points: np.ndarray  # (n, 3) float32, decimated, in the cloud's unit sphere
+    normalization: Normalization  # of the whole (finite) cloud, before decimation
+    num_finite: int  # finite points before decimation
+
+
+def prepare_cloud(points: np.ndarray, min_points: int = 3) -> PreparedCloud:
+    """(N, >=3) raw points, any frame and units -> PreparedCloud. Raises InputError for a cloud
+    that cannot be used (too few finite points, degenerate)."""
+    import time
+    t0 = time.perf_counter()
+    pts = finite_points(points)
+    if len(pts) < min_points:
+        raise InputError(f"cloud has {len(pts)} finite points, fewer than min_points="
+                         f"{min_points}")
+    # Normalise before sampling so huge coordinates (1e6) keep float32 precision.
+    local, norm = normalize(pts)
+    return PreparedCloud(local, norm, 1e3 * (time.perf_counter() - t0))
+
+
+def model_input(cloud: np.ndarray | PreparedCloud, num_points: int, method: str = "random_fps",
+                rng: np.random.Generator | None = None, min_points: int = 3) -> ModelInput:
+    """A raw (N, 3) cloud or a PreparedCloud -> the model's (num_points, 3) input, normalised
+    then decimated with `method` (training data uses "fps", the node "random_fps")."""
+    prepared = cloud if isinstance(cloud, PreparedCloud) else prepare_cloud(cloud, min_points)
+    sample = decimate(prepared.points, num_points, method, rng)
+    return ModelInput(sample, prepared.normalization, len(prepared.points))
 
 
 def normalization_of(points: np.ndarray, min_extent: float = 1e-9) -> Normalization:

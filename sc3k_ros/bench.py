@@ -149,8 +149,8 @@ def surface_cloud(n: int, seed: int = 0) -> np.ndarray:
 def run(args) -> dict:
     import torch
     from sc3k_core.estimator import KeypointEstimator
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    from sc3k_core.device import set_torch_threads
+    set_torch_threads(args.threads)
     quick = args.quick
     est = KeypointEstimator(args.model or None, device=args.device)  # fails early on a bad model
     reps = 3 if quick else args.repeats
@@ -193,11 +193,11 @@ def run(args) -> dict:
         clouds["200000"] = surface_cloud(200_000)
     res["model_stages_2048_p50_ms"] = core.bench_model_stages(est.model, 2048, reps)
     res["estimator"] = {}
-    default_method = est.decimation
+    default_settings = est.settings
     for method in ("fps", "random_fps"):
-        est.decimation = method
+        est.configure(decimation=method)
         res["estimator"][method] = core.bench_estimator(est, clouds, reps)
-    est.decimation = default_method
+    est.settings = default_settings
     if not args.no_node:
         res["node"] = bench_node(args, clouds, quick)
     return res

@@ -31,11 +31,11 @@ from visualization_msgs.msg import MarkerArray
 from msg_tools.builders import keypoints_to_cloud, keypoints_to_markers, pose_to_msg
 from msg_tools.cloud_decode import CloudFormatError, cloud_to_xyz
 from sc3k_core.checkpoint import CheckpointError
-from sc3k_core.estimator import KeypointEstimator, PreparedCloud
+from sc3k_core.device import DeviceError, check_device_name, set_torch_threads
+from sc3k_core.estimator import (EstimatorSettings, KeypointEstimator, PreparedCloud,
+                                 SettingsError)
 from sc3k_core.preprocess import DECIMATION_METHODS, InputError
-from sc3k_core.device import DeviceError
 
-DEVICES = ("auto", "cpu", "cuda")
 RELIABILITY = ("best_effort", "reliable")
 
 
@@ -92,8 +92,11 @@ def validate_parameter(name: str, value) -> None:
     """Raise ParameterValueError with a reason for values the descriptors cannot express."""
     if name == "decimation" and value not in DECIMATION_METHODS:
         raise ParameterValueError(f"decimation must be one of {', '.join(DECIMATION_METHODS)}")
-    if name == "device" and value not in DEVICES and not str(value).startswith("cuda:"):
-        raise ParameterValueError("device must be auto, cpu, cuda or cuda:N")
+    if name == "device":
+        try:
+            check_device_name(value)
+        except DeviceError as exc:
+            raise ParameterValueError(str(exc)) from None
     if name == "input_reliability" and value not in RELIABILITY:
         raise ParameterValueError("input_reliability must be best_effort or reliable")
     if name == "num_points" and value != 0 and value < 16:
@@ -115,9 +118,10 @@ class KeypointNode(Node):
         self.p = {name: self.get_parameter(name).value for name in PARAMETERS}
         for name, value in self.p.items():
             validate_parameter(name, value)
+        # The node is the process: it owns torch's process-wide thread count.
+        set_torch_threads(self.p["threads"])
         self.estimator = KeypointEstimator(self.p["model_path"] or None, self.p["device"],
-                                           self.p["num_points"] or None, self.p["decimation"],
-                                           self.p["min_points"], self.p["threads"])
+                                           self._estimator_settings(self.p))
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         qos_in = QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=self.p["input_depth"],
@@ -162,15 +166,20 @@ class KeypointNode(Node):
                 validate_parameter(param.name, param.value)
             except ParameterValueError as exc:
                 return SetParametersResult(successful=False, reason=str(exc))
+        new = dict(self.p, **{q.name: q.value for q in params if q.name in PARAMETERS})
+        try:
+            settings = self._estimator_settings(new).validate()
+        except SettingsError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
         with self._lock:
-            for param in params:
-                if param.name in PARAMETERS:
-                    self.p[param.name] = param.value
-            est = self.estimator
-            est.num_points = int(self.p["num_points"] or est.model.cfg.num_points)
-            est.decimation = self.p["decimation"]
-            est.min_points = max(3, int(self.p["min_points"]))
+            self.p = new
+        self.estimator.settings = settings  # one atomic swap; a running call keeps its own
         return SetParametersResult(successful=True)
+
+    @staticmethod
+    def _estimator_settings(p: dict) -> EstimatorSettings:
+        return EstimatorSettings(num_points=int(p["num_points"]), decimation=p["decimation"],
+                                 min_points=int(p["min_points"]))
 
     # --- input ----------------------------------------------------------------------------
     def _on_cloud(self, msg: PointCloud2) -> None:
@@ -295,7 +304,7 @@ def main(args=None) -> int:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except (CheckpointError, DeviceError, ParameterValueError, ValueError,
+    except (CheckpointError, DeviceError, ParameterValueError, SettingsError, ValueError,
             InvalidParameterTypeException, InvalidParameterValueException,
             ParameterException) as exc:
         print(f"keypoint_node: error: {exc}", file=sys.stderr)
