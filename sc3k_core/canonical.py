@@ -7,13 +7,22 @@ and flip between instances of near-symmetric shapes. We resolve them without lab
 (Chamfer) to a template fitted on the training clouds, then refine with a few ICP steps
 against the template. Every step is a function of the cloud's own geometry, so rotating the
 input rotates the frame with it, and all instances land in one consistent frame.
+
+The model talks to this through one interface: ``build_canonicalizer(cfg)`` gives a
+``Canonicalizer`` (none, pca_template or pca_learned) whose forward returns a CanonicalFrame
+and whose ``fit`` prepares it from the training clouds.
 """
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 import torch
+from torch import nn
 
+from .config import Config, ModelConfig
 from .geometry import procrustes, signed_permutations
+from .network import FrameScorer
 
 _CANDIDATES = torch.from_numpy(signed_permutations()).float()  # (24, 3, 3)
 
@@ -81,8 +90,8 @@ def icp_refine(x: torch.Tensor, Q: torch.Tensor, template: torch.Tensor, points:
     sub = _subsample(x, points)
     for _ in range(iters):
         y = sub @ Q
-        nn = torch.cdist(y, tmpl).argmin(2)  # (B,n)
-        target = torch.gather(tmpl, 1, nn[..., None].expand(-1, -1, 3))
+        nearest = torch.cdist(y, tmpl).argmin(2)  # (B,n)
+        target = torch.gather(tmpl, 1, nearest[..., None].expand(-1, -1, 3))
         # Rotation-only update about the origin: the clouds are already centred.
         step = procrustes(y, target, centered=False).R  # target ~= y @ step.T
         Q = Q @ step.transpose(1, 2)
@@ -129,3 +138,121 @@ def aligned_template(clouds: np.ndarray, n_points: int = 256, seed: int = 0) -> 
     rng = np.random.default_rng(seed)
     union = clouds.reshape(-1, 3)
     return union[rng.choice(len(union), n_points, replace=False)].astype(np.float32)
+
+
+# --- the canonicaliser interface ----------------------------------------------------------------
+
+
+class CanonicalizerError(ValueError):
+    """A canonicaliser that cannot be fitted to this data; the message says why."""
+
+
+class CanonicalFrame(NamedTuple):
+    """Where a canonicaliser puts a batch of clouds: ``x @ rotation`` is x in its frame."""
+    rotation: torch.Tensor  # (B, 3, 3) Q
+    logits: torch.Tensor | None  # (B, 24) pca_learned: scores of the candidate frames
+    target: torch.Tensor | None  # (B,) pca_learned, true rotation given: nearest candidate
+    candidates: torch.Tensor | None  # (B, 24, 3, 3) the signed principal frames, when used
+
+
+class Canonicalizer(nn.Module):
+    """A rotation front-end: centred, unit-scale clouds (B, N, 3) -> CanonicalFrame.
+
+    Every implementation keeps a ``template`` buffer (template_points, 3), used or not, so the
+    checkpoints of all canonicalisers share one layout. ``fit`` sets the fitted state up from
+    the training clouds before training (the template); it is never called on resume.
+    """
+    name = ""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        # A buffer so it is saved with the weights and moves with the model.
+        self.register_buffer("template", torch.zeros(cfg.template_points, 3))
+
+    def forward(self, x: torch.Tensor, true_rotation: torch.Tensor | None = None,
+                teacher_forcing: bool = False) -> CanonicalFrame:
+        """x: (B, N, 3) centred, unit scale. true_rotation: (B, 3, 3) R with x = canonical @
+        R.T when known (training on aligned data). teacher_forcing: use it to choose."""
+        raise NotImplementedError
+
+    def fit(self, clouds: np.ndarray, cfg: Config) -> None:
+        """Fit to the training clouds (R, N, 3) (centred, unit scale); default: nothing."""
+
+
+class NoCanonicalizer(Canonicalizer):
+    """The paper's plain path: the network sees the cloud as it comes (Q = I)."""
+    name = "none"
+
+    def forward(self, x, true_rotation=None, teacher_forcing=False) -> CanonicalFrame:
+        eye = torch.eye(3, device=x.device, dtype=x.dtype).expand(x.shape[0], 3, 3)
+        return CanonicalFrame(eye, None, None, None)
+
+
+class _PrincipalCanonicalizer(Canonicalizer):
+    """Principal frame, one of its 24 signed axis permutations, then ICP to the template.
+    Subclasses say how the candidate is chosen."""
+
+    def choose(self, x: torch.Tensor, cands: torch.Tensor, true_rotation, teacher_forcing):
+        """-> (choice (B,), logits (B, 24) or None, target (B,) or None)."""
+        raise NotImplementedError
+
+    def forward(self, x, true_rotation=None, teacher_forcing=False) -> CanonicalFrame:
+        cands = candidate_frames(x)  # (B, 24, 3, 3)
+        choice, logits, target = self.choose(x, cands, true_rotation, teacher_forcing)
+        Q = icp_refine(x, cands[torch.arange(x.shape[0]), choice], self.template,
+                       2 * self.cfg.score_points, self.cfg.icp_iters)
+        return CanonicalFrame(Q, logits, target, cands)
+
+
+class TemplateCanonicalizer(_PrincipalCanonicalizer):
+    """pca_template: the candidate closest (Chamfer) to a template fitted without labels."""
+    name = "pca_template"
+
+    def choose(self, x, cands, true_rotation, teacher_forcing):
+        return template_choice(x, cands, self.template, self.cfg.score_points), None, None
+
+    def fit(self, clouds: np.ndarray, cfg: Config) -> None:
+        m = cfg.model
+        template = fit_template(list(clouds), m.template_points, score_points=m.score_points,
+                                icp_iters=m.icp_iters, seed=cfg.train.seed)
+        self.template.copy_(torch.from_numpy(template))
+
+
+class LearnedCanonicalizer(_PrincipalCanonicalizer):
+    """pca_learned: a FrameScorer rates the 24 candidate clouds; trained (cross-entropy) on
+    clouds that share a canonical pose, so it learns which candidate that pose is."""
+    name = "pca_learned"
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__(cfg)
+        self.frame_head = FrameScorer()
+
+    def choose(self, x, cands, true_rotation, teacher_forcing):
+        logits = self.frame_head(candidate_clouds(x, cands, 2 * self.cfg.score_points))
+        choice, target = logits.argmax(1), None
+        if true_rotation is not None:
+            target = nearest_candidate(cands, true_rotation)
+            if teacher_forcing:
+                choice = target
+        return choice, logits, target
+
+    def fit(self, clouds: np.ndarray, cfg: Config) -> None:
+        if not cfg.data.aligned:
+            raise CanonicalizerError("model.canonicalizer=pca_learned learns the training set's "
+                                     "canonical pose; with data.aligned=false use pca_template")
+        # The ICP target: the training set's mean shape, already in the canonical frame.
+        self.template.copy_(torch.from_numpy(
+            aligned_template(clouds, cfg.model.template_points, cfg.train.seed)))
+
+
+CANONICALIZER_TYPES = {c.name: c for c in (NoCanonicalizer, TemplateCanonicalizer,
+                                           LearnedCanonicalizer)}
+
+
+def build_canonicalizer(cfg: ModelConfig) -> Canonicalizer:
+    """The canonicaliser named by cfg.canonicalizer (config.CANONICALIZERS)."""
+    if cfg.canonicalizer not in CANONICALIZER_TYPES:
+        raise ValueError(f"unknown canonicalizer '{cfg.canonicalizer}' "
+                         f"(use one of {sorted(CANONICALIZER_TYPES)})")
+    return CANONICALIZER_TYPES[cfg.canonicalizer](cfg)

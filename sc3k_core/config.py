@@ -18,6 +18,10 @@ class ConfigError(ValueError):
     """A configuration file or override that cannot be used (message names the key)."""
 
 
+# The canonicalisers (sc3k_core.canonical.build_canonicalizer builds them by these names).
+CANONICALIZERS = ("none", "pca_template", "pca_learned")
+
+
 @dataclass
 class ModelConfig:
     arch: str = "fast"  # "paper" (PointNet + T-Nets + residual blocks) | "fast"
@@ -113,7 +117,7 @@ class Config:
         m, t, a = self.model, self.train, self.augment
         checks = [
             (m.arch in ("paper", "fast"), "model.arch must be 'paper' or 'fast'"),
-            (m.canonicalizer in ("none", "pca_template", "pca_learned"),
+            (m.canonicalizer in CANONICALIZERS,
              "model.canonicalizer must be 'none', 'pca_template' or 'pca_learned'"),
             (1 <= m.num_keypoints <= 256, "model.num_keypoints must be in [1, 256]"),
             (16 <= m.num_points <= 65536, "model.num_points must be in [16, 65536]"),

@@ -92,3 +92,20 @@ def sc3k_loss(net_kp_a, net_pc_a, net_kp_b, net_pc_b, kp_a, kp_b, R_a, R_b,
                "con": cfg.w_con, "pose": cfg.w_pose}
     total = sum(weights[k] * v for k, v in terms.items())
     return LossTerms(total, terms)
+
+
+def pair_loss(out_a, out_b, R_a: torch.Tensor, R_b: torch.Tensor, cfg) -> LossTerms:
+    """The training loss of a rotation pair: SC3K's (sc3k_loss) plus, for pca_learned, the frame
+    head's cross-entropy weighted by cfg.loss.w_frame (term "frame").
+
+    out_a, out_b: the model's ModelOutputs for the two views (keypoints (B, K, 3), net_points
+    (B, N, 3), net_keypoints (B, K, 3), frame_logits (B, 24) and frame_target (B,) or None).
+    R_a, R_b: (B, 3, 3) the views' true rotations. cfg: the whole Config (loss section used).
+    """
+    loss = sc3k_loss(out_a.net_keypoints, out_a.net_points, out_b.net_keypoints,
+                     out_b.net_points, out_a.keypoints, out_b.keypoints, R_a, R_b, cfg.loss)
+    if out_a.frame_logits is None or out_a.frame_target is None:
+        return loss
+    ce = F.cross_entropy(out_a.frame_logits, out_a.frame_target) + \
+        F.cross_entropy(out_b.frame_logits, out_b.frame_target)
+    return LossTerms(loss.total + cfg.loss.w_frame * ce, dict(loss.terms, frame=ce))

@@ -1,4 +1,4 @@
-"""The keypoint model: per-cloud normalisation, optional canonicaliser, network, weighted means.
+"""The keypoint model: per-cloud normalisation, a canonicaliser, network, weighted means.
 
 Everything the checkpoint was trained with lives here, so callers (trainer, estimator,
 evaluation) hand in points in any frame and get keypoints back in that same frame.
@@ -10,10 +10,14 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
-from .canonical import (candidate_clouds, candidate_frames, icp_refine, nearest_candidate,
-                        template_choice)
+from .canonical import build_canonicalizer
 from .config import ModelConfig
-from .network import FrameScorer, build_network
+from .network import build_network
+
+# The canonicaliser's state (its `template` buffer, pca_learned's `frame_head.*`) is saved
+# under these top-level names, as it was before the canonicaliser became its own module: the
+# bundled and all earlier checkpoints load unchanged.
+_CANON = "canonicalizer."
 
 
 class ModelOutput(NamedTuple):
@@ -25,14 +29,28 @@ class ModelOutput(NamedTuple):
     frame_target: torch.Tensor | None  # (B,) index of the true canonical candidate (training)
 
 
+def _flatten_canonicalizer_keys(module, state_dict, prefix, local_metadata) -> None:
+    """state_dict post-hook: 'canonicalizer.template' -> 'template' (checkpoint layout)."""
+    for key in [k for k in state_dict if k.startswith(prefix + _CANON)]:
+        state_dict[prefix + key[len(prefix + _CANON):]] = state_dict.pop(key)
+
+
+def _nest_canonicalizer_keys(module, state_dict, prefix, *_) -> None:
+    """load_state_dict pre-hook: the inverse of _flatten_canonicalizer_keys."""
+    own = {prefix + name for name in module.canonicalizer.state_dict()}
+    for key in [k for k in state_dict if k in own]:
+        state_dict[prefix + _CANON + key[len(prefix):]] = state_dict.pop(key)
+
+
 class KeypointModel(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.cfg = cfg
+        # Built in this order (network, then canonicaliser) so a seed gives the same weights.
         self.network = build_network(cfg.arch, cfg.num_keypoints)
-        # The canonicaliser's template is a buffer so it is saved with the weights.
-        self.register_buffer("template", torch.zeros(cfg.template_points, 3))
-        self.frame_head = FrameScorer() if cfg.canonicalizer == "pca_learned" else None
+        self.canonicalizer = build_canonicalizer(cfg)
+        self.register_state_dict_post_hook(_flatten_canonicalizer_keys)
+        self.register_load_state_dict_pre_hook(_nest_canonicalizer_keys)
 
     @property
     def canonicalizes(self) -> bool:
@@ -46,28 +64,17 @@ class KeypointModel(nn.Module):
         augmentation against small frame errors).
         true_rotation: (B, 3, 3) R with points = canonical @ R.T, when known (training on
         aligned data); gives the frame head its target, and with teacher_forcing the network
-        is fed the true candidate frame instead of the predicted one."""
+        is fed the true candidate frame instead of the predicted one.
+
+        The model centres and scales each cloud itself (even when the caller already did) and
+        maps the keypoints back: that keeps ``keypoints`` in the input frame, where the
+        training views' mutual losses compare them."""
         centre = points.mean(1, keepdim=True)
         x = points - centre
         scale = x.norm(dim=2).amax(1).clamp_min(1e-9)[:, None, None]
         x = x / scale
-        logits = target = None
-        B = x.shape[0]
-        if self.cfg.canonicalizer == "none":
-            Q = torch.eye(3, device=x.device, dtype=x.dtype).expand(B, 3, 3)
-        else:
-            cands = candidate_frames(x)  # (B,24,3,3)
-            if self.frame_head is not None:
-                logits = self.frame_head(candidate_clouds(x, cands, 2 * self.cfg.score_points))
-                choice = logits.argmax(1)
-                if true_rotation is not None:
-                    target = nearest_candidate(cands, true_rotation)
-                    if teacher_forcing:
-                        choice = target
-            else:
-                choice = template_choice(x, cands, self.template, self.cfg.score_points)
-            Q = icp_refine(x, cands[torch.arange(B), choice], self.template,
-                           2 * self.cfg.score_points, self.cfg.icp_iters)
+        frame = self.canonicalizer(x, true_rotation, teacher_forcing)
+        Q = frame.rotation
         if jitter is not None:
             Q = Q @ jitter
         Q = Q.detach()
@@ -75,4 +82,4 @@ class KeypointModel(nn.Module):
         weights = torch.softmax(self.network(xc), dim=2)  # (B,K,N)
         kc = weights @ xc
         keypoints = (kc @ Q.transpose(1, 2)) * scale + centre
-        return ModelOutput(keypoints, weights, xc, kc, logits, target)
+        return ModelOutput(keypoints, weights, xc, kc, frame.logits, frame.target)

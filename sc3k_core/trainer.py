@@ -3,6 +3,12 @@
 Single process or torchrun (DistributedDataParallel; gloo on CPU, nccl on CUDA); only rank 0
 writes. ``out_dir`` receives last.safetensors (every epoch, with optimiser state), best.safetensors
 (lowest validation loss) and log.jsonl (one line per epoch with every loss term).
+
+``train`` runs these steps in order; each is a function of one ``TrainingRun``:
+setup_run (device, processes, seed, stale temporary files) -> load_data (clouds per split) ->
+init_or_resume (model + optimiser: a fitted canonicaliser, or the last checkpoint) ->
+make_loaders -> per epoch: train_one_epoch, validate, save_epoch -> finalise (the pose
+reference of the best checkpoint).
 """
 from __future__ import annotations
 
@@ -10,7 +16,9 @@ import json
 import math
 import os
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -19,24 +27,22 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, RandomSamp
 from tqdm import tqdm
 
 from .augment import augment_view
-import torch.nn.functional as F
-
-from .canonical import aligned_template, fit_template
+from .canonical import CanonicalizerError
 from .checkpoint import CheckpointError
 from .config import Config
 from .data import CloudRecord, load_records
-from .device import DeviceError, resolve_device
+from .device import DeviceError, resolve_device, set_torch_threads
 from .geometry import random_rotations, small_rotations
-from .losses import sc3k_loss  # noqa: F401  (pair_loss wraps it)
+from .losses import LossTerms, pair_loss
 from .model import KeypointModel
 from .model_io import load_model, save_model
-from .preprocess import decimate, normalization_of
-
+from .preprocess import model_input
 
 # The best checkpoint is the one with the lowest validation SC3K loss (the paper's terms). The
 # frame head's cross-entropy is left out: it overfits early (train 0.2 vs val 1.1 on the
 # bathtubs) and would otherwise pick an early epoch whose keypoints are worse.
 SELECTION = "val_sc3k_loss"
+LOSS_KEYS = ("total", "sep", "shape", "vol", "ovr", "con", "pose")
 
 
 class TrainingError(RuntimeError):
@@ -44,13 +50,10 @@ class TrainingError(RuntimeError):
 
 
 def prepare_clouds(records: list[CloudRecord], num_points: int, seed: int) -> np.ndarray:
-    """Records -> (R, num_points, 3) float32 clouds, FPS-decimated, centred, unit sphere."""
+    """Records -> (R, num_points, 3) float32 clouds: the model-input path (finite points,
+    centred in their unit sphere, then FPS-decimated)."""
     rng = np.random.default_rng(seed)
-    out = []
-    for rec in records:
-        pts = decimate(rec.points, num_points, "fps", rng)
-        out.append(normalization_of(pts).apply(pts))
-    return np.stack(out)
+    return np.stack([model_input(rec.points, num_points, "fps", rng).points for rec in records])
 
 
 class RotationPairs(Dataset):
@@ -84,200 +87,249 @@ class RotationPairs(Dataset):
         return f(views[0]), f(views[1]), f(R[0]), f(R[1]), f(J[0]), f(J[1])
 
 
-def _reference_keypoints(model: KeypointModel, clouds: np.ndarray, device, limit: int = 128
-                         ) -> np.ndarray:
-    """Mean keypoints of the model on canonical-pose clouds, (K, 3): the pose reference."""
-    model.eval()
-    with torch.inference_mode():
-        out = [model(torch.as_tensor(clouds[i:i + 32], device=device)).keypoints
-               for i in range(0, min(len(clouds), limit), 32)]
-    return torch.cat(out).mean(0).cpu().numpy()
+@dataclass
+class TrainingRun:
+    """The state one training run works with, filled in step by step (see the module doc)."""
+    cfg: Config
+    device: torch.device
+    rank: int = 0
+    world: int = 1
+    show_progress: bool = True
+    # load_data
+    train_recs: list = field(default_factory=list)
+    val_recs: list = field(default_factory=list)
+    train_clouds: np.ndarray | None = None  # (R, N, 3)
+    val_clouds: np.ndarray | None = None  # (V, N, 3)
+    data_summary: str = ""
+    reference_clouds: np.ndarray | None = None  # (C, N, 3) that define the pose reference
+    reference_note: str = ""
+    # init_or_resume
+    model: KeypointModel | None = None
+    optimizer: torch.optim.Optimizer | None = None
+    start_epoch: int = 0
+    best_val: float = math.inf
+    # make_loaders
+    net: torch.nn.Module | None = None  # the model, or its DistributedDataParallel wrapper
+    train_set: RotationPairs | None = None
+    val_set: RotationPairs | None = None
+    sampler: object = None
+    loader: DataLoader | None = None
+    val_loader: DataLoader | None = None
+    bad_streak: int = 0  # consecutive skipped steps, across epochs
+
+    @property
+    def distributed(self) -> bool:
+        return self.world > 1
+
+    @property
+    def out_dir(self) -> Path:
+        return Path(self.cfg.train.out_dir)
+
+    @property
+    def last_path(self) -> Path:
+        return self.out_dir / "last.safetensors"
+
+    @property
+    def best_path(self) -> Path:
+        return self.out_dir / "best.safetensors"
+
+    @property
+    def log_path(self) -> Path:
+        return self.out_dir / "log.jsonl"
+
+    def say(self, text: str) -> None:
+        """A progress line on stdout (rank 0, when progress is shown)."""
+        if self.show_progress and self.rank == 0:
+            print(text, flush=True)
 
 
-def _split_records(cfg: Config, limit_train: int, limit_val: int):
-    d = cfg.data
-    if d.source == "keypointnet":
-        train = load_records(d.source, d.root, d.train_split, d.category, limit=limit_train)
-        val = load_records(d.source, d.root, d.val_split, d.category, limit=limit_val)
-        return train, val
-    records = load_records(d.source, d.root, topic=d.bag_topic)
-    n_val = max(1, int(round(len(records) * d.val_fraction))) if len(records) > 1 else 0
-    train, val = records[n_val:] or records, records[:n_val] or records
-    return train[:limit_train or None], val[:limit_val or None]
+class EpochResult(NamedTuple):
+    terms: dict  # loss name -> mean over the epoch's applied steps
+    skipped: int  # steps skipped for non-finite inputs, losses or gradients
 
 
 def train(cfg: Config, resume: bool = False, show_progress: bool = True) -> Path:
     """Run training; returns the path of the best checkpoint."""
+    run = setup_run(cfg, show_progress)
+    try:
+        load_data(run)
+        init_or_resume(run, resume)
+        make_loaders(run)
+        started = time.monotonic()
+        for epoch in range(run.start_epoch + 1, cfg.train.epochs + 1):
+            result = train_one_epoch(run, epoch)
+            val_terms = validate(run)
+            elapsed = time.monotonic() - started
+            save_epoch(run, epoch, result, val_terms, elapsed)
+            if cfg.train.max_minutes and elapsed > 60 * cfg.train.max_minutes:
+                break
+        return finalise(run)
+    finally:
+        if run.distributed and dist.is_initialized():
+            dist.destroy_process_group()
+
+
+def setup_run(cfg: Config, show_progress: bool = True) -> TrainingRun:
+    """Device, process group (under torchrun), threads and seed; removes the temporary files
+    of a checkpoint write that a crash interrupted."""
     t = cfg.train
-    distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
     try:
         device = resolve_device(t.device)
     except DeviceError as exc:
         raise TrainingError(str(exc)) from None
-    if distributed:
-        backend = "nccl" if device.type == "cuda" else "gloo"
-        dist.init_process_group(backend)
+    rank, world = 0, 1
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
         rank, world = dist.get_rank(), dist.get_world_size()
         if device.type == "cuda":
             device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
             torch.cuda.set_device(device)
-    else:
-        rank, world = 0, 1
-    if t.threads > 0:
-        torch.set_num_threads(t.threads)
+    set_torch_threads(t.threads)
     torch.manual_seed(t.seed + rank)
-    out_dir = Path(t.out_dir)
-    last_path, best_path, log_path = (out_dir / "last.safetensors", out_dir / "best.safetensors",
-                                      out_dir / "log.jsonl")
-    if rank == 0 and out_dir.is_dir():
-        # Temporary files of a write that a crash interrupted; the checkpoints beside them are
-        # complete (writes are atomic renames).
-        for stale in out_dir.glob(".*.tmp"):
+    run = TrainingRun(cfg, device, rank, world, show_progress)
+    if rank == 0 and run.out_dir.is_dir():
+        # The checkpoints beside these are complete: writes are atomic renames.
+        for stale in run.out_dir.glob(".*.tmp"):
             stale.unlink(missing_ok=True)
-    try:
-        train_recs, val_recs = _split_records(cfg, t.max_train_samples, t.max_val_samples)
-        train_clouds = prepare_clouds(train_recs, cfg.model.num_points, t.seed)
-        val_clouds = prepare_clouds(val_recs, cfg.model.num_points, t.seed + 1)
-        model = KeypointModel(cfg.model)
-        start_epoch, best_val = 0, math.inf
-        optimizer = torch.optim.Adam(model.parameters(), lr=t.lr)
-        if resume and last_path.is_file():
-            model, _, meta, optim_state = load_model(last_path)
-            optimizer = torch.optim.Adam(model.parameters(), lr=t.lr)
-            if optim_state is not None:
-                optimizer.load_state_dict(optim_state)
-            start_epoch = int(meta.get("epoch", 0))
-            same_metric = meta.get("selection") == SELECTION
-            best_val = float(meta.get("best_val_loss", math.inf)) if same_metric else math.inf
-            if rank == 0 and log_path.is_file():
-                kept = [line for line in log_path.read_text().splitlines()
-                        if line.strip() and json.loads(line).get("epoch", 0) <= start_epoch]
-                log_path.write_text("".join(line + "\n" for line in kept))
-            if rank == 0:
-                print(f"resuming from {last_path} after epoch {start_epoch}", flush=True)
-        elif cfg.model.canonicalizer == "pca_learned":
-            if not cfg.data.aligned:
-                raise TrainingError("model.canonicalizer=pca_learned learns the training set's "
-                                    "canonical pose; with data.aligned=false use pca_template")
-            model.template.copy_(torch.from_numpy(
-                aligned_template(train_clouds, cfg.model.template_points, t.seed)))
-        elif cfg.model.canonicalizer == "pca_template":
-            template = fit_template(list(train_clouds), cfg.model.template_points,
-                                    score_points=cfg.model.score_points,
-                                    icp_iters=cfg.model.icp_iters, seed=t.seed)
-            model.template.copy_(torch.from_numpy(template))
-        model.to(device)
-        for st in optimizer.state.values():
-            for k, v in st.items():
-                if torch.is_tensor(v) and k != "step":
-                    st[k] = v.to(device)
-        net = torch.nn.parallel.DistributedDataParallel(model) if distributed else model
-        train_set = RotationPairs(train_clouds, cfg, t.seed)
-        val_set = RotationPairs(val_clouds, cfg, t.seed + 10_000, jitter=False)
-        if distributed:
-            sampler = DistributedSampler(train_set, world, rank, shuffle=True, seed=t.seed)
-        else:
-            sampler = RandomSampler(train_set, generator=torch.Generator().manual_seed(t.seed))
-        bs = max(1, t.batch_size // world)
-        loader = DataLoader(train_set, batch_size=bs, sampler=sampler,
-                            drop_last=len(train_set) > bs)
-        val_loader = DataLoader(val_set, batch_size=bs,
-                                sampler=DistributedSampler(val_set, world, rank, shuffle=False)
-                                if distributed else None)
-        started = time.monotonic()
-        bad_streak = 0
-        epoch = start_epoch
-        for epoch in range(start_epoch + 1, t.epochs + 1):
-            train_set.epoch = epoch
-            if distributed:
-                sampler.set_epoch(epoch)
-            elif isinstance(sampler, RandomSampler):
-                sampler.generator.manual_seed(t.seed * 1000 + epoch)
-            net.train()
-            sums: dict[str, float] = {}
-            steps, skipped = 0, 0
-            bar = tqdm(loader, desc=f"epoch {epoch}/{t.epochs}", disable=not show_progress
-                       or rank != 0, leave=False, dynamic_ncols=True)
-            for batch in bar:
-                va, vb, Ra, Rb, Ja, Jb = (x.to(device) for x in batch)
-                if not (torch.isfinite(va).all() and torch.isfinite(vb).all()):
-                    skipped += 1
-                    bad_streak += 1
-                    _check_bad(bad_streak, t.max_bad_steps)
-                    continue
-                oa, ob = net(va, Ja, Ra, True), net(vb, Jb, Rb, True)
-                loss = pair_loss(oa, ob, Ra, Rb, cfg)
-                optimizer.zero_grad(set_to_none=True)
-                finite = torch.isfinite(loss.total)
-                if finite:
-                    loss.total.backward()
-                    finite = all(p.grad is None or torch.isfinite(p.grad).all()
-                                 for p in model.parameters())
-                if distributed:  # every rank must agree to step or skip together
-                    flag = torch.tensor([float(finite)], device=device)
-                    dist.all_reduce(flag, op=dist.ReduceOp.MIN)
-                    finite = bool(flag.item())
-                if not finite:
-                    skipped += 1
-                    bad_streak += 1
-                    optimizer.zero_grad(set_to_none=True)
-                    _check_bad(bad_streak, t.max_bad_steps)
-                    continue
-                bad_streak = 0
-                optimizer.step()
-                steps += 1
-                for k, v in [("total", loss.total)] + list(loss.terms.items()):
-                    sums[k] = sums.get(k, 0.0) + float(v.detach())
-                bar.set_postfix({k: f"{sums[k] / steps:.3f}" for k in ("total", "shape", "con",
-                                                                        "pose")})
-            train_terms = {k: v / max(steps, 1) for k, v in sums.items()}
-            val_terms = _validate(net, model, val_loader, val_set, epoch, cfg, device, distributed)
-            elapsed = time.monotonic() - started
-            if rank == 0:
-                score = val_terms["sc3k"]
-                improved = score < best_val
-                best_val = min(best_val, score)
-                record = {"epoch": epoch, "train": train_terms, "val": val_terms,
-                          "skipped_steps": skipped, "seconds": round(elapsed, 1)}
-                out_dir.mkdir(parents=True, exist_ok=True)
-                ref = _reference_keypoints(model, train_clouds, device)
-                meta = {"epoch": epoch, "best_val_loss": best_val, "selection": SELECTION,
-                        "val": val_terms,
-                        "train": train_terms, "data": _data_meta(cfg, train_recs, val_recs)}
-                if improved:
-                    save_model(best_path, model, cfg, ref, dict(meta, best_epoch=epoch))
-                save_model(last_path, model, cfg, ref, meta, optimizer)
-                # Logged after the checkpoint, so the log never runs ahead of what a resume
-                # continues from.
-                with open(log_path, "a") as f:
-                    f.write(json.dumps(record) + "\n")
-                if show_progress:
-                    print(f"epoch {epoch}: train {train_terms.get('total', float('nan')):.4f} "
-                          f"val {val_terms['total']:.4f} con {val_terms['con']:.4f} "
-                          f"pose {val_terms['pose']:.4f}{' *' if improved else ''} "
-                          f"({elapsed:.0f}s)", flush=True)
-            if t.max_minutes and elapsed > 60 * t.max_minutes:
-                break
-        if rank == 0 and not best_path.is_file() and last_path.is_file():
-            raise TrainingError(f"no best checkpoint was written in {out_dir}")
-        _finalise_reference(best_path, cfg, train_recs, train_clouds, device, rank)
-        return best_path
-    finally:
-        if distributed and dist.is_initialized():
-            dist.destroy_process_group()
+    return run
 
 
-def pair_loss(oa, ob, Ra, Rb, cfg: Config):
-    """SC3K loss of a rotation pair of ModelOutputs, plus the frame head's cross-entropy
-    (pca_learned)."""
-    loss = sc3k_loss(oa.net_keypoints, oa.net_points, ob.net_keypoints, ob.net_points,
-                     oa.keypoints, ob.keypoints, Ra, Rb, cfg.loss)
-    if oa.frame_logits is None or oa.frame_target is None:
-        return loss
-    ce = F.cross_entropy(oa.frame_logits, oa.frame_target) + \
-        F.cross_entropy(ob.frame_logits, ob.frame_target)
-    terms = dict(loss.terms, frame=ce)
-    return type(loss)(loss.total + cfg.loss.w_frame * ce, terms)
+def load_data(run: TrainingRun) -> None:
+    """Records of both splits -> model-input clouds, the reference clouds, a one-line summary
+    (stdout with progress; always in the checkpoints' data metadata)."""
+    cfg, t = run.cfg, run.cfg.train
+    run.train_recs, run.val_recs, how = _split_records(cfg, t.max_train_samples,
+                                                      t.max_val_samples)
+    run.train_clouds = prepare_clouds(run.train_recs, cfg.model.num_points, t.seed)
+    run.val_clouds = prepare_clouds(run.val_recs, cfg.model.num_points, t.seed + 1)
+    run.data_summary = (f"data: {len(run.train_recs)} train clouds, {len(run.val_recs)} val "
+                        f"clouds ({how})")
+    run.say(run.data_summary)
+    # Read now rather than after training, so a bad data.reference_cloud fails at once.
+    run.reference_clouds, run.reference_note = _reference_clouds(cfg, run.train_recs,
+                                                                 run.train_clouds)
+
+
+def init_or_resume(run: TrainingRun, resume: bool) -> None:
+    """A new model with its canonicaliser fitted to the training clouds, or, with resume and
+    a last.safetensors, the model, optimiser state, epoch and best score it holds (the log is
+    cut back to that epoch)."""
+    cfg = run.cfg
+    if resume and run.last_path.is_file():
+        _resume(run)
+    else:
+        run.model = KeypointModel(cfg.model)  # its initial weights: the seed set by setup_run
+        run.optimizer = torch.optim.Adam(run.model.parameters(), lr=cfg.train.lr)
+        try:
+            run.model.canonicalizer.fit(run.train_clouds, cfg)
+        except CanonicalizerError as exc:
+            raise TrainingError(str(exc)) from None
+    run.model.to(run.device)
+    for state in run.optimizer.state.values():  # a resumed state comes in on the CPU
+        for k, v in state.items():
+            if torch.is_tensor(v) and k != "step":
+                state[k] = v.to(run.device)
+
+
+def _resume(run: TrainingRun) -> None:
+    loaded = load_model(run.last_path)
+    run.model = loaded.model
+    run.optimizer = torch.optim.Adam(run.model.parameters(), lr=run.cfg.train.lr)
+    if loaded.optimizer_state is not None:
+        run.optimizer.load_state_dict(loaded.optimizer_state)
+    run.start_epoch = int(loaded.meta.get("epoch", 0))
+    # A best score under another selection metric is not comparable: start the best afresh.
+    if loaded.meta.get("selection") == SELECTION:
+        run.best_val = float(loaded.meta.get("best_val_loss", math.inf))
+    if run.rank == 0 and run.log_path.is_file():
+        kept = [line for line in run.log_path.read_text().splitlines()
+                if line.strip() and json.loads(line).get("epoch", 0) <= run.start_epoch]
+        run.log_path.write_text("".join(line + "\n" for line in kept))
+    if run.rank == 0:
+        print(f"resuming from {run.last_path} after epoch {run.start_epoch}", flush=True)
+
+
+def make_loaders(run: TrainingRun) -> None:
+    """Rotation-pair datasets and loaders (DistributedSampler shards under torchrun), and the
+    network the steps run (DDP-wrapped under torchrun)."""
+    cfg, t = run.cfg, run.cfg.train
+    run.net = torch.nn.parallel.DistributedDataParallel(run.model) if run.distributed \
+        else run.model
+    run.train_set = RotationPairs(run.train_clouds, cfg, t.seed)
+    run.val_set = RotationPairs(run.val_clouds, cfg, t.seed + 10_000, jitter=False)
+    if run.distributed:
+        run.sampler = DistributedSampler(run.train_set, run.world, run.rank, shuffle=True,
+                                         seed=t.seed)
+    else:
+        run.sampler = RandomSampler(run.train_set,
+                                    generator=torch.Generator().manual_seed(t.seed))
+    bs = max(1, t.batch_size // run.world)
+    run.loader = DataLoader(run.train_set, batch_size=bs, sampler=run.sampler,
+                            drop_last=len(run.train_set) > bs)
+    val_sampler = DistributedSampler(run.val_set, run.world, run.rank, shuffle=False) \
+        if run.distributed else None
+    run.val_loader = DataLoader(run.val_set, batch_size=bs, sampler=val_sampler)
+
+
+def train_one_epoch(run: TrainingRun, epoch: int) -> EpochResult:
+    """One pass over the training pairs of `epoch` (views and order fixed by seed and epoch);
+    steps with non-finite inputs, losses or gradients are skipped and counted."""
+    t = run.cfg.train
+    run.train_set.epoch = epoch
+    if run.distributed:
+        run.sampler.set_epoch(epoch)
+    else:
+        run.sampler.generator.manual_seed(t.seed * 1000 + epoch)
+    run.net.train()
+    sums: dict[str, float] = {}
+    steps = skipped = 0
+    bar = tqdm(run.loader, desc=f"epoch {epoch}/{t.epochs}", leave=False, dynamic_ncols=True,
+               disable=not run.show_progress or run.rank != 0)
+    for batch in bar:
+        loss = _train_step(run, batch)
+        if loss is None:
+            skipped += 1
+            run.bad_streak += 1
+            _check_bad(run.bad_streak, t.max_bad_steps)
+            continue
+        run.bad_streak = 0
+        steps += 1
+        for k, v in [("total", loss.total)] + list(loss.terms.items()):
+            sums[k] = sums.get(k, 0.0) + float(v.detach())
+        bar.set_postfix({k: f"{sums[k] / steps:.3f}" for k in ("total", "shape", "con", "pose")})
+    return EpochResult({k: v / max(steps, 1) for k, v in sums.items()}, skipped)
+
+
+def _train_step(run: TrainingRun, batch) -> LossTerms | None:
+    """One optimiser step on a batch of pairs; None (and no step) when the inputs, the loss or
+    a gradient is non-finite on any rank. Teacher forcing: the network learns on true frames."""
+    va, vb, Ra, Rb, Ja, Jb = (x.to(run.device) for x in batch)
+    inputs_ok = bool(torch.isfinite(va).all() and torch.isfinite(vb).all())
+    # Every rank must agree before the forward: DDP's backward is a collective.
+    if not _all_ranks(run, inputs_ok):
+        return None
+    oa, ob = run.net(va, Ja, Ra, True), run.net(vb, Jb, Rb, True)
+    loss = pair_loss(oa, ob, Ra, Rb, run.cfg)
+    run.optimizer.zero_grad(set_to_none=True)
+    finite = bool(torch.isfinite(loss.total))
+    if finite:
+        loss.total.backward()
+        finite = all(p.grad is None or torch.isfinite(p.grad).all()
+                     for p in run.model.parameters())
+    if not _all_ranks(run, finite):  # all ranks step or skip together
+        run.optimizer.zero_grad(set_to_none=True)
+        return None
+    run.optimizer.step()
+    return loss
+
+
+def _all_ranks(run: TrainingRun, flag: bool) -> bool:
+    """flag on every rank (the minimum over the process group); flag itself in one process."""
+    if not run.distributed:
+        return flag
+    value = torch.tensor([float(flag)], device=run.device)
+    dist.all_reduce(value, op=dist.ReduceOp.MIN)
+    return bool(value.item())
 
 
 def _check_bad(streak: int, limit: int) -> None:
@@ -287,20 +339,22 @@ def _check_bad(streak: int, limit: int) -> None:
 
 
 @torch.no_grad()
-def _validate(net, model, loader, dataset, epoch, cfg, device, distributed) -> dict:
-    net.eval()
-    dataset.epoch = 0  # the same validation pairs every epoch
+def validate(run: TrainingRun) -> dict:
+    """Mean loss terms over the validation pairs (the same pairs every epoch, all ranks
+    together), plus frame_acc (pca_learned) and "sc3k", the selection score."""
+    run.net.eval()
+    run.val_set.epoch = 0  # the same validation pairs every epoch
     sums, count = {}, 0
-    for batch in loader:
-        va, vb, Ra, Rb, Ja, Jb = (x.to(device) for x in batch)
+    for batch in run.val_loader:
+        va, vb, Ra, Rb, Ja, Jb = (x.to(run.device) for x in batch)
         keep = torch.isfinite(va).all(2).all(1) & torch.isfinite(vb).all(2).all(1)
         if not keep.all():  # non-finite views are skipped here as in training
             va, vb, Ra, Rb = va[keep], vb[keep], Ra[keep], Rb[keep]
             if len(va) == 0:
                 continue
         # No teacher forcing: the validation loss scores the pipeline as it runs at inference.
-        oa, ob = model(va, None, Ra), model(vb, None, Rb)
-        loss = pair_loss(oa, ob, Ra, Rb, cfg)
+        oa, ob = run.model(va, None, Ra), run.model(vb, None, Rb)
+        loss = pair_loss(oa, ob, Ra, Rb, run.cfg)
         if oa.frame_logits is not None:
             acc = ((oa.frame_logits.argmax(1) == oa.frame_target).float().mean()
                    + (ob.frame_logits.argmax(1) == ob.frame_target).float().mean()) / 2
@@ -309,48 +363,128 @@ def _validate(net, model, loader, dataset, epoch, cfg, device, distributed) -> d
         for k, v in [("total", loss.total)] + list(loss.terms.items()):
             sums[k] = sums.get(k, 0.0) + float(v) * n
         count += n
-    keys = sorted(set(sums) | {"total", "sep", "shape", "vol", "ovr", "con", "pose"})
+    keys = sorted(set(sums) | set(LOSS_KEYS))
     vec = torch.tensor([sums.get(k, 0.0) for k in keys] + [count], dtype=torch.float64,
-                       device=device)
-    if distributed:
+                       device=run.device)
+    if run.distributed:
         dist.all_reduce(vec)
     if vec[-1] == 0:  # every validation view was non-finite
         out = {k: float("nan") for k in keys}
     else:
         out = {k: float(vec[i] / vec[-1]) for i, k in enumerate(keys)}
-    out["sc3k"] = out["total"] - cfg.loss.w_frame * out.get("frame", 0.0)
+    out["sc3k"] = out["total"] - run.cfg.loss.w_frame * out.get("frame", 0.0)
     return out
 
 
-def _data_meta(cfg: Config, train_recs, val_recs) -> dict:
-    return {"source": cfg.data.source, "root": str(cfg.data.root), "category": cfg.data.category,
-            "train_clouds": len(train_recs), "val_clouds": len(val_recs)}
+def save_epoch(run: TrainingRun, epoch: int, result: EpochResult, val_terms: dict,
+               elapsed: float) -> bool:
+    """Rank 0: best.safetensors when the validation score improved, last.safetensors (with the
+    optimiser state), then the log line. Returns whether it improved.
+
+    The pose reference proper is computed once, by finalise. These per-epoch checkpoints carry
+    a provisional one, the keypoints on the first reference cloud (a single forward pass):
+    load_model needs a reference in every checkpoint, and a run stopped before finalise
+    (Ctrl-C, SIGKILL, an error) should still leave a best.safetensors whose poses make sense.
+    `sc3k-train --resume` on the same out_dir finalises such a run's best checkpoint."""
+    if run.rank != 0:
+        return False
+    score = val_terms["sc3k"]
+    improved = score < run.best_val
+    run.best_val = min(run.best_val, score)
+    record = {"epoch": epoch, "train": result.terms, "val": val_terms,
+              "skipped_steps": result.skipped, "seconds": round(elapsed, 1)}
+    run.out_dir.mkdir(parents=True, exist_ok=True)
+    ref = _reference_keypoints(run.model, run.reference_clouds[:1], run.device)
+    meta = {"epoch": epoch, "best_val_loss": run.best_val, "selection": SELECTION,
+            "val": val_terms, "train": result.terms, "data": _data_meta(run),
+            "reference": "provisional: keypoints on the first reference cloud (training "
+                         "did not finish this checkpoint; sc3k-train --resume does)"}
+    if improved:
+        save_model(run.best_path, run.model, run.cfg, ref, dict(meta, best_epoch=epoch))
+    save_model(run.last_path, run.model, run.cfg, ref, meta, run.optimizer)
+    # Logged after the checkpoint, so the log never runs ahead of what a resume continues from.
+    with open(run.log_path, "a") as f:
+        f.write(json.dumps(record) + "\n")
+    tr, v = result.terms, val_terms
+    run.say(f"epoch {epoch}: train {tr.get('total', float('nan')):.4f} val {v['total']:.4f} "
+            f"con {v['con']:.4f} pose {v['pose']:.4f}{' *' if improved else ''} "
+            f"({elapsed:.0f}s)")
+    return improved
 
 
-def _finalise_reference(best_path: Path, cfg: Config, train_recs, train_clouds, device,
-                        rank: int) -> None:
-    """Store the pose reference in the best checkpoint: the model's mean keypoints over the
-    canonical-pose training clouds, or its keypoints on data.reference_cloud when given."""
-    if rank != 0:
-        return
+def finalise(run: TrainingRun) -> Path:
+    """Rank 0: store the pose reference in the best checkpoint (reloaded from disk: after a
+    resume, the best may come from an earlier run) -- the model's mean keypoints over the
+    canonical-pose training clouds, or its keypoints on data.reference_cloud. Returns its path."""
+    if run.rank != 0:
+        return run.best_path
+    if not run.best_path.is_file() and run.last_path.is_file():
+        raise TrainingError(f"no best checkpoint was written in {run.out_dir}")
     try:
-        model, _, meta, _ = load_model(best_path, device)
+        model, _, meta, _ = load_model(run.best_path, run.device)
     except CheckpointError as exc:
         raise TrainingError(str(exc)) from None
-    ref_name = cfg.data.reference_cloud
-    if ref_name:
-        matches = [i for i, r in enumerate(train_recs) if r.name == ref_name
-                   or Path(r.name).stem == Path(ref_name).stem]
-        if matches:
-            clouds = train_clouds[matches[:1]]
-        else:
-            from .data import read_cloud_file
-            pts = decimate(read_cloud_file(ref_name), cfg.model.num_points, "fps")
-            clouds = normalization_of(pts).apply(pts)[None]
-        meta["reference"] = f"keypoints on reference cloud {ref_name}"
+    clouds = run.reference_clouds
+    ref = _reference_keypoints(model, clouds, run.device, limit=len(clouds))
+    meta["reference"] = run.reference_note
+    for key in ("format", "format_version", "tensor_sha256"):  # save_model writes them anew
+        meta.pop(key, None)
+    save_model(run.best_path, model, Config.from_dict(meta["config"]), ref, meta)
+    return run.best_path
+
+
+def _reference_keypoints(model: KeypointModel, clouds: np.ndarray, device, limit: int = 128
+                         ) -> np.ndarray:
+    """Mean keypoints (K, 3) of the model on (up to `limit` of) canonical-pose clouds
+    (R, N, 3): the pose reference."""
+    model.eval()
+    with torch.inference_mode():
+        out = [model(torch.as_tensor(clouds[i:i + 32], device=device)).keypoints
+               for i in range(0, min(len(clouds), limit), 32)]
+    return torch.cat(out).mean(0).cpu().numpy()
+
+
+def _reference_clouds(cfg: Config, train_recs: list[CloudRecord], train_clouds: np.ndarray
+                      ) -> tuple[np.ndarray, str]:
+    """The clouds (C, N, 3) whose keypoints define the pose reference, and how (for the
+    checkpoint's metadata): data.reference_cloud (a training record's name or a file), else
+    every training cloud."""
+    name = cfg.data.reference_cloud
+    if not name:
+        return train_clouds, f"mean keypoints over {len(train_clouds)} canonical training clouds"
+    matches = [i for i, r in enumerate(train_recs)
+               if r.name == name or Path(r.name).stem == Path(name).stem]
+    if matches:
+        clouds = train_clouds[matches[:1]]
     else:
-        clouds = train_clouds
-        meta["reference"] = f"mean keypoints over {len(train_clouds)} canonical training clouds"
-    ref = _reference_keypoints(model, clouds, device, limit=len(clouds))
-    meta.pop("format", None), meta.pop("format_version", None), meta.pop("tensor_sha256", None)
-    save_model(best_path, model, Config.from_dict(meta["config"]), ref, meta)
+        from .data import read_cloud_file
+        clouds = model_input(read_cloud_file(name), cfg.model.num_points, "fps").points[None]
+    return clouds, f"keypoints on reference cloud {name}"
+
+
+def _split_records(cfg: Config, limit_train: int, limit_val: int):
+    """-> (train records, val records, how they were split: one line for the summary)."""
+    d = cfg.data
+    limits = "".join(f", train.{k}={v}" for k, v in (("max_train_samples", limit_train),
+                                                     ("max_val_samples", limit_val)) if v)
+    if d.source == "keypointnet":
+        train = load_records(d.source, d.root, d.train_split, d.category, limit=limit_train)
+        val = load_records(d.source, d.root, d.val_split, d.category, limit=limit_val)
+        return train, val, f"keypointnet {d.category}, splits {d.train_split}/{d.val_split}" \
+            f"{limits}"
+    records = load_records(d.source, d.root, topic=d.bag_topic)
+    n_val = max(1, int(round(len(records) * d.val_fraction))) if len(records) > 1 else 0
+    if n_val:
+        how = f"the first {n_val} of {len(records)} held out, data.val_fraction={d.val_fraction}"
+    else:
+        how = "a single cloud, used for both training and validation"
+    train, val = records[n_val:] or records, records[:n_val] or records
+    return train[:limit_train or None], val[:limit_val or None], \
+        f"{d.source} {d.root}: {how}{limits}"
+
+
+def _data_meta(run: TrainingRun) -> dict:
+    d = run.cfg.data
+    return {"source": d.source, "root": str(d.root), "category": d.category,
+            "train_clouds": len(run.train_recs), "val_clouds": len(run.val_recs),
+            "summary": run.data_summary}

@@ -65,3 +65,28 @@ def test_gradients_finite_on_degenerate_keypoints():
         total.backward()
         assert torch.isfinite(total)
         assert torch.isfinite(kp.grad).all()
+
+
+def test_pair_loss_is_sc3k_plus_the_weighted_frame_cross_entropy():
+    from sc3k_core.config import Config
+    from sc3k_core.losses import pair_loss, sc3k_loss
+    from sc3k_core.model import ModelOutput
+    gen = torch.Generator().manual_seed(0)
+    Ra, Rb = _rot(2, 5), _rot(2, 6)
+    k = torch.randn(2, 10, 3, generator=gen)
+    pc = torch.randn(2, 64, 3, generator=gen)
+
+    def output(R, logits, target):
+        return ModelOutput(k @ R.transpose(1, 2), torch.zeros(2, 10, 64), pc, k, logits, target)
+    cfg = Config()
+    plain = sc3k_loss(k, pc, k, pc, k @ Ra.transpose(1, 2), k @ Rb.transpose(1, 2), Ra, Rb,
+                      cfg.loss)
+    no_head = pair_loss(output(Ra, None, None), output(Rb, None, None), Ra, Rb, cfg)
+    assert float(no_head.total) == float(plain.total) and "frame" not in no_head.terms
+    # uniform scores over the 24 candidates: cross-entropy log(24) per view
+    flat = torch.zeros(2, 24)
+    target = torch.tensor([3, 17])
+    cfg.loss.w_frame = 0.5
+    loss = pair_loss(output(Ra, flat, target), output(Rb, flat, target), Ra, Rb, cfg)
+    assert abs(float(loss.terms["frame"]) - 2 * np.log(24)) < 1e-5
+    assert abs(float(loss.total) - float(plain.total) - 0.5 * 2 * np.log(24)) < 1e-4

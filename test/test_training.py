@@ -10,13 +10,16 @@ import time
 
 import numpy as np
 import pytest
+import torch
 
 from conftest import KEYPOINTNET, ROOT
 from sc3k_core.checkpoint import CheckpointError
 from sc3k_core.config import load_config
 from sc3k_core.estimator import KeypointEstimator
 from sc3k_core.model_io import load_model
-from sc3k_core.trainer import TrainingError, train
+from sc3k_core.trainer import (LOSS_KEYS, TrainingError, finalise, init_or_resume, load_data,
+                               make_loaders, save_epoch, setup_run, train, train_one_epoch,
+                               validate)
 
 pytestmark = pytest.mark.timeout(900)
 
@@ -154,3 +157,54 @@ def test_occasional_non_finite_steps_are_counted_in_the_log(tmp_path):
     log = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
     assert sum(r["skipped_steps"] for r in log) > 0
     _, _, meta, _ = load_model(tmp_path / "last.safetensors")  # weights stayed finite
+
+
+def test_training_steps_one_by_one(tmp_path, capsys):
+    cfg = load_config(None, TINY + ["train.epochs=1", f"train.out_dir={tmp_path}"])
+    run = setup_run(cfg, show_progress=True)
+    load_data(run)
+    assert capsys.readouterr().out == (
+        "data: 8 train clouds, 4 val clouds (keypointnet bathtub, splits train/val, "
+        "train.max_train_samples=8, train.max_val_samples=4)\n")
+    assert run.train_clouds.shape == (8, 256, 3) and run.val_clouds.shape == (4, 256, 3)
+    init_or_resume(run, resume=False)
+    # pca_learned's template was fitted: every point of it is a training-cloud point
+    union = torch.from_numpy(run.train_clouds.reshape(-1, 3))
+    assert (run.model.canonicalizer.template[:, None] == union[None]).all(2).any(1).all()
+    make_loaders(run)
+    result = train_one_epoch(run, 1)
+    assert result.skipped == 0 and set(LOSS_KEYS) | {"frame"} <= set(result.terms)
+    val = validate(run)
+    assert validate(run) == val  # the same validation pairs every time
+    assert val["sc3k"] == val["total"] - cfg.loss.w_frame * val["frame"]
+    assert save_epoch(run, 1, result, val, elapsed=1.0)  # the first epoch always improves
+    model, ref, meta, _ = load_model(run.best_path)
+    assert meta["best_epoch"] == 1 and meta["data"]["summary"] == run.data_summary
+    # per-epoch checkpoints: a provisional reference, the keypoints on the first cloud
+    assert meta["reference"].startswith("provisional")
+    with torch.inference_mode():
+        first = model(torch.from_numpy(run.train_clouds[:1])).keypoints[0].numpy()
+        mean = model(torch.from_numpy(run.train_clouds)).keypoints.mean(0).numpy()
+    np.testing.assert_allclose(ref, first, atol=1e-6)
+    # finalise: the mean keypoints over the training clouds, weights unchanged
+    assert finalise(run) == run.best_path
+    final, ref, meta, _ = load_model(run.best_path)
+    assert meta["reference"] == "mean keypoints over 8 canonical training clouds"
+    np.testing.assert_allclose(ref, mean, atol=1e-6)
+    for (name, a), b in zip(model.state_dict().items(), final.state_dict().values()):
+        assert torch.equal(a, b), name
+
+
+def test_data_summary_says_how_folder_data_was_split(tmp_path, bathtub_records, capsys):
+    folder = tmp_path / "clouds"
+    folder.mkdir()
+    for i, rec in enumerate(bathtub_records[:5]):
+        np.save(folder / f"c{i}.npy", rec.points)
+    cfg = load_config(None, ["data.source=folder", f"data.root={folder}", "data.val_fraction=0.2",
+                             "model.num_points=256", f"train.out_dir={tmp_path / 'run'}"])
+    run = setup_run(cfg, show_progress=False)
+    load_data(run)
+    assert capsys.readouterr().out == ""  # quiet: the summary goes to the metadata only
+    assert run.data_summary == (f"data: 4 train clouds, 1 val clouds (folder {folder}: the "
+                                "first 1 of 5 held out, data.val_fraction=0.2)")
+    assert {r.name for r in run.train_recs}.isdisjoint(r.name for r in run.val_recs)

@@ -1,0 +1,200 @@
+"""The canonicaliser interface and its three implementations on real KeypointNet fixture clouds:
+rotation equivariance, the choice among the 24 candidate frames, the unsupervised template fit,
+the ICP refinement, and the checkpoint layout the interface must keep."""
+import numpy as np
+import pytest
+import torch
+
+from sc3k_core.canonical import (CANONICALIZER_TYPES, CanonicalizerError, LearnedCanonicalizer,
+                                 NoCanonicalizer, TemplateCanonicalizer, _chamfer,
+                                 aligned_template, build_canonicalizer, canonical_rotation,
+                                 candidate_frames, fit_template, icp_refine, nearest_candidate,
+                                 template_choice)
+from sc3k_core.checkpoint import load_checkpoint
+from sc3k_core.config import CANONICALIZERS, Config
+from sc3k_core.geometry import axis_angle_to_matrix, geodesic_angle, random_rotations
+from sc3k_core.model import KeypointModel
+from sc3k_core.model_io import load_model
+from sc3k_core.preprocess import model_input
+
+
+def _clouds(records, n: int, seed: int = 0) -> np.ndarray:
+    """(R, n, 3) canonical-pose fixture clouds, centred in their unit sphere."""
+    rng = np.random.default_rng(seed)
+    return np.stack([model_input(r.points, n, "fps", rng).points for r in records])
+
+
+def _rotations(n: int, seed: int) -> torch.Tensor:
+    return torch.from_numpy(random_rotations(n, "so3", np.random.default_rng(seed))).float()
+
+
+def _degrees(R1: torch.Tensor, R2: torch.Tensor) -> np.ndarray:
+    return torch.rad2deg(geodesic_angle(R1, R2)).numpy()
+
+
+@pytest.fixture(scope="module")
+def clouds(bathtub_records):
+    return _clouds(bathtub_records, 2048)
+
+
+@pytest.fixture(scope="module")
+def models(clouds, bundled_model_path):
+    """Canonicaliser name -> a KeypointModel using it: the bundled model for pca_learned, a
+    seeded network with a template fitted on the fixture clouds for pca_template."""
+    out = {"pca_learned": load_model(bundled_model_path).model}
+    for name in ("pca_template", "none"):
+        cfg = Config()
+        cfg.model.canonicalizer = name
+        torch.manual_seed(0)
+        model = KeypointModel(cfg.model).eval()
+        model.canonicalizer.fit(clouds, cfg)
+        out[name] = model
+    return out
+
+
+def test_one_implementation_per_configured_name():
+    assert set(CANONICALIZER_TYPES) == set(CANONICALIZERS)
+    for name in CANONICALIZERS:
+        cfg = Config().model
+        cfg.canonicalizer = name
+        assert build_canonicalizer(cfg).name == name
+    cfg.canonicalizer = "pca_magic"
+    with pytest.raises(ValueError, match="unknown canonicalizer 'pca_magic'"):
+        build_canonicalizer(cfg)
+
+
+def test_none_leaves_the_cloud_in_its_own_frame(clouds, models):
+    x = torch.from_numpy(clouds[:2])
+    frame = NoCanonicalizer(Config().model)(x)
+    assert torch.equal(frame.rotation, torch.eye(3).expand(2, 3, 3))
+    assert frame.logits is None and frame.candidates is None
+    with torch.no_grad():
+        out = models["none"](x @ _rotations(2, 0).transpose(1, 2))
+    # the network sees the rotated cloud as it is: no canonical frame, no frame scores
+    assert out.frame_logits is None
+    torch.testing.assert_close(out.net_points.norm(dim=2).amax(1), torch.ones(2))
+
+
+@pytest.mark.parametrize("name", ["pca_template", "pca_learned"])
+def test_frame_and_keypoints_rotate_with_the_input(name, clouds, models):
+    model = models[name]
+    x = torch.from_numpy(clouds)
+    R = _rotations(len(x), 3)
+    xr = x @ R.transpose(1, 2)
+    with torch.no_grad():
+        f, fr = model.canonicalizer(x), model.canonicalizer(xr)
+        kp, kpr = model(x).keypoints, model(xr).keypoints
+    # x R^T (R Q) = x Q: the rotated cloud lands where the original did
+    torch.testing.assert_close(fr.rotation, R @ f.rotation, atol=1e-5, rtol=0)
+    torch.testing.assert_close(xr @ fr.rotation, x @ f.rotation, atol=1e-5, rtol=0)
+    torch.testing.assert_close(kpr, kp @ R.transpose(1, 2), atol=1e-5, rtol=0)
+    assert f.candidates.shape == (len(x), 24, 3, 3)
+
+
+def test_template_choice_picks_the_candidate_nearest_the_true_rotation(bathtub_records):
+    # Each cloud against a template of its own shape in the canonical frame: the candidate the
+    # Chamfer score picks is the one closest to the rotation that was applied. Dense template
+    # and score samples: bathtubs are near-symmetric, the true candidate and the one turned by
+    # 180 degrees differ little in Chamfer, and 256-point samples' noise can swap them.
+    full, sub = _clouds(bathtub_records, 2048, 0), _clouds(bathtub_records, 1024, 1)
+    for seed in range(3):
+        R = _rotations(len(sub), seed)
+        xr = torch.from_numpy(sub) @ R.transpose(1, 2)
+        cands = candidate_frames(xr)
+        for i in range(len(sub)):
+            template = torch.from_numpy(aligned_template(full[i:i + 1], 1024, seed))
+            choice = template_choice(xr[i:i + 1], cands[i:i + 1], template, score_points=256)
+            assert choice == nearest_candidate(cands[i:i + 1], R[i:i + 1])
+            # principal axes are near the canonical ones: the nearest candidate is close
+            assert _degrees(cands[i, choice], R[i:i + 1]) < 10
+
+
+def test_nearest_candidate_is_the_one_at_the_smallest_angle(clouds):
+    x = torch.from_numpy(clouds[:3])
+    cands = candidate_frames(x)
+    R = _rotations(3, 5)
+    angles = geodesic_angle(cands, R[:, None].expand_as(cands))
+    assert torch.equal(nearest_candidate(cands, R), angles.argmin(1))
+
+
+def test_learned_choice_teacher_forcing_and_the_bundled_head(clouds, models):
+    canon = models["pca_learned"].canonicalizer
+    assert isinstance(canon, LearnedCanonicalizer)
+    x = torch.from_numpy(clouds)
+    R = _rotations(len(x), 3)
+    xr = x @ R.transpose(1, 2)
+    with torch.no_grad():
+        forced = canon(xr, R, teacher_forcing=True)
+        free = canon(xr, R)
+    assert torch.equal(forced.target, nearest_candidate(forced.candidates, R))
+    # forced: the true candidate, refined by ICP, within a few degrees of the true frame
+    assert (_degrees(forced.rotation, R) < 10).all()
+    # free: the head's own choice; right well above chance (1 in 24) on these test clouds
+    assert torch.equal(free.logits, forced.logits)
+    assert int((free.logits.argmax(1) == free.target).sum()) >= 3
+
+
+def test_fit_template_aligns_randomly_rotated_clouds(bathtub_records):
+    canonical = torch.from_numpy(_clouds(bathtub_records, 1024))
+    R = _rotations(len(canonical), 7)
+    rotated = canonical @ R.transpose(1, 2)
+    template = torch.from_numpy(fit_template(list(rotated.numpy()), 256, score_points=128))
+    assert template.shape == (256, 3) and torch.isfinite(template).all()
+    aligned = rotated @ canonical_rotation(rotated, template)
+
+    def mean_pairwise_chamfer(c: torch.Tensor) -> float:
+        d = torch.stack([_chamfer(c, c[i:i + 1]) for i in range(len(c))])  # (n, n), 0 diagonal
+        return float(d.sum() / (len(c) * (len(c) - 1)))
+    # as close to each other as the dataset's own alignment makes them, far from the rotated
+    ours, truth = mean_pairwise_chamfer(aligned), mean_pairwise_chamfer(canonical)
+    assert ours < 1.1 * truth + 1e-3
+    assert ours < 0.3 * mean_pairwise_chamfer(rotated)
+
+
+def test_icp_refine_undoes_a_small_rotation(bathtub_records):
+    full, sub = _clouds(bathtub_records, 2048, 0), _clouds(bathtub_records, 1024, 1)
+    rng = np.random.default_rng(2)
+    axis = rng.normal(size=(len(sub), 3))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    S = torch.from_numpy(axis_angle_to_matrix(axis * np.deg2rad(5.0))).float()
+    for i in range(len(sub)):
+        moved = torch.from_numpy(sub[i:i + 1]) @ S[i:i + 1].transpose(1, 2)  # 5 degrees off
+        template = torch.from_numpy(full[i])
+        Q = icp_refine(moved, torch.eye(3)[None], template, points=256, iters=5)
+        assert _degrees(Q, S[i:i + 1]) < 1.0
+        Q3 = icp_refine(moved, torch.eye(3)[None], template, points=256, iters=3)
+        assert _degrees(Q3, S[i:i + 1]) < 5.0  # the default iterations already halve it mostly
+
+
+def test_fit_sets_the_template_and_refuses_what_it_cannot_learn(clouds):
+    cfg = Config()
+    learned = LearnedCanonicalizer(cfg.model)
+    learned.fit(clouds, cfg)
+    # pca_learned on aligned data: the template is drawn from the clouds' union
+    union = torch.from_numpy(clouds.reshape(-1, 3))
+    assert (learned.template[:, None] == union[None]).all(2).any(1).all()
+    cfg.data.aligned = False
+    with pytest.raises(CanonicalizerError, match="data.aligned=false use pca_template"):
+        learned.fit(clouds, cfg)
+    template = TemplateCanonicalizer(cfg.model)
+    template.fit(clouds, cfg)  # needs no alignment
+    assert float(template.template.norm(dim=1).max()) > 0.5
+
+
+@pytest.mark.parametrize("name", CANONICALIZERS)
+def test_checkpoint_layout_is_the_bundled_models(name, bundled_model_path):
+    cfg = Config().model
+    cfg.canonicalizer = name
+    model = KeypointModel(cfg)
+    keys = set(model.state_dict())
+    assert "template" in keys and not [k for k in keys if k.startswith("canonicalizer.")]
+    assert any(k.startswith("frame_head.") for k in keys) == (name == "pca_learned")
+    if name == "pca_learned":  # exactly the tensor names of the shipped checkpoint
+        tensors, _ = load_checkpoint(bundled_model_path)
+        assert {f"model/{k}" for k in keys} == set(tensors) - {"reference_keypoints"}
+    # and a state dict in that layout loads back into the canonicaliser's own tensors
+    state = {k: torch.full_like(v, 0.5) if v.is_floating_point() else v
+             for k, v in model.state_dict().items()}
+    other = KeypointModel(cfg)
+    other.load_state_dict(state)
+    assert torch.equal(other.canonicalizer.template, torch.full((cfg.template_points, 3), 0.5))
