@@ -1,6 +1,7 @@
 """Benchmarks of the core (no ROS graph): network forward / throughput, training step,
 decimation, estimator end to end, FLOPs and the machine's matmul peak. All measured in one
-run so ratios compare like with like. The node's end-to-end numbers are in sc3k_ros.bench.
+run so ratios compare like with like. Their tables and plot: sc3k_core.bench_report. The node's
+end-to-end numbers are in sc3k_ros.bench.
 """
 from __future__ import annotations
 
@@ -21,6 +22,19 @@ def summarize(samples_s: list[float]) -> dict:
     ms = 1e3 * np.asarray(samples_s)
     return {"p50_ms": float(np.percentile(ms, 50)), "p95_ms": float(np.percentile(ms, 95)),
             "p99_ms": float(np.percentile(ms, 99)), "mean_ms": float(ms.mean()), "n": len(ms)}
+
+
+def summarize_repeats(blocks: list[list[float]], lost: int = 0) -> dict:
+    """Repeated blocks of one condition (seconds) -> the pooled summary (as summarize) plus
+    `lost` and `repeats`: each block's p50 and their spread (max - min of the p50s), which
+    shows how much of a difference between conditions is run-to-run noise."""
+    pooled = [s for block in blocks for s in block]
+    out = dict(summarize(pooled) if pooled else {}, lost=lost)
+    p50s = [float(np.percentile(1e3 * np.asarray(b), 50)) for b in blocks if b]
+    if p50s:
+        out["repeats"] = {"p50_ms": p50s, "min_p50_ms": min(p50s), "max_p50_ms": max(p50s),
+                          "spread_ms": max(p50s) - min(p50s)}
+    return out
 
 
 CPU = torch.device("cpu")
@@ -86,11 +100,11 @@ def bench_keypoint_count(arch: str = "fast", counts=(5, 10, 20, 40), n: int = 20
 def bench_train_step(arch: str, batch: int = 32, repeats: int = 3, canonicalizer: str =
                      "pca_learned", device: torch.device = CPU) -> dict:
     """One optimiser step on `batch` rotation pairs with all losses (random clouds)."""
-    from .trainer import pair_loss
+    from .losses import pair_loss
     cfg = Config()
     cfg.model.arch, cfg.model.canonicalizer = arch, canonicalizer
     model = KeypointModel(cfg.model).to(device)
-    model.template.normal_(0, 0.3)
+    model.canonicalizer.template.normal_(0, 0.3)
     opt = torch.optim.Adam(model.parameters(), 1e-3)
     rng = np.random.default_rng(0)
     va = torch.randn(batch, 2048, 3, device=device) * 0.4
@@ -152,8 +166,9 @@ def bench_model_stages(model, n: int = 2048, repeats: int = 20) -> dict:
     """Where the model's forward time goes at batch 1 (eval, inference mode): the principal
     frames and 24 candidates, the frame scorer (24 x score points), the ICP refinement, the
     keypoint network, and the whole forward for reference."""
-    from .canonical import candidate_clouds, candidate_frames, icp_refine
-    dev = model.template.device
+    from .canonical import LearnedCanonicalizer, candidate_clouds, candidate_frames, icp_refine
+    canon = model.canonicalizer
+    dev = canon.template.device
     x = torch.randn(1, n, 3, device=dev)
     x = x / x.norm(dim=2).amax()
     cfg = model.cfg
@@ -163,11 +178,11 @@ def bench_model_stages(model, n: int = 2048, repeats: int = 20) -> dict:
         if model.canonicalizes:
             cands = candidate_frames(x)
             out["candidate_frames"] = timed(lambda: candidate_frames(x), repeats, device=dev)
-            if model.frame_head is not None:
+            if isinstance(canon, LearnedCanonicalizer):
                 moved = candidate_clouds(x, cands, 2 * cfg.score_points)
-                out["frame_scorer"] = timed(lambda: model.frame_head(moved), repeats,
+                out["frame_scorer"] = timed(lambda: canon.frame_head(moved), repeats,
                                             device=dev)
-            out["icp_refine"] = timed(lambda: icp_refine(x, cands[:, 0], model.template,
+            out["icp_refine"] = timed(lambda: icp_refine(x, cands[:, 0], canon.template,
                                                          2 * cfg.score_points, cfg.icp_iters),
                                       repeats, device=dev)
         out["keypoint_network"] = timed(lambda: model.network(x), repeats, device=dev)
