@@ -6,6 +6,7 @@ non-zero exit, never a traceback.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -48,12 +49,9 @@ def _train(argv) -> int:
     return 0
 
 
-def _eval(argv) -> int:
-    from .data import load_records
-    from .estimator import KeypointEstimator
-    from .evaluate import DECIMATION_LEVELS, NOISE_LEVELS, SWEEPS, evaluate, markdown_table
-    from .plots import plot_curves, plot_keypoints
-    ap = argparse.ArgumentParser(prog="sc3k-eval", description="Evaluate a checkpoint.")
+def _eval_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="sc3k-eval", description="Evaluate a checkpoint. Every "
+                                 "condition runs the node's own pipeline (estimator defaults).")
     ap.add_argument("--model", default=None, help="checkpoint (default: bundled model)")
     ap.add_argument("--data", default="../shared/data/keypointnet", help="dataset root, folder "
                     "of clouds or bag")
@@ -62,39 +60,92 @@ def _eval(argv) -> int:
     ap.add_argument("--split", default="test", help="train, val, test or all")
     ap.add_argument("--topic", default="", help="bag topic")
     ap.add_argument("--limit", type=int, default=0, help="evaluate the first N clouds only")
-    ap.add_argument("--rotations", type=int, default=4, help="rotations per object and protocol")
+    ap.add_argument("--rotations", type=int, default=4, help="views per object and condition")
     ap.add_argument("--sweeps", default="",
                     help="comma list: noise,decimation,partial,dense (or all)")
+    ap.add_argument("--conditions", default="", help="comma list instead of the standard "
+                    "canonical/upright/so3 rows: names <none|upright|so3|table>_<whole|partial>"
+                    "[_n<sigma>][_p<points>][_r<points>] (e.g. table_partial_n0.005) or "
+                    "'deployment' (the issue-10 target rows)")
+    cond = ap.add_argument_group("one condition by flags (added to --conditions)")
+    cond.add_argument("--protocol", choices=["none", "upright", "so3", "table"])
+    cond.add_argument("--partial", action="store_true", help="single view, hidden points removed")
+    cond.add_argument("--noise", type=float, default=0.0, help="Gaussian sigma, object radii")
+    cond.add_argument("--subset", type=int, default=0, help="random subset of this many points")
+    cond.add_argument("--resample", type=int, nargs="?", const=50_000, default=0,
+                      help="fresh resampling per view to this many points (default 50000)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--out", default="out/eval", help="folder for results.json and pictures")
     ap.add_argument("--pictures", type=int, default=4, help="objects drawn in keypoints.png")
     ap.add_argument("--quiet", action="store_true")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def _eval_conditions(args):
+    """The conditions asked for (None: the standard rows); InputError on a bad name."""
+    from .evaluate import DEPLOYMENT, Condition, parse_condition
+    names = [n for n in args.conditions.split(",") if n]
+    names = [m for n in names for m in (DEPLOYMENT if n == "deployment" else (n,))]
+    try:
+        conds = [parse_condition(n) for n in names]
+        if args.protocol:
+            conds.append(Condition(args.protocol, args.partial, args.noise, args.subset,
+                                   args.resample))
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
+    if any(c.noise < 0 or c.subset < 0 or c.resample < 0 for c in conds):
+        raise InputError("--noise, --subset and --resample must be >= 0")
+    return conds or None
+
+
+def _eval(argv) -> int:
+    from .data import load_records
+    from .estimator import KeypointEstimator
+    from .evaluate import (SWEEPS, evaluate, markdown_table, prepare_objects, symmetry_census,
+                           warn_degenerate)
+    args = _eval_parser().parse_args(argv)
     if args.rotations < 2:
         raise InputError("--rotations must be >= 2 (matching and pose errors need pairs)")
     sweeps = SWEEPS if args.sweeps == "all" else tuple(s for s in args.sweeps.split(",") if s)
     unknown = set(sweeps) - set(SWEEPS)
     if unknown:
         raise InputError(f"unknown sweep(s): {', '.join(sorted(unknown))}")
+    conditions = _eval_conditions(args)
     est = KeypointEstimator(args.model, device=args.device)
     records = load_records(args.source, args.data, args.split, args.category, args.topic,
                            args.limit)
     up_axis = int(est.meta.get("config", {}).get("augment", {}).get("up_axis", 1))
-    results = evaluate(est, records, args.rotations, sweeps, args.seed, up_axis,
-                       progress=not args.quiet)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    objects = prepare_objects(records, args.seed)
+    try:
+        results = evaluate(est, objects, args.rotations, sweeps, args.seed, up_axis,
+                           progress=not args.quiet, conditions=conditions)
+    except ValueError as exc:  # a condition listed twice
+        raise InputError(str(exc)) from None
+    warnings = warn_degenerate(results)
     meta_keys = ("config", "epoch", "data", "reference")
     report = {"model": str(est.model_path), "model_meta": {k: est.meta.get(k) for k in meta_keys},
               "dataset": {"source": args.source, "root": args.data, "category": args.category,
                           "split": args.split, "objects": len(records)},
-              "rotations_per_object": args.rotations, "seed": args.seed, "results": results}
+              "rotations_per_object": args.rotations, "seed": args.seed,
+              "estimator": dataclasses.asdict(est.settings), "up_axis": up_axis,
+              "symmetries": symmetry_census(objects), "degenerate": bool(warnings),
+              "warnings": warnings, "results": results}
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(report, indent=2))
     table = markdown_table(results)
     (out / "results.md").write_text(table + "\n")
     print(table)
-    _eval_pictures(est, records[:args.pictures], out, plot_keypoints)
+    _eval_plots(est, records[:args.pictures], results, sweeps, out, up_axis)
+    print(f"wrote {out / 'results.json'}, {out / 'results.md'} and pictures in {out}")
+    return 0
+
+
+def _eval_plots(est, records, results: dict, sweeps: tuple, out: Path, up_axis: int) -> None:
+    from .evaluate import DECIMATION_LEVELS, NOISE_LEVELS
+    from .plots import plot_condition_bars, plot_curves, plot_keypoints
+    _eval_pictures(est, records, out, plot_keypoints, up_axis)
     if "noise" in sweeps:
         plot_curves(list(NOISE_LEVELS), _series(results, "so3_noise_", NOISE_LEVELS, "{:g}"),
                     "noise sigma", out / "robustness_noise.png", "so3 rotations + Gaussian noise")
@@ -102,13 +153,18 @@ def _eval(argv) -> int:
         plot_curves(list(DECIMATION_LEVELS), _series(results, "so3_points_", DECIMATION_LEVELS,
                                                      "{}"), "points", out / "robustness_points.png",
                     "so3 rotations + FPS decimation", logx=True)
-    print(f"wrote {out / 'results.json'}, {out / 'results.md'} and pictures in {out}")
-    return 0
+    paired = {name: r for name, r in results.items() if "flip_rate" in r}
+    if paired:
+        plot_condition_bars(paired, [("within_10", "<=10 deg"), ("within_10_sym", "<=10 deg sym"),
+                                     ("flip_rate", "flip"), ("flip_rate_sym", "flip sym")],
+                            out / "pose_conditions.png", "pose error per condition (% of pairs)")
 
 
 def _series(results: dict, prefix: str, levels, fmt: str) -> dict:
     keys = [("inclusivity_0.1", "Inc@0.1"), ("coverage", "Cov"), ("das_das", "DAS"),
-            ("me_mean", "ME"), ("pose_err_median_deg", "pose median (deg)")]
+            ("me_mean", "ME"), ("pose_err_median_deg", "pose median (deg)"),
+            ("flip_rate", "flip %"), ("within_10", "<=10 deg %"),
+            ("within_10_sym", "<=10 deg % sym")]
     out = {}
     for key, label in keys:
         ys = [results.get(prefix + fmt.format(v), {}).get(key) for v in levels]
@@ -117,7 +173,7 @@ def _series(results: dict, prefix: str, levels, fmt: str) -> dict:
     return out
 
 
-def _eval_pictures(est, records, out: Path, plot_keypoints) -> None:
+def _eval_pictures(est, records, out: Path, plot_keypoints, up_axis: int = 1) -> None:
     import numpy as np
     from .preprocess import normalization_of
     clouds, kps, titles = [], [], []
@@ -128,7 +184,8 @@ def _eval_pictures(est, records, out: Path, plot_keypoints) -> None:
         kps.append(norm.apply(result.keypoints))
         titles.append(rec.name[:12])
     if clouds:
-        plot_keypoints(clouds, [np.asarray(k) for k in kps], titles, out / "keypoints.png")
+        plot_keypoints(clouds, [np.asarray(k) for k in kps], titles, out / "keypoints.png",
+                       up_axis)
 
 
 def train_main(argv=None) -> int:

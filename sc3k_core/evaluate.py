@@ -1,23 +1,31 @@
 """Evaluation of a checkpoint (DESIGN.md s.6): canonical inputs, the `upright` and `so3`
-rotation protocols, and robustness sweeps (noise, decimation, single-view partial clouds).
+rotation protocols, the deployment protocols (`table`, partial `so3`) and robustness sweeps.
 
-All metrics are in the normalised frame of each object (cloud centred, unit sphere). Rotated
-inputs are rotated back before labelling. Everything runs through the estimator's model.
+Every condition runs the node's own pipeline: each perturbed, rotated view (raw points, any
+size) goes through ``KeypointEstimator.estimate_many`` (the node's decimation and
+normalisation, one batched forward), and its keypoints come back in the view's frame. The
+metrics compare them, rotated back, with the object's clean canonical cloud in its unit sphere
+(centred, radius 1): that cloud is the reference for inclusivity, coverage and DAS, the source
+of every view, and the only input of the self-symmetry test (never the model).
 """
 from __future__ import annotations
 
 import itertools
-from typing import Callable
+import sys
+import zlib
+from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from tqdm import tqdm
 
-from .augment import add_noise, dense_resample, single_view_partial
+from . import metrics
+from .augment import add_noise, any_view, dense_resample, random_subset, table_view
 from .data import CloudRecord
 from .estimator import KeypointEstimator
 from .geometry import random_rotations
-from . import metrics
-from .preprocess import DECIMATION_METHODS, decimate, normalization_of
+from .preprocess import DECIMATION_METHODS, decimate, prepare_cloud
+from .symmetry import AXIS_TURNS, self_symmetries
 
 NOISE_LEVELS = (0.0, 0.02, 0.04, 0.06)
 DECIMATION_LEVELS = (2048, 1024, 512, 256, 128, 64)
@@ -26,102 +34,282 @@ DECIMATION_LEVELS = (2048, 1024, 512, 256, 128, 64)
 # the choice of the node's default sampler.
 DENSE_POINTS, DENSE_JITTER = 50_000, 0.003
 SWEEPS = ("noise", "decimation", "partial", "dense")
+PROTOCOLS = ("none", "upright", "so3", "table")
+BATCH = 32  # views per batched forward
+# A model whose keypoints collapsed must never read as a perfect one (ME 0, pose error 0):
+# below these the condition is flagged. Object radius is 1; a bathtub's keypoints sit ~1 apart.
+MIN_SPREAD = 0.05  # median pairwise keypoint distance, object radii
+MIN_COVERAGE = 10.0  # %
 
 
-def prepare_eval_set(records: list[CloudRecord], num_points: int, seed: int = 0):
-    """-> clouds (R, n, 3), annotations [(A_i, 3)], semantic ids [(A_i,)], all normalised."""
+@dataclass(frozen=True)
+class Condition:
+    """One evaluated condition: how each view of an object is made.
+
+    Order per view: resample -> FPS decimation -> pose (+ visibility when partial) -> random
+    subset -> noise. Lengths are in object radii (the reference cloud has radius 1)."""
+    protocol: str = "so3"  # none | upright | so3 | table
+    partial: bool = False  # single view, hidden point removal from the protocol's camera
+    noise: float = 0.0  # Gaussian sigma
+    subset: int = 0  # keep a random subset of this many points (0: all)
+    resample: int = 0  # a fresh resampling of the surface per view, this many points (0: off)
+    fps_points: int = 0  # FPS decimation of the object first (the decimation sweep; 0: off)
+    decimation: str = ""  # the estimator's decimation for this condition ("": its own)
+    label: str = ""  # a fixed name (the original sweeps keep their results.json keys)
+
+    @property
+    def name(self) -> str:
+        if self.label:
+            return self.label
+        parts = [self.protocol, "partial" if self.partial else "whole"]
+        parts += [f"n{self.noise:g}"] if self.noise else []
+        parts += [f"p{self.subset}"] if self.subset else []
+        parts += [f"r{self.resample}"] if self.resample else []
+        return "_".join(parts)
+
+
+def parse_condition(name: str) -> Condition:
+    """Inverse of Condition.name for the named scheme:
+    <protocol>_<whole|partial>[_n<sigma>][_p<points>][_r<points>], e.g. table_partial_n0.005,
+    so3_whole_n0.01_p1024. Raises ValueError naming the bad part."""
+    parts = name.split("_")
+    if len(parts) < 2 or parts[0] not in PROTOCOLS or parts[1] not in ("whole", "partial"):
+        raise ValueError(f"condition '{name}': expected <{'|'.join(PROTOCOLS)}>_<whole|partial>"
+                         "[_n<sigma>][_p<points>][_r<points>]")
+    fields = {"n": ("noise", float), "p": ("subset", int), "r": ("resample", int)}
+    values: dict = {}
+    for part in parts[2:]:
+        key, conv = fields.get(part[:1], (None, None))
+        try:
+            if key is None or key in values:
+                raise ValueError
+            values[key] = conv(part[1:])
+            if values[key] < 0:
+                raise ValueError
+        except ValueError:
+            raise ValueError(f"condition '{name}': bad part '{part}'") from None
+    return Condition(parts[0], parts[1] == "partial", **values)
+
+
+# The issue-10 target rows: what a robot's camera delivers. (The up-prior row joins when the
+# estimator takes an up axis.)
+DEPLOYMENT = ("so3_whole", "so3_whole_n0.01_p1024", "table_partial_n0.005",
+              "so3_partial_n0.005")
+
+
+def standard_conditions() -> list[tuple[Condition, int]]:
+    """The original rows (results.json names kept): (condition, views per object; 0 = the
+    run's --rotations)."""
+    return [(Condition("none", label="canonical"), 1), (Condition("upright", label="upright"), 0),
+            (Condition("so3", label="so3"), 0)]
+
+
+def sweep_conditions(sweeps: tuple = ()) -> list[tuple[Condition, int]]:
+    """The robustness sweeps (so3 protocol), original names: (condition, 0)."""
+    jobs = []
+    if "noise" in sweeps:
+        jobs += [(Condition(noise=s, label=f"so3_noise_{s:g}"), 0) for s in NOISE_LEVELS]
+    if "decimation" in sweeps:
+        jobs += [(Condition(fps_points=n, label=f"so3_points_{n}"), 0) for n in DECIMATION_LEVELS]
+    if "partial" in sweeps:
+        jobs += [(Condition(partial=True, label="so3_partial"), 0)]
+    if "dense" in sweeps:
+        # A fresh resampling per view, so ME here also measures stability across sensor-like
+        # resamplings of the same object, not only across rotations.
+        jobs += [(Condition(resample=DENSE_POINTS, decimation=m, label=f"so3_dense_{m}"), 0)
+                 for m in DECIMATION_METHODS]
+    return jobs
+
+
+class EvalObject(NamedTuple):
+    """One object of the evaluation set, all in its canonical unit sphere."""
+    name: str
+    cloud: np.ndarray  # (N, 3) float32 clean canonical cloud, centred, radius 1
+    annotations: np.ndarray  # (A, 3) annotated keypoints, same frame (A = 0: none)
+    semantic_ids: np.ndarray  # (A,)
+    turns: np.ndarray  # (S, 3, 3) self-symmetry turns of the cloud (symmetry.self_symmetries)
+
+
+def prepare_objects(records: list[CloudRecord], seed: int = 0) -> list[EvalObject]:
+    """Records (raw points, any frame) -> EvalObjects: normalised by preprocess.prepare_cloud,
+    the same normalisation the estimator applies."""
     rng = np.random.default_rng(seed)
-    clouds, anns, ids = [], [], []
+    out = []
     for rec in records:
-        pts = decimate(rec.points, num_points, "fps", rng)
-        norm = normalization_of(pts)
-        clouds.append(norm.apply(pts))
-        anns.append(norm.apply(rec.keypoints) if rec.keypoints is not None and len(rec.keypoints)
-                    else np.zeros((0, 3), np.float32))
-        ids.append(rec.semantic_ids if rec.semantic_ids is not None else np.zeros(0, np.int64))
-    return np.stack(clouds), anns, ids
-
-
-def run_condition(est: KeypointEstimator, clouds: np.ndarray, anns, ids, protocol: str,
-                  n_rot: int, view_fn: Callable, seed: int, up_axis: int = 1) -> dict:
-    """Metrics of one condition. view_fn(cloud (n,3), rng) -> perturbed cloud before rotation
-    (any size; resampled to the model's num_points by FPS / padding)."""
-    rng = np.random.default_rng(seed)
-    n_obj = len(clouds)
-    R = random_rotations(n_obj * n_rot, protocol, rng, up_axis).reshape(n_obj, n_rot, 3, 3)
-    views = np.empty((n_obj, n_rot, est.num_points, 3), np.float32)
-    for i, j in itertools.product(range(n_obj), range(n_rot)):
-        v = view_fn(clouds[i], rng)
-        v = decimate(v, est.num_points, "fps", rng) if len(v) != est.num_points else v
-        views[i, j] = (v.astype(np.float64) @ R[i, j].T).astype(np.float32)
-    flat = views.reshape(-1, est.num_points, 3)
-    kp = np.concatenate([est.keypoints_batch(flat[k:k + 32]) for k in range(0, len(flat), 32)])
-    kp = kp.reshape(n_obj, n_rot, -1, 3)
-    back = np.einsum("ijkc,ijcd->ijkd", kp, R)  # rotate back: k @ R
-    inc05 = [metrics.inclusivity(back[i, j], clouds[i], 0.05) for i in range(n_obj)
-             for j in range(n_rot)]
-    inc10 = [metrics.inclusivity(back[i, j], clouds[i], 0.1) for i in range(n_obj)
-             for j in range(n_rot)]
-    cov = [metrics.coverage(back[i, j], clouds[i]) for i in range(n_obj) for j in range(n_rot)]
-    out = {"inclusivity_0.05": float(np.mean(inc05)), "inclusivity_0.1": float(np.mean(inc10)),
-           "coverage": float(np.mean(cov)), "objects": n_obj, "rotations_per_object": n_rot}
-    if any(len(a) for a in anns):
-        # DAS per rotation index, averaged: each index gives one labelling of every instance.
-        scores = [metrics.das(list(back[:, j]), anns, ids) for j in range(n_rot)]
-        out.update({f"das_{k}": float(np.mean([s[k] for s in scores]))
-                    for k in ("forward", "backward", "das")})
-    if n_rot > 1:
-        pairs = list(itertools.combinations(range(n_rot), 2))
-        a_idx, b_idx = zip(*pairs)
-        me = metrics.matching_errors(kp[:, a_idx].reshape(-1, kp.shape[2], 3),
-                                     kp[:, b_idx].reshape(-1, kp.shape[2], 3),
-                                     R[:, a_idx].reshape(-1, 3, 3), R[:, b_idx].reshape(-1, 3, 3))
-        pe = metrics.pose_errors_deg(kp[:, a_idx].reshape(-1, kp.shape[2], 3),
-                                     kp[:, b_idx].reshape(-1, kp.shape[2], 3),
-                                     R[:, a_idx].reshape(-1, 3, 3), R[:, b_idx].reshape(-1, 3, 3))
-        out.update({"me_mean": float(me.mean()), "me_std": float(me.std()),
-                    "pose_err_mean_deg": float(pe.mean()),
-                    "pose_err_median_deg": float(np.median(pe))})
+        prepared = prepare_cloud(rec.points)
+        norm = prepared.normalization
+        has_ann = rec.keypoints is not None and len(rec.keypoints) > 0
+        anns = norm.apply(rec.keypoints) if has_ann else np.zeros((0, 3), np.float32)
+        ids = rec.semantic_ids if has_ann and rec.semantic_ids is not None \
+            else np.zeros(len(anns), np.int64)
+        out.append(EvalObject(rec.name, prepared.points, anns, ids,
+                              self_symmetries(prepared.points, rng=rng)))
     return out
 
 
-def evaluate(est: KeypointEstimator, records: list[CloudRecord], rotations: int = 4,
-             sweeps: tuple = (), seed: int = 0, up_axis: int = 1, progress: bool = True) -> dict:
-    clouds, anns, ids = prepare_eval_set(records, est.num_points, seed)
-    identity = lambda c, rng: c  # noqa: E731
-    jobs = [("canonical", "none", 1, identity), ("upright", "upright", rotations, identity),
-            ("so3", "so3", rotations, identity)]
-    if "noise" in sweeps:
-        jobs += [(f"so3_noise_{s:g}", "so3", rotations,
-                  (lambda s: lambda c, rng: add_noise(c, s, rng))(s)) for s in NOISE_LEVELS]
-    if "decimation" in sweeps:
-        jobs += [(f"so3_points_{n}", "so3", rotations,
-                  (lambda n: lambda c, rng: decimate(c, n, "fps", rng))(n))
-                 for n in DECIMATION_LEVELS]
-    if "partial" in sweeps:
-        jobs += [("so3_partial", "so3", rotations, lambda c, rng: single_view_partial(c, rng))]
-    if "dense" in sweeps:
-        # Every rotation gets its own resampling, so ME here also measures stability across
-        # sensor-like resamplings of the same object, not only across rotations.
-        jobs += [(f"so3_dense_{m}", "so3", rotations,
-                  (lambda m: lambda c, rng: decimate(dense_resample(c, DENSE_POINTS, DENSE_JITTER,
-                                                                    rng), est.num_points, m, rng)
-                   )(m)) for m in DECIMATION_METHODS]
+def make_view(cloud: np.ndarray, cond: Condition, rng: np.random.Generator, rotation: np.ndarray,
+              up_axis: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """One view of a canonical cloud (N, 3) under cond -> (view (M, 3) float32, R (3, 3)) with
+    the view in a frame where the object is turned by R (view ~ object @ R.T). rotation (3, 3)
+    is the protocol's draw (ignored by `table`, which draws its own camera and yaw)."""
+    pts = cloud
+    if cond.resample:
+        pts = dense_resample(pts, cond.resample, DENSE_JITTER, rng)
+    if cond.fps_points:
+        pts = decimate(pts, cond.fps_points, "fps", rng)
+    if cond.protocol == "table":
+        view, R = table_view(pts, rng, up_axis, cond.partial)
+    else:
+        view, R = any_view(pts, rotation, rng, cond.partial), rotation
+    view = random_subset(view, cond.subset, rng)
+    return add_noise(view, cond.noise, rng), R
+
+
+def view_keypoints(est: KeypointEstimator, views: list[np.ndarray], decimation: str = ""
+                   ) -> np.ndarray:
+    """Keypoints (V, K, 3) of raw views [(M_v, 3)], each in its view's frame: exactly the node's
+    answer (estimate_many: its decimation, normalisation and model), BATCH views per forward.
+    decimation: the estimator's decimation for these views ("" = its current setting)."""
+    saved = est.settings
+    try:
+        if decimation:
+            est.configure(decimation=decimation)
+        kp = [e.keypoints for k in range(0, len(views), BATCH)
+              for e in est.estimate_many(views[k:k + BATCH])]
+    finally:
+        est.settings = saved  # settings are immutable: swapping the object back restores them
+    return np.stack(kp)
+
+
+def condition_seed(seed: int, name: str) -> np.random.Generator:
+    """A condition's random stream depends on its name, not on which other conditions run."""
+    return np.random.default_rng([seed, zlib.crc32(name.encode())])
+
+
+def run_condition(est: KeypointEstimator, objects: list[EvalObject], cond: Condition,
+                  n_views: int, seed: int, up_axis: int = 1) -> dict:
+    """Metrics of one condition over n_views views per object (see the module docstring)."""
+    rng = condition_seed(seed, cond.name)
+    n_obj = len(objects)
+    draws = random_rotations(n_obj * n_views, cond.protocol if cond.protocol != "table"
+                             else "none", rng, up_axis)
+    views, R = [], np.empty((n_obj * n_views, 3, 3))
+    for v, (obj, _) in enumerate(itertools.product(objects, range(n_views))):
+        view, R[v] = make_view(obj.cloud, cond, rng, draws[v], up_axis)
+        views.append(view)
+    kp = view_keypoints(est, views, cond.decimation).reshape(n_obj, n_views, -1, 3)
+    R = R.reshape(n_obj, n_views, 3, 3)
+    back = np.einsum("ijkc,ijcd->ijkd", kp, R)  # rotated back to the object frame: k @ R
+    out = surface_metrics(back, objects)
+    out.update({"objects": n_obj, "rotations_per_object": n_views,
+                "points_per_view_mean": float(np.mean([len(v) for v in views]))})
+    if n_views > 1:
+        out.update(pair_metrics(kp, R, objects))
+    out.update(degeneracy(back, out))
+    return out
+
+
+def surface_metrics(back: np.ndarray, objects: list[EvalObject]) -> dict:
+    """Inclusivity, coverage, DAS of keypoints back (O, V, K, 3) in each object's frame."""
+    n_views = back.shape[1]
+    per_view = [(metrics.inclusivity(kp, o.cloud, 0.05), metrics.inclusivity(kp, o.cloud, 0.1),
+                 metrics.coverage(kp, o.cloud)) for o, views in zip(objects, back) for kp in views]
+    inc05, inc10, cov = np.mean(per_view, axis=0)
+    out = {"inclusivity_0.05": float(inc05), "inclusivity_0.1": float(inc10),
+           "coverage": float(cov)}
+    if any(len(o.annotations) for o in objects):
+        # DAS per view index, averaged: each index gives one labelling of every instance.
+        anns, ids = [o.annotations for o in objects], [o.semantic_ids for o in objects]
+        scores = [metrics.das(list(back[:, j]), anns, ids) for j in range(n_views)]
+        out.update({f"das_{k}": float(np.mean([s[k] for s in scores]))
+                    for k in ("forward", "backward", "das")})
+    return out
+
+
+def pair_metrics(kp: np.ndarray, R: np.ndarray, objects: list[EvalObject]) -> dict:
+    """ME and pose error over all view pairs of each object, strict and modulo the object's
+    self-symmetries. kp: (O, V, K, 3) in the view frames; R: (O, V, 3, 3)."""
+    pairs = list(itertools.combinations(range(kp.shape[1]), 2))
+    a_idx, b_idx = (list(t) for t in zip(*pairs))
+    K = kp.shape[2]
+    ka, kb = kp[:, a_idx].reshape(-1, K, 3), kp[:, b_idx].reshape(-1, K, 3)
+    Ra, Rb = R[:, a_idx].reshape(-1, 3, 3), R[:, b_idx].reshape(-1, 3, 3)
+    turns = metrics.with_identity([o.turns for o in objects for _ in pairs])
+    me = metrics.matching_errors(ka, kb, Ra, Rb)
+    me_sym = metrics.sym_matching_errors(ka, kb, Ra, Rb, turns)
+    out = {"me_mean": float(me.mean()), "me_std": float(me.std()),
+           "me_mean_sym": float(me_sym.mean()), "me_std_sym": float(me_sym.std())}
+    out.update(metrics.pose_error_summary(metrics.pose_errors_deg(ka, kb, Ra, Rb)))
+    out.update(metrics.pose_error_summary(metrics.sym_pose_errors_deg(ka, kb, Ra, Rb, turns),
+                                          "_sym"))
+    out["pairs"] = len(ka)
+    out["objects_with_symmetry"] = int(sum(len(o.turns) > 0 for o in objects))
+    return out
+
+
+def degeneracy(back: np.ndarray, summary: dict) -> dict:
+    """{"keypoint_spread", "degenerate", "warnings"} for keypoints back (O, V, K, 3): collapsed
+    (median pairwise distance under MIN_SPREAD), non-finite, or no coverage."""
+    flat = back.reshape(-1, *back.shape[2:])
+    finite = bool(np.isfinite(flat).all())
+    spread = float(np.median(metrics.keypoint_spread(flat))) if finite else float("nan")
+    warnings = []
+    if not finite:
+        warnings.append("non-finite keypoints")
+    elif spread < MIN_SPREAD:
+        warnings.append(f"keypoints collapsed: median pairwise distance {spread:.4f} < "
+                        f"{MIN_SPREAD} object radii")
+    if summary["coverage"] < MIN_COVERAGE:
+        warnings.append(f"coverage {summary['coverage']:.1f} % < {MIN_COVERAGE:g} %")
+    return {"keypoint_spread": spread, "degenerate": bool(warnings), "warnings": warnings}
+
+
+def evaluate(est: KeypointEstimator, objects: list[EvalObject], rotations: int = 4,
+             sweeps: tuple = (), seed: int = 0, up_axis: int = 1, progress: bool = True,
+             conditions: list[Condition] | None = None) -> dict:
+    """name -> metrics for each condition: the standard ones (+ sweeps) when `conditions` is
+    None, else those conditions (+ sweeps). objects: prepare_objects(records); rotations:
+    views per object (canonical: 1)."""
+    jobs = standard_conditions() if conditions is None else [(c, 0) for c in conditions]
+    jobs += sweep_conditions(sweeps)
+    names = [c.name for c, _ in jobs]
+    if len(set(names)) != len(names):
+        raise ValueError(f"a condition is listed twice: {', '.join(names)}")
     results = {}
-    for k, (name, protocol, n_rot, fn) in enumerate(tqdm(jobs, desc="evaluating",
-                                                          disable=not progress)):
-        results[name] = run_condition(est, clouds, anns, ids, protocol, n_rot, fn,
-                                      seed + 7919 * k, up_axis)
+    for cond, n_views in tqdm(jobs, desc="evaluating", disable=not progress):
+        results[cond.name] = run_condition(est, objects, cond, n_views or rotations, seed,
+                                           up_axis)
     return results
+
+
+def symmetry_census(objects: list[EvalObject]) -> dict:
+    """How many objects have each axis turn as a self-symmetry (the report's top level)."""
+    counts = {f"turn_{axis}": int(sum(any(np.allclose(S, AXIS_TURNS[k]) for S in o.turns)
+                                      for o in objects)) for k, axis in enumerate("xyz")}
+    return {"objects": len(objects), **counts}
+
+
+def warn_degenerate(results: dict, prog: str = "sc3k-eval") -> list[str]:
+    """Print one stderr line per degenerate condition; returns the messages (for results.json,
+    without the program prefix)."""
+    messages = [f"{name}: degenerate keypoints ({'; '.join(r['warnings'])}); its ME, pose and "
+                "DAS figures say nothing" for name, r in results.items() if r.get("degenerate")]
+    for message in messages:
+        print(f"{prog}: warning: {message}", file=sys.stderr)
+    return messages
 
 
 COLUMNS = [("inclusivity_0.05", "Inc@0.05"), ("inclusivity_0.1", "Inc@0.1"), ("coverage", "Cov"),
            ("das_das", "DAS"), ("das_forward", "DAS fwd"), ("das_backward", "DAS bwd"),
-           ("me_mean", "ME"), ("me_std", "ME std"), ("pose_err_mean_deg", "pose mean (deg)"),
-           ("pose_err_median_deg", "pose median (deg)")]
+           ("me_mean", "ME"), ("me_std", "ME std"), ("me_mean_sym", "ME sym"),
+           ("pose_err_mean_deg", "pose mean (deg)"), ("pose_err_median_deg", "pose median (deg)"),
+           ("pose_err_median_deg_sym", "pose median sym"), ("flip_rate", "flip %"),
+           ("flip_rate_sym", "flip % sym"), ("within_10", "<=10 deg %"),
+           ("within_10_sym", "<=10 deg % sym")]
 
 
 def markdown_table(results: dict) -> str:
+    """One row per condition; degenerate conditions are marked in their name cell."""
     lines = ["| condition | " + " | ".join(c for _, c in COLUMNS) + " |",
              "|---|" + "---|" * len(COLUMNS)]
     for name, r in results.items():
@@ -129,5 +317,6 @@ def markdown_table(results: dict) -> str:
         for key, _ in COLUMNS:
             v = r.get(key)
             cells.append("-" if v is None else (f"{v:.3f}" if key.startswith("me") else f"{v:.2f}"))
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        flag = " **DEGENERATE**" if r.get("degenerate") else ""
+        lines.append(f"| {name}{flag} | " + " | ".join(cells) + " |")
     return "\n".join(lines)

@@ -66,10 +66,80 @@ def matching_errors(kp_a: np.ndarray, kp_b: np.ndarray, R_a: np.ndarray, R_b: np
     return np.linalg.norm(kp_a @ R_a - kp_b @ R_b, axis=-1)
 
 
+def relative_rotations(kp_a: np.ndarray, kp_b: np.ndarray) -> np.ndarray:
+    """Procrustes rotations taking keypoints k^a onto k^b: (P, K, 3) x 2 -> (P, 3, 3)."""
+    return procrustes(torch.from_numpy(np.asarray(kp_a, np.float64)),
+                      torch.from_numpy(np.asarray(kp_b, np.float64))).R.numpy()
+
+
+def rotation_angles_deg(R1: np.ndarray, R2: np.ndarray) -> np.ndarray:
+    """Geodesic angle (degrees) between rotations (..., 3, 3) -> (...)."""
+    return np.rad2deg(geodesic_angle(torch.from_numpy(np.asarray(R1, np.float64)),
+                                     torch.from_numpy(np.asarray(R2, np.float64))).numpy())
+
+
 def pose_errors_deg(kp_a: np.ndarray, kp_b: np.ndarray, R_a: np.ndarray, R_b: np.ndarray
                     ) -> np.ndarray:
     """Geodesic angle (degrees) between the Procrustes rotation k^a -> k^b and the true
     R_b R_a^T, (P,)."""
-    R_est = procrustes(torch.from_numpy(kp_a).double(), torch.from_numpy(kp_b).double()).R
-    R_true = torch.from_numpy(R_b @ np.swapaxes(R_a, 1, 2)).double()
-    return np.rad2deg(geodesic_angle(R_est, R_true).numpy())
+    return rotation_angles_deg(relative_rotations(kp_a, kp_b), R_b @ np.swapaxes(R_a, 1, 2))
+
+
+def with_identity(turns: list[np.ndarray]) -> np.ndarray:
+    """Per pair the identity and that pair's self-symmetry turns, padded with identities to one
+    length (a repeated identity changes no minimum): [(S_p, 3, 3)] -> (P, 1 + max S_p, 3, 3)."""
+    width = 1 + max((len(t) for t in turns), default=0)
+    out = np.repeat(np.eye(3)[None, None], len(turns), 0).repeat(width, 1)
+    for p, t in enumerate(turns):
+        out[p, 1:1 + len(t)] = t
+    return out
+
+
+def sym_pose_errors_deg(kp_a: np.ndarray, kp_b: np.ndarray, R_a: np.ndarray, R_b: np.ndarray,
+                        turns: np.ndarray) -> np.ndarray:
+    """Pose error modulo the object's self-symmetries (DESIGN.md s.6), (P,) degrees.
+
+    turns: (P, T, 3, 3) from with_identity, in the object's canonical frame. If view b is taken
+    for the object turned by S (S X = X, so the two views look the same), the keypoints give
+    R_est = R_b S R_a^T; the error is the smallest angle to any of those."""
+    R_est = relative_rotations(kp_a, kp_b)
+    candidates = np.einsum("pij,ptjk,plk->ptil", R_b, turns, R_a)  # R_b S R_a^T
+    return rotation_angles_deg(R_est[:, None], candidates).min(1)
+
+
+def sym_matching_errors(kp_a: np.ndarray, kp_b: np.ndarray, R_a: np.ndarray, R_b: np.ndarray,
+                        turns: np.ndarray) -> np.ndarray:
+    """Matching errors modulo self-symmetry, (P, K): per pair the turn S (of turns (P, T, 3, 3))
+    with the smallest mean ||R_a^-1 k^a_i - S^-1 R_b^-1 k^b_i|| over the keypoints.
+
+    Keypoints seen as those of the object turned by S are k^b = R_b S q, so S^-1 R_b^-1 k^b
+    gives back q; rows: (k^b @ R_b) @ S."""
+    q_a, q_b = kp_a @ R_a, kp_b @ R_b  # (P, K, 3) in the object frame
+    err = np.linalg.norm(q_a[:, None] - np.einsum("pki,ptij->ptkj", q_b, turns), axis=-1)
+    best = err.mean(2).argmin(1)  # (P,)
+    return err[np.arange(len(err)), best]
+
+
+FLIP_DEG = 90.0  # a pair further off than this has a discrete frame error (front/back, ...)
+WITHIN_DEG = (5, 10, 20)
+
+
+def pose_error_summary(errors_deg: np.ndarray, suffix: str = "") -> dict:
+    """Mean, median, flip rate (% of pairs > 90 deg) and % within 5 / 10 / 20 deg of (P,)
+    pose errors; keys end with suffix ("" strict, "_sym" modulo symmetry)."""
+    e = np.asarray(errors_deg, np.float64)
+    out = {f"pose_err_mean_deg{suffix}": float(e.mean()),
+           f"pose_err_median_deg{suffix}": float(np.median(e)),
+           f"flip_rate{suffix}": 100.0 * float(np.mean(e > FLIP_DEG))}
+    out.update({f"within_{d}{suffix}": 100.0 * float(np.mean(e <= d)) for d in WITHIN_DEG})
+    return out
+
+
+def keypoint_spread(kp: np.ndarray) -> np.ndarray:
+    """Median pairwise distance between the keypoints of each set, (V, K, 3) -> (V,); 0 for a
+    set collapsed to one point (K < 2 gives 0 too: no spread to measure)."""
+    kp = np.asarray(kp, np.float64)
+    if kp.shape[1] < 2:
+        return np.zeros(len(kp))
+    i, j = np.triu_indices(kp.shape[1], 1)
+    return np.median(np.linalg.norm(kp[:, i] - kp[:, j], axis=-1), axis=1)

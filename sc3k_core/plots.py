@@ -51,10 +51,13 @@ def plot_keypoints(clouds: list[np.ndarray], keypoints: list[np.ndarray], titles
 
 def plot_curves(x: list, series: dict, xlabel: str, path: str | Path, title: str = "",
                 logx: bool = False) -> Path:
-    """series: label -> list of y values (one per x); one panel per label."""
-    fig, axes = plt.subplots(1, len(series), figsize=(3.2 * len(series), 3))
-    axes = np.atleast_1d(axes)
-    for ax, (label, ys) in zip(axes, series.items()):
+    """series: label -> list of y values (one per x); one panel per label, four per row."""
+    cols = min(4, len(series))  # wrap: eight panels in one row are unreadable
+    rows = -(-len(series) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 3 * rows), squeeze=False)
+    for ax in axes.flat[len(series):]:
+        ax.set_visible(False)
+    for ax, (label, ys) in zip(axes.flat, series.items()):
         ax.plot(x, ys, "o-")
         ax.set_xlabel(xlabel)
         ax.set_title(label, fontsize=9)
@@ -63,4 +66,27 @@ def plot_curves(x: list, series: dict, xlabel: str, path: str | Path, title: str
             ax.set_xscale("log", base=2)
     if title:
         fig.suptitle(title, fontsize=10)
+    return _save(fig, path)
+
+
+def plot_condition_bars(results: dict, keys: list[tuple[str, str]], path: str | Path,
+                        title: str = "") -> Path:
+    """Grouped horizontal bars: one group per condition (results: name -> metrics), one bar
+    per (key, label) in keys; values in % (0-100). Missing values are drawn as 0."""
+    names = list(results)
+    fig, ax = plt.subplots(figsize=(7.5, 0.9 + 0.25 * len(names) * len(keys)))
+    height = 0.8 / max(len(keys), 1)
+    y = np.arange(len(names))
+    for k, (key, label) in enumerate(keys):
+        vals = [results[n].get(key) or 0.0 for n in names]
+        ax.barh(y + (k - (len(keys) - 1) / 2) * height, vals, height, label=label)
+    ax.set_yticks(y, names, fontsize=8)
+    ax.invert_yaxis()  # first condition on top, as in the table
+    ax.set_xlim(0, 100)
+    ax.set_xlabel("% of view pairs")
+    ax.grid(axis="x", alpha=0.3)
+    # below the axes, so a bar at 100 % is never hidden behind it
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=len(keys))
+    if title:
+        ax.set_title(title, fontsize=10)
     return _save(fig, path)

@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from sc3k_core import metrics
 from sc3k_core.geometry import random_rotations
@@ -39,3 +40,62 @@ def test_matching_and_pose_errors_zero_for_equivariant_keypoints():
     assert metrics.matching_errors(ka, kb, Ra, Rb).max() < 1e-10
     assert metrics.pose_errors_deg(ka, kb, Ra, Rb).max() < 1e-3
     assert metrics.pose_errors_deg(ka, ka, Ra, Rb).min() > 1.0
+
+
+def _turned_pairs(n: int, seed: int):
+    """Keypoints q (K, 3) seen in views a and b where the model took view b for the object
+    turned by S = 180 degrees about y (a self-symmetry): k^a = R_a q, k^b = R_b S q."""
+    from sc3k_core.symmetry import AXIS_TURNS
+    rng = np.random.default_rng(seed)
+    q = rng.normal(size=(n, 10, 3))
+    Ra, Rb = random_rotations(n, "so3", rng), random_rotations(n, "so3", rng)
+    S = AXIS_TURNS[1]
+    return q @ np.swapaxes(Ra, 1, 2), q @ S.T @ np.swapaxes(Rb, 1, 2), Ra, Rb, S
+
+
+def test_sym_pose_and_matching_errors_forgive_exactly_the_object_symmetry():
+    from sc3k_core.symmetry import AXIS_TURNS
+    ka, kb, Ra, Rb, S = _turned_pairs(6, 4)
+    strict = metrics.pose_errors_deg(ka, kb, Ra, Rb)
+    assert np.allclose(strict, 180.0, atol=1e-4)  # a 180-degree turn is the error
+    with_s = metrics.with_identity([S[None]] * 6)
+    assert metrics.sym_pose_errors_deg(ka, kb, Ra, Rb, with_s).max() < 1e-3
+    assert metrics.sym_matching_errors(ka, kb, Ra, Rb, with_s).max() < 1e-9
+    assert metrics.matching_errors(ka, kb, Ra, Rb).mean() > 0.5
+    # a turn the object does not have (x) forgives nothing; no turns at all = strict
+    only_x = metrics.with_identity([AXIS_TURNS[:1]] * 6)
+    assert np.allclose(metrics.sym_pose_errors_deg(ka, kb, Ra, Rb, only_x), strict, atol=1e-6)
+    none = metrics.with_identity([np.zeros((0, 3, 3))] * 6)
+    assert none.shape == (6, 1, 3, 3)
+    np.testing.assert_allclose(metrics.sym_matching_errors(ka, kb, Ra, Rb, none),
+                               metrics.matching_errors(ka, kb, Ra, Rb))
+
+
+def test_sym_error_never_exceeds_strict_and_padding_is_harmless():
+    from sc3k_core.symmetry import AXIS_TURNS
+    rng = np.random.default_rng(7)
+    ka, kb = rng.normal(size=(20, 10, 3)), rng.normal(size=(20, 10, 3))
+    Ra, Rb = random_rotations(20, "so3", rng), random_rotations(20, "so3", rng)
+    turns = metrics.with_identity([AXIS_TURNS[: p % 4] for p in range(20)])  # 0-3 turns each
+    assert turns.shape == (20, 4, 3, 3) and np.allclose(turns[:, 0], np.eye(3))
+    assert np.allclose(turns[4, 1:], np.eye(3))  # object 4 has no turn: padded with I
+    sym = metrics.sym_pose_errors_deg(ka, kb, Ra, Rb, turns)
+    assert np.all(sym <= metrics.pose_errors_deg(ka, kb, Ra, Rb) + 1e-9)
+
+
+def test_pose_error_summary_known_values():
+    s = metrics.pose_error_summary(np.array([1.0, 7.0, 15.0, 95.0, 179.0]), "_sym")
+    assert s == pytest.approx({"pose_err_mean_deg_sym": 59.4, "pose_err_median_deg_sym": 15.0,
+                               "flip_rate_sym": 40.0, "within_5_sym": 20.0,
+                               "within_10_sym": 40.0, "within_20_sym": 60.0})
+    assert metrics.pose_error_summary(np.array([90.0, 10.0]))["flip_rate"] == 0.0  # > 90 only
+    assert metrics.pose_error_summary(np.array([90.0, 10.0]))["within_10"] == 50.0  # <= 10
+
+
+def test_keypoint_spread_known_values():
+    tri = np.array([[0, 0, 0], [1, 0, 0], [0.5, np.sqrt(3) / 2, 0]])  # side 1
+    collapsed = np.full((10, 3), 0.3)
+    line = np.array([[0, 0, 0], [2.0, 0, 0]])
+    assert metrics.keypoint_spread(np.stack([tri, tri * 3])) == pytest.approx([1.0, 3.0])
+    assert metrics.keypoint_spread(collapsed[None]) == pytest.approx([0.0])
+    assert metrics.keypoint_spread(line[None]) == pytest.approx([2.0])

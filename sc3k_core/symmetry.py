@@ -1,0 +1,72 @@
+"""Self-symmetries of an object from its cloud alone (DESIGN.md s.6, "modulo self-symmetry").
+
+A cloud is a sample of a surface, so even a perfectly symmetric object never maps point for
+point onto itself. The test therefore compares against the sampling floor: split the points
+at random into halves a and b (two independent samples of the same surface); floor = the
+symmetric mean nearest-neighbour distance between a and b. A turn S is a self-symmetry when
+turning b by S leaves it as close to a as b itself was: d(a, S b) <= ratio x floor.
+
+Conventions: points are rows, a turn acts as ``points @ S.T`` about an axis through the
+cloud's centroid (the origin of the normalised frame the evaluation works in). The candidate
+turns are the 180-degree turns about the canonical x, y and z axes; each is its own inverse,
+so S and S^-1 name the same turn. Nothing here looks at a model: it is geometry only, and the
+estimator can run the same test on an observed cloud in its estimated canonical frame.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+# 180-degree turns about x, y, z: (3, 3, 3), AXIS_TURNS[k] turns about axis k.
+AXIS_TURNS = np.stack([np.diag(s).astype(np.float64) for s in
+                       ((1, -1, -1), (-1, 1, -1), (-1, -1, 1))])
+DEFAULT_RATIO = 1.5  # DESIGN.md s.6
+
+
+def symmetric_nn_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """Mean nearest-neighbour distance of a (A, 3) to b (B, 3) and of b to a, averaged.
+
+    Both sides count: a one-sided distance would call a turn symmetric when the turned half
+    covers a but also puts points where the object has none."""
+    d_ab, _ = cKDTree(b).query(a)
+    d_ba, _ = cKDTree(a).query(b)
+    return 0.5 * (float(d_ab.mean()) + float(d_ba.mean()))
+
+
+def _halves(points: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Centroid-centred float64 points (N, 3) split at random into two halves (N//2, 3) and
+    (N - N//2, 3)."""
+    pts = np.asarray(points, np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < 4:
+        raise ValueError(f"need an (N >= 4, 3) cloud, got shape {pts.shape}")
+    pts = pts - pts.mean(0)
+    perm = rng.permutation(len(pts))
+    half = len(pts) // 2
+    return pts[perm[:half]], pts[perm[half:]]
+
+
+def turn_ratios(points: np.ndarray, turns: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """d(a, S b) / d(a, b) for each turn S (T, 3, 3) over one random split of points (N, 3),
+    (T,). 1 = as close as two samples of the same surface; the floor is shared by all turns."""
+    a, b = _halves(points, rng)
+    floor = symmetric_nn_distance(a, b)
+    if floor <= 0:  # every point duplicated: halves coincide, any ratio would be 0 / 0
+        raise ValueError("degenerate cloud: the two halves coincide (floor 0)")
+    return np.array([symmetric_nn_distance(a, b @ S.T) / floor for S in np.asarray(turns)])
+
+
+def half_chamfer_ratio(points: np.ndarray, turn: np.ndarray, rng: np.random.Generator
+                       ) -> float:
+    """d(a, S b) / d(a, b) for one turn S (3, 3) about the centroid of points (N, 3)."""
+    return float(turn_ratios(points, np.asarray(turn)[None], rng)[0])
+
+
+def self_symmetries(points: np.ndarray, ratio: float = DEFAULT_RATIO,
+                    rng: np.random.Generator | None = None,
+                    turns: np.ndarray = AXIS_TURNS) -> np.ndarray:
+    """The turns among `turns` (T, 3, 3; default the 180-degree turns about x, y, z) that map
+    the clean canonical cloud points (N, 3) onto itself, (S, 3, 3) with 0 <= S <= T; identity
+    not included."""
+    rng = rng if rng is not None else np.random.default_rng(0)
+    keep = turn_ratios(points, turns, rng) <= ratio
+    return np.asarray(turns, np.float64)[keep]
