@@ -1,8 +1,26 @@
+import sys
 from glob import glob
 
 from setuptools import setup
 
 package_name = "sc3k_ros"
+
+# One name per command in each place it is installed:
+#   colcon (ament_python) runs `setup.py install` or `setup.py develop`, whose script
+#   directory setup.cfg points at lib/sc3k_ros: the `ros2 run sc3k_ros <name>` names;
+#   pip (`pip install -e .`, `make setup`) builds a wheel: the venv's bin/ gets sc3k-* names,
+#   which cannot collide with other tools on PATH (a bare `eval` or `bench` would).
+COMMANDS = {"train": "sc3k_core.cli:train_main", "eval": "sc3k_core.cli:eval_main",
+            "bench": "sc3k_ros.bench:main", "demo": "sc3k_ros.demo:main"}
+NODE = "keypoint_node = sc3k_ros.keypoint_node:main"
+
+
+def console_scripts(argv: list) -> list:
+    """The console scripts for this invocation of setup.py (see COMMANDS)."""
+    if {"install", "develop"} & set(argv[1:]):
+        return [NODE] + [f"{name} = {target}" for name, target in COMMANDS.items()]
+    return [NODE] + [f"sc3k-{name} = {target}" for name, target in COMMANDS.items()]
+
 
 setup(
     name=package_name,
@@ -21,17 +39,5 @@ setup(
     maintainer_email="sc3k-ros@example.com",
     description="SC3K self-supervised 3D keypoints and poses for ROS 2",
     license="MIT",
-    entry_points={
-        "console_scripts": [
-            "keypoint_node = sc3k_ros.keypoint_node:main",
-            "train = sc3k_core.cli:train_main",
-            "eval = sc3k_core.cli:eval_main",
-            "bench = sc3k_ros.bench:main",
-            "demo = sc3k_ros.demo:main",
-            "sc3k-train = sc3k_core.cli:train_main",
-            "sc3k-eval = sc3k_core.cli:eval_main",
-            "sc3k-bench = sc3k_ros.bench:main",
-            "sc3k-demo = sc3k_ros.demo:main",
-        ],
-    },
+    entry_points={"console_scripts": console_scripts(sys.argv)},
 )

@@ -1,11 +1,15 @@
-# Example parameters: ros2 run sc3k_ros keypoint_node --ros-args --params-file keypoint_node.yaml
-keypoint_node:
+# keypoint_node parameters. Keyed '/**' so every instance picks them up whatever its name or
+# namespace (e.g. `-r __node:=kp2 -r __ns:=/left`):
+#   ros2 run sc3k_ros keypoint_node --ros-args --params-file keypoint_node.yaml
+/**:
   ros__parameters:
     model_path: ""            # empty: the bundled bathtub model
     num_points: 0             # 0: the model's own (2048)
     decimation: random_fps    # random_fps | fps | voxel_fps | random
-    min_points: 32
+    min_points: 32            # fewer finite points: cloud rejected / instance skipped
     max_points: 2000000
+    instance_field: ""        # e.g. label: many objects per message; "": one object
+    max_instances: 32         # per message; the largest instances are kept
     device: auto              # auto | cpu | cuda
     threads: 1                # 0: torch default (one per core)
     input_reliability: best_effort   # sensor-data QoS; 'reliable' for reliable publishers
@@ -15,3 +19,8 @@ keypoint_node:
     max_pose_residual: 0.0    # 0: publish every pose
     warn_throttle_sec: 5.0
     diagnostics_period: 1.0
+    diag_stale_input_sec: 5.0       # WARN: no input for this long (0: off)
+    diag_window_sec: 10.0           # history the ratios and latency below cover
+    diag_reject_warn_ratio: 0.5     # WARN: rejected share of the window's clouds (1: off)
+    diag_drop_warn_ratio: 0.5       # WARN: dropped share (inference slower than input; 1: off)
+    diag_latency_budget_ms: 250.0   # WARN: p95 arrival-to-publish latency (0: off)

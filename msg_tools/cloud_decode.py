@@ -23,6 +23,20 @@ class DecodedCloud(NamedTuple):
     xyz: np.ndarray  # (M, 3) float32, finite points only, row-major order of the cloud
     num_points: int  # width * height before the finite filter
     field_names: tuple  # every field the message declares (e.g. x, y, z, rgb, intensity)
+    # (M,) values of the requested extra field (its own datatype, e.g. an instance label) for
+    # the same finite points as xyz, row for row; None when no field was requested.
+    values: np.ndarray | None = None
+
+
+class CloudLayout(NamedTuple):
+    """A PointCloud2 header checked against its data: every field lies inside every point."""
+    height: int
+    width: int
+    point_step: int
+    row_step: int
+    raw: np.ndarray  # the data as uint8, exactly row_step * height bytes
+    fields: dict  # name -> (offset, datatype, count), in declaration order
+    order: str  # "<" or ">"
 
 
 def _as_bytes(data) -> np.ndarray:
@@ -35,13 +49,8 @@ def _as_bytes(data) -> np.ndarray:
         return np.frombuffer(bytes(data), np.uint8)
 
 
-def cloud_to_xyz(msg, max_points: int | None = None) -> DecodedCloud:
-    """Decode the x, y, z fields of a PointCloud2-like message.
-
-    Any datatype, field order and offset, padding, count > 1 (the first element is used),
-    big-endian data, organised clouds (flattened row by row). NaN / Inf points are dropped
-    whatever is_dense says. Raises CloudFormatError for anything inconsistent.
-    """
+def _header(msg, max_points: int | None) -> tuple:
+    """The size fields of msg, checked against each other and max_points."""
     try:
         height, width = int(msg.height), int(msg.width)
         point_step, row_step = int(msg.point_step), int(msg.row_step)
@@ -66,7 +75,15 @@ def cloud_to_xyz(msg, max_points: int | None = None) -> DecodedCloud:
     if raw.size != row_step * height:
         raise CloudFormatError(f"data length {raw.size} does not equal row_step * height "
                                f"({row_step} * {height} = {row_step * height})")
-    names = []
+    return height, width, point_step, row_step, raw, fields, bigendian
+
+
+def cloud_layout(msg, max_points: int | None = None) -> CloudLayout:
+    """Validate a PointCloud2-like message's header and fields; raises CloudFormatError.
+
+    Every field is checked (not only the ones read later), so a message with any field that
+    does not fit its point is rejected whatever the caller reads from it."""
+    height, width, point_step, row_step, raw, fields, bigendian = _header(msg, max_points)
     by_name = {}
     for f in fields:
         try:
@@ -82,24 +99,47 @@ def cloud_to_xyz(msg, max_points: int | None = None) -> DecodedCloud:
         if offset < 0 or count < 0 or offset + size * max(count, 1) > point_step:
             raise CloudFormatError(f"field '{name}' (offset {offset}, {max(count, 1)} x {size} "
                                    f"bytes) lies beyond point_step {point_step}")
-        names.append(name)
         by_name[name] = (offset, datatype, count)
-    order = ">" if bigendian else "<"
-    columns = []
-    for axis in ("x", "y", "z"):
-        if axis not in by_name:
-            raise CloudFormatError(f"missing field '{axis}' (fields: {', '.join(names) or 'none'})")
-        offset, datatype, count = by_name[axis]
-        if count < 1:
-            raise CloudFormatError(f"field '{axis}' has count {count}")
-        dtype = np.dtype(order + POINTFIELD_TYPES[datatype])
-        # A strided view: the checks above guarantee every element lies inside the data.
-        view = np.ndarray((height, width), dtype=dtype, buffer=raw, offset=offset,
-                          strides=(row_step, point_step))
-        columns.append(view.reshape(-1))
+    return CloudLayout(height, width, point_step, row_step, raw, by_name,
+                       ">" if bigendian else "<")
+
+
+def read_field(layout: CloudLayout, name: str, what: str = "field") -> np.ndarray:
+    """(height * width,) values of one field in its own datatype (native byte order), the
+    first element where count > 1. `what` names the field's role in error messages."""
+    if name not in layout.fields:
+        raise CloudFormatError(f"missing {what} '{name}' (fields: "
+                               f"{', '.join(layout.fields) or 'none'})")
+    offset, datatype, count = layout.fields[name]
+    if count < 1:
+        raise CloudFormatError(f"{what} '{name}' has count {count}")
+    dtype = np.dtype(layout.order + POINTFIELD_TYPES[datatype])
+    # A strided view: cloud_layout guarantees every element lies inside the data.
+    view = np.ndarray((layout.height, layout.width), dtype=dtype, buffer=layout.raw,
+                      offset=offset, strides=(layout.row_step, layout.point_step))
+    return view.reshape(-1)
+
+
+def cloud_to_xyz(msg, max_points: int | None = None, field: str | None = None) -> DecodedCloud:
+    """Decode the x, y, z fields of a PointCloud2-like message (and optionally one more).
+
+    Any datatype, field order and offset, padding, count > 1 (the first element is used),
+    big-endian data, organised clouds (flattened row by row). NaN / Inf points are dropped
+    whatever is_dense says. `field` (e.g. an instance label) is read the same way and returned
+    as DecodedCloud.values for the kept points. Raises CloudFormatError for anything
+    inconsistent.
+    """
+    layout = cloud_layout(msg, max_points)
+    columns = [read_field(layout, axis) for axis in ("x", "y", "z")]
+    values = read_field(layout, field, "instance field") if field else None
     with np.errstate(over="ignore", invalid="ignore"):
         xyz = np.stack(columns, 1).astype(np.float32, copy=False)  # stack already copied
     finite = np.isfinite(xyz)
     if not finite.all():  # the flat test first: the per-row reduction costs 50x more
-        xyz = xyz[finite.all(1)]
-    return DecodedCloud(np.ascontiguousarray(xyz), n, tuple(names))
+        keep = finite.all(1)
+        xyz = xyz[keep]
+        values = values[keep] if values is not None else None
+    if values is not None:
+        values = values.astype(values.dtype.newbyteorder("="), copy=True)  # own, native copy
+    return DecodedCloud(np.ascontiguousarray(xyz), layout.height * layout.width,
+                        tuple(layout.fields), values)

@@ -1,8 +1,10 @@
-"""keypoint_node: PointCloud2 in -> ordered 3D keypoints + object pose out.
+"""keypoint_node: PointCloud2 in -> ordered 3D keypoints + object pose(s) out.
 
-Wiring only: parameters, QoS, callbacks, publishing. The pipeline is sc3k_core's
-KeypointEstimator. Inference runs in a worker thread that always takes the newest cloud, so
-when inference is slower than the input, stale clouds are dropped (and counted), never queued.
+Wiring only: parameters (node_params), QoS, callbacks, publishing, diagnostics
+(node_diagnostics decides the level). The pipeline is sc3k_core's KeypointEstimator; instance
+splitting is msg_tools.instances. Inference runs in a worker thread that always takes the
+newest cloud, so when inference is slower than the input, stale clouds are dropped (and
+counted), never queued.
 """
 from __future__ import annotations
 
@@ -10,13 +12,13 @@ import sys
 import threading
 import time
 from collections import deque
+from typing import NamedTuple
 
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import PoseStamped
-from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
-                                SetParametersResult)
+from geometry_msgs.msg import PoseArray, PoseStamped
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterValueException,
                               ParameterException)
 from rclpy.executors import ExternalShutdownException
@@ -28,90 +30,54 @@ from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
-from msg_tools.builders import keypoints_to_cloud, keypoints_to_markers, pose_to_msg
+from msg_tools.builders import (instance_keypoints_to_cloud, instance_markers,
+                                keypoints_to_cloud, keypoints_to_markers, pose_to_msg,
+                                poses_to_array)
 from msg_tools.cloud_decode import CloudFormatError, cloud_to_xyz
+from msg_tools.instances import check_labels, split_instances
 from sc3k_core.checkpoint import CheckpointError
-from sc3k_core.device import DeviceError, check_device_name, set_torch_threads
-from sc3k_core.estimator import (EstimatorSettings, KeypointEstimator, PreparedCloud,
-                                 SettingsError)
-from sc3k_core.preprocess import DECIMATION_METHODS, InputError
+from sc3k_core.device import DeviceError, set_torch_threads
+from sc3k_core.estimator import EstimatorSettings, KeypointEstimator, SettingsError
+from sc3k_core.preprocess import InputError
+from sc3k_ros.node_diagnostics import HealthWindow, Thresholds, assess
+from sc3k_ros.node_params import (PARAMETERS, ParameterValueError, describe_changes,
+                                  validate_parameter)
 
-RELIABILITY = ("best_effort", "reliable")
+# Re-exported: callers and tests import them from here.
+__all__ = ["KeypointNode", "PARAMETERS", "ParameterValueError", "validate_parameter", "main"]
 
-
-class ParameterValueError(ValueError):
-    pass
-
-
-def _int_range(lo: int, hi: int) -> list:
-    return [IntegerRange(from_value=lo, to_value=hi, step=1)]
-
-
-def _float_range(lo: float, hi: float) -> list:
-    return [FloatingPointRange(from_value=lo, to_value=hi, step=0.0)]
-
-
-# name -> (default, description, extra descriptor fields, read_only)
-PARAMETERS = {
-    "model_path": ("", "sc3k checkpoint (.safetensors); empty = the bundled bathtub model", {},
-                   True),
-    "num_points": (0, "points fed to the network after decimation; 0 = the model's own",
-                   {"integer_range": _int_range(0, 65536)}, False),
-    # random_fps: exact FPS up to 4 x num_points input points, FPS on a uniform 4n subset
-    # above; same quality as exact FPS on dense clouds (sc3k-eval --sweeps dense), 3-10x
-    # faster at 50k-200k points (sc3k-bench).
-    "decimation": ("random_fps", f"decimation method: {', '.join(DECIMATION_METHODS)}", {},
-                   False),
-    "min_points": (32, "clouds with fewer finite points are rejected",
-                   {"integer_range": _int_range(3, 1_000_000)}, False),
-    "max_points": (2_000_000, "clouds with more points (width*height) are rejected before "
-                   "conversion", {"integer_range": _int_range(1, 100_000_000)}, False),
-    "device": ("auto", "torch device: auto, cpu or cuda", {}, True),
-    # 1 by default: the DDS, executor and inference threads share the cores; on 2 cores torch's
-    # default (one thread per core) doubled the 2048-point round trip (measured 53 -> 27 ms).
-    "threads": (1, "torch intra-op threads; 0 = torch default (one per core)",
-                {"integer_range": _int_range(0, 256)}, True),
-    "input_reliability": ("best_effort", "cloud_in QoS reliability: best_effort (sensor data) "
-                          "or reliable", {}, True),
-    "input_depth": (1, "cloud_in queue depth (keep last)", {"integer_range": _int_range(1, 100)},
-                    True),
-    "publish_markers": (True, "publish a MarkerArray on 'markers' for RViz", {}, False),
-    "marker_diameter": (0.02, "marker sphere diameter in the input frame's units (m)",
-                        {"floating_point_range": _float_range(1e-6, 100.0)}, False),
-    "max_pose_residual": (0.0, "pose gate: the pose is not published when the keypoint "
-                          "alignment residual (unit-sphere units) exceeds it; 0 = off",
-                          {"floating_point_range": _float_range(0.0, 10.0)}, False),
-    "warn_throttle_sec": (5.0, "minimum seconds between repeated rejection warnings",
-                          {"floating_point_range": _float_range(0.0, 3600.0)}, False),
-    "diagnostics_period": (1.0, "seconds between /diagnostics messages",
-                           {"floating_point_range": _float_range(0.05, 3600.0)}, True),
-}
+STARTUP_ERRORS = (CheckpointError, DeviceError, ParameterValueError, SettingsError, ValueError,
+                  InvalidParameterTypeException, InvalidParameterValueException,
+                  ParameterException)
+COUNTERS = ("received", "processed", "dropped", "rejected", "pose_gated", "errors",
+            "instances_processed", "instances_skipped_small", "instances_skipped_cap",
+            "instances_degenerate", "label_dropped_nonfinite", "label_dropped_fractional",
+            "label_dropped_out_of_range")
 
 
-def validate_parameter(name: str, value) -> None:
-    """Raise ParameterValueError with a reason for values the descriptors cannot express."""
-    if name == "decimation" and value not in DECIMATION_METHODS:
-        raise ParameterValueError(f"decimation must be one of {', '.join(DECIMATION_METHODS)}")
-    if name == "device":
-        try:
-            check_device_name(value)
-        except DeviceError as exc:
-            raise ParameterValueError(str(exc)) from None
-    if name == "input_reliability" and value not in RELIABILITY:
-        raise ParameterValueError("input_reliability must be best_effort or reliable")
-    if name == "num_points" and value != 0 and value < 16:
-        raise ParameterValueError("num_points must be 0 (model default) or >= 16")
-    spec = PARAMETERS.get(name)
-    if spec:
-        extra = spec[2]
-        for rng in extra.get("integer_range", []) + extra.get("floating_point_range", []):
-            if not rng.from_value <= value <= rng.to_value:
-                raise ParameterValueError(f"{name} must be in [{rng.from_value}, {rng.to_value}]")
+class LabelError(ValueError):
+    """No point of a message carries a usable instance label."""
+
+
+class Job(NamedTuple):
+    """One usable message for the worker: its objects, prepared on arrival."""
+    header: object
+    clouds: list  # PreparedCloud per object
+    instances: list | None  # instance id per cloud; None = single-object mode
+    stamp: float  # perf_counter at arrival (latency)
 
 
 class KeypointNode(Node):
     def __init__(self, **kwargs):
         super().__init__("keypoint_node", **kwargs)
+        try:
+            self._start()
+        except STARTUP_ERRORS as exc:
+            # The node's own logger (rosout, log files) as well as main's stderr line.
+            self.get_logger().fatal(f"start-up failed: {exc}")
+            raise
+
+    def _start(self) -> None:
         for name, (default, description, extra, read_only) in PARAMETERS.items():
             self.declare_parameter(name, default, ParameterDescriptor(
                 description=description, read_only=read_only, **extra))
@@ -123,7 +89,29 @@ class KeypointNode(Node):
         self.estimator = KeypointEstimator(self.p["model_path"] or None, self.p["device"],
                                            self._estimator_settings(self.p))
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._init_state()
+        self._init_ros_interfaces()
+        self._worker = threading.Thread(target=self._work, name="sc3k_inference", daemon=True)
+        self._worker.start()
+        self.get_logger().info(
+            f"keypoint_node ready: model {self.estimator.model_path} "
+            f"({self.estimator.model.cfg.arch}, K={self.estimator.num_keypoints}, "
+            f"{self.estimator.num_points} points, device {self.estimator.device})")
 
+    def _init_state(self) -> None:
+        self.stats = dict.fromkeys(COUNTERS, 0)
+        self.reject_reasons: dict[str, int] = {}
+        self.latencies_ms: deque = deque(maxlen=300)
+        self.health = HealthWindow()
+        self._last_objects: list = []  # (instance or None, points, residual, confidence)
+        self._last_warn = 0.0
+        self._pending: Job | None = None
+        self._take_reference = False
+        self._lock = threading.Lock()
+        self._wake = threading.Condition(self._lock)
+        self._running = True
+
+    def _init_ros_interfaces(self) -> None:
         qos_in = QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=self.p["input_depth"],
                             reliability=QoSReliabilityPolicy.BEST_EFFORT
                             if self.p["input_reliability"] == "best_effort"
@@ -134,28 +122,12 @@ class KeypointNode(Node):
                              durability=QoSDurabilityPolicy.VOLATILE)
         self.pub_keypoints = self.create_publisher(PointCloud2, "keypoints", qos_out)
         self.pub_pose = self.create_publisher(PoseStamped, "pose", qos_out)
+        self.pub_poses = self.create_publisher(PoseArray, "poses", qos_out)
         self.pub_markers = self.create_publisher(MarkerArray, "markers", qos_out)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_subscription(PointCloud2, "cloud_in", self._on_cloud, qos_in)
         self.create_service(Trigger, "~/set_reference", self._on_set_reference)
         self.create_timer(self.p["diagnostics_period"], self._publish_diagnostics)
-
-        self.stats = {"received": 0, "processed": 0, "dropped": 0, "rejected": 0,
-                      "pose_gated": 0, "errors": 0}
-        self.reject_reasons: dict[str, int] = {}
-        self.latencies_ms: deque = deque(maxlen=300)
-        self._last_warn = 0.0
-        self._pending = None
-        self._take_reference = False
-        self._lock = threading.Lock()
-        self._wake = threading.Condition(self._lock)
-        self._running = True
-        self._worker = threading.Thread(target=self._work, name="sc3k_inference", daemon=True)
-        self._worker.start()
-        self.get_logger().info(
-            f"keypoint_node ready: model {self.estimator.model_path} "
-            f"({self.estimator.model.cfg.arch}, K={self.estimator.num_keypoints}, "
-            f"{self.estimator.num_points} points, device {self.estimator.device})")
 
     # --- parameters -----------------------------------------------------------------------
     def _on_set_parameters(self, params) -> SetParametersResult:
@@ -166,11 +138,14 @@ class KeypointNode(Node):
                 validate_parameter(param.name, param.value)
             except ParameterValueError as exc:
                 return SetParametersResult(successful=False, reason=str(exc))
-        new = dict(self.p, **{q.name: q.value for q in params if q.name in PARAMETERS})
+        changes = {q.name: q.value for q in params if q.name in PARAMETERS}
+        new = dict(self.p, **changes)
         try:
             settings = self._estimator_settings(new).validate()
         except SettingsError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
+        for line in describe_changes(self.p, changes):
+            self.get_logger().info(line)
         with self._lock:
             self.p = new
         self.estimator.settings = settings  # one atomic swap; a running call keeps its own
@@ -187,25 +162,52 @@ class KeypointNode(Node):
         A newer usable cloud replaces one the worker has not started: stale clouds are dropped
         and counted, never queued."""
         stamp = time.perf_counter()
-        with self._lock:
-            self.stats["received"] += 1
+        self._count(received=1)
+        self.health.received()
         try:
-            decoded = cloud_to_xyz(msg, max_points=self.p["max_points"])
+            job = self._job(msg, stamp)
         except CloudFormatError as exc:
-            self._reject("format", str(exc))
-            return
-        try:
-            # The estimator's own checks (finite, min_points, degenerate) and normalisation,
-            # done once, on arrival.
-            prepared = self.estimator.prepare(decoded.xyz)
+            return self._reject("format", str(exc))
         except InputError as exc:
-            self._reject("input", str(exc))
-            return
+            return self._reject("input", str(exc))
+        except LabelError as exc:
+            return self._reject("label", str(exc))
+        except Exception as exc:  # a bug or resource exhaustion: reported, never fatal
+            self._count(errors=1)
+            return self._reject("internal_error", f"{type(exc).__name__}: {exc}")
         with self._lock:
             if self._pending is not None:
                 self.stats["dropped"] += 1
-            self._pending = (msg.header, prepared, stamp)
+                self.health.dropped()
+            self._pending = job
             self._wake.notify()
+
+    def _job(self, msg: PointCloud2, stamp: float) -> Job:
+        """Decode a message and prepare its object(s): the estimator's own checks (finite,
+        min_points, degenerate) and normalisation, done once, on arrival."""
+        field = self.p["instance_field"]
+        decoded = cloud_to_xyz(msg, max_points=self.p["max_points"], field=field or None)
+        if not field:
+            return Job(msg.header, [self.estimator.prepare(decoded.xyz)], None, stamp)
+        labels = check_labels(decoded.values)
+        self._count(**{f"label_dropped_{k}": v for k, v in labels.dropped.items()})
+        if len(labels.ids) == 0:
+            counts = ", ".join(f"{k} {v}" for k, v in labels.dropped.items())
+            raise LabelError(f"no point has a usable '{field}' label (integers 0..2^32-1; "
+                             f"dropped: {counts})")
+        xyz = decoded.xyz[labels.keep]
+        split = split_instances(labels.ids, self.estimator.settings.min_points,
+                                self.p["max_instances"])
+        clouds, instances, degenerate = [], [], 0
+        for instance, index in split.groups:
+            try:
+                clouds.append(self.estimator.prepare(xyz[index]))
+                instances.append(instance)
+            except InputError:  # e.g. all points of one object coincide: skip that object
+                degenerate += 1
+        self._count(instances_skipped_small=split.skipped_small,
+                    instances_skipped_cap=split.skipped_cap, instances_degenerate=degenerate)
+        return Job(msg.header, clouds, instances, stamp)
 
     def _on_set_reference(self, request, response):
         with self._lock:
@@ -214,10 +216,16 @@ class KeypointNode(Node):
         response.message = "the next valid cloud's keypoints become the pose reference"
         return response
 
+    def _count(self, **deltas) -> None:
+        with self._lock:
+            for key, delta in deltas.items():
+                self.stats[key] += delta
+
     def _reject(self, reason: str, detail: str) -> None:
         with self._lock:
             self.stats["rejected"] += 1
             self.reject_reasons[reason] = self.reject_reasons.get(reason, 0) + 1
+        self.health.rejected(reason, detail)
         now = time.monotonic()
         if now - self._last_warn >= self.p["warn_throttle_sec"]:
             self._last_warn = now
@@ -231,43 +239,74 @@ class KeypointNode(Node):
                     self._wake.wait(0.5)
                 if not self._running:
                     return
-                (header, prepared, stamp), self._pending = self._pending, None
+                job, self._pending = self._pending, None
             try:
-                self._process(header, prepared, stamp)
+                self._process(job)
             except Exception as exc:  # never let one message kill the node
                 if not self.context.ok() or not self._running:
                     return  # shutting down: the publishers are gone, nothing to report
-                with self._lock:
-                    self.stats["errors"] += 1
+                self._count(errors=1)
                 self._reject("internal_error", f"{type(exc).__name__}: {exc}")
 
-    def _process(self, header, prepared: PreparedCloud, stamp: float) -> None:
+    def _process(self, job: Job) -> None:
+        with self._lock:
+            take_reference = self._take_reference
         try:
-            with self._lock:
-                take_reference = self._take_reference
-            result = self.estimator(prepared)
-        except InputError as exc:
-            self._reject("input", str(exc))
+            # One batched forward pass for every object of the message.
+            results = self.estimator.estimate_many(job.clouds) if job.clouds else []
+        except InputError as exc:  # prepared clouds only fail here on a non-finite result
+            self._reject("nonfinite", str(exc))
             return
-        if take_reference:
-            self.estimator.set_reference(result.keypoints)
-            result = result._replace(pose=self.estimator.pose_for(result))
+        if take_reference and results:
+            # Multi-object: the lowest instance id teaches the reference shared by all.
+            self.estimator.set_reference(results[0].keypoints)
+            results = [r._replace(pose=self.estimator.pose_for(r)) for r in results]
             with self._lock:
                 self._take_reference = False
             self.get_logger().info("pose reference set from the current cloud")
-        self.pub_keypoints.publish(keypoints_to_cloud(result.keypoints, header))
+        if job.instances is None:
+            self._publish_single(job.header, results[0])
+        else:
+            self._publish_instances(job.header, job.instances, results)
+        latency = 1e3 * (time.perf_counter() - job.stamp)
+        self.health.processed(latency)
+        objects = [(i, r.num_input_points, r.pose.residual, getattr(r, "confidence", None))
+                   for i, r in zip(job.instances or [None], results)]
+        with self._lock:
+            self.stats["processed"] += 1
+            self.stats["instances_processed"] += len(results) if job.instances is not None else 0
+            self.latencies_ms.append(latency)
+            self._last_objects = objects
+
+    def _gated(self, result) -> bool:
         gate = self.p["max_pose_residual"]
-        if gate > 0 and result.pose.residual > gate:
-            with self._lock:
-                self.stats["pose_gated"] += 1
+        return gate > 0 and result.pose.residual > gate
+
+    def _publish_single(self, header, result) -> None:
+        """The single-object contract: keypoints (x, y, z, id), pose unless gated, markers."""
+        self.pub_keypoints.publish(keypoints_to_cloud(result.keypoints, header))
+        if self._gated(result):
+            self._count(pose_gated=1)
         else:
             self.pub_pose.publish(pose_to_msg(result.pose.R, result.pose.t, header))
         if self.p["publish_markers"]:
             self.pub_markers.publish(keypoints_to_markers(result.keypoints, header,
                                                           self.p["marker_diameter"]))
-        with self._lock:
-            self.stats["processed"] += 1
-            self.latencies_ms.append(1e3 * (time.perf_counter() - stamp))
+
+    def _publish_instances(self, header, instances: list, results: list) -> None:
+        """Multi-object: keypoints with an instance field and a PoseArray, both in ascending
+        instance id, so poses[i] belongs to the i-th instance of the keypoint cloud. A gated
+        instance is left out of every output (so that pairing holds); an empty message (all
+        instances skipped) still publishes empty outputs: downstream sees the frame."""
+        kept = [(i, r) for i, r in zip(instances, results) if not self._gated(r)]
+        self._count(pose_gated=len(results) - len(kept))
+        ids = [i for i, _ in kept]
+        kp = np.array([r.keypoints for _, r in kept]) if kept else np.zeros((0, 0, 3))
+        self.pub_keypoints.publish(instance_keypoints_to_cloud(kp, ids, header))
+        self.pub_poses.publish(poses_to_array([(r.pose.R, r.pose.t) for _, r in kept], header))
+        if self.p["publish_markers"]:
+            self.pub_markers.publish(instance_markers(kp, ids, header,
+                                                      self.p["marker_diameter"]))
 
     # --- diagnostics ----------------------------------------------------------------------
     def _publish_diagnostics(self) -> None:
@@ -275,22 +314,49 @@ class KeypointNode(Node):
             stats = dict(self.stats)
             reasons = dict(self.reject_reasons)
             lat = np.array(self.latencies_ms) if self.latencies_ms else np.zeros(1)
-        status = DiagnosticStatus(name=f"{self.get_name()}: keypoints", hardware_id="sc3k_ros")
-        status.level = DiagnosticStatus.OK if stats["errors"] == 0 else DiagnosticStatus.WARN
-        status.message = "ok" if stats["errors"] == 0 else "internal errors occurred"
+            objects = list(self._last_objects)
+            p = dict(self.p)
+        thresholds = Thresholds.from_parameters(p)
+        window = self.health.summary(thresholds.window_sec)
+        level, message = assess(window, thresholds)
+        status = DiagnosticStatus(name=f"{self.get_name()}: keypoints", hardware_id="sc3k_ros",
+                                  level=bytes([level]), message=message)
         values = {**stats, **{f"rejected_{k}": v for k, v in reasons.items()},
                   "latency_ms_p50": f"{np.percentile(lat, 50):.2f}",
-                  "latency_ms_p95": f"{np.percentile(lat, 95):.2f}"}
+                  "latency_ms_p95": f"{np.percentile(lat, 95):.2f}",
+                  "num_points": self.estimator.num_points,
+                  "seconds_since_input": f"{window.since_input_sec:.1f}",
+                  "window_received": window.received,
+                  "window_rejected": sum(window.rejected.values()),
+                  "window_dropped": window.dropped}
+        values.update(self._object_values(objects))
         status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
         msg = DiagnosticArray(status=[status])
         msg.header.stamp = self.get_clock().now().to_msg()
         self.pub_diag.publish(msg)
 
+    @staticmethod
+    def _object_values(objects: list) -> dict:
+        """Per-object quality of the last processed message: instance_<id>_residual (pose
+        alignment RMS, unit-sphere units), _confidence (frame choice), _points; 'last_' keys
+        in single-object mode."""
+        out = {}
+        if objects and objects[0][0] is not None:
+            out["last_instances"] = ",".join(str(o[0]) for o in objects)
+        for instance, points, residual, confidence in objects:
+            prefix = "last" if instance is None else f"instance_{instance}"
+            out[f"{prefix}_points"] = points
+            out[f"{prefix}_residual"] = f"{residual:.4f}"
+            if confidence is not None:
+                out[f"{prefix}_confidence"] = f"{confidence:.3f}"
+        return out
+
     def destroy_node(self):
-        with self._lock:
-            self._running = False
-            self._wake.notify_all()
-        self._worker.join(timeout=5.0)
+        if hasattr(self, "_worker"):  # start-up may have failed before the worker existed
+            with self._lock:
+                self._running = False
+                self._wake.notify_all()
+            self._worker.join(timeout=5.0)
         super().destroy_node()
 
 
@@ -304,9 +370,7 @@ def main(args=None) -> int:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except (CheckpointError, DeviceError, ParameterValueError, SettingsError, ValueError,
-            InvalidParameterTypeException, InvalidParameterValueException,
-            ParameterException) as exc:
+    except STARTUP_ERRORS as exc:  # already logged FATAL through the node's logger
         print(f"keypoint_node: error: {exc}", file=sys.stderr)
         code = 1
     finally:

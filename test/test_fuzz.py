@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 from sensor_msgs.msg import PointCloud2, PointField
 
 from msg_tools.cloud_decode import POINTFIELD_TYPES, CloudFormatError, cloud_to_xyz
+from msg_tools.instances import UINT32_MAX, check_labels, split_instances
 
 CODES = {1: "b", 2: "B", 3: "h", 4: "H", 5: "i", 6: "I", 7: "f", 8: "d"}
 SPECIAL = [0.0, -0.0, 1.0, -1.5, 1e-45, 1e-310, 3.4e38, 1e300, float("nan"), float("inf"),
@@ -177,3 +178,112 @@ def test_max_points_rejects_before_conversion():
     with pytest.raises(CloudFormatError, match="max_points"):
         cloud_to_xyz(msg, max_points=999)
     assert len(POINTFIELD_TYPES) == 8
+
+
+# --- the instance field ------------------------------------------------------------------
+LABEL_SPECIAL = [float("nan"), float("inf"), -float("inf"), -1.0, -0.0, 0.5, 2.0, 1e30,
+                 4294967295.0, 4294967296.0, -2.0 ** 31]
+
+
+@st.composite
+def labelled_clouds(draw):
+    """x, y, z float32 + a 'label' of any datatype, offset and endianness; the label may
+    overrun the point (offset + size > point_step), values include NaN / negative / huge."""
+    datatype = draw(st.sampled_from(list(CODES)))
+    code = CODES[datatype]
+    size = struct.calcsize(code)
+    label_offset = 12 + draw(st.integers(0, 3))
+    point_step = label_offset + size + draw(st.integers(-size, 3))  # < 0: label overruns
+    n = draw(st.integers(1, 40))
+    bigendian = draw(st.booleans())
+    e = ">" if bigendian else "<"
+    data = bytearray(point_step * n)
+    labels, xyz = [], []
+    for i in range(n):
+        p = [draw(st.sampled_from([0.0, 1.0, -2.5, float("nan")])) for _ in range(3)]
+        if code in "fd":
+            v = draw(st.sampled_from(LABEL_SPECIAL)) if draw(st.booleans()) else \
+                float(draw(st.integers(0, 5)))
+            if code == "f" and abs(v) > 3.4e38 and v == v:
+                v = float("inf") if v > 0 else -float("inf")
+        else:
+            lim = 2 ** (8 * size - code.islower())
+            v = draw(st.integers(-lim if code.islower() else 0, lim - 1))
+        base = i * point_step
+        if base + 12 <= len(data):
+            struct.pack_into(e + "fff", data, base, *p)
+        if base + label_offset + size <= len(data):
+            struct.pack_into(e + code, data, base + label_offset, v)
+        labels.append(v)
+        xyz.append(p)
+    fields = [PointField(name=k, offset=4 * j, datatype=7, count=1) for j, k in enumerate("xyz")]
+    fields.append(PointField(name="label", offset=label_offset, datatype=datatype, count=1))
+    msg = PointCloud2(height=1, width=n, fields=fields, is_bigendian=bigendian,
+                      point_step=max(point_step, 1), row_step=max(point_step, 1) * n,
+                      data=bytes(data) if point_step > 0 else bytes(n), is_dense=False)
+    return msg, np.array(xyz, np.float32), labels, point_step >= label_offset + size
+
+
+@settings(max_examples=1500, deadline=None, suppress_health_check=list(HealthCheck),
+          database=None)
+@given(labelled_clouds(), st.integers(1, 5), st.integers(1, 4))
+def test_property_instance_field_any_datatype(case, min_points, max_instances):
+    msg, xyz, labels, fits = case
+    try:
+        out = cloud_to_xyz(msg, field="label")
+    except CloudFormatError as exc:
+        assert not fits and "label" in str(exc)  # only an overrunning label is refused
+        return
+    assert fits
+    finite = np.isfinite(xyz).all(1)
+    np.testing.assert_array_equal(out.xyz, xyz[finite])
+    with np.errstate(over="ignore", invalid="ignore"):
+        expected = np.array(labels, np.float64)[finite]
+    np.testing.assert_array_equal(out.values.astype(np.float64),
+                                  expected.astype(out.values.dtype).astype(np.float64))
+    check = check_labels(out.values)
+    assert len(check.keep) == len(out.xyz) == len(check.ids) + sum(check.dropped.values())
+    assert ((check.ids >= 0) & (check.ids <= UINT32_MAX)).all()
+    split = split_instances(check.ids, min_points, max_instances)
+    ids = [i for i, _ in split.groups]
+    assert ids == sorted(set(ids)) and len(ids) <= max_instances
+    assert len(ids) + split.skipped_small + split.skipped_cap == len(set(check.ids.tolist()))
+    used = np.concatenate([ix for _, ix in split.groups]) if ids else np.zeros(0, int)
+    assert len(used) == len(set(used.tolist()))  # disjoint groups
+    for instance, index in split.groups:
+        assert len(index) >= min_points and (check.ids[index] == instance).all()
+
+
+def test_100000_one_point_instances_are_all_skipped_quickly():
+    """A label per point (e.g. a point id in the label field): nothing to estimate, every
+    instance counted, and the split stays O(N log N) (no per-instance Python loop)."""
+    import time
+    rng = np.random.default_rng(3)
+    n = 100_000
+    pts = rng.normal(size=(n, 3)).astype(np.float32)
+    labels = rng.permutation(n).astype(np.uint32)
+    data = np.zeros(n, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("label", "<u4")])
+    data["x"], data["y"], data["z"], data["label"] = *pts.T, labels
+    fields = [PointField(name=k, offset=4 * j, datatype=7 if k != "label" else 6, count=1)
+              for j, k in enumerate(["x", "y", "z", "label"])]
+    msg = PointCloud2(height=1, width=n, fields=fields, is_bigendian=False, point_step=16,
+                      row_step=16 * n, data=data.tobytes(), is_dense=True)
+    t0 = time.perf_counter()
+    out = cloud_to_xyz(msg, field="label")
+    split = split_instances(check_labels(out.values).ids, min_points=32, max_instances=32)
+    elapsed = time.perf_counter() - t0
+    assert split.groups == [] and split.skipped_small == n and split.skipped_cap == 0
+    assert elapsed < 5.0, elapsed  # measured ~0.02 s; 5 s only catches a per-label loop
+
+
+@pytest.mark.parametrize("dtype", ["<f4", ">f8", "<i2", ">u4", "<i1", "<u1", ">i4", "<u2"])
+def test_mutated_label_values_never_escape_the_rules(dtype):
+    """Random bytes in the label (any pattern: NaN payloads, denormals, negative, huge)."""
+    rng = np.random.default_rng(int.from_bytes(dtype.encode(), "little"))
+    for _ in range(200):
+        raw = rng.integers(0, 256, size=np.dtype(dtype).itemsize * 64, dtype=np.uint8)
+        values = raw.view(dtype)
+        check = check_labels(values)
+        kept = values[check.keep].astype(np.float64)
+        assert np.array_equal(kept, check.ids.astype(np.float64))
+        assert (~check.keep).sum() == sum(check.dropped.values())

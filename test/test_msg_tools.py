@@ -8,8 +8,14 @@ import pytest
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Header
 
-from msg_tools.builders import keypoints_to_cloud, keypoints_to_markers, pose_to_msg, xyz_to_cloud
+from geometry_msgs.msg import PoseArray
+from visualization_msgs.msg import Marker
+
+from msg_tools.builders import (instance_keypoints_to_cloud, instance_markers,
+                                keypoints_to_cloud, keypoints_to_markers, pose_to_msg,
+                                poses_to_array, xyz_to_cloud)
 from msg_tools.cloud_decode import CloudFormatError, cloud_to_xyz
+from msg_tools.instances import check_labels, split_instances
 from msg_tools.rotation import matrix_to_quaternion, quaternion_to_matrix
 
 STRUCT = {PointField.INT8: "b", PointField.UINT8: "B", PointField.INT16: "h",
@@ -179,3 +185,144 @@ def test_markers_one_stable_colour_per_id():
                                                             for m in spheres_b]
     assert len(a.markers) == 20  # spheres + text labels
     assert len(keypoints_to_markers(kp, Header(), labels=False).markers) == 10
+
+
+NUMPY_OF = {PointField.INT8: np.int8, PointField.UINT8: np.uint8, PointField.INT16: np.int16,
+            PointField.UINT16: np.uint16, PointField.INT32: np.int32,
+            PointField.UINT32: np.uint32, PointField.FLOAT32: np.float32,
+            PointField.FLOAT64: np.float64}
+
+
+def labelled_cloud(points, labels, datatype, bigendian=False, label_first=True):
+    """x, y, z float32 + a label of `datatype`, packed with struct (independent of msg_tools);
+    the label before x (offset 0) or after z."""
+    size = SIZE[datatype]
+    label_off, xyz_off = (0, size) if label_first else (12, 0)
+    point_step = size + 12 + 3  # 3 bytes of padding
+    endian = ">" if bigendian else "<"
+    data = bytearray(point_step * len(points))
+    for i, (p, lab) in enumerate(zip(points, labels)):
+        base = i * point_step
+        struct.pack_into(endian + "fff", data, base + xyz_off, *map(float, p))
+        code = STRUCT[datatype]
+        struct.pack_into(endian + code, data, base + label_off,
+                         float(lab) if code in "fd" else int(lab))
+    fields = [PointField(name="label", offset=label_off, datatype=datatype, count=1)] + [
+        PointField(name=n, offset=xyz_off + 4 * k, datatype=PointField.FLOAT32, count=1)
+        for k, n in enumerate("xyz")]
+    return PointCloud2(height=1, width=len(points), fields=fields, is_bigendian=bigendian,
+                       point_step=point_step, row_step=point_step * len(points),
+                       data=bytes(data), is_dense=False)
+
+
+@pytest.mark.parametrize("datatype", list(STRUCT))
+@pytest.mark.parametrize("bigendian", [False, True])
+@pytest.mark.parametrize("label_first", [False, True])
+def test_label_field_every_datatype_and_endianness(datatype, bigendian, label_first):
+    pts = np.arange(15, dtype=np.float64).reshape(5, 3)
+    pts[2, 1] = np.nan  # this point and its label are dropped together
+    labels = [0, 3, 9, 100, 7]
+    out = cloud_to_xyz(labelled_cloud(pts, labels, datatype, bigendian, label_first),
+                       field="label")
+    np.testing.assert_array_equal(out.xyz, pts[[0, 1, 3, 4]].astype(np.float32))
+    assert out.values.dtype == np.dtype(NUMPY_OF[datatype])  # native byte order
+    np.testing.assert_array_equal(out.values, [0, 3, 100, 7])
+
+
+def test_label_field_errors_name_the_field():
+    msg = labelled_cloud(np.ones((4, 3)), [1, 1, 1, 1], PointField.UINT32)
+    with pytest.raises(CloudFormatError, match="missing instance field 'instance'"):
+        cloud_to_xyz(msg, field="instance")
+    msg.fields[0].count = 0
+    with pytest.raises(CloudFormatError, match="instance field 'label' has count 0"):
+        cloud_to_xyz(msg, field="label")
+    msg = labelled_cloud(np.ones((4, 3)), [1, 1, 1, 1], PointField.FLOAT64, label_first=False)
+    msg.fields[0].offset = msg.point_step - 4  # 8-byte label overruns the point
+    with pytest.raises(CloudFormatError, match="field 'label' .* beyond point_step"):
+        cloud_to_xyz(msg, field="label")
+    with pytest.raises(CloudFormatError, match="field 'label'"):
+        cloud_to_xyz(msg)  # every declared field is checked, read or not
+
+
+def test_xyz_to_cloud_fields_keep_their_datatype():
+    pts = np.random.default_rng(5).normal(size=(6, 3)).astype(np.float32)
+    cases = {"i8": (np.array([-3, 1, 2, 3, 4, 5], np.int8), PointField.INT8),
+             "u2": (np.arange(6, dtype=np.uint16), PointField.UINT16),
+             "u4": (np.arange(6, dtype=np.uint32) * 1000, PointField.UINT32),
+             "f8": (np.linspace(0, 1, 6), PointField.FLOAT64),
+             "i64": (np.arange(6), PointField.INT32),  # numpy's default int, narrowed
+             "flag": (np.array([1, 0, 1, 0, 1, 0], bool), PointField.UINT8)}
+    msg = xyz_to_cloud(pts, Header(frame_id="f"), fields={k: v for k, (v, _) in cases.items()})
+    by_name = {f.name: f for f in msg.fields}
+    raw = bytes(msg.data)
+    for name, (values, datatype) in cases.items():
+        f = by_name[name]
+        assert f.datatype == datatype and f.offset % SIZE[datatype] == 0
+        got = [struct.unpack_from("<" + STRUCT[datatype], raw, i * msg.point_step + f.offset)[0]
+               for i in range(6)]
+        np.testing.assert_array_equal(got, values.astype(np.float64))
+        np.testing.assert_array_equal(cloud_to_xyz(msg, field=name).values, values)
+    np.testing.assert_array_equal(cloud_to_xyz(msg).xyz, pts)
+    with pytest.raises(ValueError, match="do not fit"):
+        xyz_to_cloud(pts, Header(), fields={"label": np.array([0, 1, 2, 3, 4, 2 ** 40])})
+    with pytest.raises(ValueError, match="5 values for 6 points"):
+        xyz_to_cloud(pts, Header(), fields={"label": np.arange(5, dtype=np.uint32)})
+
+
+def test_check_labels_drops_unusable_values_and_counts_them():
+    values = np.array([0, 1.0, 2.5, np.nan, -1.0, np.inf, 4294967295.0, 4294967296.0, 7.0])
+    check = check_labels(values.astype(np.float64))
+    assert check.ids.dtype == np.int64
+    np.testing.assert_array_equal(check.ids, [0, 1, 4294967295, 7])
+    np.testing.assert_array_equal(check.keep, [1, 1, 0, 0, 0, 0, 1, 0, 1])
+    assert check.dropped == {"nonfinite": 2, "fractional": 1, "out_of_range": 2}
+    ints = check_labels(np.array([-1, 0, 5, 127], np.int8))
+    np.testing.assert_array_equal(ints.ids, [0, 5, 127])
+    assert ints.dropped == {"nonfinite": 0, "fractional": 0, "out_of_range": 1}
+    big = check_labels(np.array([4294967295, 0], np.uint32))
+    np.testing.assert_array_equal(big.ids, [4294967295, 0])
+
+
+def test_split_instances_skips_small_caps_by_size_and_sorts_by_id():
+    ids = np.array([9] * 5 + [2] * 40 + [7] * 40 + [4] * 60 + [1] * 3 + [9] * 35)
+    rng = np.random.default_rng(0)
+    perm = rng.permutation(len(ids))
+    shuffled = ids[perm]
+    split = split_instances(shuffled, min_points=10, max_instances=3)
+    # 1 (3 points) is small; of 9 (40), 2 (40), 7 (40), 4 (60) the cap keeps 4 and, among
+    # the 40-point ties, the lower ids 2 and 7; output in ascending id.
+    assert [i for i, _ in split.groups] == [2, 4, 7]
+    assert split.skipped_small == 1 and split.skipped_cap == 1
+    for instance, index in split.groups:
+        assert (shuffled[index] == instance).all()
+        assert len(index) == (ids == instance).sum()
+        assert (np.diff(index) > 0).all()  # the cloud's own point order
+    assert split_instances(np.zeros(0, np.int64), 10, 3) == ([], 0, 0)
+
+
+def test_instance_keypoint_cloud_poses_and_markers():
+    kp = np.arange(2 * 10 * 3, dtype=np.float64).reshape(2, 10, 3) / 9.0
+    header = Header(frame_id="cam")
+    msg = instance_keypoints_to_cloud(kp, [3, 4294967295], header)
+    assert [f.name for f in msg.fields] == ["x", "y", "z", "id", "instance"]
+    assert msg.fields[4].datatype == PointField.UINT32 and msg.point_step == 20
+    assert msg.width == 20 and msg.header.frame_id == "cam"
+    rows = [struct.unpack_from("<fffII", bytes(msg.data), 20 * i) for i in range(20)]
+    assert [r[3] for r in rows] == list(range(10)) * 2
+    assert [r[4] for r in rows] == [3] * 10 + [4294967295] * 10
+    np.testing.assert_allclose(cloud_to_xyz(msg).xyz, kp.reshape(-1, 3), rtol=1e-6)
+    empty = instance_keypoints_to_cloud(np.zeros((0, 10, 3)), [], header)
+    assert empty.width == 0 and len(empty.data) == 0 and len(empty.fields) == 5
+
+    poses = poses_to_array([(np.eye(3), np.array([1.0, 2, 3])),
+                            (np.diag([1.0, -1, -1]), np.zeros(3))], header)
+    assert isinstance(poses, PoseArray) and poses.header.frame_id == "cam"
+    assert poses.poses[0].position.z == 3.0 and poses.poses[0].orientation.w == 1.0
+    assert abs(poses.poses[1].orientation.x) == 1.0
+
+    markers = instance_markers(kp, [3, 8], header).markers
+    assert markers[0].action == Marker.DELETEALL
+    spheres = [m for m in markers[1:] if m.type == Marker.SPHERE]
+    assert sorted({m.ns for m in spheres}) == ["sc3k_keypoints/3", "sc3k_keypoints/8"]
+    assert len(spheres) == 20 and len(markers) == 41
+    assert {m.text for m in markers if m.type == Marker.TEXT_VIEW_FACING} >= {"3:0", "8:9"}

@@ -1,8 +1,12 @@
 """keypoint_node over real DDS: started as `ros2 run` would start it (colcon install + ament
 index), fed real KeypointNet clouds."""
+import re
 import signal
 import subprocess
+import sys
 import time
+
+import yaml
 
 import numpy as np
 import pytest
@@ -11,7 +15,7 @@ from rcl_interfaces.srv import SetParameters
 from sensor_msgs.msg import PointField
 from std_srvs.srv import Trigger
 
-from conftest import KEYPOINTNET
+from conftest import KEYPOINTNET, ROOT
 from msg_tools.builders import xyz_to_cloud
 from msg_tools.cloud_decode import cloud_to_xyz
 from ros_helpers import Client, NodeProcess, colcon_install, pose_matrix, ros2_run_executable
@@ -57,10 +61,22 @@ def test_ros2_run_finds_the_installed_executable(install_env, node_exe):
     import os
     os.environ["AMENT_PREFIX_PATH"] = install_env["AMENT_PREFIX_PATH"]
     share = get_package_share_directory("sc3k_ros")
-    assert (node_exe.parent / "train").is_file()
+    # what `ros2 pkg executables sc3k_ros` lists: one name per command
+    assert sorted(p.name for p in node_exe.parent.iterdir()) == \
+        ["bench", "demo", "eval", "keypoint_node", "train"]
     assert node_exe.is_file() and os.access(node_exe, os.X_OK)
-    assert (os.path.join(share, "package.xml"))
+    assert os.path.isfile(os.path.join(share, "package.xml"))
     assert os.path.isfile(os.path.join(share, "config", "keypoint_node.yaml"))
+
+
+def test_pip_install_gets_the_sc3k_names(tmp_path):
+    """The metadata pip installs from (`pip install -e .`, make setup): the venv's bin/ gets
+    sc3k-train/-eval/-bench/-demo (what the Makefile and README call) and keypoint_node."""
+    subprocess.run([sys.executable, "setup.py", "-q", "dist_info", "--output-dir",
+                    str(tmp_path)], cwd=ROOT, check=True, capture_output=True, timeout=120)
+    text = next(tmp_path.glob("*.dist-info")).joinpath("entry_points.txt").read_text()
+    names = sorted(line.split("=")[0].strip() for line in text.splitlines() if "=" in line)
+    assert names == ["keypoint_node", "sc3k-bench", "sc3k-demo", "sc3k-eval", "sc3k-train"]
 
 
 def test_keypoints_and_pose_carry_the_input_header(live, cloud):
@@ -330,8 +346,11 @@ def test_bad_start_up_ends_with_one_clear_line(node_exe, install_env, params, ex
         node.stop()
         pytest.fail("node with a bad start-up kept running")
     rc, out, err = node.stop()
-    assert rc != 0
-    assert expected in err
+    assert rc == 1
+    assert "keypoint_node: error: " in err and expected in err  # the one stderr line
+    fatal = [line for line in err.splitlines() if "[FATAL]" in line]
+    assert fatal and "start-up failed" in fatal[0] and expected in fatal[0]  # node's logger
+    assert re.search(r"\[(doomed\.)?doomed\]", fatal[0])  # the node's own (remapped) name
     assert "Traceback" not in err
 
 
@@ -346,3 +365,169 @@ def test_sigterm_shuts_down_cleanly(node_exe, install_env, cloud):
     rc, out, err = node.stop(signal.SIGTERM)
     assert rc == 0, err
     assert "Traceback" not in err
+
+
+# --- helpers local to this file (candidates for test/ros_helpers.py) ----------------------
+def _call(client, srv_type, service: str, request, timeout: float = 10.0):
+    """One service call on the client's node, spinning until the answer (or the deadline)."""
+    srv = client.node.create_client(srv_type, service)
+    assert srv.wait_for_service(timeout_sec=timeout), f"{service} never appeared"
+    future = srv.call_async(request)
+    end = time.monotonic() + timeout
+    while not future.done() and time.monotonic() < end:
+        client.spin(0.05)
+    assert future.done(), f"{service} did not answer within {timeout} s"
+    return future.result()
+
+
+def _spin_until(client, predicate, timeout: float, step=None) -> bool:
+    """Spin (calling step() every 0.25 s, e.g. to publish) until predicate() or the deadline."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if step is not None:
+            step()
+        client.spin(0.25)
+        if predicate():
+            return True
+    return False
+
+
+class _PoseArrays:
+    """Collects PoseArray messages on `poses` by frame_id."""
+
+    def __init__(self, client):
+        from geometry_msgs.msg import PoseArray
+        self.by_frame: dict = {}
+        client.node.create_subscription(PoseArray, "poses", self._on, 50)
+
+    def _on(self, msg):
+        self.by_frame[msg.header.frame_id] = msg
+
+
+def _keypoint_rows(msg) -> np.ndarray:
+    """Keypoint cloud -> structured rows (x, y, z, id, instance), read independently."""
+    dtype = np.dtype({"names": ["x", "y", "z", "id", "instance"],
+                      "formats": ["<f4", "<f4", "<f4", "<u4", "<u4"],
+                      "offsets": [0, 4, 8, 12, 16], "itemsize": msg.point_step})
+    return np.frombuffer(bytes(msg.data), dtype)
+
+
+def test_params_file_applies_to_a_renamed_node(node_exe, install_env, tmp_path):
+    """The shipped file is keyed /**, so `-r __node:=kp2` picks it up; changes are logged."""
+    from rcl_interfaces.srv import GetParameters
+    share = install_env["AMENT_PREFIX_PATH"].split(":")[0] + "/share/sc3k_ros/config"
+    shipped = yaml.safe_load(open(share + "/keypoint_node.yaml"))
+    assert list(shipped) == ["/**"]
+    shipped["/**"]["ros__parameters"].update(num_points=512, diagnostics_period=0.2)
+    params_file = tmp_path / "kp2.yaml"
+    params_file.write_text(yaml.safe_dump(shipped))
+    proc = subprocess.Popen([str(node_exe), "--ros-args", "--params-file", str(params_file),
+                             "-r", "__node:=kp2", "-r", "__ns:=/pf"], env=install_env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    client = Client("pf_client", node_name="kp2", namespace="/pf")
+    try:
+        client.wait_for_subscriber()
+        got = _call(client, GetParameters, "/pf/kp2/get_parameters",
+                    GetParameters.Request(names=["num_points", "diag_window_sec"]))
+        assert got.values[0].integer_value == 512 and got.values[1].double_value == 10.0
+        assert _spin_until(client, lambda: client.latest_diagnostics().get("num_points")
+                           == "512", 10)  # the estimator really uses it
+        result = _call(client, SetParameters, "/pf/kp2/set_parameters", SetParameters.Request(
+            parameters=[Parameter(name="num_points", value=ParameterValue(
+                type=ParameterType.PARAMETER_INTEGER, integer_value=1024))]))
+        assert result.results[0].successful
+        assert _spin_until(client, lambda: client.latest_diagnostics().get("num_points")
+                           == "1024", 10)
+    finally:
+        client.close()
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=15)
+    assert proc.returncode == 0, err
+    info = [line for line in err.splitlines() if "parameter num_points: 512 -> 1024" in line]
+    assert info and "[INFO]" in info[0]
+
+
+@pytest.fixture(scope="module")
+def multi(node_exe, install_env):
+    """Many objects per message: instance field 'label', at most 2 instances."""
+    node = NodeProcess(node_exe, install_env, {"instance_field": "label", "max_instances": 2,
+                                               "input_reliability": "reliable",
+                                               "input_depth": 100, "diagnostics_period": 0.2,
+                                               "warn_throttle_sec": 60.0},
+                       name="multi_node", namespace="/multi")
+    client = Client("multi_client", reliable_input=True, node_name="multi_node",
+                    namespace="/multi")
+    poses = _PoseArrays(client)
+    client.wait_for_subscriber()
+    yield node, client, poses
+    client.close()
+    rc, out, err = node.stop()
+    assert "Traceback" not in err
+
+
+def _scene(cloud):
+    """Two copies of one object (labels 7 and 3), a smaller third (12, over the cap of 2),
+    a 10-point fragment (5, below min_points) and unusable labels (NaN, -1, 2.5)."""
+    offsets = {7: [2.0, 0, 0], 3: [-2.0, 1.0, 0], 12: [0, 0, 3.0]}
+    parts, labels = [], []
+    for label, t in offsets.items():
+        pts = cloud if label != 12 else cloud[:600]
+        parts.append(pts + np.array(t, np.float32))
+        labels += [label] * len(pts)
+    extra = {5: 10, np.nan: 20, -1.0: 5, 2.5: 4}
+    for label, n in extra.items():
+        parts.append(cloud[:n] + np.float32(9.0))
+        labels += [label] * n
+    return np.concatenate(parts).astype(np.float32), np.array(labels, np.float32), offsets
+
+
+def test_many_objects_one_message(multi, cloud):
+    node, client, poses = multi
+    before = _baseline(client)
+    points, labels, offsets = _scene(cloud)
+    msg = xyz_to_cloud(points, client.header("scene"), fields={"label": labels})
+    kp_msg, _ = client.exchange(msg, need_pose=False, resend=False)
+    assert _spin_until(client, lambda: "scene" in poses.by_frame, 5)
+    assert [f.name for f in kp_msg.fields] == ["x", "y", "z", "id", "instance"]
+    rows = _keypoint_rows(kp_msg)
+    assert rows["instance"].tolist() == [3] * 10 + [7] * 10  # the two largest, ascending
+    assert rows["id"].tolist() == list(range(10)) * 2
+    arr = poses.by_frame["scene"]
+    assert arr.header.stamp == msg.header.stamp and len(arr.poses) == 2
+    # the same object moved by a translation: same keypoints and pose, moved by it
+    kp3 = np.c_[rows["x"], rows["y"], rows["z"]][:10].astype(np.float64)
+    kp7 = np.c_[rows["x"], rows["y"], rows["z"]][10:].astype(np.float64)
+    np.testing.assert_allclose(kp7 - kp3, np.broadcast_to(np.subtract(offsets[7], offsets[3]),
+                                                          (10, 3)), atol=2e-3)
+    p3, p7 = (np.array([p.position.x, p.position.y, p.position.z]) for p in arr.poses)
+    np.testing.assert_allclose(p7 - p3, np.subtract(offsets[7], offsets[3]), atol=2e-3)
+    assert "scene" not in client.poses  # multi-object mode: nothing on `pose`
+    after = _counts_after(client, before.get("received", 0) + 1)
+    delta = {k: after.get(k, 0) - before.get(k, 0) for k in after}
+    assert delta["instances_processed"] == 2 and delta["instances_skipped_cap"] == 1
+    assert delta["instances_skipped_small"] == 1
+    assert delta["label_dropped_nonfinite"] == 20 and delta["label_dropped_out_of_range"] == 5
+    assert delta["label_dropped_fractional"] == 4 and delta["rejected"] == 0
+    diag = client.latest_diagnostics()
+    assert diag["last_instances"] == "3,7" and float(diag["instance_3_residual"]) >= 0
+
+
+def test_objects_all_too_small_publish_empty_outputs_and_bad_labels_are_rejected(multi, cloud):
+    node, client, poses = multi
+    before = _baseline(client)
+    n = 5000  # one point per instance
+    msg = xyz_to_cloud(np.resize(cloud, (n, 3)), client.header("dust"),
+                       fields={"label": np.arange(n, dtype=np.uint32)})
+    kp_msg, _ = client.exchange(msg, need_pose=False, resend=False)
+    assert _spin_until(client, lambda: "dust" in poses.by_frame, 5)
+    assert kp_msg.width == 0 and len(poses.by_frame["dust"].poses) == 0
+    nan_labels = xyz_to_cloud(cloud, client.header("nan"),
+                              fields={"label": np.full(len(cloud), np.nan, np.float32)})
+    no_field = xyz_to_cloud(cloud, client.header("nofield"))
+    client.pub.publish(nan_labels)
+    client.pub.publish(no_field)
+    after = _counts_after(client, before.get("received", 0) + 3)
+    delta = {k: after.get(k, 0) - before.get(k, 0) for k in after}
+    assert delta["instances_skipped_small"] == n and delta["processed"] == 1
+    assert delta["rejected_label"] == 1 and delta["rejected_format"] == 1
+    assert node.alive()

@@ -1,0 +1,140 @@
+"""keypoint_node's health: a sliding window of what happened to each cloud, and the pure
+decision of the diagnostics level and message from it (no ROS here; the node publishes).
+
+Levels (the worst one wins; the message lists every condition found, worst first):
+  ERROR  internal errors in the window, or NONFINITE_ERROR_COUNT or more non-finite results;
+  WARN   no input for diag_stale_input_sec (also when no cloud ever arrived), the rejected or
+         dropped share of the window's clouds above its ratio, p95 latency above the budget;
+  OK     "ok".
+"""
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+OK, WARN, ERROR = 0, 1, 2
+# "Repeated" non-finite results: one can be a freak cloud, three in a window are a fault.
+NONFINITE_ERROR_COUNT = 3
+_MAX_EVENTS = 200_000  # bounds memory whatever the input rate and window
+
+
+@dataclass(frozen=True)
+class Thresholds:
+    stale_input_sec: float = 5.0  # 0 = off
+    window_sec: float = 10.0
+    reject_warn_ratio: float = 0.5  # 1 = off
+    drop_warn_ratio: float = 0.5  # 1 = off
+    latency_budget_ms: float = 250.0  # 0 = off
+
+    @classmethod
+    def from_parameters(cls, p: dict) -> "Thresholds":
+        return cls(p["diag_stale_input_sec"], p["diag_window_sec"], p["diag_reject_warn_ratio"],
+                   p["diag_drop_warn_ratio"], p["diag_latency_budget_ms"])
+
+
+class Summary(NamedTuple):
+    """What happened in the last window_sec seconds."""
+    window_sec: float
+    received: int
+    rejected: dict  # reason -> count (format, input, label, nonfinite, internal_error, ...)
+    dropped: int
+    latency_p95_ms: float | None  # None: nothing processed in the window
+    since_input_sec: float  # seconds since the last cloud (since start if none arrived)
+    ever_received: bool
+    last_error: str  # the newest internal error's text, "" if none in the window
+
+
+def _pct(part: int, whole: int) -> str:
+    return f"{100.0 * part / whole:.0f}%"
+
+
+def assess(s: Summary, t: Thresholds) -> tuple[int, str]:
+    """(level, message) for a window summary; pure, so every branch is unit-tested."""
+    found = []  # (level, text)
+    errors = s.rejected.get("internal_error", 0)
+    if errors:
+        found.append((ERROR, f"{errors} internal error{'s' * (errors > 1)} over the last "
+                             f"{s.window_sec:g} s (last: {s.last_error})"))
+    nonfinite = s.rejected.get("nonfinite", 0)
+    if nonfinite >= NONFINITE_ERROR_COUNT:
+        found.append((ERROR, f"{nonfinite} non-finite results over the last {s.window_sec:g} s"))
+    if t.stale_input_sec > 0 and s.since_input_sec > t.stale_input_sec:
+        found.append((WARN, f"no input for {s.since_input_sec:.1f} s" if s.ever_received
+                      else f"no input since start ({s.since_input_sec:.1f} s)"))
+    n_rejected = sum(s.rejected.values())
+    if s.received and n_rejected / s.received > t.reject_warn_ratio:
+        reasons = ", ".join(f"{k}: {v}" for k, v in sorted(s.rejected.items(),
+                                                           key=lambda kv: -kv[1]))
+        found.append((WARN, f"{_pct(n_rejected, s.received)} of clouds rejected over the last "
+                            f"{s.window_sec:g} s ({reasons})"))
+    if s.received and s.dropped / s.received > t.drop_warn_ratio:
+        found.append((WARN, f"{_pct(s.dropped, s.received)} of clouds dropped over the last "
+                            f"{s.window_sec:g} s (inference slower than the input)"))
+    if (t.latency_budget_ms > 0 and s.latency_p95_ms is not None
+            and s.latency_p95_ms > t.latency_budget_ms):
+        found.append((WARN, f"latency p95 {s.latency_p95_ms:.1f} ms over the last "
+                            f"{s.window_sec:g} s exceeds the {t.latency_budget_ms:g} ms budget"))
+    if not found:
+        return OK, "ok"
+    found.sort(key=lambda lt: -lt[0])  # stable: same-level conditions keep the order above
+    return found[0][0], "; ".join(text for _, text in found)
+
+
+class HealthWindow:
+    """Thread-safe record of per-cloud outcomes with their times (monotonic seconds)."""
+
+    def __init__(self, clock=time.monotonic):
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._events: deque = deque(maxlen=_MAX_EVENTS)  # (time, kind, detail)
+        self._started = clock()
+        self._last_input: float | None = None
+
+    def received(self) -> None:
+        now = self._clock()
+        with self._lock:
+            self._last_input = now
+            self._events.append((now, "received", None))
+
+    def rejected(self, reason: str, detail: str = "") -> None:
+        with self._lock:
+            self._events.append((self._clock(), "rejected", (reason, detail)))
+
+    def dropped(self) -> None:
+        with self._lock:
+            self._events.append((self._clock(), "dropped", None))
+
+    def processed(self, latency_ms: float) -> None:
+        with self._lock:
+            self._events.append((self._clock(), "processed", float(latency_ms)))
+
+    def summary(self, window_sec: float) -> Summary:
+        """The last window_sec seconds; older events are forgotten."""
+        now = self._clock()
+        with self._lock:
+            while self._events and self._events[0][0] < now - window_sec:
+                self._events.popleft()
+            events = list(self._events)
+            last_input = self._last_input
+        received, dropped, rejected, latencies, last_error = 0, 0, {}, [], ""
+        for _, kind, detail in events:
+            if kind == "received":
+                received += 1
+            elif kind == "dropped":
+                dropped += 1
+            elif kind == "processed":
+                latencies.append(detail)
+            else:
+                reason, text = detail
+                rejected[reason] = rejected.get(reason, 0) + 1
+                if reason == "internal_error":
+                    last_error = text
+        p95 = float(np.percentile(latencies, 95)) if latencies else None
+        since = now - (last_input if last_input is not None else self._started)
+        return Summary(window_sec, received, rejected, dropped, p95, since,
+                       last_input is not None, last_error)
