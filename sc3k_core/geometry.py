@@ -81,6 +81,15 @@ def geodesic_angle(R1: torch.Tensor, R2: torch.Tensor) -> torch.Tensor:
     return torch.arccos(cos)
 
 
+def rotation_angle_deg(R1: np.ndarray, R2: np.ndarray | None = None) -> np.ndarray:
+    """Geodesic angle in degrees of rotations R1 (..., 3, 3), or between R1 and R2
+    (broadcast); numpy, for evaluation, tracking and tests."""
+    R1 = np.asarray(R1, np.float64)
+    trace = np.trace(R1, axis1=-2, axis2=-1) if R2 is None else \
+        np.einsum("...ij,...ij->...", R1, np.asarray(R2, np.float64))
+    return np.degrees(np.arccos(np.clip((trace - 1.0) / 2.0, -1.0, 1.0)))
+
+
 def chordal_pose_angle(R_est: torch.Tensor, R_true: torch.Tensor) -> torch.Tensor:
     """The paper's pose distance 2 arcsin(||R_est - R_true||_F / (2 sqrt 2)), (B,3,3) -> (B,).
 

@@ -1,10 +1,12 @@
 """sc3k-bench: every speed figure of the product, measured side by side in one run.
 
-Core (no ROS graph): network forward latency and throughput per architecture, training step,
-decimation, estimator end to end, FLOPs vs the machine's matmul peak. Node (real DDS): publish ->
-keypoints received for several cloud sizes, the sustained rate at 30 Hz input, peak RSS.
-`--soak-minutes M` runs the live node at 30 Hz for M minutes and reports RSS growth and
-latency drift. Writes bench.json and bench.md to --out.
+Core (no ROS graph, sc3k_core.bench): network forward latency and throughput per architecture,
+training step, decimation, estimator end to end, FLOPs vs the machine's matmul peak. Node (real
+DDS, sc3k_ros.harness): publish -> keypoints received for several cloud sizes (each condition
+warmed up, then measured in interleaved repeats), the sustained rate at 30 Hz input, peak RSS,
+torch threads 1 vs 2, batched multi-object input (publish -> poses). `--stream`: a turntable
+stream of partial views. `--soak-minutes M` runs the live node at 30 Hz for M minutes and
+reports RSS growth and latency drift. Writes bench.json, bench.md and scaling.png to --out.
 """
 from __future__ import annotations
 
@@ -12,154 +14,294 @@ import argparse
 import json
 import os
 import platform
-import random
-import signal
-import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
 from sc3k_core import bench as core
+from sc3k_core import bench_report
 from sc3k_core.checkpoint import CheckpointError
+from sc3k_ros.demo import SAMPLES
+from sc3k_core.streams import stream_pose_errors, turntable_views
+from sc3k_ros.harness import LiveNode, pose_matrix, shutdown_ros
+
+MULTI_COUNTS = (1, 4, 10, 20)
+MULTI_TARGET_P50_MS = 60.0  # issue 11: 10 objects in one message (reported, not asserted)
 
 
-class NodeHarness:
-    """keypoint_node in its own process plus a publishing / receiving client."""
-
-    def __init__(self, model: str | None, params: dict | None = None):
-        import rclpy
-        from rclpy.node import Node
-        from rclpy.qos import QoSProfile, QoSReliabilityPolicy
-        from sensor_msgs.msg import PointCloud2
-        # Reliable input: with Fast DDS's default 512 KB shared-memory segment, best-effort
-        # samples of 50k+ point clouds travel as UDP fragments and many are lost, which would
-        # measure the transport's losses instead of the node.
-        args = [sys.executable, "-m", "sc3k_ros.keypoint_node", "--ros-args",
-                "-p", "publish_markers:=false", "-p", "diagnostics_period:=0.5",
-                "-p", "input_reliability:=reliable"]
-        if model:
-            args += ["-p", f"model_path:={model}"]
-        for k, v in (params or {}).items():  # e.g. threads; the node's defaults otherwise
-            args += ["-p", f"{k}:={v}"]
-        self.proc = subprocess.Popen(args, stderr=subprocess.PIPE, text=True)
-        if not rclpy.ok():
-            rclpy.init()
-        self.rclpy = rclpy
-        self.node = Node("sc3k_bench_client")
-        self.received: dict = {}
-        self.diag: dict = {}
-        self.node.create_subscription(PointCloud2, "keypoints", self._on_kp, 100)
-        from diagnostic_msgs.msg import DiagnosticArray
-        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 10)
-        self.pub = self.node.create_publisher(
-            PointCloud2, "cloud_in", QoSProfile(depth=1, reliability=QoSReliabilityPolicy.RELIABLE))
-        end = time.monotonic() + 60
-        while self.pub.get_subscription_count() == 0:
-            if self.proc.poll() is not None:
-                raise RuntimeError("keypoint_node exited: " + self.proc.stderr.read().strip())
-            if time.monotonic() > end:
-                raise RuntimeError("keypoint_node did not subscribe within 60 s")
-            rclpy.spin_once(self.node, timeout_sec=0.1)
-        import psutil
-        self.ps = psutil.Process(self.proc.pid)
-
-    def _on_kp(self, msg):
-        self.received[msg.header.frame_id] = time.perf_counter()
-
-    def _on_diag(self, msg):
-        for s in msg.status:
-            if s.name.startswith("keypoint_node"):
-                self.diag = {kv.key: kv.value for kv in s.values}
-
-    def rss_mb(self) -> float:
-        return self.ps.memory_info().rss / 2 ** 20
-
-    def message(self, pts: np.ndarray, frame: str):
-        from std_msgs.msg import Header
-
-        from msg_tools.builders import xyz_to_cloud
-        h = Header(frame_id=frame)
-        h.stamp = self.node.get_clock().now().to_msg()
-        return xyz_to_cloud(pts, h)
-
-    def round_trip(self, msg, timeout: float = 3.0) -> float | None:
-        frame = msg.header.frame_id
-        t0 = time.perf_counter()
-        self.pub.publish(msg)
-        while time.perf_counter() - t0 < timeout:
-            self.rclpy.spin_once(self.node, timeout_sec=0.001)
-            if frame in self.received:
-                return self.received.pop(frame) - t0
-        return None
-
-    def round_trips(self, pts: np.ndarray, count: int, tag: str) -> dict:
-        """count clouds one at a time -> latency summary of the answered ones, plus `lost`."""
-        lat = [t for i in range(count)
-               if (t := self.round_trip(self.message(pts, f"{tag}_{i}"))) is not None]
-        return dict(core.summarize(lat) if lat else {}, lost=count - len(lat))
-
-    def stream(self, pts: np.ndarray, rate_hz: float, seconds: float, tag: str) -> dict:
-        """Publish at rate_hz for seconds; -> latencies of answered clouds, counts, RSS."""
-        period = 1.0 / rate_hz
-        sent_at, latencies, rss = {}, [], []
-        msgs = [self.message(pts, f"{tag}_{i}") for i in range(int(seconds * rate_hz))]
-        start = time.perf_counter()
-        for i, msg in enumerate(msgs):
-            target = start + i * period
-            while time.perf_counter() < target:
-                self.rclpy.spin_once(self.node, timeout_sec=max(0.0, min(0.002,
-                                     target - time.perf_counter())))
-            sent_at[msg.header.frame_id] = time.perf_counter()
-            self.pub.publish(msg)
-            if i % int(rate_hz) == 0:
-                rss.append(self.rss_mb())
-        drain = time.perf_counter() + 1.0
-        while time.perf_counter() < drain:
-            self.rclpy.spin_once(self.node, timeout_sec=0.01)
-        elapsed = time.perf_counter() - start
-        for frame, t in list(self.received.items()):
-            if frame in sent_at:
-                latencies.append(t - sent_at[frame])
-                del self.received[frame]
-        return {"sent": len(msgs), "answered": len(latencies),
-                "processed_per_s": len(latencies) / (elapsed - 1.0),
-                "latency": core.summarize(latencies) if latencies else None,
-                "rss_mb": rss}
-
-    def close(self):
-        self.node.destroy_node()
-        self.proc.send_signal(signal.SIGINT)
-        try:
-            self.proc.wait(15)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
+def sample_clouds() -> list[np.ndarray]:
+    """The bundled real KeypointNet test-split bathtubs."""
+    from sc3k_core.data import read_cloud_file
+    return [read_cloud_file(p) for p in sorted(SAMPLES.glob("*.pcd"))]
 
 
 def surface_cloud(n: int, seed: int = 0) -> np.ndarray:
     """A real KeypointNet bathtub resampled to n points on its surface (jittered copies)."""
-    from sc3k_ros.demo import SAMPLES
     from sc3k_core.augment import dense_resample
-    from sc3k_core.data import read_cloud_file
-    base = read_cloud_file(sorted(SAMPLES.glob("*.pcd"))[0])
-    return dense_resample(base, n, 0.003, np.random.default_rng(seed))
+    return dense_resample(sample_clouds()[0], n, 0.003, np.random.default_rng(seed))
 
 
-def run(args) -> dict:
+# --- one measurement protocol for every node condition --------------------------------------
+def latency(answer) -> float | None:
+    return None if answer is None else answer.latency_s
+
+
+def measure_blocks(conditions: dict, count: int, repeats: int, warmup: int) -> dict:
+    """conditions: name -> fn() returning seconds or None (no answer). Every condition is
+    warmed up first, then measured as `repeats` interleaved blocks of `count` (A B C A B C...),
+    so slow drift of the machine shows up as each condition's spread, not as a difference
+    between conditions. -> name -> core.summarize_repeats(...)."""
+    for fn in conditions.values():
+        for _ in range(warmup):
+            fn()
+    blocks = {name: [] for name in conditions}
+    lost = dict.fromkeys(conditions, 0)
+    for _ in range(repeats):
+        for name, fn in conditions.items():
+            block = [t for _ in range(count) if (t := fn()) is not None]
+            lost[name] += count - len(block)
+            blocks[name].append(block)
+    return {name: core.summarize_repeats(blocks[name], lost[name]) for name in conditions}
+
+
+def node_params(args, **extra) -> dict:
+    params = {"device": args.device, "publish_markers": False, "diagnostics_period": 0.5}
+    if args.threads:
+        params["threads"] = args.threads
+    if args.model:
+        params["model_path"] = args.model
+    return {**params, **extra}
+
+
+def protocol(args, count: int) -> dict:
+    return {"warmup_per_condition": args.warmup, "repeats": args.node_repeats,
+            "per_repeat": count, "order": "interleaved blocks"}
+
+
+# --- the live node: round trips, 30 Hz, RSS, soak ---------------------------------------------
+def bench_node(args, clouds: dict, quick: bool) -> dict:
+    count = 3 if quick else args.repeats
+    # depth 1: a reliable keep-last-1 writer, as the node's own input queue (newest wins)
+    with LiveNode(node_params(args), client_name="sc3k_bench_client", depth=1) as live:
+        c = live.client
+        out = {"rss_mb_start": live.process.rss_mb(), "protocol": protocol(args, count)}
+        msgs = {name: cloud_message(pts) for name, pts in clouds.items()}
+        out["round_trip"] = measure_blocks(
+            {name: (lambda m=m, tag=f"rt_{name}": latency(c.round_trip(m, tag)))
+             for name, m in msgs.items()}, count, args.node_repeats, args.warmup)
+        size = "2048" if quick else "50000"
+        seconds = 2.0 if quick else args.stream_seconds
+        out["stream_30hz"] = dict(stream_at(live, clouds[size], 30.0, seconds, "s30"), cloud=size)
+        out["diagnostics"] = c.diagnostics_after_all_received()
+        out["rss_mb_peak"] = max(out["stream_30hz"]["rss_mb"] + [live.process.rss_mb()])
+        if args.soak_minutes:
+            out["soak"] = soak(live, clouds["2048"], args.soak_minutes)
+    if not quick:  # the node's thread default, justified side by side
+        out["threads_compare"] = bench_threads(args, clouds["50000"])
+    return out
+
+
+def cloud_message(pts: np.ndarray, fields: dict | None = None):
+    from std_msgs.msg import Header
+
+    from msg_tools.builders import xyz_to_cloud
+    return xyz_to_cloud(pts, Header(), fields=fields) if fields else xyz_to_cloud(pts, Header())
+
+
+def stream_at(live: LiveNode, pts: np.ndarray, rate_hz: float, seconds: float, tag: str) -> dict:
+    """Publish one cloud (fresh frame_ids) at rate_hz for seconds: latencies, rate, RSS."""
+    c = live.client
+    msgs = [c.restamp(cloud_message(pts), tag) for _ in range(int(seconds * rate_hz))]
+    rss = []
+    res = c.stream(msgs, rate_hz, on_tick=lambda i: rss.append(live.process.rss_mb())
+                   if i % int(rate_hz) == 0 else None)
+    lat = res.latencies_s()
+    return {"sent": res.sent, "answered": res.answered, "processed_per_s": res.rate_hz(),
+            "latency": core.summarize(lat) if lat else None, "rss_mb": rss}
+
+
+def bench_threads(args, pts: np.ndarray) -> dict:
+    """Nodes with 1 and 2 torch threads alive side by side (own namespaces), their 50k-point
+    round trips measured in interleaved blocks, then a 30 Hz stream each."""
+    lives = {}
+    try:
+        for t in (1, 2):
+            lives[str(t)] = LiveNode(node_params(args, threads=t), namespace=f"/thr{t}",
+                                     client_name=f"sc3k_bench_thr{t}", depth=1)
+        msgs = {t: cloud_message(pts) for t in lives}
+        rts = measure_blocks({t: (lambda lv=lv, m=msgs[t], tag=f"thr{t}":
+                                  latency(lv.client.round_trip(m, tag)))
+                              for t, lv in lives.items()},
+                             args.repeats, args.node_repeats, args.warmup)
+        out = {}
+        for t, lv in lives.items():
+            s = stream_at(lv, pts, 30.0, args.stream_seconds, f"thr{t}_s")
+            out[t] = {"round_trip": rts[t], "stream_processed_per_s": s["processed_per_s"],
+                      "stream_p99_ms": (s["latency"] or {}).get("p99_ms")}
+        return out
+    finally:
+        for lv in lives.values():
+            lv.close()
+
+
+def soak(live: LiveNode, pts: np.ndarray, minutes: float) -> dict:
+    """30 Hz for `minutes`, stats per minute: RSS growth and p99 latency drift."""
+    per_minute = []
+    for m in range(int(np.ceil(minutes))):
+        r = stream_at(live, pts, 30.0, 60.0 if minutes >= 1 else 60.0 * minutes, f"soak{m}")
+        per_minute.append({"minute": m + 1, "answered": r["answered"], "sent": r["sent"],
+                           "p50_ms": r["latency"]["p50_ms"], "p99_ms": r["latency"]["p99_ms"],
+                           "rss_mb": r["rss_mb"][-1]})
+        print(f"soak minute {m + 1}: {per_minute[-1]}", flush=True)
+    first, last = per_minute[0], per_minute[-1]
+    return {"per_minute": per_minute, "node_alive": live.process.alive(),
+            "rss_growth_pct": 100.0 * (last["rss_mb"] - first["rss_mb"]) / first["rss_mb"],
+            "p99_last_over_first": last["p99_ms"] / first["p99_ms"]}
+
+
+# --- batched multi-object input: one message, many objects, publish -> poses ------------------
+def object_scene(n_objects: int, points_each: int, rng: np.random.Generator
+                 ) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+    """n real bathtubs (the bundled samples in turn), each resampled to points_each points on
+    its surface, randomly rotated and placed at its own grid offset 1.5 object sizes apart,
+    points shuffled so instances interleave as in a segmented scan.
+    -> (points (n*m, 3) float32, labels (n*m,) uint32 with ids 1..n, the n objects' clouds)."""
+    from sc3k_core.augment import dense_resample
+    from sc3k_core.geometry import random_rotations
+    bases = sample_clouds()
+    side = int(np.ceil(np.sqrt(n_objects)))
+    objects = []
+    for i in range(n_objects):
+        pts = dense_resample(bases[i % len(bases)], points_each, 0.003, rng)
+        offset = np.array([1.5 * (i % side), 1.5 * (i // side), 3.0])  # 3 m in front
+        objects.append((pts @ random_rotations(1, "so3", rng)[0].T + offset).astype(np.float32))
+    labels = np.repeat(np.arange(1, n_objects + 1, dtype=np.uint32), points_each)
+    order = rng.permutation(len(labels))
+    return np.concatenate(objects)[order], labels[order], objects
+
+
+def multi_conditions(multi: LiveNode, single: LiveNode, scenes: dict, wrong: dict) -> dict:
+    """name -> timed fn: each n-object message (publish -> PoseArray with n poses; other
+    counts are tallied in `wrong`), one single-object round trip (publish -> pose), and 10
+    single-object round trips one after the other (first publish -> 10th pose)."""
+    def multi_rt(n, msg):
+        def fn():
+            answer = multi.client.round_trip(msg, f"multi{n}", need=("poses",))
+            if answer is not None and len(answer.messages["poses"].poses) != n:
+                wrong[str(n)] += 1
+            return latency(answer)
+        return fn
+
+    singles = [cloud_message(obj) for obj in scenes[max(scenes)][2][:10]]
+
+    def ten_single():
+        times = [latency(single.client.round_trip(m, "single10", need=("pose",)))
+                 for m in singles]
+        return None if None in times else sum(times)
+
+    conds = {str(n): multi_rt(n, cloud_message(pts, {"label": labels}))
+             for n, (pts, labels, _) in scenes.items()}
+    conds["single"] = lambda: latency(single.client.round_trip(singles[0], "single",
+                                                               need=("pose",)))
+    if len(singles) == 10:
+        conds["ten_single"] = ten_single
+    return conds
+
+
+def bench_multi(args, quick: bool) -> dict:
+    """Batched multi-object inference over DDS (node parameter instance_field), next to the
+    single-object path in the same run. Skipped, with a note, when the node does not publish
+    `poses` (a keypoint_node without multi-object support)."""
+    counts = (1, 4, 10) if quick else MULTI_COUNTS
+    rng = np.random.default_rng(0)
+    scenes = {n: object_scene(n, 3000, rng) for n in counts}
+    count = 3 if quick else args.repeats
+    wrong = {str(n): 0 for n in counts}
+    with LiveNode(node_params(args), namespace="/single", client_name="sc3k_bench_single",
+                  depth=1) as single, \
+            LiveNode(node_params(args, instance_field="label"), namespace="/multi",
+                     client_name="sc3k_bench_multi", depth=1) as multi:
+        conds = multi_conditions(multi, single, scenes, wrong)
+        probe = multi.client.exchange(multi.client.restamp(cloud_message(
+            scenes[counts[0]][0], {"label": scenes[counts[0]][1]}), "probe"), ("poses",),
+            timeout=args.multi_probe_timeout, resend_every=1.0)
+        if probe is None:
+            return {"skipped": f"keypoint_node published no `poses` (PoseArray) within "
+                               f"{args.multi_probe_timeout:.0f} s with instance_field=label: "
+                               "this node has no multi-object input yet"}
+        res = measure_blocks(conds, count, args.node_repeats, args.warmup)
+    return multi_summary(res, counts, wrong, protocol(args, count))
+
+
+def multi_summary(res: dict, counts, wrong: dict, proto: dict) -> dict:
+    out = {"points_per_object": 3000, "protocol": proto,
+           "objects": {str(n): dict(res[str(n)], wrong_pose_count=wrong[str(n)])
+                       for n in counts},
+           "single_object": res["single"]}
+    out["per_object_p50_ms"] = {str(n): res[str(n)]["p50_ms"] / n for n in counts
+                                if "p50_ms" in res[str(n)]}
+    if "ten_single" in res and "p50_ms" in res.get("10", {}):
+        ten = res["ten_single"]
+        out["ten_single_objects"] = ten
+        out["ten_single_per_object_p50_ms"] = ten["p50_ms"] / 10
+        out["ten_in_one_message_speedup"] = ten["p50_ms"] / res["10"]["p50_ms"]
+        out["target_10_objects"] = {"p50_ms_max": MULTI_TARGET_P50_MS,
+                                    "p50_ms": res["10"]["p50_ms"],
+                                    "met": res["10"]["p50_ms"] <= MULTI_TARGET_P50_MS}
+    return out
+
+
+# --- turntable stream: a real object turning in front of a fixed camera ----------------------
+def turntable_run(args, views: list, tag: str, rate_hz: float) -> dict:
+    """A fresh node (its state: only this stream) fed the views at rate_hz; -> counts,
+    latency (publish -> pose), pose errors."""
+    with LiveNode(node_params(args, **args.stream_params), namespace=f"/{tag}",
+                  client_name=f"sc3k_bench_{tag}", depth=1) as live:
+        c = live.client
+        for _ in range(max(1, args.warmup)):  # first inference pays torch's lazy set-up
+            c.round_trip(cloud_message(views[0][0]), f"{tag}_warm", need=("pose",), timeout=30)
+        msgs = [c.restamp(cloud_message(pts), tag) for pts, _ in views]
+        res = c.stream(msgs, rate_hz, need="pose")
+        diag = c.diagnostics_after_all_received()
+    order = [k for k, m in enumerate(msgs) if m.header.frame_id in res.answers]
+    rotations = [pose_matrix(res.answers[msgs[k].header.frame_id])[0] for k in order]
+    lat = res.latencies_s()
+    return {"sent": res.sent, "answered": res.answered, "dropped": res.sent - res.answered,
+            "node_dropped": int(diag.get("dropped", -1)),
+            "latency": core.summarize(lat) if lat else None,
+            **stream_pose_errors(rotations, [views[k][1] for k in order], order,
+                                 args.lock_in)}
+
+
+def bench_turntable(args, quick: bool) -> dict:
+    """issue 10: whole and partial views of a turning object at 15 Hz, tracked over DDS."""
+    frames = 30 if quick else args.stream_frames
+    out = {"frames": frames, "rate_hz": 15.0, "deg_per_frame": 1.0, "elevation_deg": 40.0,
+           "points": 1500, "noise_sigma": 0.005, "lock_in_frame": args.lock_in,
+           "node_params": args.stream_params}
+    for variant in ("whole", "partial"):
+        views = turntable_views(sample_clouds()[0], frames, variant == "partial",
+                                np.random.default_rng(1))
+        out[variant] = turntable_run(args, views, f"turntable_{variant}", 15.0)
+    return out
+
+
+# --- the run, the report, the command ---------------------------------------------------------
+def machine(est) -> dict:
     import torch
-    from sc3k_core.estimator import KeypointEstimator
-    from sc3k_core.device import set_torch_threads
-    set_torch_threads(args.threads)
+    return {"platform": platform.platform(), "processor": platform.processor(),
+            "cpus": os.cpu_count(), "torch": torch.__version__,
+            "torch_threads": torch.get_num_threads(), "device": str(est.device)}
+
+
+def run_core(args, est, clouds: dict) -> dict:
+    """The core measurements (sc3k_core.bench) on --device."""
     quick = args.quick
-    est = KeypointEstimator(args.model or None, device=args.device)  # fails early on a bad model
     reps = 3 if quick else args.repeats
-    res = {"machine": {"platform": platform.platform(), "processor": platform.processor(),
-                       "cpus": os.cpu_count(), "torch": torch.__version__,
-                       "torch_threads": torch.get_num_threads(), "device": str(est.device)},
-           "quick": quick}
     dev = est.device  # --device: every core measurement runs there (cuda when asked)
-    res["matmul_peak_gflops"] = core.matmul_peak_flops(256 if quick else 1024, device=dev) / 1e9
+    res = {"matmul_peak_gflops": core.matmul_peak_flops(256 if quick else 1024,
+                                                        device=dev) / 1e9}
     sizes = (512, 2048) if quick else (512, 1024, 2048, 4096)
     res["network"] = {a: core.bench_network(a, sizes, reps, batch=4 if quick else 32, device=dev)
                       for a in ("paper", "fast")}
@@ -172,25 +314,9 @@ def run(args) -> dict:
                      "throughput_fast_over_paper": f["throughput_clouds_per_s"] /
                      p["throughput_clouds_per_s"]}
     if not args.skip_train_step:
-        b = 2 if quick else 32
-        res["train_step"] = {"batch_pairs": b,
-                             "fast": core.bench_train_step("fast", b, 2 if quick else 3,
-                                                           device=dev),
-                             "paper": core.bench_train_step("paper", b, 1 if quick else 2,
-                                                            device=dev)}
-        res["ratios"]["train_step_paper_over_fast"] = (res["train_step"]["paper"]["p50_ms"] /
-                                                      res["train_step"]["fast"]["p50_ms"])
-        # Without the canonicaliser and frame scorer (shared by both architectures).
-        res["train_step_plain"] = {
-            "fast": core.bench_train_step("fast", b, 2 if quick else 3, "none", dev),
-            "paper": core.bench_train_step("paper", b, 1 if quick else 2, "none", dev)}
-        res["ratios"]["train_step_plain_paper_over_fast"] = (
-            res["train_step_plain"]["paper"]["p50_ms"] / res["train_step_plain"]["fast"]["p50_ms"])
+        res.update(train_steps(quick, dev, res["ratios"]))
     dec_sizes = (10_000,) if quick else (10_000, 50_000, 200_000)
     res["decimation_to_2048"] = core.bench_decimation(dec_sizes, 2048, reps)
-    clouds = {"2048": surface_cloud(2048), "50000": surface_cloud(50_000)}
-    if not quick:
-        clouds["200000"] = surface_cloud(200_000)
     res["model_stages_2048_p50_ms"] = core.bench_model_stages(est.model, 2048, reps)
     res["estimator"] = {}
     default_settings = est.settings
@@ -198,166 +324,186 @@ def run(args) -> dict:
         est.configure(decimation=method)
         res["estimator"][method] = core.bench_estimator(est, clouds, reps)
     est.settings = default_settings
-    if not args.no_node:
-        res["node"] = bench_node(args, clouds, quick)
     return res
 
 
-def bench_node(args, clouds: dict, quick: bool) -> dict:
-    os.environ.setdefault("ROS_DOMAIN_ID", str(random.Random(os.getpid()).randint(1, 200)))
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    params = {"device": args.device, **({"threads": args.threads} if args.threads else {})}
-    h = NodeHarness(args.model, params)
-    out = {"round_trip": {}, "rss_mb_start": h.rss_mb()}
-    try:
-        for name, pts in clouds.items():
-            out["round_trip"][name] = h.round_trips(pts, 3 if quick else args.repeats,
-                                                    f"rt_{name}")
-        seconds = 2.0 if quick else args.stream_seconds
-        size = "2048" if quick else "50000"
-        out["stream_30hz"] = dict(h.stream(clouds[size], 30.0, seconds, "s30"), cloud=size)
-        time.sleep(0.6)
-        for _ in range(50):
-            h.rclpy.spin_once(h.node, timeout_sec=0.02)
-        out["diagnostics"] = h.diag
-        out["rss_mb_peak"] = max(out["stream_30hz"]["rss_mb"] + [h.rss_mb()])
-        if args.soak_minutes:
-            out["soak"] = soak(h, clouds["2048"], args.soak_minutes)
-    finally:
-        h.close()
-    if not quick:  # the node's thread default, justified side by side
-        out["threads_compare"] = {str(t): node_latency_and_rate(args, clouds["50000"], t)
-                                  for t in (1, 2)}
+def train_steps(quick: bool, dev, ratios: dict) -> dict:
+    """One training step per architecture, with and without the canonicaliser (shared by
+    both architectures); adds the paper/fast ratios to `ratios`."""
+    b = 2 if quick else 32
+    out = {"train_step": {"batch_pairs": b,
+                          "fast": core.bench_train_step("fast", b, 2 if quick else 3, device=dev),
+                          "paper": core.bench_train_step("paper", b, 1 if quick else 2,
+                                                         device=dev)},
+           "train_step_plain": {
+               "fast": core.bench_train_step("fast", b, 2 if quick else 3, "none", dev),
+               "paper": core.bench_train_step("paper", b, 1 if quick else 2, "none", dev)}}
+    ratios["train_step_paper_over_fast"] = (out["train_step"]["paper"]["p50_ms"] /
+                                            out["train_step"]["fast"]["p50_ms"])
+    ratios["train_step_plain_paper_over_fast"] = (out["train_step_plain"]["paper"]["p50_ms"] /
+                                                  out["train_step_plain"]["fast"]["p50_ms"])
     return out
 
 
-def node_latency_and_rate(args, pts: np.ndarray, threads: int) -> dict:
-    """A fresh node with `threads` torch threads: 50k-point round trip and 30 Hz stream."""
-    h = NodeHarness(args.model, {"threads": threads, "device": args.device})
+def run(args) -> dict:
+    from sc3k_core.device import set_torch_threads
+    from sc3k_core.estimator import KeypointEstimator
+    set_torch_threads(args.threads)
+    est = KeypointEstimator(args.model or None, device=args.device)  # fails early on a bad model
+    res = {"machine": machine(est), "quick": args.quick}
+    clouds = {"2048": surface_cloud(2048), "50000": surface_cloud(50_000)}
+    if not args.quick:
+        clouds["200000"] = surface_cloud(200_000)
+    if not args.no_core:
+        res.update(run_core(args, est, clouds))
     try:
-        rt = h.round_trips(pts, args.repeats, f"thr{threads}")
-        s = h.stream(pts, 30.0, args.stream_seconds, f"thr{threads}_s")
+        if not args.no_node:
+            res["node"] = bench_node(args, clouds, args.quick)
+            res["multi_object"] = bench_multi(args, args.quick)
+        if args.stream:
+            res["turntable"] = bench_turntable(args, args.quick)
     finally:
-        h.close()
-    return {"round_trip": rt,
-            "stream_processed_per_s": s["processed_per_s"],
-            "stream_p99_ms": (s["latency"] or {}).get("p99_ms")}
+        shutdown_ros()
+    return res
 
 
-def soak(h: NodeHarness, pts: np.ndarray, minutes: float) -> dict:
-    """30 Hz for `minutes`, stats per minute: RSS growth and p99 latency drift."""
-    per_minute = []
-    for m in range(int(np.ceil(minutes))):
-        r = h.stream(pts, 30.0, 60.0 if minutes >= 1 else 60.0 * minutes, f"soak{m}")
-        per_minute.append({"minute": m + 1, "answered": r["answered"], "sent": r["sent"],
-                           "p50_ms": r["latency"]["p50_ms"], "p99_ms": r["latency"]["p99_ms"],
-                           "rss_mb": r["rss_mb"][-1]})
-        print(f"soak minute {m + 1}: {per_minute[-1]}", flush=True)
-    first, last = per_minute[0], per_minute[-1]
-    return {"per_minute": per_minute, "node_alive": h.proc.poll() is None,
-            "rss_growth_pct": 100.0 * (last["rss_mb"] - first["rss_mb"]) / first["rss_mb"],
-            "p99_last_over_first": last["p99_ms"] / first["p99_ms"]}
+def _ms(d: dict | None, key: str) -> float:
+    return (d or {}).get(key, float("nan"))
+
+
+def _repeats_cells(t: dict) -> str:
+    r = t.get("repeats")
+    if not r:
+        return "| - | - |"
+    return f"| {', '.join(f'{v:.1f}' for v in r['p50_ms'])} | {r['spread_ms']:.1f} |"
+
+
+def node_markdown(nd: dict) -> list[str]:
+    """Tables of the live node: round trips with their repeats, 30 Hz, threads, soak."""
+    pr = nd.get("protocol", {})
+    L = ["", "| node over DDS: publish -> keypoints | p50 ms | p95 ms | p99 ms | lost | "
+         "p50 of each repeat (ms) | spread of p50 (ms) |", "|---|---|---|---|---|---|---|"]
+    for n, t in nd["round_trip"].items():
+        if "p50_ms" in t:
+            L.append(f"| {n} points | {t['p50_ms']:.1f} | {t['p95_ms']:.1f} | "
+                     f"{t['p99_ms']:.1f} | {t['lost']} {_repeats_cells(t)}")
+    if pr:
+        L += ["", f"Each node condition: {pr['warmup_per_condition']} warm-up round trips, "
+              f"then {pr['repeats']} interleaved blocks of {pr['per_repeat']}; the spread "
+              "(max - min of the blocks' p50) is the run-to-run noise."]
+    s, d = nd["stream_30hz"], nd.get("diagnostics", {})
+    L += ["", f"30 Hz input of {s['cloud']}-point clouds: sent {s['sent']}, answered "
+          f"{s['answered']} ({s['processed_per_s']:.1f} clouds/s), node dropped "
+          f"{d.get('dropped', '?')} stale clouds; latency p50 {_ms(s['latency'], 'p50_ms'):.1f}"
+          f" ms, p99 {_ms(s['latency'], 'p99_ms'):.1f} ms. "
+          f"Node RSS: start {nd['rss_mb_start']:.0f} MB, peak {nd['rss_mb_peak']:.0f} MB."]
+    if "threads_compare" in nd:
+        L += ["", "| node torch threads (50k points) | round trip p50 ms | p99 ms | "
+              "30 Hz: processed/s | 30 Hz: p99 ms | p50 of each repeat (ms) | spread (ms) |",
+              "|---|---|---|---|---|---|---|"]
+        for t, r in nd["threads_compare"].items():
+            rt = r["round_trip"]
+            L.append(f"| {t} | {_ms(rt, 'p50_ms'):.1f} | {_ms(rt, 'p99_ms'):.1f} | "
+                     f"{r['stream_processed_per_s']:.1f} | "
+                     f"{r['stream_p99_ms'] or float('nan'):.1f} {_repeats_cells(rt)}")
+    if "soak" in nd:
+        so = nd["soak"]
+        L += ["", f"Soak: {len(so['per_minute'])} min at 30 Hz, RSS growth "
+              f"{so['rss_growth_pct']:.2f} %, p99 last/first minute "
+              f"{so['p99_last_over_first']:.2f}x, node alive: {so['node_alive']}."]
+    return L
+
+
+def multi_markdown(mo: dict) -> list[str]:
+    if "skipped" in mo:
+        return ["", f"Multi-object benchmark skipped: {mo['skipped']}."]
+    L = ["", f"| multi-object over DDS ({mo['points_per_object']} points each): publish -> "
+         "poses | p50 ms | p95 ms | p50 per object ms | p50 of each repeat (ms) | spread (ms) |",
+         "|---|---|---|---|---|---|"]
+    rows = [(f"{n} objects in one message", t, int(n)) for n, t in mo["objects"].items()]
+    rows.append(("1 object, single-object path (-> pose)", mo["single_object"], 1))
+    if "ten_single_objects" in mo:
+        rows.append(("10 single-object round trips in a row", mo["ten_single_objects"], 10))
+    for name, t, n in rows:
+        L.append(f"| {name} | {_ms(t, 'p50_ms'):.1f} | {_ms(t, 'p95_ms'):.1f} | "
+                 f"{_ms(t, 'p50_ms') / n:.1f} {_repeats_cells(t)}")
+    if "target_10_objects" in mo:
+        tg = mo["target_10_objects"]
+        L += ["", f"10 objects in one message: p50 {tg['p50_ms']:.1f} ms (target <= "
+              f"{tg['p50_ms_max']:.0f} ms: {'met' if tg['met'] else 'not met'}); 10 "
+              "single-object round trips in a row take "
+              f"{mo['ten_in_one_message_speedup']:.2f}x as long (> 1: one message is faster)."]
+    return L
+
+
+def turntable_markdown(tt: dict) -> list[str]:
+    L = ["", f"| turntable stream ({tt['frames']} frames at {tt['rate_hz']:.0f} Hz, "
+         f"{tt['deg_per_frame']:.0f} deg/frame, camera at {tt['elevation_deg']:.0f} deg, "
+         f"{tt['points']} points, noise {tt['noise_sigma']}) | answered | dropped | "
+         "median error deg | flips (> 90 deg) | jump p95 deg | latency p50 ms | p95 ms |",
+         "|---|---|---|---|---|---|---|---|"]
+    for variant in ("whole", "partial"):
+        r = tt[variant]
+        L.append(f"| {variant} | {r['answered']}/{r['sent']} | {r['dropped']} | "
+                 f"{r.get('median_error_deg', float('nan')):.1f} | {r.get('flips', '-')} | "
+                 f"{r.get('jump_p95_deg', float('nan')):.1f} | {_ms(r['latency'], 'p50_ms'):.1f}"
+                 f" | {_ms(r['latency'], 'p95_ms'):.1f} |")
+    L += ["", f"Pose error: relative rotation against the first answered frame at or after "
+          f"frame {tt['lock_in_frame']} (lock-in), node parameters {tt['node_params'] or '{}'}."]
+    return L
 
 
 def markdown(res: dict) -> str:
-    L = [f"Machine: {res['machine']['platform']}, {res['machine']['cpus']} CPUs, torch "
-         f"{res['machine']['torch']} ({res['machine']['torch_threads']} threads), device "
-         f"{res['machine']['device']}; matmul peak {res['matmul_peak_gflops']:.1f} GFLOP/s.", ""]
-    L += ["| network forward, batch 1 | N | p50 ms | p95 ms | p99 ms |", "|---|---|---|---|---|"]
-    for arch, r in res["network"].items():
-        for n, t in r["forward_batch1"].items():
-            L.append(f"| {arch} | {n} | {t['p50_ms']:.2f} | {t['p95_ms']:.2f} | "
-                     f"{t['p99_ms']:.2f} |")
-    L += ["", "| architecture | GMAC / cloud (2048) | GFLOP/s batch 1 | GFLOP/s batch "
-          f"{res['network']['fast']['throughput_batch']} | clouds/s batched |",
-          "|---|---|---|---|---|"]
-    for arch, r in res["network"].items():
-        L.append(f"| {arch} | {r['macs_per_cloud_2048'] / 1e9:.3f} | "
-                 f"{r['achieved_gflops_batch1_2048'] or 0:.1f} | "
-                 f"{r['achieved_gflops_batch32_2048']:.1f} | {r['throughput_clouds_per_s']:.1f} |")
-    if "train_step" in res:
-        ts = res["train_step"]
-        L += ["", f"| training step ({ts['batch_pairs']} rotation pairs, all losses) | p50 ms |",
-              "|---|---|", f"| fast | {ts['fast']['p50_ms']:.0f} |",
-              f"| paper | {ts['paper']['p50_ms']:.0f} |"]
-        if "train_step_plain" in res:
-            tp = res["train_step_plain"]
-            L += [f"| fast, no canonicaliser | {tp['fast']['p50_ms']:.0f} |",
-                  f"| paper, no canonicaliser | {tp['paper']['p50_ms']:.0f} |"]
-    kn = res["kernels"]
-    L += ["", "| kernel (batch 1, same run) | p50 ms | p50 ms | ratio |", "|---|---|---|---|"]
-    for size, r in kn["pointwise_layer"].items():
-        L.append(f"| per-point layer {size}, N=2048: Conv1d vs GEMM | {r['conv1d_p50_ms']:.3f} "
-                 f"| {r['gemm_p50_ms']:.3f} | {r['conv1d_over_gemm']:.1f}x |")
-    for shape, r in kn["max_over_points"].items():
-        L.append(f"| max over points {shape}: max vs amax | {r['max_p50_ms']:.3f} | "
-                 f"{r['amax_p50_ms']:.3f} | {r['max_over_amax']:.1f}x |")
-    L += ["", "| ratio (same run) | value |", "|---|---|"]
-    L += [f"| {k} | {v:.1f}x |" for k, v in res["ratios"].items()]
-    L += ["", "| decimation to 2048 | method | p50 ms | p95 ms | p99 ms |", "|---|---|---|---|---|"]
-    for n, r in res["decimation_to_2048"].items():
-        for m, t in r.items():
-            L.append(f"| {n} points | {m} | {t['p50_ms']:.2f} | {t['p95_ms']:.2f} | "
-                     f"{t['p99_ms']:.2f} |")
-    L += ["", "| estimator end to end | decimation | p50 ms | p95 ms | p99 ms | stages p50 (ms) |",
-          "|---|---|---|---|---|---|"]
-    for method, r in res["estimator"].items():
-        for n, t in r.items():
-            stages = ", ".join(f"{k} {v:.1f}" for k, v in t["stage_p50_ms"].items()
-                               if k != "total")
-            L.append(f"| {n} points | {method} | {t['p50_ms']:.1f} | {t['p95_ms']:.1f} | "
-                     f"{t['p99_ms']:.1f} | {stages} |")
-    st = res["model_stages_2048_p50_ms"]
-    L += ["", "Bundled model forward, 2048 points, batch 1 (p50 ms): " +
-          ", ".join(f"{k.replace('_', ' ')} {v:.2f}" for k, v in st.items()) + "."]
-    L += ["", "Quality of each sampler on dense clouds: `sc3k-eval --sweeps dense` "
-          "(docs/PERFORMANCE.md)."]
+    L = bench_report.core_markdown(res) if "network" in res else \
+        [bench_report.machine_line(res)]
     if "node" in res:
-        nd = res["node"]
-        L += ["", "| node over DDS: publish -> keypoints | p50 ms | p95 ms | p99 ms | lost |",
-              "|---|---|---|---|---|"]
-        for n, t in nd["round_trip"].items():
-            if "p50_ms" in t:
-                L.append(f"| {n} points | {t['p50_ms']:.1f} | {t['p95_ms']:.1f} | "
-                         f"{t['p99_ms']:.1f} | {t['lost']} |")
-        s = nd["stream_30hz"]
-        d = nd.get("diagnostics", {})
-        L += ["", f"30 Hz input of {s['cloud']}-point clouds: sent {s['sent']}, answered "
-              f"{s['answered']} ({s['processed_per_s']:.1f} clouds/s), node dropped "
-              f"{d.get('dropped', '?')} stale clouds; latency p50 "
-              f"{(s['latency'] or {}).get('p50_ms', float('nan')):.1f} ms, p99 "
-              f"{(s['latency'] or {}).get('p99_ms', float('nan')):.1f} ms. "
-              f"Node RSS: start {nd['rss_mb_start']:.0f} MB, peak {nd['rss_mb_peak']:.0f} MB."]
-        if "threads_compare" in nd:
-            L += ["", "| node torch threads (50k points) | round trip p50 ms | p99 ms | "
-                  "30 Hz: processed/s | 30 Hz: p99 ms |", "|---|---|---|---|---|"]
-            for t, r in nd["threads_compare"].items():
-                rt = r["round_trip"]
-                L.append(f"| {t} | {rt.get('p50_ms', float('nan')):.1f} | "
-                         f"{rt.get('p99_ms', float('nan')):.1f} | "
-                         f"{r['stream_processed_per_s']:.1f} | "
-                         f"{r['stream_p99_ms'] or float('nan'):.1f} |")
-        if "soak" in nd:
-            so = nd["soak"]
-            L += ["", f"Soak: {len(so['per_minute'])} min at 30 Hz, RSS growth "
-                  f"{so['rss_growth_pct']:.2f} %, p99 last/first minute "
-                  f"{so['p99_last_over_first']:.2f}x, node alive: {so['node_alive']}."]
+        L += node_markdown(res["node"])
+    if "multi_object" in res:
+        L += multi_markdown(res["multi_object"])
+    if "turntable" in res:
+        L += turntable_markdown(res["turntable"])
     return "\n".join(L)
 
 
-def main(argv=None) -> int:
+def _node_param(text: str) -> tuple[str, str]:
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}")
+    return key, value
+
+
+def parse_args(argv=None):
     ap = argparse.ArgumentParser(prog="sc3k-bench", description=__doc__.splitlines()[0])
     ap.add_argument("--model", default="", help="checkpoint (default: bundled model)")
     ap.add_argument("--device", default="cpu", help="cpu, cuda or auto")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
-    ap.add_argument("--repeats", type=int, default=30)
+    ap.add_argument("--repeats", type=int, default=30, help="samples per condition (node: "
+                    "per repeat block)")
+    ap.add_argument("--node-repeats", type=int, default=3,
+                    help="interleaved repeat blocks of every node condition")
+    ap.add_argument("--warmup", type=int, default=3, help="untimed round trips per condition")
     ap.add_argument("--stream-seconds", type=float, default=10.0)
     ap.add_argument("--soak-minutes", type=float, default=0.0)
+    ap.add_argument("--multi-probe-timeout", type=float, default=15.0,
+                    help="seconds to wait for `poses` before skipping the multi-object bench")
+    ap.add_argument("--stream", action="store_true", help="add the turntable stream bench")
+    ap.add_argument("--stream-frames", type=int, default=200)
+    ap.add_argument("--lock-in", type=int, default=10, help="turntable: first frame evaluated")
+    ap.add_argument("--stream-param", dest="stream_params", action="append", default=[],
+                    type=_node_param, metavar="NAME=VALUE",
+                    help="keypoint_node parameter for the turntable stream (e.g. tracking=true)")
     ap.add_argument("--skip-train-step", action="store_true")
     ap.add_argument("--no-node", action="store_true", help="core only (no ROS graph)")
+    ap.add_argument("--no-core", action="store_true", help="node benchmarks only")
     ap.add_argument("--quick", action="store_true", help="tiny configuration (tests)")
     ap.add_argument("--out", default="out/bench")
     args = ap.parse_args(argv)
+    args.stream_params = dict(args.stream_params)
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
     try:
         res = run(args)
     except (CheckpointError, RuntimeError, ValueError) as exc:
@@ -368,41 +514,10 @@ def main(argv=None) -> int:
     (out / "bench.json").write_text(json.dumps(res, indent=2))
     table = markdown(res)
     (out / "bench.md").write_text(table + "\n")
-    scaling_plot(res, out / "scaling.png")
+    if "network" in res:
+        bench_report.scaling_plot(res, out / "scaling.png")
     print(table)
     return 0
-
-
-def scaling_plot(res: dict, path: Path) -> None:
-    """How cost grows with N (per architecture), K and the input cloud size."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, 3, figsize=(11, 3.2))
-    for arch, r in res["network"].items():
-        ns = [int(n) for n in r["forward_batch1"]]
-        axes[0].plot(ns, [t["p50_ms"] for t in r["forward_batch1"].values()], "o-", label=arch)
-    axes[0].set(xscale="log", yscale="log", xlabel="points N", ylabel="forward p50 (ms)",
-                title="network, batch 1")
-    axes[0].set_xticks(ns, [str(n) for n in ns])  # plain labels: log ticks overlap here
-    axes[0].minorticks_off()
-    axes[0].legend()
-    ks = res["keypoint_count_fast_2048"]
-    axes[1].plot([int(k) for k in ks], [t["p50_ms"] for t in ks.values()], "o-")
-    axes[1].set(xlabel="keypoints K", ylabel="forward p50 (ms)", title="fast network, N=2048",
-                ylim=(0, 1.3 * max(t["p50_ms"] for t in ks.values())))  # from 0: noise looks small
-    est = res["estimator"]["random_fps"]
-    axes[2].plot([int(n) for n in est], [t["p50_ms"] for t in est.values()], "o-", label="total")
-    axes[2].plot([int(n) for n in est], [t["stage_p50_ms"]["decimate"] for t in est.values()],
-                 "s--", label="decimation")
-    axes[2].set(xscale="log", xlabel="input points", ylabel="p50 (ms)",
-                title="estimator (random_fps)", ylim=(0, None))
-    axes[2].legend()
-    for ax in axes:
-        ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 if __name__ == "__main__":

@@ -8,12 +8,7 @@ picture (keypoints coloured by id over the cloud).
 from __future__ import annotations
 
 import argparse
-import os
-import random
-import signal
-import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -22,11 +17,11 @@ SAMPLES = Path(__file__).resolve().parent / "samples"
 
 
 def _angle_deg(R1: np.ndarray, R2: np.ndarray) -> float:
-    c = (np.trace(R1 @ R2.T) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+    from sc3k_core.geometry import rotation_angle_deg
+    return float(rotation_angle_deg(R1 @ R2.T))
 
 
-def main(argv=None) -> int:
+def parse_args(argv=None):
     ap = argparse.ArgumentParser(prog="sc3k-demo", description=__doc__.splitlines()[0])
     ap.add_argument("--model", default="", help="checkpoint (default: bundled model)")
     ap.add_argument("--samples", default=str(SAMPLES), help="folder of .pcd/.ply/.npy clouds")
@@ -35,106 +30,83 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="out/demo", help="folder for demo.png")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--timeout", type=float, default=60.0)
-    args = ap.parse_args(argv)
+    return ap.parse_args(argv)
 
-    os.environ.setdefault("ROS_DOMAIN_ID", str(random.Random(os.getpid()).randint(1, 200)))
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    import rclpy
-    from geometry_msgs.msg import PoseStamped
-    from rclpy.node import Node
-    from rclpy.qos import qos_profile_sensor_data
-    from sensor_msgs.msg import PointCloud2
-    from std_msgs.msg import Header
 
+def ask(live, pts: np.ndarray, frame: str, timeout: float):
+    """One cloud to the node -> (keypoints (K, 3), pose rotation (3, 3), round trip ms).
+    Re-sent every 0.5 s: the demo uses the node's default best-effort input."""
     from msg_tools.builders import xyz_to_cloud
     from msg_tools.cloud_decode import cloud_to_xyz
-    from msg_tools.rotation import quaternion_to_matrix
-    from sc3k_core.data import DataError, read_folder
-    from sc3k_core.geometry import random_rotations
-    from sc3k_core.plots import plot_keypoints
-    from sc3k_core.preprocess import decimate, normalization_of
+    from sc3k_ros.harness import pose_matrix
+    c = live.client
+    answer = c.exchange(xyz_to_cloud(pts.astype(np.float32), c.header(frame)),
+                        ("keypoints", "pose"), timeout, resend_every=0.5)
+    if answer is None:
+        raise RuntimeError(f"no answer from keypoint_node for {frame}")
+    c.forget(frame)
+    return (cloud_to_xyz(answer.messages["keypoints"]).xyz,
+            pose_matrix(answer.messages["pose"])[0], 1e3 * answer.latency_s)
 
+
+def play(live, records, args) -> list[tuple]:
+    """Each sample as is and moved (rotated, translated, noisy, decimated): the pose of the
+    untouched canonical cloud is the baseline; the moved copy's pose must differ from it by
+    the applied transform. -> rows (name, points, pose error deg, round trip ms, normalised
+    cloud, normalised keypoints)."""
+    from sc3k_core.geometry import random_rotations
+    from sc3k_core.preprocess import decimate, normalization_of
+    rng = np.random.default_rng(args.seed)
+    rows = []
+    for i, rec in enumerate(records):
+        R = random_rotations(1, "so3", rng)[0]
+        t = rng.uniform(-1.0, 1.0, 3)
+        moved = decimate(rec.points, min(args.points, len(rec.points)), "random", rng)
+        moved = moved @ R.T + t + rng.normal(0, args.noise, moved.shape)
+        _, R_canon, _ = ask(live, rec.points, f"sample{i}_canonical", args.timeout)
+        kp_moved, R_moved, latency = ask(live, moved, f"sample{i}_moved", args.timeout)
+        err = _angle_deg(R_moved @ R_canon.T, R)
+        print(f"\n{rec.name}: {len(moved)} points, rotated + translated + noise "
+              f"{args.noise}; pose error vs applied rotation {err:.2f} deg; "
+              f"round trip {latency:.0f} ms")
+        print("  keypoints (id: x y z, sensor frame):")
+        for k, p in enumerate(kp_moved):
+            print(f"    {k}: {p[0]: .4f} {p[1]: .4f} {p[2]: .4f}")
+        norm = normalization_of(moved)
+        rows.append((rec.name, len(moved), err, latency, norm.apply(moved), norm.apply(kp_moved)))
+    return rows
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    from sc3k_core.data import DataError, read_folder
+    from sc3k_core.plots import plot_keypoints
+    from sc3k_ros.harness import LiveNode, shutdown_ros
     try:
         records = read_folder(args.samples)
     except DataError as exc:
         print(f"sc3k-demo: error: {exc}", file=sys.stderr)
         return 2
-    node_cmd = [sys.executable, "-m", "sc3k_ros.keypoint_node", "--ros-args",
-                "-p", "publish_markers:=false"]
-    if args.model:
-        node_cmd += ["-p", f"model_path:={args.model}"]
-    node_proc = subprocess.Popen(node_cmd)
-    rclpy.init()
-    client = Node("sc3k_demo_player")
-    inbox: dict = {}
-    client.create_subscription(PointCloud2, "keypoints",
-                               lambda m: inbox.setdefault(m.header.frame_id, {}).update(kp=m), 10)
-    client.create_subscription(PoseStamped, "pose",
-                               lambda m: inbox.setdefault(m.header.frame_id, {}).update(pose=m), 10)
-    pub = client.create_publisher(PointCloud2, "cloud_in", qos_profile_sensor_data)
-    rng = np.random.default_rng(args.seed)
-    rows, clouds, kps, titles = [], [], [], []
-    code = 0
+    params = {"publish_markers": False, **({"model_path": args.model} if args.model else {})}
     try:
-        # The pose of the untouched canonical cloud is the baseline; each perturbed copy's pose
-        # must differ from it by the applied transform.
-        for i, rec in enumerate(records):
-            R = random_rotations(1, "so3", rng)[0]
-            t = rng.uniform(-1.0, 1.0, 3)
-            moved = decimate(rec.points, min(args.points, len(rec.points)), "random", rng)
-            moved = moved @ R.T + t + rng.normal(0, args.noise, moved.shape)
-            results = {}
-            for tag, pts in (("canonical", rec.points), ("moved", moved)):
-                frame = f"sample{i}_{tag}"
-                deadline = time.monotonic() + args.timeout
-                while frame not in inbox or len(inbox[frame]) < 2:
-                    if node_proc.poll() is not None:
-                        raise RuntimeError(f"keypoint_node exited with code {node_proc.returncode}")
-                    if time.monotonic() > deadline:
-                        raise RuntimeError(f"no answer from keypoint_node for {frame}")
-                    header = Header(frame_id=frame)
-                    header.stamp = client.get_clock().now().to_msg()
-                    sent = time.perf_counter()
-                    pub.publish(xyz_to_cloud(pts.astype(np.float32), header))
-                    end = time.monotonic() + 0.5
-                    while time.monotonic() < end and (frame not in inbox or len(inbox[frame]) < 2):
-                        rclpy.spin_once(client, timeout_sec=0.05)
-                got = inbox[frame]
-                o = got["pose"].pose.orientation
-                results[tag] = (cloud_to_xyz(got["kp"]).xyz,
-                                quaternion_to_matrix([o.w, o.x, o.y, o.z]),
-                                1e3 * (time.perf_counter() - sent))
-            kp_moved, R_moved, latency = results["moved"]
-            R_canon = results["canonical"][1]
-            err = _angle_deg(R_moved @ R_canon.T, R)
-            rows.append((rec.name, len(moved), err, latency))
-            print(f"\n{rec.name}: {len(moved)} points, rotated + translated + noise "
-                  f"{args.noise}; pose error vs applied rotation {err:.2f} deg; "
-                  f"round trip {latency:.0f} ms")
-            print("  keypoints (id: x y z, sensor frame):")
-            for k, p in enumerate(kp_moved):
-                print(f"    {k}: {p[0]: .4f} {p[1]: .4f} {p[2]: .4f}")
-            norm = normalization_of(moved)
-            clouds.append(norm.apply(moved))
-            kps.append(norm.apply(kp_moved))
-            titles.append(f"{rec.name} ({err:.1f} deg)")
-        out = plot_keypoints(clouds, kps, titles, Path(args.out) / "demo.png", up_axis=-1)
-        print("\n| sample | points | pose error (deg) | round trip (ms) |\n|---|---|---|---|")
-        for name, n, err, lat in rows:
-            print(f"| {name} | {n} | {err:.2f} | {lat:.0f} |")
-        print(f"\nmedian pose error {np.median([r[2] for r in rows]):.2f} deg; picture: {out}")
+        # The node's own log lines go to this terminal (capture=False): its error line is
+        # what a user needs when start-up fails.
+        with LiveNode(params, reliable_input=False, client_name="sc3k_demo_player",
+                      capture=False, startup_timeout=args.timeout) as live:
+            rows = play(live, records, args)
     except RuntimeError as exc:
         print(f"sc3k-demo: error: {exc}", file=sys.stderr)
-        code = 1
+        return 1
     finally:
-        node_proc.send_signal(signal.SIGINT)
-        try:
-            node_proc.wait(10)
-        except subprocess.TimeoutExpired:
-            node_proc.kill()
-        client.destroy_node()
-        rclpy.shutdown()
-    return code
+        shutdown_ros()
+    out = plot_keypoints([r[4] for r in rows], [r[5] for r in rows],
+                         [f"{r[0]} ({r[2]:.1f} deg)" for r in rows],
+                         Path(args.out) / "demo.png", up_axis=-1)
+    print("\n| sample | points | pose error (deg) | round trip (ms) |\n|---|---|---|---|")
+    for name, n, err, lat, _, _ in rows:
+        print(f"| {name} | {n} | {err:.2f} | {lat:.0f} |")
+    print(f"\nmedian pose error {np.median([r[2] for r in rows]):.2f} deg; picture: {out}")
+    return 0
 
 
 if __name__ == "__main__":

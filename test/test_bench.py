@@ -13,7 +13,8 @@ pytestmark = pytest.mark.timeout(600)
 
 def test_bench_quick_writes_json_and_markdown(tmp_path):
     code = "import sys; from sc3k_ros.bench import main; sys.exit(main(sys.argv[1:]))"
-    proc = subprocess.run([sys.executable, "-c", code, "--quick", "--out", str(tmp_path)],
+    proc = subprocess.run([sys.executable, "-c", code, "--quick", "--stream", "--out",
+                           str(tmp_path)],
                           cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
     res = json.loads((tmp_path / "bench.json").read_text())
@@ -35,5 +36,38 @@ def test_bench_quick_writes_json_and_markdown(tmp_path):
     node = res["node"]
     assert node["round_trip"]["2048"]["lost"] < 3 and node["rss_mb_peak"] > 0
     assert node["stream_30hz"]["sent"] == 60 and node["stream_30hz"]["answered"] > 0
+    # every node condition: warmed up, then 3 interleaved repeats, each repeat's p50 reported
+    assert node["protocol"]["repeats"] == 3 and node["protocol"]["warmup_per_condition"] > 0
+    for rt in node["round_trip"].values():
+        rep = rt["repeats"]
+        assert len(rep["p50_ms"]) == 3 and min(rep["p50_ms"]) > 0
+        assert rep["spread_ms"] == pytest.approx(max(rep["p50_ms"]) - min(rep["p50_ms"]))
+        assert rep["min_p50_ms"] <= rt["p50_ms"] <= rep["max_p50_ms"] or rt["lost"] > 0
     md = (tmp_path / "bench.md").read_text()
-    assert "| fast | 2048 |" in md and "node over DDS" in md
+    assert "| fast | 2048 |" in md and "node over DDS" in md and "p50 of each repeat" in md
+    _check_multi_object(res["multi_object"], md)
+    _check_turntable(res["turntable"], md)
+
+
+def _check_multi_object(mo, md):
+    if "skipped" in mo:  # a keypoint_node without multi-object input: said so, not hidden
+        assert "poses" in mo["skipped"] and "Multi-object benchmark skipped" in md
+        return
+    assert set(mo["objects"]) == {"1", "4", "10"}
+    for n, r in mo["objects"].items():
+        assert r["lost"] == 0 and r["wrong_pose_count"] == 0, (n, r)
+        assert len(r["repeats"]["p50_ms"]) == 3
+    assert mo["single_object"]["p50_ms"] > 0 and mo["ten_single_objects"]["n"] == 9
+    assert mo["per_object_p50_ms"]["10"] == pytest.approx(mo["objects"]["10"]["p50_ms"] / 10)
+    assert mo["target_10_objects"]["p50_ms_max"] == 60.0
+    assert "10 objects in one message" in md
+
+
+def _check_turntable(tt, md):
+    for variant in ("whole", "partial"):
+        r = tt[variant]
+        assert r["sent"] == 30 and r["answered"] > 0
+        assert r["answered"] + r["dropped"] == r["sent"]
+        assert r["frames_evaluated"] > 0 and 0 <= r["median_error_deg"] <= 180
+        assert r["latency"]["p50_ms"] > 0
+    assert "turntable stream" in md

@@ -1,0 +1,409 @@
+"""One harness for talking to a live keypoint_node over real DDS: the demo, sc3k-bench and the
+test suite all use it, so there is one publish-and-wait loop and one DDS set-up.
+
+- `isolate_dds()`: an own ROS_DOMAIN_ID (unless one is set) and localhost-only discovery, so
+  parallel runs on one machine or one network never talk to each other.
+- `NodeProcess`: keypoint_node as its own process (`python -m sc3k_ros.keypoint_node` or an
+  installed executable), with parameters, node name, namespace and environment.
+- `Client`: an rclpy node that publishes clouds and collects, by the input's frame_id, what
+  comes back on `keypoints`, `pose`, `poses` (PoseArray, multi-object input) and
+  `/diagnostics`; `exchange()` is the publish-and-wait loop, `stream()` publishes at a rate.
+- `LiveNode`: both together in one namespace, a context manager that shuts down cleanly.
+"""
+from __future__ import annotations
+
+import os
+import random
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from itertools import count
+from pathlib import Path
+
+import numpy as np
+
+class NodeExited(RuntimeError):
+    """The watched keypoint_node process ended while the client was waiting for it."""
+
+
+class NotReady(RuntimeError):
+    """keypoint_node did not subscribe to cloud_in in time."""
+
+
+def isolate_dds() -> None:
+    """Own DDS domain (kept if ROS_DOMAIN_ID is already set) and localhost-only discovery.
+    Must run before rclpy.init() and before any node process is started."""
+    os.environ.setdefault("ROS_DOMAIN_ID", str(random.Random(os.getpid()).randint(1, 200)))
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+
+
+def ensure_ros() -> None:
+    """isolate_dds() then rclpy.init() once per process (tests share one context)."""
+    import rclpy
+    isolate_dds()
+    if not rclpy.ok():
+        rclpy.init()
+
+
+def shutdown_ros() -> None:
+    import rclpy
+    if rclpy.ok():
+        rclpy.shutdown()
+
+
+def _param_text(value) -> str:
+    """A parameter value as `-p name:=text` wants it (YAML): bools lower case, '' quoted."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str) and value == "":
+        return "''"
+    return str(value)
+
+
+def node_command(executable: str | Path | None = None, params: dict | None = None,
+                 name: str = "", namespace: str = "") -> list[str]:
+    """argv that starts keypoint_node: the installed executable or this interpreter's module."""
+    cmd = [str(executable)] if executable else [sys.executable, "-m", "sc3k_ros.keypoint_node"]
+    cmd.append("--ros-args")
+    for key, value in (params or {}).items():
+        cmd += ["-p", f"{key}:={_param_text(value)}"]
+    if name:
+        cmd += ["-r", f"__node:={name}"]
+    if namespace:
+        cmd += ["-r", f"__ns:={namespace}"]
+    return cmd
+
+
+class NodeProcess:
+    """keypoint_node started as its own process.
+
+    With capture=True its stdout / stderr are read by two threads as they come, so a node that
+    logs a lot never blocks on a full pipe during a long benchmark; `stop()` returns them."""
+
+    def __init__(self, executable: str | Path | None = None, params: dict | None = None,
+                 name: str = "", namespace: str = "", env: dict | None = None,
+                 capture: bool = True):
+        isolate_dds()
+        env = dict(os.environ if env is None else env)
+        for key in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE"):
+            env.setdefault(key, os.environ[key])  # a given env still stays in our domain
+        self.name = name or "keypoint_node"
+        pipe = subprocess.PIPE if capture else None
+        self.proc = subprocess.Popen(node_command(executable, params, name, namespace),
+                                     env=env, stdout=pipe, stderr=pipe, text=True)
+        self._out: list[str] = []
+        self._err: list[str] = []
+        self._readers = [threading.Thread(target=self._drain, args=(stream, sink), daemon=True)
+                         for stream, sink in ((self.proc.stdout, self._out),
+                                              (self.proc.stderr, self._err)) if stream]
+        for t in self._readers:
+            t.start()
+
+    @staticmethod
+    def _drain(stream, sink: list) -> None:
+        for line in stream:
+            sink.append(line)
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def stderr_tail(self, lines: int = 5) -> str:
+        return "".join(self._err[-lines:]).strip()
+
+    def rss_mb(self) -> float:
+        import psutil
+        return psutil.Process(self.proc.pid).memory_info().rss / 2 ** 20
+
+    def stop(self, sig=None, timeout: float = 15.0) -> tuple[int, str, str]:
+        """SIGINT (or sig), wait, kill if it hangs. -> (return code, stdout, stderr)."""
+        if self.alive():
+            self.proc.send_signal(sig or signal.SIGINT)
+        try:
+            self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+        for t in self._readers:
+            t.join(timeout=5.0)
+        return self.proc.returncode, "".join(self._out), "".join(self._err)
+
+
+@dataclass
+class Answer:
+    """What came back for one published cloud: topic -> message, and the time from the (last)
+    publish to the last needed message's arrival."""
+    messages: dict
+    latency_s: float
+
+
+@dataclass
+class StreamResult:
+    """One stream(): when each frame was sent, and the answers on the awaited topic."""
+    sent_at: dict = field(default_factory=dict)      # frame_id -> perf_counter at publish
+    answers: dict = field(default_factory=dict)      # frame_id -> message
+    arrived_at: dict = field(default_factory=dict)   # frame_id -> perf_counter at arrival
+
+    @property
+    def sent(self) -> int:
+        return len(self.sent_at)
+
+    @property
+    def answered(self) -> int:
+        return len(self.answers)
+
+    def latencies_s(self) -> list[float]:
+        return [self.arrived_at[f] - self.sent_at[f] for f in self.sent_at if f in self.arrived_at]
+
+    def rate_hz(self) -> float:
+        """Answers per second over the time from the first publish to the last answer."""
+        if not self.arrived_at:
+            return 0.0
+        return self.answered / (max(self.arrived_at.values()) - min(self.sent_at.values()))
+
+
+class Client:
+    """An rclpy node that publishes clouds on `cloud_in` and collects the node's outputs by
+    the input's frame_id (`keypoints`, `poses` (PoseStamped), `pose_arrays`, `diagnostics`)."""
+
+    def __init__(self, name: str = "sc3k_client", namespace: str = "",
+                 reliable_input: bool = False, node_name: str = "keypoint_node",
+                 depth: int | None = None, diagnostics_kept: int = 2000):
+        ensure_ros()
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import PoseArray, PoseStamped
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.node import Node
+        from rclpy.qos import QoSProfile, QoSReliabilityPolicy, qos_profile_sensor_data
+        from sensor_msgs.msg import PointCloud2
+        self.node = Node(name, namespace=namespace or None)
+        # An own executor: spinning never touches rclpy's global one (or other tests' nodes).
+        self.executor = SingleThreadedExecutor()
+        self.executor.add_node(self.node)
+        self.node_name = node_name
+        self.keypoints: dict = {}
+        self.poses: dict = {}          # PoseStamped on `pose`
+        self.pose_arrays: dict = {}    # PoseArray on `poses`
+        self.inbox = {"keypoints": self.keypoints, "pose": self.poses, "poses": self.pose_arrays}
+        self.arrivals: dict[str, dict[str, float]] = {}  # frame_id -> topic -> perf_counter
+        self.diagnostics: deque = deque(maxlen=diagnostics_kept)
+        self.published = 0
+        self.process: NodeProcess | None = None  # watched while waiting, see watch()
+        self._frames = count()
+        for topic, msg_type in (("keypoints", PointCloud2), ("pose", PoseStamped),
+                                ("poses", PoseArray)):
+            self.node.create_subscription(msg_type, topic, self._collector(topic), 100)
+        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 50)
+        if reliable_input:
+            qos = QoSProfile(depth=depth or 1000, reliability=QoSReliabilityPolicy.RELIABLE)
+        else:
+            qos = qos_profile_sensor_data
+        self.pub = self.node.create_publisher(PointCloud2, "cloud_in", qos)
+
+    def _collector(self, topic: str):
+        store = self.inbox[topic]
+
+        def on_message(msg):
+            # Arrival time first: the latency must not include this callback's own work.
+            now = time.perf_counter()
+            frame = msg.header.frame_id
+            store[frame] = msg
+            self.arrivals.setdefault(frame, {})[topic] = now
+        return on_message
+
+    def _on_diagnostics(self, msg) -> None:
+        self.diagnostics.append(msg)
+
+    def watch(self, process: NodeProcess) -> None:
+        """While waiting, raise NodeExited as soon as this process ends (instead of timing out)."""
+        self.process = process
+
+    # --- spinning -------------------------------------------------------------------------
+    def _check_process(self) -> None:
+        if self.process is not None and not self.process.alive():
+            raise NodeExited(f"keypoint_node exited with code {self.process.proc.returncode}: "
+                             f"{self.process.stderr_tail() or '(no output)'}")
+
+    def spin(self, seconds: float) -> None:
+        """Service callbacks for exactly `seconds` (for windows that are the point of a test)."""
+        end = time.monotonic() + seconds
+        while (left := end - time.monotonic()) > 0:
+            self.executor.spin_once(timeout_sec=min(0.02, left))
+
+    def spin_until(self, t_perf: float) -> None:
+        """Service callbacks until perf_counter() reaches t_perf (stream slots: fine grained)."""
+        while (left := t_perf - time.perf_counter()) > 0:
+            self.executor.spin_once(timeout_sec=min(0.002, left))
+
+    def wait_for(self, predicate, timeout: float) -> bool:
+        """Spin until predicate() is true or timeout seconds pass. -> predicate()."""
+        end = time.monotonic() + timeout
+        while not predicate():
+            self._check_process()
+            left = end - time.monotonic()
+            if left <= 0:
+                return predicate()
+            self.executor.spin_once(timeout_sec=min(0.02, left))
+        return True
+
+    def wait_for_subscriber(self, timeout: float = 20.0) -> None:
+        if not self.wait_for(lambda: self.pub.get_subscription_count() > 0, timeout):
+            raise NotReady(f"keypoint_node did not subscribe to cloud_in within {timeout:.0f} s")
+
+    # --- messages -------------------------------------------------------------------------
+    def header(self, frame_id: str):
+        from std_msgs.msg import Header
+        h = Header(frame_id=frame_id)
+        h.stamp = self.node.get_clock().now().to_msg()
+        return h
+
+    def restamp(self, msg, tag: str):
+        """Give msg a fresh unique frame_id (tag_N) and stamp: one cloud can be sent many times."""
+        msg.header = self.header(f"{tag}_{next(self._frames)}")
+        return msg
+
+    def publish(self, msg) -> None:
+        self.pub.publish(msg)
+        self.published += 1
+
+    def forget(self, frame: str) -> None:
+        """Drop what is stored for frame (long runs would otherwise keep every answer)."""
+        for store in self.inbox.values():
+            store.pop(frame, None)
+        self.arrivals.pop(frame, None)
+
+    def _answered(self, frame: str, need) -> bool:
+        got = self.arrivals.get(frame, {})
+        return all(topic in got for topic in need)
+
+    def exchange(self, msg, need=("keypoints", "pose"), timeout: float = 30.0,
+                 resend_every: float | None = None) -> Answer | None:
+        """THE publish-and-wait loop: publish msg, spin until every topic in `need` has answered
+        its frame_id. resend_every: publish again after that many seconds without a full answer
+        (best-effort input may lose one). -> Answer (latency from the last publish), or None at
+        the deadline. The answer stays stored until forget(frame)."""
+        frame = msg.header.frame_id
+        self.forget(frame)
+        deadline = time.monotonic() + timeout
+        while True:
+            sent = time.perf_counter()
+            self.publish(msg)
+            wait = deadline - time.monotonic()
+            if resend_every is not None:
+                wait = min(wait, resend_every)
+            if self.wait_for(lambda: self._answered(frame, need), wait):
+                got = self.arrivals[frame]
+                return Answer({t: self.inbox[t][frame] for t in need},
+                              max(got[t] for t in need) - sent)
+            if resend_every is None or time.monotonic() >= deadline:
+                return None
+
+    def round_trip(self, msg, tag: str, need=("keypoints",), timeout: float = 5.0
+                   ) -> Answer | None:
+        """One timed exchange of msg under a fresh frame_id, nothing kept afterwards."""
+        frame = self.restamp(msg, tag).header.frame_id
+        answer = self.exchange(msg, need, timeout)
+        self.forget(frame)
+        return answer
+
+    def stream(self, msgs, rate_hz: float, need: str = "keypoints", drain_timeout: float = 3.0,
+               on_tick=None) -> StreamResult:
+        """Publish msgs (distinct frame_ids) at rate_hz, servicing callbacks between slots, then
+        wait until the last one is answered (the node always works on the newest cloud) or
+        drain_timeout passes. on_tick(i) runs after the i-th publish (e.g. RSS sampling)."""
+        res = StreamResult()
+        period = 1.0 / rate_hz
+        start = time.perf_counter()
+        for i, msg in enumerate(msgs):
+            self.spin_until(start + i * period)
+            res.sent_at[msg.header.frame_id] = time.perf_counter()
+            self.publish(msg)
+            if on_tick is not None:
+                on_tick(i)
+        if res.sent_at:
+            last = msg.header.frame_id
+            self.wait_for(lambda: self._answered(last, (need,)), drain_timeout)
+        for frame in res.sent_at:
+            if need in self.arrivals.get(frame, {}):
+                res.answers[frame] = self.inbox[need][frame]
+                res.arrived_at[frame] = self.arrivals[frame][need]
+            self.forget(frame)
+        return res
+
+    # --- diagnostics ----------------------------------------------------------------------
+    def latest_diagnostics(self) -> dict:
+        """The newest /diagnostics values of the node this client talks to (name prefix)."""
+        for arr in reversed(self.diagnostics):
+            for status in arr.status:
+                if status.name.startswith(self.node_name):
+                    return {kv.key: kv.value for kv in status.values}
+        return {}
+
+    def diagnostics_when(self, predicate, timeout: float = 10.0) -> dict:
+        """Spin until the latest diagnostics satisfy predicate(dict) (or timeout); -> them."""
+        self.wait_for(lambda: predicate(self.latest_diagnostics()), timeout)
+        return self.latest_diagnostics()
+
+    def diagnostics_after_all_received(self, timeout: float = 10.0) -> dict:
+        """Diagnostics that count every cloud this client published as received (reliable
+        input); with lossy input, the newest after timeout."""
+        return self.diagnostics_when(
+            lambda d: int(d.get("received", -1)) >= self.published, timeout)
+
+    def close(self) -> None:
+        self.executor.remove_node(self.node)
+        self.executor.shutdown()
+        self.node.destroy_node()
+
+
+class LiveNode:
+    """keypoint_node process + a client in its namespace, ready when the node has subscribed.
+
+    reliable_input: the client publishes reliably and the node subscribes reliably (unless
+    params say otherwise): with Fast DDS's 512 KB shared-memory segment, best-effort samples
+    of 40k+ point clouds travel as UDP fragments and get lost, which would measure the
+    transport's losses instead of the node."""
+
+    def __init__(self, params: dict | None = None, executable: str | Path | None = None,
+                 name: str = "", namespace: str = "", env: dict | None = None,
+                 reliable_input: bool = True, depth: int | None = None,
+                 client_name: str = "sc3k_client", capture: bool = True,
+                 startup_timeout: float = 60.0):
+        params = dict(params or {})
+        if reliable_input:
+            params.setdefault("input_reliability", "reliable")
+        self.process = NodeProcess(executable, params, name, namespace, env, capture)
+        try:
+            self.client = Client(client_name, namespace, reliable_input,
+                                 node_name=name or "keypoint_node", depth=depth)
+            self.client.watch(self.process)
+            self.client.wait_for_subscriber(startup_timeout)
+        except BaseException:
+            self.process.stop()
+            raise
+
+    def __enter__(self) -> "LiveNode":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> tuple[int, str, str]:
+        self.client.close()
+        return self.process.stop()
+
+
+def pose_matrix(pose_msg) -> tuple[np.ndarray, np.ndarray]:
+    """PoseStamped (or Pose) -> (R (3, 3), t (3,))."""
+    from msg_tools.rotation import quaternion_to_matrix
+    pose = getattr(pose_msg, "pose", pose_msg)
+    o, p = pose.orientation, pose.position
+    return quaternion_to_matrix([o.w, o.x, o.y, o.z]), np.array([p.x, p.y, p.z])
+
