@@ -65,6 +65,43 @@ def candidate_clouds(x: torch.Tensor, cands: torch.Tensor, n: int) -> torch.Tens
     return torch.einsum("bnj,bcjk->bcnk", _subsample(x, n), cands)
 
 
+def upright_frames(x: torch.Tensor, up: torch.Tensor, up_axis: int = 1, n_yaw: int = 24
+                   ) -> torch.Tensor:
+    """Candidate frames that respect a known up direction: (B, N, 3) centred clouds and up
+    (B, 3) unit vectors in their frame -> (B, n_yaw, 3, 3) frames Q whose column up_axis is
+    `up` (so in ``x @ Q`` the canonical up axis points along gravity), at n_yaw yaws evenly
+    spaced from the cloud's horizontal principal direction.
+
+    Why not the 24 principal frames: the principal axes of a partial view are not the whole
+    object's, and with gravity known only the yaw is unknown (the paper's upright protocol).
+    Rotating x and up together rotates the frames with them; the sign of the horizontal
+    principal direction is arbitrary, which only shifts the (even) set of yaws by half a turn.
+    """
+    u = up / up.norm(dim=1, keepdim=True).clamp_min(1e-12)
+    flat = x.double() - (x.double() @ u.double()[:, :, None]) * u.double()[:, None, :]
+    cov = flat.transpose(1, 2) @ flat / x.shape[1]
+    a = torch.linalg.eigh(cov)[1][:, :, 2].to(x.dtype)  # largest horizontal variance
+    a = a - (a * u).sum(1, keepdim=True) * u
+    a = a / a.norm(dim=1, keepdim=True).clamp_min(1e-12)
+    b = torch.cross(u, a, dim=1)
+    yaw = torch.arange(n_yaw, device=x.device, dtype=x.dtype) * (2 * torch.pi / n_yaw)
+    h1 = torch.cos(yaw)[None, :, None] * a[:, None] + torch.sin(yaw)[None, :, None] * b[:, None]
+    uu = u[:, None].expand_as(h1)
+    cols = {up_axis: uu, (up_axis + 1) % 3: h1, (up_axis + 2) % 3: torch.cross(uu, h1, dim=2)}
+    return torch.stack([cols[0], cols[1], cols[2]], dim=3)
+
+
+def keep_upright(Q: torch.Tensor, up: torch.Tensor, up_axis: int = 1) -> torch.Tensor:
+    """The frame nearest Q (B, 3, 3) whose column up_axis is up (B, 3): its yaw kept, its tilt
+    removed (ICP against the template may tilt a partial view)."""
+    u = up / up.norm(dim=1, keepdim=True).clamp_min(1e-12)
+    h1 = Q[:, :, (up_axis + 1) % 3]
+    h1 = h1 - (h1 * u).sum(1, keepdim=True) * u
+    h1 = h1 / h1.norm(dim=1, keepdim=True).clamp_min(1e-12)
+    cols = {up_axis: u, (up_axis + 1) % 3: h1, (up_axis + 2) % 3: torch.cross(u, h1, dim=1)}
+    return torch.stack([cols[0], cols[1], cols[2]], dim=2)
+
+
 def nearest_candidate(cands: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
     """Index (B,) of the candidate frame (B, 24, 3, 3) closest to rotation R (B, 3, 3)."""
     rel = cands.transpose(-1, -2) @ R[:, None]
@@ -76,8 +113,9 @@ def template_choice(x: torch.Tensor, cands: torch.Tensor, template: torch.Tensor
                     score_points: int = 128) -> torch.Tensor:
     """Index (B,) of the candidate frame whose cloud is closest (Chamfer) to the template."""
     B = x.shape[0]
-    moved = candidate_clouds(x, cands, score_points)  # (B,24,n,3)
-    scores = _chamfer(moved.reshape(B * 24, -1, 3), template[None]).reshape(B, 24)
+    C = cands.shape[1]
+    moved = candidate_clouds(x, cands, score_points)  # (B,C,n,3)
+    scores = _chamfer(moved.reshape(B * C, -1, 3), template[None]).reshape(B, C)
     return scores.argmin(1)
 
 
@@ -150,9 +188,10 @@ class CanonicalizerError(ValueError):
 class CanonicalFrame(NamedTuple):
     """Where a canonicaliser puts a batch of clouds: ``x @ rotation`` is x in its frame."""
     rotation: torch.Tensor  # (B, 3, 3) Q
-    logits: torch.Tensor | None  # (B, 24) pca_learned: scores of the candidate frames
+    logits: torch.Tensor | None  # (B, C) pca_learned: scores of the candidate frames
     target: torch.Tensor | None  # (B,) pca_learned, true rotation given: nearest candidate
-    candidates: torch.Tensor | None  # (B, 24, 3, 3) the signed principal frames, when used
+    # (B, C, 3, 3): the 24 signed principal frames, or the upright yaw frames given gravity
+    candidates: torch.Tensor | None
 
 
 class Canonicalizer(nn.Module):
@@ -171,9 +210,11 @@ class Canonicalizer(nn.Module):
         self.register_buffer("template", torch.zeros(cfg.template_points, 3))
 
     def forward(self, x: torch.Tensor, true_rotation: torch.Tensor | None = None,
-                teacher_forcing: bool = False) -> CanonicalFrame:
+                teacher_forcing: bool = False, up: torch.Tensor | None = None
+                ) -> CanonicalFrame:
         """x: (B, N, 3) centred, unit scale. true_rotation: (B, 3, 3) R with x = canonical @
-        R.T when known (training on aligned data). teacher_forcing: use it to choose."""
+        R.T when known (training on aligned data). teacher_forcing: use it to choose.
+        up: (B, 3) the gravity direction in x's frame when known (only the yaw is searched)."""
         raise NotImplementedError
 
     def fit(self, clouds: np.ndarray, cfg: Config) -> None:
@@ -184,7 +225,7 @@ class NoCanonicalizer(Canonicalizer):
     """The paper's plain path: the network sees the cloud as it comes (Q = I)."""
     name = "none"
 
-    def forward(self, x, true_rotation=None, teacher_forcing=False) -> CanonicalFrame:
+    def forward(self, x, true_rotation=None, teacher_forcing=False, up=None) -> CanonicalFrame:
         eye = torch.eye(3, device=x.device, dtype=x.dtype).expand(x.shape[0], 3, 3)
         return CanonicalFrame(eye, None, None, None)
 
@@ -197,11 +238,16 @@ class _PrincipalCanonicalizer(Canonicalizer):
         """-> (choice (B,), logits (B, 24) or None, target (B,) or None)."""
         raise NotImplementedError
 
-    def forward(self, x, true_rotation=None, teacher_forcing=False) -> CanonicalFrame:
-        cands = candidate_frames(x)  # (B, 24, 3, 3)
+    def forward(self, x, true_rotation=None, teacher_forcing=False, up=None) -> CanonicalFrame:
+        if up is None:
+            cands = candidate_frames(x)  # (B, 24, 3, 3)
+        else:
+            cands = upright_frames(x, up, self.cfg.up_axis)  # (B, 24, 3, 3), yaws only
         choice, logits, target = self.choose(x, cands, true_rotation, teacher_forcing)
         Q = icp_refine(x, cands[torch.arange(x.shape[0]), choice], self.template,
                        2 * self.cfg.score_points, self.cfg.icp_iters)
+        if up is not None:
+            Q = keep_upright(Q, up, self.cfg.up_axis)
         return CanonicalFrame(Q, logits, target, cands)
 
 

@@ -33,6 +33,8 @@ class ModelConfig:
     template_points: int = 256
     icp_iters: int = 3
     score_points: int = 128
+    # The canonical frame's up axis (ShapeNet / KeypointNet: y), for a gravity prior.
+    up_axis: int = 1
 
 
 @dataclass
@@ -55,8 +57,13 @@ class AugmentConfig:
     elevation_deg: tuple = (20.0, 32.0)
     noise_sigma: float = 0.01
     noise_prob: float = 1.0
-    partial_prob: float = 0.0
-    decimate_prob: float = 0.0
+    # Train on what the node sees: half the views single-view partial clouds, some decimated
+    # (docs/RESULTS.md: the recipe and its measurement).
+    partial_prob: float = 0.5
+    decimate_prob: float = 0.2
+    # Share of training batches whose canonicaliser is given the true up direction, so the
+    # frame scorer also learns to rate the yaw-only candidates of the gravity prior.
+    up_prior_prob: float = 0.5
     decimate_min_points: int = 256
     canon_jitter_deg: float = 8.0
 
@@ -124,6 +131,8 @@ class Config:
             (a.rotation in ("so3", "upright", "none"),
              "augment.rotation must be 'so3', 'upright' or 'none'"),
             (a.up_axis in (0, 1, 2), "augment.up_axis must be 0, 1 or 2"),
+            (m.up_axis == a.up_axis,
+             "model.up_axis and augment.up_axis name the same axis: set both"),
             (t.epochs >= 1, "train.epochs must be >= 1"),
             (t.batch_size >= 1, "train.batch_size must be >= 1"),
             (t.lr > 0, "train.lr must be > 0"),

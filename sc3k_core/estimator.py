@@ -36,8 +36,15 @@ class EstimatorSettings:
     decimation: str = "random_fps"  # one of preprocess.DECIMATION_METHODS
     min_points: int = 32  # fewer finite points: InputError
     seed: int = 0  # decimation rng seed: the same cloud always gives the same answer
+    # Gravity prior: the up direction (3 numbers, any length) in the clouds' frame, or None
+    # (unknown: the full SO(3) frame search). With it only the yaw is searched.
+    up: tuple | None = None
 
     def validate(self) -> "EstimatorSettings":
+        if self.up is not None:
+            up = np.asarray(self.up, np.float64)
+            if up.shape != (3,) or not np.isfinite(up).all() or np.linalg.norm(up) < 1e-9:
+                raise SettingsError("up must be 3 finite numbers, not all zero (or unset)")
         if self.decimation not in DECIMATION_METHODS:
             raise SettingsError(f"decimation must be one of {', '.join(DECIMATION_METHODS)}")
         if self.num_points != 0 and not 16 <= self.num_points <= 65536:
@@ -70,6 +77,9 @@ class Estimate(NamedTuple):
     num_input_points: int  # finite points before decimation
     timings_ms: dict  # stage -> milliseconds (per batch for estimate_many)
     normalization: Normalization  # the cloud's centre and scale (pose_for reuses it)
+    # Share of the frame scorer's probability on candidate frames within 90 degrees of the
+    # chosen one (1 = no discrete alternative is plausible); 1.0 for models without a scorer.
+    confidence: float = 1.0
 
 
 class KeypointEstimator:
@@ -127,27 +137,51 @@ class KeypointEstimator:
         n = int(s.num_points or self.model.cfg.num_points)
         return model_input(prepared, n, s.decimation, np.random.default_rng(s.seed))
 
-    def keypoints_batch(self, clouds: np.ndarray) -> np.ndarray:
-        """Model inputs (B, n, 3), each in its unit sphere -> keypoints (B, K, 3), same frames."""
+    def keypoints_batch(self, clouds: np.ndarray, up: np.ndarray | None = None) -> np.ndarray:
+        """Model inputs (B, n, 3), each in its unit sphere -> keypoints (B, K, 3), same frames.
+        up: optional (B, 3) or (3,) gravity direction in those frames."""
+        return self._forward(clouds, up)[0]
+
+    def _forward(self, clouds: np.ndarray, up: np.ndarray | None = None
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """Model inputs (B, n, 3) [+ up (B, 3) or (3,)] -> keypoints (B, K, 3) float64 and the
+        frame confidence (B,): the frame scorer's probability on candidate frames within 90
+        degrees of the chosen one (1 for models without a scorer)."""
         with torch.inference_mode():
             x = torch.as_tensor(np.asarray(clouds, np.float32), device=self.device)
-            return self.model(x).keypoints.double().cpu().numpy()
+            up_t = None if up is None else torch.as_tensor(
+                np.broadcast_to(np.asarray(up, np.float32), (len(x), 3)).copy(),
+                device=self.device)
+            out = self.model(x, up=up_t)
+            kp = out.keypoints.double().cpu().numpy()
+            if out.frame_logits is None:
+                return kp, np.ones(len(kp))
+            prob = torch.softmax(out.frame_logits.double(), 1)  # (B, C)
+            cands = out.frame_candidates.double()  # (B, C, 3, 3)
+            chosen = cands[torch.arange(len(x)), prob.argmax(1)]  # (B, 3, 3)
+            # angle(C_chosen, C_j) <= 90 degrees  <=>  trace(C_chosen^T C_j) >= 1
+            near = torch.einsum("bij,bcij->bc", chosen, cands) >= 1.0 - 1e-6
+            return kp, (prob * near).sum(1).cpu().numpy()
 
     def __call__(self, points: np.ndarray | PreparedCloud) -> Estimate:
         """Keypoints and pose of one cloud: (N, 3) points or an already prepared cloud."""
         return self.estimate_many([points])[0]
 
-    def estimate_many(self, clouds: list) -> list[Estimate]:
+    def estimate_many(self, clouds: list, up: np.ndarray | None = None) -> list[Estimate]:
         """Keypoints and poses of several clouds ((N_i, 3) arrays or PreparedClouds, e.g. the
         objects of one camera frame) in one batched forward pass. Raises InputError if any
-        cloud is unusable; callers that must skip bad clouds prepare them first."""
+        cloud is unusable; callers that must skip bad clouds prepare them first.
+        up: gravity direction, (3,) for all clouds or (B, 3) per cloud, in the clouds'
+        frames; default: settings.up (None = unknown)."""
         s, reference = self.settings, self.reference
+        if up is None and s.up is not None:
+            up = np.asarray(s.up, np.float64)
         prepared = [c if isinstance(c, PreparedCloud) else prepare_cloud(c, s.min_points)
                     for c in clouds]
         t1 = time.perf_counter()
         inputs = [self.model_input(p, s) for p in prepared]
         t2 = time.perf_counter()
-        kp_local = self.keypoints_batch(np.stack([m.points for m in inputs]))
+        kp_local, confidence = self._forward(np.stack([m.points for m in inputs]), up)
         t3 = time.perf_counter()
         out = []
         for p, kp in zip(prepared, kp_local):
@@ -162,8 +196,27 @@ class KeypointEstimator:
                    "pose": 1e3 * (t4 - t3)}
         return [Estimate(kp, pose, n, dict(timings, preprocess=p.prepare_ms,
                                            total=p.prepare_ms + 1e3 * (t4 - t1)),
-                         p.normalization)
-                for kp, pose, n, p in out]
+                         p.normalization, float(c))
+                for (kp, pose, n, p), c in zip(out, confidence)]
+
+    def object_pose(self, estimate: Estimate) -> Pose:
+        """The pose of an estimate against the checkpoint's reference (the object's own frame,
+        whatever reference the caller taught): what tracking and symmetry axes work in."""
+        if self.reference.frame == "object":
+            return estimate.pose
+        norm = estimate.normalization
+        return self._pose(norm.apply(estimate.keypoints).astype(np.float64), norm,
+                          self.checkpoint_reference)
+
+    def turned(self, estimate: Estimate, turn: np.ndarray) -> Estimate:
+        """The estimate turned by `turn` (3, 3), a rotation in the object's frame, about the
+        object's origin: the keypoints move on the object and the pose becomes R @ turn. This
+        is the other hypothesis of a discrete frame error (tracking.py)."""
+        obj = self.object_pose(estimate)
+        M = obj.R @ turn @ obj.R.T
+        keypoints = (estimate.keypoints - obj.t) @ M.T + obj.t
+        moved = estimate._replace(keypoints=keypoints)
+        return moved._replace(pose=self.pose_for(moved))
 
     def pose_for(self, estimate: Estimate) -> Pose:
         """The pose of an earlier estimate against the current reference (no new inference)."""

@@ -43,11 +43,13 @@ def volume_loss(kp: torch.Tensor, pc: torch.Tensor) -> torch.Tensor:
 
 
 def overlap_loss(kp: torch.Tensor, tau: float = 0.05) -> torch.Tensor:
-    """Eq. 4-5, differentiable: per keypoint, the summed hinge relu(tau - d_ij) / tau over the
-    other keypoints closer than tau, averaged. (The reference code counts a boolean, which has
-    no gradient.)"""
+    """Eq. 4-5, differentiable: the hinge relu(tau - d_ij) / tau summed over all ordered pairs
+    of distinct keypoints closer than tau, divided by K^2 as in the paper, averaged over the
+    batch. (The reference code counts a boolean, which has no gradient; an earlier version of
+    ours divided by K, weighing the term K times more than the paper: docs/RESULTS.md.)"""
     d = _pairwise(kp)
-    return (torch.relu(tau - d) / tau).sum(2).mean()
+    K = kp.shape[1]
+    return (torch.relu(tau - d) / tau).sum((1, 2)).mean() / (K * K)
 
 
 def consistency_loss(kp_a: torch.Tensor, kp_b: torch.Tensor, R_a: torch.Tensor,

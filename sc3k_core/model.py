@@ -27,6 +27,7 @@ class ModelOutput(NamedTuple):
     net_keypoints: torch.Tensor  # (B, K, 3) keypoints in that frame
     frame_logits: torch.Tensor | None  # (B, 24) pca_learned: scores of the candidate frames
     frame_target: torch.Tensor | None  # (B,) index of the true canonical candidate (training)
+    frame_candidates: torch.Tensor | None = None  # (B, C, 3, 3) the frames the logits score
 
 
 def _flatten_canonicalizer_keys(module, state_dict, prefix, local_metadata) -> None:
@@ -57,14 +58,16 @@ class KeypointModel(nn.Module):
         return self.cfg.canonicalizer != "none"
 
     def forward(self, points: torch.Tensor, jitter: torch.Tensor | None = None,
-                true_rotation: torch.Tensor | None = None, teacher_forcing: bool = False
-                ) -> ModelOutput:
+                true_rotation: torch.Tensor | None = None, teacher_forcing: bool = False,
+                up: torch.Tensor | None = None) -> ModelOutput:
         """points: (B, N, 3) any frame.
         jitter: optional (B, 3, 3) rotations applied in the canonical frame (training
         augmentation against small frame errors).
         true_rotation: (B, 3, 3) R with points = canonical @ R.T, when known (training on
         aligned data); gives the frame head its target, and with teacher_forcing the network
         is fed the true candidate frame instead of the predicted one.
+        up: optional (B, 3) gravity direction ("up") in the input frame: the canonicaliser then
+        searches the yaw only (canonical.upright_frames).
 
         The model centres and scales each cloud itself (even when the caller already did) and
         maps the keypoints back: that keeps ``keypoints`` in the input frame, where the
@@ -73,7 +76,7 @@ class KeypointModel(nn.Module):
         x = points - centre
         scale = x.norm(dim=2).amax(1).clamp_min(1e-9)[:, None, None]
         x = x / scale
-        frame = self.canonicalizer(x, true_rotation, teacher_forcing)
+        frame = self.canonicalizer(x, true_rotation, teacher_forcing, up)
         Q = frame.rotation
         if jitter is not None:
             Q = Q @ jitter
@@ -82,4 +85,5 @@ class KeypointModel(nn.Module):
         weights = torch.softmax(self.network(xc), dim=2)  # (B,K,N)
         kc = weights @ xc
         keypoints = (kc @ Q.transpose(1, 2)) * scale + centre
-        return ModelOutput(keypoints, weights, xc, kc, frame.logits, frame.target)
+        return ModelOutput(keypoints, weights, xc, kc, frame.logits, frame.target,
+                           frame.candidates)

@@ -69,6 +69,14 @@ class RotationPairs(Dataset):
     def __len__(self) -> int:
         return len(self.clouds)
 
+    def _decimation_target(self, rng: np.random.Generator) -> int:
+        """Points to decimate a view to before resampling (0: keep all): uniform in
+        [decimate_min_points, num_points) for a decimate_prob share of the views."""
+        a, n = self.cfg.augment, self.cfg.model.num_points
+        if rng.random() >= a.decimate_prob or a.decimate_min_points >= n:
+            return 0
+        return int(rng.integers(a.decimate_min_points, n))
+
     def __getitem__(self, i: int):
         a = self.cfg.augment
         rng = np.random.default_rng([self.seed, self.epoch, i])
@@ -80,8 +88,7 @@ class RotationPairs(Dataset):
                 self.clouds[i], r, rng, self.cfg.model.num_points,
                 noise_sigma=a.noise_sigma if noisy else 0.0,
                 partial=rng.random() < a.partial_prob,
-                decimate_to=int(rng.integers(a.decimate_min_points, self.cfg.model.num_points))
-                if rng.random() < a.decimate_prob else 0))
+                decimate_to=self._decimation_target(rng)))
         J = small_rotations(2, a.canon_jitter_deg if self.jitter else 0.0, rng)
         f = lambda x: torch.as_tensor(np.asarray(x, np.float32))  # noqa: E731
         return f(views[0]), f(views[1]), f(R[0]), f(R[1]), f(J[0]), f(J[1])
@@ -285,8 +292,10 @@ def train_one_epoch(run: TrainingRun, epoch: int) -> EpochResult:
     steps = skipped = 0
     bar = tqdm(run.loader, desc=f"epoch {epoch}/{t.epochs}", leave=False, dynamic_ncols=True,
                disable=not run.show_progress or run.rank != 0)
+    # Which batches train the gravity-prior path: fixed by seed and epoch, like the views.
+    up_rng = np.random.default_rng([t.seed, epoch, 31])
     for batch in bar:
-        loss = _train_step(run, batch)
+        loss = _train_step(run, batch, bool(up_rng.random() < run.cfg.augment.up_prior_prob))
         if loss is None:
             skipped += 1
             run.bad_streak += 1
@@ -300,15 +309,19 @@ def train_one_epoch(run: TrainingRun, epoch: int) -> EpochResult:
     return EpochResult({k: v / max(steps, 1) for k, v in sums.items()}, skipped)
 
 
-def _train_step(run: TrainingRun, batch) -> LossTerms | None:
+def _train_step(run: TrainingRun, batch, with_up: bool = False) -> LossTerms | None:
     """One optimiser step on a batch of pairs; None (and no step) when the inputs, the loss or
-    a gradient is non-finite on any rank. Teacher forcing: the network learns on true frames."""
+    a gradient is non-finite on any rank. Teacher forcing: the network learns on true frames.
+    with_up: the canonicaliser is given each view's true up direction (gravity prior)."""
     va, vb, Ra, Rb, Ja, Jb = (x.to(run.device) for x in batch)
+    axis = run.cfg.model.up_axis
+    # view = canonical @ R.T, so the canonical up axis lies along column `axis` of R.
+    up_a, up_b = (Ra[:, :, axis], Rb[:, :, axis]) if with_up else (None, None)
     inputs_ok = bool(torch.isfinite(va).all() and torch.isfinite(vb).all())
     # Every rank must agree before the forward: DDP's backward is a collective.
     if not _all_ranks(run, inputs_ok):
         return None
-    oa, ob = run.net(va, Ja, Ra, True), run.net(vb, Jb, Rb, True)
+    oa, ob = run.net(va, Ja, Ra, True, up_a), run.net(vb, Jb, Rb, True, up_b)
     loss = pair_loss(oa, ob, Ra, Rb, run.cfg)
     run.optimizer.zero_grad(set_to_none=True)
     finite = bool(torch.isfinite(loss.total))

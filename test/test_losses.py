@@ -50,7 +50,11 @@ def test_volume_and_overlap():
     far = torch.tensor([[[0.0, 0, 0], [1.0, 0, 0]]])
     assert float(overlap_loss(far, 0.05)) == 0.0
     close = torch.tensor([[[0.0, 0, 0], [0.01, 0, 0]]])
-    assert abs(float(overlap_loss(close, 0.05)) - 0.8) < 1e-4
+    # two ordered pairs, hinge (0.05 - 0.01) / 0.05 = 0.8 each, over K^2 = 4 (paper eq. 4)
+    assert abs(float(overlap_loss(close, 0.05)) - 0.4) < 1e-4
+    # K = 10 with one close pair: 1.6 / 100, not 1.6 / 10
+    ten = torch.cat([close, torch.arange(2, 10.0)[None, :, None] * torch.tensor([1.0, 0, 0])], 1)
+    assert abs(float(overlap_loss(ten, 0.05)) - 0.016) < 1e-5
 
 
 def test_gradients_finite_on_degenerate_keypoints():

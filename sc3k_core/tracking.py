@@ -1,0 +1,96 @@
+"""Keeping a frame choice along a stream of clouds of one object.
+
+Why: a near-symmetric object (85 % of the KeypointNet bathtubs look the same after a 180-degree
+turn about their up axis) has no single-frame function that picks front or back consistently
+under resampling and noise (a discrete frame choice is necessarily discontinuous, Dym et al.,
+ICML 2024). A robot gets a stream, though, and an object does not turn 180 degrees between two
+frames at 10-30 Hz. So for each new estimate we consider the estimate itself and the estimate
+turned by 180 degrees about each axis of the object's frame (the discrete errors a frame choice
+makes), and keep the hypothesis nearest the previous pose. The raw estimate wins back when it
+has disagreed with the track for long enough (the track was locked on a wrong choice, or the
+object was put down differently between two frames).
+
+A turn S about object axis a, through the object's origin, maps a pose (R, t, s) of the
+checkpoint's reference to (R S, t, s) and every keypoint p to t + R S R^T (p - t): the keypoint
+layout turned on the object, which is what the network produces when it mistakes the frame.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+
+from .geometry import rotation_angle_deg
+
+# The 180-degree turns about the object frame's axes x, y, z (and the identity first).
+TURNS = np.stack([np.eye(3), np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]),
+                  np.diag([-1.0, -1.0, 1.0])])
+
+
+class TrackDecision(NamedTuple):
+    turn: int  # index into TURNS applied to the raw estimate (0 = the raw estimate)
+    R: np.ndarray  # (3, 3) object rotation after the turn
+    raw_disagrees: bool  # the raw estimate was not the hypothesis nearest the track
+    relocked: bool  # the track was given up for the raw estimate on this frame
+    jump_deg: float  # angle between the kept pose and the previous one
+
+
+@dataclass
+class _Track:
+    R: np.ndarray
+    stamp: float
+    frames: int = 1
+    # Net count of frames where the raw estimate disagreed with the track (+1) or agreed
+    # (-1), floored at -evidence_floor so a long good run does not make the track deaf.
+    evidence: float = 0.0
+
+
+@dataclass
+class PoseTracker:
+    """One track per stream key (e.g. the cloud's frame_id and instance id).
+
+    Lock-in: during a track's first `lock_in_frames` the track follows the majority of the
+    raw estimates (relock at `lock_in_evidence` net disagreements). After it, relocking takes
+    `relock_evidence` net disagreements: a near-symmetric object seen from some directions
+    gets a flipped raw estimate for many frames in a row, and a gripper must not follow that.
+    max_gap_s: a longer gap between two clouds of one key starts a new track.
+    """
+    max_gap_s: float = 1.0
+    lock_in_frames: int = 15
+    lock_in_evidence: float = 2.0
+    relock_evidence: float = 60.0
+    evidence_floor: float = 10.0
+    tracks: dict = field(default_factory=dict)
+
+    def reset(self) -> None:
+        self.tracks.clear()
+
+    def update(self, key, stamp: float, R_raw: np.ndarray) -> TrackDecision:
+        """Decide which hypothesis of the raw object rotation R_raw (3, 3) to keep."""
+        track = self.tracks.get(key)
+        if track is None or not 0.0 <= stamp - track.stamp <= self.max_gap_s:
+            self.tracks[key] = _Track(R_raw.copy(), stamp)
+            return TrackDecision(0, R_raw, False, False, 0.0)
+        hyps = R_raw[None] @ TURNS  # (4, 3, 3)
+        angles = rotation_angle_deg(hyps, track.R[None])
+        best = int(np.argmin(angles))
+        disagrees = best != 0
+        track.evidence = max(-self.evidence_floor, track.evidence + (1.0 if disagrees else -1.0))
+        limit = self.lock_in_evidence if track.frames < self.lock_in_frames \
+            else self.relock_evidence
+        relocked = disagrees and track.evidence >= limit
+        if relocked:
+            best, track.evidence = 0, 0.0
+        jump = float(angles[best])
+        track.R, track.stamp, track.frames = hyps[best].copy(), stamp, track.frames + 1
+        return TrackDecision(best, hyps[best], disagrees, relocked, jump)
+
+
+def track_estimate(tracker: PoseTracker, estimator, key, stamp: float, estimate):
+    """Run one estimate (sc3k_core.estimator.Estimate) of stream `key` at time `stamp` (s)
+    through the tracker -> (the estimate to publish, TrackDecision)."""
+    decision = tracker.update(key, stamp, estimator.object_pose(estimate).R)
+    if decision.turn == 0:
+        return estimate, decision
+    return estimator.turned(estimate, TURNS[decision.turn]), decision

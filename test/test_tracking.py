@@ -1,0 +1,92 @@
+"""Tracking along a stream: the hypothesis rule on known rotations, and a real KeypointNet
+bathtub on a turntable through the bundled model (the flips a near-symmetric object gets frame
+by frame, and none once tracked)."""
+import numpy as np
+import pytest
+
+from sc3k_core.estimator import KeypointEstimator
+from sc3k_core.geometry import axis_rotation, random_rotations, rotation_angle_deg
+from sc3k_core.streams import stream_pose_errors, turntable_views
+from sc3k_core.tracking import TURNS, PoseTracker, track_estimate
+
+
+def test_a_flipped_raw_estimate_is_turned_back_to_the_track():
+    tracker = PoseTracker(lock_in_frames=0)  # locked from the first frame
+    R0 = random_rotations(1, "so3", np.random.default_rng(3))[0]
+    assert tracker.update("obj", 0.0, R0).turn == 0  # a new track takes the raw estimate
+    for k, turn in enumerate((2, 1, 3), start=1):
+        step = axis_rotation(np.radians(2.0 * k), 1)[0]
+        flipped = step @ R0 @ TURNS[turn]  # the object moved 2 degrees, the raw frame flipped
+        d = tracker.update("obj", 0.1 * k, flipped)
+        assert d.turn == turn and d.raw_disagrees and not d.relocked
+        assert rotation_angle_deg(d.R, step @ R0) < 1e-6
+        assert d.jump_deg < 2.5
+
+
+def test_lock_in_follows_the_majority_then_the_track_holds():
+    tracker = PoseTracker(lock_in_frames=15, lock_in_evidence=2, relock_evidence=6)
+    R = np.eye(3)
+    wrong = TURNS[2]
+    tracker.update("a", 0.0, wrong)  # first frame flipped
+    decisions = [tracker.update("a", 0.05 * k, R) for k in range(1, 4)]
+    assert decisions[1].relocked  # two disagreeing frames in lock-in: the majority wins
+    assert rotation_angle_deg(tracker.tracks["a"].R, R) < 1e-9
+    for k in range(4, 20):  # past lock-in, agreeing
+        tracker.update("a", 0.05 * k, R)
+    # five consecutive flipped frames after lock-in are held (relock takes net 6 + floor)
+    held = [tracker.update("a", 1.0 + 0.05 * k, wrong) for k in range(5)]
+    assert all(d.turn == 2 and not d.relocked for d in held)
+
+
+def test_a_gap_or_another_key_starts_a_new_track():
+    tracker = PoseTracker(max_gap_s=0.5)
+    tracker.update("a", 0.0, np.eye(3))
+    assert tracker.update("a", 0.1, TURNS[1]).turn == 1
+    assert tracker.update("a", 1.0, TURNS[1]).turn == 0  # gap 0.9 s > 0.5 s
+    assert tracker.update("b", 1.0, TURNS[3]).turn == 0
+    tracker.reset()
+    assert tracker.tracks == {}
+
+
+@pytest.fixture(scope="module")
+def est():
+    return KeypointEstimator(device="cpu")
+
+
+def _stream(est, cloud, partial, frames, tracked):
+    tracker = PoseTracker()
+    rotations, truths = [], []
+    views = turntable_views(cloud, frames, partial, np.random.default_rng(1))
+    for k, (view, truth) in enumerate(views):
+        e = est(view)
+        if tracked:
+            e, _ = track_estimate(tracker, est, "obj", k / 15.0, e)
+        rotations.append(e.pose.R)
+        truths.append(truth)
+    return stream_pose_errors(rotations, truths, list(range(frames)), lock_in=16)
+
+
+def test_turntable_whole_clouds_flip_raw_and_hold_tracked(est, bathtub_records):
+    """Resampling + noise flip the near-symmetric bathtubs front/back on many frames; the
+    tracked stream has no flip after lock-in and no jump a gripper could not follow."""
+    raw_flips, tracked = 0, []
+    for rec in bathtub_records[:3]:
+        raw_flips += _stream(est, rec.points, False, 60, tracked=False)["flips"]
+        tracked.append(_stream(est, rec.points, False, 60, tracked=True))
+    assert raw_flips > 0  # the problem the tracker exists for is real on these clouds
+    assert sum(t["flips"] for t in tracked) == 0
+    assert max(t["jump_p95_deg"] for t in tracked) <= 5.0
+    assert max(t["median_error_deg"] for t in tracked) < 5.0
+
+
+def test_turntable_estimate_turned_keeps_keypoints_on_the_object(est, bathtub_records):
+    view, _ = turntable_views(bathtub_records[0].points, 1, False, np.random.default_rng(0))[0]
+    e = est(view)
+    for turn in TURNS[1:]:
+        t = est.turned(e, turn)
+        # turned pose = raw pose @ turn, same scale; keypoints stay within the object's extent
+        assert rotation_angle_deg(t.pose.R, e.pose.R @ turn) < 1e-3
+        assert abs(t.pose.scale - e.pose.scale) < 1e-6 * e.pose.scale
+        lo, hi = view.min(0), view.max(0)
+        span = hi - lo
+        assert ((t.keypoints > lo - 0.25 * span) & (t.keypoints < hi + 0.25 * span)).all()
