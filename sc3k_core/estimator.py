@@ -18,6 +18,7 @@ import torch
 from .device import resolve_device
 from .geometry import procrustes
 from .model_io import load_model
+from .symmetry import AXIS_TURNS, DEFAULT_RATIO, turn_ratios
 from .preprocess import (DECIMATION_METHODS, InputError, ModelInput, Normalization,
                          PreparedCloud, model_input, prepare_cloud)
 
@@ -217,6 +218,27 @@ class KeypointEstimator:
         keypoints = (estimate.keypoints - obj.t) @ M.T + obj.t
         moved = estimate._replace(keypoints=keypoints)
         return moved._replace(pose=self.pose_for(moved))
+
+    def symmetry_axes(self, estimate: Estimate, cloud: PreparedCloud,
+                      ratio: float = DEFAULT_RATIO, max_points: int = 512) -> np.ndarray:
+        """The observed cloud's near-symmetries: unit axes (M, 3), 0 <= M <= 3, in the input
+        frame, of the 180-degree turns about the object's own axes (through the cloud's
+        centroid) under which the cloud looks the same at its own sampling resolution
+        (symmetry.py's half-vs-half Chamfer test). About such an axis the frame, and so the
+        pose, is ambiguous: a pick task may treat the two poses as one.
+        cloud: the PreparedCloud the estimate was made from."""
+        pts = cloud.points
+        if len(pts) > max_points:  # a fixed, evenly strided subset: deterministic and cheap
+            pts = pts[np.linspace(0, len(pts) - 1, max_points).astype(np.int64)]
+        if len(pts) < 8:
+            return np.zeros((0, 3))
+        R = self.object_pose(estimate).R
+        try:
+            ratios = turn_ratios(pts.astype(np.float64) @ R, AXIS_TURNS,
+                                 np.random.default_rng(self.settings.seed))
+        except ValueError:  # every point duplicated: no evidence either way
+            return np.zeros((0, 3))
+        return R[:, ratios <= ratio].T.copy()
 
     def pose_for(self, estimate: Estimate) -> Pose:
         """The pose of an earlier estimate against the current reference (no new inference)."""
