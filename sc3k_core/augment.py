@@ -1,5 +1,5 @@
 """Training / evaluation augmentations on (N, 3) float32 clouds (numpy, seedable), and the
-camera geometry of the evaluation's deployment protocols (DESIGN.md s.6).
+camera geometry of the evaluation's deployment protocols (docs/ARCHITECTURE.md, Evaluation).
 
 Convention: points are rows, a rotation R acts as ``points @ R.T``.
 """
@@ -12,7 +12,7 @@ from .geometry import axis_rotation
 from .preprocess import decimate
 
 # Katz, Tal & Basri 2007 spherical-flip radius, in units of the largest point distance from the
-# viewpoint (DESIGN.md s.6). Larger radii call more points visible; at 100 a bathtub seen from
+# viewpoint (docs/ARCHITECTURE.md, Evaluation). Larger radii call more points visible; at 100 a bathtub seen from
 # 3 radii keeps ~36 % of its points, at 10^2.5 ~48 % (about the near half, as a camera sees).
 HPR_RADIUS_FACTOR = 10 ** 2.5
 CAMERA_DISTANCE = 3.0  # object radii from the object's centre

@@ -1,6 +1,7 @@
 """SO(3) canonicalisation front-end: principal axes + template disambiguation + ICP.
 
-Why: the plain network does not learn rotation consistency in a CPU budget (DESIGN.md s.3).
+Why: the plain network does not learn rotation consistency in a CPU budget (docs/RESULTS.md;
+docs/ARCHITECTURE.md, The model).
 Principal axes make the frame rotation-equivariant, but their signs and order are ambiguous
 and flip between instances of near-symmetric shapes. We resolve them without labels: among the
 24 signed axis permutations of the principal frame, pick the one whose cloud is closest

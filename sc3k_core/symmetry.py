@@ -1,4 +1,4 @@
-"""Self-symmetries of an object from its cloud alone (DESIGN.md s.6, "modulo self-symmetry").
+"""Self-symmetries of an object from its cloud alone (docs/ARCHITECTURE.md, Evaluation: "modulo self-symmetry").
 
 A cloud is a sample of a surface, so even a perfectly symmetric object never maps point for
 point onto itself. The test therefore compares against the sampling floor: split the points
@@ -20,7 +20,7 @@ from scipy.spatial import cKDTree
 # 180-degree turns about x, y, z: (3, 3, 3), AXIS_TURNS[k] turns about axis k.
 AXIS_TURNS = np.stack([np.diag(s).astype(np.float64) for s in
                        ((1, -1, -1), (-1, 1, -1), (-1, -1, 1))])
-DEFAULT_RATIO = 1.5  # DESIGN.md s.6
+DEFAULT_RATIO = 1.5  # docs/ARCHITECTURE.md, Evaluation
 
 
 def symmetric_nn_distance(a: np.ndarray, b: np.ndarray) -> float:

@@ -32,7 +32,7 @@ def test_hpr_uses_design_radius_and_sees_about_the_near_half(tub):
     assert 0.1 * len(tub) < len(seen) < 0.7 * len(tub)  # side on: the outer wall only
     hidden = np.setdiff1d(np.arange(len(tub)), seen)
     assert tub[seen, 0].mean() > tub[hidden, 0].mean() + 0.2  # the +x side faces the camera
-    # the radius matters: DESIGN's 10^2.5 keeps more points than the former 100
+    # the radius matters: the protocol's 10^2.5 keeps more points than the former 100
     assert len(seen) > len(augment.hidden_point_removal(tub, cam, radius_factor=100.0))
 
 

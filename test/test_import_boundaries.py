@@ -1,16 +1,23 @@
-"""DESIGN.md s.1: sc3k_core never imports rclpy or *_msgs; msg_tools never imports torch."""
+"""docs/ARCHITECTURE.md, The layers: sc3k_core never imports rclpy or *_msgs; msg_tools never imports torch."""
 import subprocess
 import sys
 
 from conftest import ROOT
 
-CORE_MODULES = ["sc3k_core." + m for m in (
-    "augment", "canonical", "checkpoint", "cli", "config", "data", "device", "estimator",
-    "evaluate",
-    "geometry", "losses", "metrics", "model", "model_io", "network", "plots", "preprocess",
-    "trainer", "bench")]
-MSG_MODULES = ["msg_tools", "msg_tools.cloud_decode", "msg_tools.builders", "msg_tools.colors",
-               "msg_tools.rotation"]
+def _modules(package: str) -> list[str]:
+    """Every module of a package, found on disk: a new module is checked without a list edit."""
+    names = sorted(p.stem for p in (ROOT / package).glob("*.py") if p.stem != "__init__")
+    return [package] + [f"{package}.{n}" for n in names]
+
+
+CORE_MODULES = _modules("sc3k_core")
+MSG_MODULES = _modules("msg_tools")
+
+
+def test_every_module_is_checked():
+    assert {"sc3k_core.tracking", "sc3k_core.symmetry", "sc3k_core.streams",
+            "sc3k_core.bench_report", "sc3k_core.trainer"} <= set(CORE_MODULES)
+    assert {"msg_tools.instances", "msg_tools.cloud_decode"} <= set(MSG_MODULES)
 
 
 def _loaded_after_import(modules):
