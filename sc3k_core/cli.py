@@ -65,8 +65,11 @@ def _eval_parser() -> argparse.ArgumentParser:
                     help="comma list: noise,decimation,partial,dense (or all)")
     ap.add_argument("--conditions", default="", help="comma list instead of the standard "
                     "canonical/upright/so3 rows: names <none|upright|so3|table>_<whole|partial>"
-                    "[_n<sigma>][_p<points>][_r<points>] (e.g. table_partial_n0.005) or "
+                    "[_n<sigma>][_p<points>][_r<points>][_up] (e.g. table_partial_n0.005; _up: "
+                    "the estimator gets each view's true up, none/upright/table only) or "
                     "'deployment' (the issue-10 target rows)")
+    ap.add_argument("--confidence-threshold", type=float, default=0.5, help="a view whose "
+                    "frame confidence is below this counts as marked ambiguous (flips marked %%)")
     cond = ap.add_argument_group("one condition by flags (added to --conditions)")
     cond.add_argument("--protocol", choices=["none", "upright", "so3", "table"])
     cond.add_argument("--partial", action="store_true", help="single view, hidden points removed")
@@ -74,6 +77,8 @@ def _eval_parser() -> argparse.ArgumentParser:
     cond.add_argument("--subset", type=int, default=0, help="random subset of this many points")
     cond.add_argument("--resample", type=int, nargs="?", const=50_000, default=0,
                       help="fresh resampling per view to this many points (default 50000)")
+    cond.add_argument("--up-prior", action="store_true", help="give the estimator each view's "
+                      "true up direction (protocols none, upright, table)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--out", default="out/eval", help="folder for results.json and pictures")
@@ -91,7 +96,10 @@ def _eval_conditions(args):
         conds = [parse_condition(n) for n in names]
         if args.protocol:
             conds.append(Condition(args.protocol, args.partial, args.noise, args.subset,
-                                   args.resample))
+                                   args.resample, up_prior=args.up_prior))
+        elif args.up_prior:
+            raise ValueError("--up-prior belongs to the --protocol condition; name other "
+                             "conditions with an _up suffix")
     except ValueError as exc:
         raise InputError(str(exc)) from None
     if any(c.noise < 0 or c.subset < 0 or c.resample < 0 for c in conds):
@@ -107,6 +115,8 @@ def _eval(argv) -> int:
     args = _eval_parser().parse_args(argv)
     if args.rotations < 2:
         raise InputError("--rotations must be >= 2 (matching and pose errors need pairs)")
+    if not 0.0 <= args.confidence_threshold <= 1.0:
+        raise InputError("--confidence-threshold must be in [0, 1]")
     sweeps = SWEEPS if args.sweeps == "all" else tuple(s for s in args.sweeps.split(",") if s)
     unknown = set(sweeps) - set(SWEEPS)
     if unknown:
@@ -119,7 +129,8 @@ def _eval(argv) -> int:
     objects = prepare_objects(records, args.seed)
     try:
         results = evaluate(est, objects, args.rotations, sweeps, args.seed, up_axis,
-                           progress=not args.quiet, conditions=conditions)
+                           progress=not args.quiet, conditions=conditions,
+                           confidence_threshold=args.confidence_threshold)
     except ValueError as exc:  # a condition listed twice
         raise InputError(str(exc)) from None
     warnings = warn_degenerate(results)
@@ -129,6 +140,7 @@ def _eval(argv) -> int:
                           "split": args.split, "objects": len(records)},
               "rotations_per_object": args.rotations, "seed": args.seed,
               "estimator": dataclasses.asdict(est.settings), "up_axis": up_axis,
+              "confidence_threshold": args.confidence_threshold,
               "symmetries": symmetry_census(objects), "degenerate": bool(warnings),
               "warnings": warnings, "results": results}
     out = Path(args.out)

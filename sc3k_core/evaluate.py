@@ -7,9 +7,15 @@ normalisation, one batched forward), and its keypoints come back in the view's f
 metrics compare them, rotated back, with the object's clean canonical cloud in its unit sphere
 (centred, radius 1): that cloud is the reference for inclusivity, coverage and DAS, the source
 of every view, and the only input of the self-symmetry test (never the model).
+
+A condition may give the estimator the views' gravity "up" (`_up` conditions: the same views
+as the condition without it, the canonicaliser then searches yaw only). Every condition also
+reports how well the estimator's own ambiguity signals (near-symmetry axes of the observed
+cloud, low frame confidence) mark the pairs whose strict pose is off by a discrete flip.
 """
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import sys
 import zlib
@@ -35,6 +41,10 @@ DECIMATION_LEVELS = (2048, 1024, 512, 256, 128, 64)
 DENSE_POINTS, DENSE_JITTER = 50_000, 0.003
 SWEEPS = ("noise", "decimation", "partial", "dense")
 PROTOCOLS = ("none", "upright", "so3", "table")
+# Protocols where the object stands upright, so its canonical up is a gravity direction a robot
+# knows; under `so3` the object's own up is not gravity, so a prior there would be a leak.
+UP_PROTOCOLS = ("none", "upright", "table")
+CONFIDENCE_THRESHOLD = 0.5  # a view whose frame confidence is below this is marked ambiguous
 BATCH = 32  # views per batched forward
 # A model whose keypoints collapsed must never read as a perfect one (ME 0, pose error 0):
 # below these the condition is flagged. Object radius is 1; a bathtub's keypoints sit ~1 apart.
@@ -56,6 +66,12 @@ class Condition:
     fps_points: int = 0  # FPS decimation of the object first (the decimation sweep; 0: off)
     decimation: str = ""  # the estimator's decimation for this condition ("": its own)
     label: str = ""  # a fixed name (the original sweeps keep their results.json keys)
+    up_prior: bool = False  # give the estimator each view's true up direction
+
+    def __post_init__(self):
+        if self.up_prior and self.protocol not in UP_PROTOCOLS:
+            raise ValueError(f"condition '{self.name}': an up prior needs an upright object "
+                             f"(protocol {'|'.join(UP_PROTOCOLS)}), not {self.protocol}")
 
     @property
     def name(self) -> str:
@@ -65,17 +81,27 @@ class Condition:
         parts += [f"n{self.noise:g}"] if self.noise else []
         parts += [f"p{self.subset}"] if self.subset else []
         parts += [f"r{self.resample}"] if self.resample else []
+        parts += ["up"] if self.up_prior else []
         return "_".join(parts)
+
+    @property
+    def view_name(self) -> str:
+        """The name that seeds the views: the up prior changes the answer, never the views, so
+        `table_partial_n0.005_up` sees exactly the views of `table_partial_n0.005`."""
+        return dataclasses.replace(self, up_prior=False).name
 
 
 def parse_condition(name: str) -> Condition:
     """Inverse of Condition.name for the named scheme:
-    <protocol>_<whole|partial>[_n<sigma>][_p<points>][_r<points>], e.g. table_partial_n0.005,
-    so3_whole_n0.01_p1024. Raises ValueError naming the bad part."""
+    <protocol>_<whole|partial>[_n<sigma>][_p<points>][_r<points>][_up], e.g.
+    table_partial_n0.005, so3_whole_n0.01_p1024, table_partial_n0.005_up. Raises ValueError
+    naming the bad part (or an up prior on a protocol without gravity)."""
     parts = name.split("_")
     if len(parts) < 2 or parts[0] not in PROTOCOLS or parts[1] not in ("whole", "partial"):
         raise ValueError(f"condition '{name}': expected <{'|'.join(PROTOCOLS)}>_<whole|partial>"
-                         "[_n<sigma>][_p<points>][_r<points>]")
+                         "[_n<sigma>][_p<points>][_r<points>][_up]")
+    up_prior = parts[-1] == "up"
+    parts = parts[:-1] if up_prior else parts
     fields = {"n": ("noise", float), "p": ("subset", int), "r": ("resample", int)}
     values: dict = {}
     for part in parts[2:]:
@@ -88,13 +114,13 @@ def parse_condition(name: str) -> Condition:
                 raise ValueError
         except ValueError:
             raise ValueError(f"condition '{name}': bad part '{part}'") from None
-    return Condition(parts[0], parts[1] == "partial", **values)
+    return Condition(parts[0], parts[1] == "partial", up_prior=up_prior, **values)
 
 
-# The issue-10 target rows: what a robot's camera delivers. (The up-prior row joins when the
-# estimator takes an up axis.)
+# The issue-10 target rows: what a robot's camera delivers; the `_up` row is the table row's
+# views with the gravity direction a robot knows given to the estimator.
 DEPLOYMENT = ("so3_whole", "so3_whole_n0.01_p1024", "table_partial_n0.005",
-              "so3_partial_n0.005")
+              "table_partial_n0.005_up", "so3_partial_n0.005")
 
 
 def standard_conditions() -> list[tuple[Condition, int]]:
@@ -151,7 +177,8 @@ def make_view(cloud: np.ndarray, cond: Condition, rng: np.random.Generator, rota
               up_axis: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """One view of a canonical cloud (N, 3) under cond -> (view (M, 3) float32, R (3, 3)) with
     the view in a frame where the object is turned by R (view ~ object @ R.T). rotation (3, 3)
-    is the protocol's draw (ignored by `table`, which draws its own camera and yaw)."""
+    is the protocol's draw (ignored by `table`, which draws its own camera and yaw). For an
+    upright protocol the view's gravity up is R[:, up_axis] (what an up prior is given)."""
     pts = cloud
     if cond.resample:
         pts = dense_resample(pts, cond.resample, DENSE_JITTER, rng)
@@ -165,20 +192,42 @@ def make_view(cloud: np.ndarray, cond: Condition, rng: np.random.Generator, rota
     return add_noise(view, cond.noise, rng), R
 
 
-def view_keypoints(est: KeypointEstimator, views: list[np.ndarray], decimation: str = ""
-                   ) -> np.ndarray:
-    """Keypoints (V, K, 3) of raw views [(M_v, 3)], each in its view's frame: exactly the node's
-    answer (estimate_many: its decimation, normalisation and model), BATCH views per forward.
-    decimation: the estimator's decimation for these views ("" = its current setting)."""
+class ViewAnswers(NamedTuple):
+    """The estimator's answers for V views."""
+    keypoints: np.ndarray  # (V, K, 3) float64, each in its view's frame
+    confidence: np.ndarray  # (V,) Estimate.confidence
+    symmetry_axes: np.ndarray  # (V,) int, len(est.symmetry_axes(...)) (0 when not asked)
+
+
+def view_estimates(est: KeypointEstimator, views: list[np.ndarray], decimation: str = "",
+                   ups: np.ndarray | None = None, axes: bool = True) -> ViewAnswers:
+    """The node's answer for raw views [(M_v, 3)] (estimate_many: its decimation,
+    normalisation and model), BATCH views per forward. decimation: the estimator's decimation
+    for these views ("" = its current setting); ups: None or (V, 3) gravity up of each view in
+    its frame; axes: also run est.symmetry_axes on each view."""
     saved = est.settings
+    kp, conf, n_axes = [], [], []
     try:
         if decimation:
             est.configure(decimation=decimation)
-        kp = [e.keypoints for k in range(0, len(views), BATCH)
-              for e in est.estimate_many(views[k:k + BATCH])]
+        for k in range(0, len(views), BATCH):
+            # prepared once, so symmetry_axes sees exactly the cloud the estimate came from
+            prepared = [est.prepare(v) for v in views[k:k + BATCH]]
+            up = None if ups is None else np.asarray(ups)[k:k + BATCH]
+            for p, e in zip(prepared, est.estimate_many(prepared, up=up)):
+                kp.append(e.keypoints)
+                conf.append(e.confidence)
+                n_axes.append(len(est.symmetry_axes(e, p)) if axes else 0)
     finally:
         est.settings = saved  # settings are immutable: swapping the object back restores them
-    return np.stack(kp)
+    return ViewAnswers(np.stack(kp), np.asarray(conf, np.float64), np.asarray(n_axes))
+
+
+def view_keypoints(est: KeypointEstimator, views: list[np.ndarray], decimation: str = "",
+                   ups: np.ndarray | None = None) -> np.ndarray:
+    """Keypoints (V, K, 3) of raw views [(M_v, 3)], each in its view's frame: exactly the node's
+    answer (view_estimates without the symmetry test)."""
+    return view_estimates(est, views, decimation, ups, axes=False).keypoints
 
 
 def condition_seed(seed: int, name: str) -> np.random.Generator:
@@ -186,27 +235,60 @@ def condition_seed(seed: int, name: str) -> np.random.Generator:
     return np.random.default_rng([seed, zlib.crc32(name.encode())])
 
 
-def run_condition(est: KeypointEstimator, objects: list[EvalObject], cond: Condition,
-                  n_views: int, seed: int, up_axis: int = 1) -> dict:
-    """Metrics of one condition over n_views views per object (see the module docstring)."""
-    rng = condition_seed(seed, cond.name)
-    n_obj = len(objects)
-    draws = random_rotations(n_obj * n_views, cond.protocol if cond.protocol != "table"
+def condition_views(objects: list[EvalObject], cond: Condition, n_views: int, seed: int,
+                    up_axis: int = 1) -> tuple[list[np.ndarray], np.ndarray]:
+    """The views of a condition: n_views per object, object-major -> (views [(M, 3)] of
+    length O * n_views, R (O * n_views, 3, 3) with view ~ object @ R.T). Seeded by
+    cond.view_name, so an up-prior condition gets its twin's views."""
+    rng = condition_seed(seed, cond.view_name)
+    draws = random_rotations(len(objects) * n_views, cond.protocol if cond.protocol != "table"
                              else "none", rng, up_axis)
-    views, R = [], np.empty((n_obj * n_views, 3, 3))
+    views, R = [], np.empty((len(objects) * n_views, 3, 3))
     for v, (obj, _) in enumerate(itertools.product(objects, range(n_views))):
         view, R[v] = make_view(obj.cloud, cond, rng, draws[v], up_axis)
         views.append(view)
-    kp = view_keypoints(est, views, cond.decimation).reshape(n_obj, n_views, -1, 3)
+    return views, R
+
+
+def run_condition(est: KeypointEstimator, objects: list[EvalObject], cond: Condition,
+                  n_views: int, seed: int, up_axis: int = 1,
+                  confidence_threshold: float = CONFIDENCE_THRESHOLD) -> dict:
+    """Metrics of one condition over n_views views per object (see the module docstring).
+    With cond.up_prior each view's true up, R[:, up_axis], goes to the estimator."""
+    n_obj = len(objects)
+    views, R = condition_views(objects, cond, n_views, seed, up_axis)
+    answers = view_estimates(est, views, cond.decimation,
+                             R[:, :, up_axis] if cond.up_prior else None)
+    kp = answers.keypoints.reshape(n_obj, n_views, -1, 3)
+    marked = ambiguous_views(answers, confidence_threshold)
     R = R.reshape(n_obj, n_views, 3, 3)
     back = np.einsum("ijkc,ijcd->ijkd", kp, R)  # rotated back to the object frame: k @ R
     out = surface_metrics(back, objects)
     out.update({"objects": n_obj, "rotations_per_object": n_views,
-                "points_per_view_mean": float(np.mean([len(v) for v in views]))})
+                "points_per_view_mean": float(np.mean([len(v) for v in views])),
+                **view_marking(answers, confidence_threshold)})
     if n_views > 1:
-        out.update(pair_metrics(kp, R, objects))
+        out.update(pair_metrics(kp, R, objects, marked.reshape(n_obj, n_views)))
     out.update(degeneracy(back, out))
     return out
+
+
+def ambiguous_views(answers: ViewAnswers, confidence_threshold: float) -> np.ndarray:
+    """(V,) bool: the views the estimator itself marks ambiguous, from what a deployed node
+    has (no ground truth): the observed cloud has a near-symmetry axis, or the frame scorer
+    put less than confidence_threshold of its probability near the chosen frame."""
+    return (answers.symmetry_axes > 0) | (answers.confidence < confidence_threshold)
+
+
+def view_marking(answers: ViewAnswers, confidence_threshold: float) -> dict:
+    """Share of the V views marked ambiguous (%), by cause, and the median frame confidence:
+    the base rate that flips_marked_pct must beat (marking every view marks every flip)."""
+    return {"marked_pct": 100.0 * float(np.mean(ambiguous_views(answers,
+                                                                confidence_threshold))),
+            "symmetric_pct": 100.0 * float(np.mean(answers.symmetry_axes > 0)),
+            "low_confidence_pct": 100.0 * float(np.mean(answers.confidence
+                                                        < confidence_threshold)),
+            "confidence_median": float(np.median(answers.confidence))}
 
 
 def surface_metrics(back: np.ndarray, objects: list[EvalObject]) -> dict:
@@ -226,9 +308,11 @@ def surface_metrics(back: np.ndarray, objects: list[EvalObject]) -> dict:
     return out
 
 
-def pair_metrics(kp: np.ndarray, R: np.ndarray, objects: list[EvalObject]) -> dict:
+def pair_metrics(kp: np.ndarray, R: np.ndarray, objects: list[EvalObject],
+                 marked: np.ndarray | None = None) -> dict:
     """ME and pose error over all view pairs of each object, strict and modulo the object's
-    self-symmetries. kp: (O, V, K, 3) in the view frames; R: (O, V, 3, 3)."""
+    self-symmetries; with marked (O, V) bool (ambiguous_views) also how many strict flips fall
+    on a marked pair. kp: (O, V, K, 3) in the view frames; R: (O, V, 3, 3)."""
     pairs = list(itertools.combinations(range(kp.shape[1]), 2))
     a_idx, b_idx = (list(t) for t in zip(*pairs))
     K = kp.shape[2]
@@ -239,7 +323,11 @@ def pair_metrics(kp: np.ndarray, R: np.ndarray, objects: list[EvalObject]) -> di
     me_sym = metrics.sym_matching_errors(ka, kb, Ra, Rb, turns)
     out = {"me_mean": float(me.mean()), "me_std": float(me.std()),
            "me_mean_sym": float(me_sym.mean()), "me_std_sym": float(me_sym.std())}
-    out.update(metrics.pose_error_summary(metrics.pose_errors_deg(ka, kb, Ra, Rb)))
+    strict = metrics.pose_errors_deg(ka, kb, Ra, Rb)
+    out.update(metrics.pose_error_summary(strict))
+    if marked is not None:
+        out.update(metrics.flip_marking(strict, marked[:, a_idx].reshape(-1),
+                                        marked[:, b_idx].reshape(-1)))
     out.update(metrics.pose_error_summary(metrics.sym_pose_errors_deg(ka, kb, Ra, Rb, turns),
                                           "_sym"))
     out["pairs"] = len(ka)
@@ -266,10 +354,12 @@ def degeneracy(back: np.ndarray, summary: dict) -> dict:
 
 def evaluate(est: KeypointEstimator, objects: list[EvalObject], rotations: int = 4,
              sweeps: tuple = (), seed: int = 0, up_axis: int = 1, progress: bool = True,
-             conditions: list[Condition] | None = None) -> dict:
+             conditions: list[Condition] | None = None,
+             confidence_threshold: float = CONFIDENCE_THRESHOLD) -> dict:
     """name -> metrics for each condition: the standard ones (+ sweeps) when `conditions` is
     None, else those conditions (+ sweeps). objects: prepare_objects(records); rotations:
-    views per object (canonical: 1)."""
+    views per object (canonical: 1); confidence_threshold: below it a view is marked
+    ambiguous (ambiguous_views)."""
     jobs = standard_conditions() if conditions is None else [(c, 0) for c in conditions]
     jobs += sweep_conditions(sweeps)
     names = [c.name for c, _ in jobs]
@@ -278,7 +368,7 @@ def evaluate(est: KeypointEstimator, objects: list[EvalObject], rotations: int =
     results = {}
     for cond, n_views in tqdm(jobs, desc="evaluating", disable=not progress):
         results[cond.name] = run_condition(est, objects, cond, n_views or rotations, seed,
-                                           up_axis)
+                                           up_axis, confidence_threshold)
     return results
 
 
@@ -305,7 +395,8 @@ COLUMNS = [("inclusivity_0.05", "Inc@0.05"), ("inclusivity_0.1", "Inc@0.1"), ("c
            ("pose_err_mean_deg", "pose mean (deg)"), ("pose_err_median_deg", "pose median (deg)"),
            ("pose_err_median_deg_sym", "pose median sym"), ("flip_rate", "flip %"),
            ("flip_rate_sym", "flip % sym"), ("within_10", "<=10 deg %"),
-           ("within_10_sym", "<=10 deg % sym")]
+           ("within_10_sym", "<=10 deg % sym"), ("flips_marked_pct", "flips marked %"),
+           ("marked_pct", "marked %"), ("confidence_median", "conf median")]
 
 
 def markdown_table(results: dict) -> str:

@@ -135,6 +135,23 @@ def pose_error_summary(errors_deg: np.ndarray, suffix: str = "") -> dict:
     return out
 
 
+def flip_marking(errors_deg: np.ndarray, marked_a: np.ndarray, marked_b: np.ndarray) -> dict:
+    """How well per-view ambiguity marks predict discrete frame errors.
+
+    errors_deg (P,): strict pose errors of view pairs; marked_a, marked_b (P,) bool: whether
+    each pair's first / second view is marked ambiguous. A pair is marked when either view is
+    (either estimate may be the flipped one). Returns "flips" (count of pairs > FLIP_DEG),
+    "flips_marked_pct" (% of those that are marked; None without flips: no evidence either
+    way) and "pairs_marked_pct" (% of all pairs marked: the share a blind marker of the same
+    rate would catch)."""
+    flips = np.asarray(errors_deg, np.float64) > FLIP_DEG
+    pair_marked = np.asarray(marked_a, bool) | np.asarray(marked_b, bool)
+    n = int(flips.sum())
+    return {"flips": n,
+            "flips_marked_pct": 100.0 * float(pair_marked[flips].mean()) if n else None,
+            "pairs_marked_pct": 100.0 * float(pair_marked.mean()) if len(flips) else None}
+
+
 def keypoint_spread(kp: np.ndarray) -> np.ndarray:
     """Median pairwise distance between the keypoints of each set, (V, K, 3) -> (V,); 0 for a
     set collapsed to one point (K < 2 gives 0 too: no spread to measure)."""

@@ -10,6 +10,7 @@ import torch
 
 from conftest import KEYPOINTNET, ROOT
 from sc3k_core import evaluate as ev
+from sc3k_core import metrics
 from sc3k_core.augment import dense_resample
 from sc3k_core.estimator import KeypointEstimator
 from sc3k_core.geometry import random_rotations
@@ -57,12 +58,16 @@ def test_evaluation_keypoints_are_the_nodes_answer(est, objects):
 
 def test_condition_names_round_trip_and_bad_names_are_refused():
     for name in ("table_partial_n0.005", "so3_whole_n0.01_p1024", "so3_whole", "upright_partial",
-                 "none_whole_r50000", "so3_partial_n0.02_p800_r20000"):
+                 "none_whole_r50000", "so3_partial_n0.02_p800_r20000", "table_partial_n0.005_up",
+                 "upright_whole_p500_up"):
         assert ev.parse_condition(name).name == name
     c = ev.parse_condition("so3_whole_n0.01_p1024")
     assert (c.protocol, c.partial, c.noise, c.subset, c.resample) == ("so3", False, 0.01, 1024, 0)
+    assert ev.parse_condition("table_partial_n0.005_up").up_prior
+    assert ev.parse_condition("table_partial_n0.005_up").view_name == "table_partial_n0.005"
     for bad in ("table", "cube_whole", "so3_side", "so3_whole_x3", "so3_whole_n0.1_n0.2",
-                "so3_whole_p-5", "so3_whole_pten"):
+                "so3_whole_p-5", "so3_whole_pten", "so3_whole_up", "table_up_partial",
+                "table_whole_up_up"):
         with pytest.raises(ValueError, match="condition"):
             ev.parse_condition(bad)
 
@@ -87,6 +92,68 @@ def test_conditions_run_on_the_nodes_pipeline_with_strict_and_sym_pose_metrics(e
     # same seed, same numbers: a condition's draws depend on its name only
     again = ev.run_condition(est, objects, ev.parse_condition("table_partial_n0.005"), 3, seed=0)
     assert again == part
+
+
+def _angles_deg(estimates, directions: np.ndarray, up_axis: int) -> np.ndarray:
+    """Angle between each estimate's canonical up in the view frame, pose.R[:, up_axis] (pose.R
+    maps the reference's frame into the view's), and directions (V, 3)."""
+    cos = [e.pose.R[:, up_axis] @ d for e, d in zip(estimates, directions)]
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def test_up_prior_row_sees_the_same_views_and_follows_the_given_up(est, objects):
+    i = ev.DEPLOYMENT.index("table_partial_n0.005")
+    assert ev.DEPLOYMENT[i + 1] == "table_partial_n0.005_up"
+    plain, with_up = (ev.parse_condition(n) for n in ev.DEPLOYMENT[i:i + 2])
+    views, R = ev.condition_views(objects, plain, 3, seed=0)
+    views_up, R_up = ev.condition_views(objects, with_up, 3, seed=0)
+    assert np.array_equal(R, R_up) and all(np.array_equal(a, b) for a, b in zip(views, views_up))
+    up_axis = est.model.cfg.up_axis
+    ups = R[:, :, up_axis]  # table_view: the view's gravity up
+    kp, kp_up = ev.view_keypoints(est, views), ev.view_keypoints(est, views, ups=ups)
+    assert np.abs(kp_up - kp).max() > 0.05  # partial views: the prior changes the answer
+    # the true up: the estimated canonical up lands on it (measured: at most 6.5 deg)
+    assert _angles_deg(est.estimate_many(views, up=ups), ups, up_axis).max() < 8.0
+    # a wrong up (the view's canonical x) is followed too: the prior is used, not ignored
+    sideways = R[:, :, (up_axis + 1) % 3]
+    fooled = est.estimate_many(views, up=sideways)
+    assert _angles_deg(fooled, ups, up_axis).min() > 60.0
+    assert _angles_deg(fooled, sideways, up_axis).max() < 30.0
+    r_plain = ev.run_condition(est, objects, plain, 3, seed=0)
+    r_up = ev.run_condition(est, objects, with_up, 3, seed=0)
+    assert r_up["points_per_view_mean"] == r_plain["points_per_view_mean"]
+    assert r_up["pose_err_mean_deg"] != r_plain["pose_err_mean_deg"]
+
+
+def test_flip_marking_matches_the_views_own_marks(est, objects):
+    """flips_marked_pct of a real condition, recomputed from the per-view answers by hand: the
+    pair bookkeeping (object-major views, pairs within an object) is the one pair_metrics uses."""
+    cond, n_views, threshold = ev.parse_condition("table_partial_n0.005_up"), 3, 0.9
+    r = ev.run_condition(est, objects, cond, n_views, seed=0, confidence_threshold=threshold)
+    views, R = ev.condition_views(objects, cond, n_views, seed=0)
+    answers = ev.view_estimates(est, views, ups=R[:, :, est.model.cfg.up_axis])
+    marked = ev.ambiguous_views(answers, threshold).reshape(len(objects), n_views)
+    kp = answers.keypoints.reshape(len(objects), n_views, -1, 3)
+    R = R.reshape(len(objects), n_views, 3, 3)
+    flips, flips_marked, pairs_marked = 0, 0, 0
+    for o in range(len(objects)):
+        for a, b in ((0, 1), (0, 2), (1, 2)):
+            err = metrics.pose_errors_deg(kp[o, a][None], kp[o, b][None], R[o, a][None],
+                                          R[o, b][None])[0]
+            either = bool(marked[o, a] or marked[o, b])
+            flips += err > 90.0
+            flips_marked += err > 90.0 and either
+            pairs_marked += either
+    assert 0 < flips == r["flips"] and r["flips"] == round(r["flip_rate"] * r["pairs"] / 100)
+    assert r["flips_marked_pct"] == pytest.approx(100.0 * flips_marked / flips)
+    assert r["pairs_marked_pct"] == pytest.approx(100.0 * pairs_marked / r["pairs"])
+    assert 0 <= r["flips_marked_pct"] <= 100
+    assert r["marked_pct"] == pytest.approx(100.0 * marked.mean())
+    assert 0 < r["marked_pct"] < 100  # this threshold gives a mix: the test sees both sides
+    # a marked view marks all its pairs, so pairs are marked at least as often as views
+    assert r["pairs_marked_pct"] >= r["marked_pct"] - 1e-9
+    assert r["confidence_median"] == pytest.approx(np.median(answers.confidence))
+    assert 0 < r["confidence_median"] <= 1
 
 
 def test_eval_command_writes_numbers_tables_and_pictures(tmp_path):
@@ -121,12 +188,20 @@ def test_eval_deployment_preset_and_flag_condition(tmp_path):
     out = tmp_path / "dep"
     proc = _sc3k_eval("--limit", "3", "--rotations", "2", "--conditions", "deployment",
                       "--protocol", "table", "--partial", "--noise", "0.01", "--subset", "800",
-                      "--out", out, "--pictures", "0", "--quiet")
+                      "--up-prior", "--confidence-threshold", "0.7", "--out", out,
+                      "--pictures", "0", "--quiet")
     assert proc.returncode == 0, proc.stderr
     assert "warning" not in proc.stderr
-    res = json.loads((out / "results.json").read_text())["results"]
-    assert list(res) == list(ev.DEPLOYMENT) + ["table_partial_n0.01_p800"]
-    assert res["table_partial_n0.01_p800"]["points_per_view_mean"] <= 800
+    report = json.loads((out / "results.json").read_text())
+    res = report["results"]
+    assert list(res) == list(ev.DEPLOYMENT) + ["table_partial_n0.01_p800_up"]
+    assert "table_partial_n0.005_up" in res and report["confidence_threshold"] == 0.7
+    assert res["table_partial_n0.01_p800_up"]["points_per_view_mean"] <= 800
+    for r in res.values():
+        assert r["flips_marked_pct"] is None if r["flips"] == 0 else \
+            0 <= r["flips_marked_pct"] <= 100
+    header = (out / "results.md").read_text().splitlines()[0]
+    assert "flips marked %" in header and "marked %" in header and "conf median" in header
     assert (out / "pose_conditions.png").is_file()
 
 
@@ -159,6 +234,9 @@ def test_eval_rejects_bad_arguments_in_one_line(tmp_path, capsys):
                       (["--conditions", "table_sideways"], "condition"),
                       (["--conditions", "so3_whole,so3_whole"], "twice"),
                       (["--protocol", "so3", "--noise", "-1"], ">= 0"),
+                      (["--protocol", "so3", "--up-prior"], "up prior"),
+                      (["--conditions", "so3_whole", "--up-prior"], "--up-prior"),
+                      (["--confidence-threshold", "1.5"], "--confidence-threshold"),
                       (["--data", str(tmp_path), "--category", "bathtub"], "annotation")):
         code = eval_main(["--data", str(KEYPOINTNET), "--limit", "2", "--out", str(tmp_path / "o"),
                           "--pictures", "0", "--quiet", *args])

@@ -92,6 +92,20 @@ def test_pose_error_summary_known_values():
     assert metrics.pose_error_summary(np.array([90.0, 10.0]))["within_10"] == 50.0  # <= 10
 
 
+def test_flip_marking_hand_checked():
+    errors = np.array([10.0, 95.0, 170.0, 120.0, 5.0, 91.0, 90.0])
+    a = np.array([0, 1, 0, 0, 1, 0, 1], bool)
+    b = np.array([0, 0, 0, 1, 0, 0, 0], bool)
+    # flips (> 90): pairs 1, 2, 3, 5 (90 itself is not one); marked by either view: 1 (a), 3 (b)
+    out = metrics.flip_marking(errors, a, b)
+    assert out["flips"] == 4 and out["flips_marked_pct"] == 50.0
+    assert out["pairs_marked_pct"] == pytest.approx(100.0 * 4 / 7)  # pairs 1, 3, 4, 6
+    assert metrics.flip_marking(errors, a | b, a | b)["flips_marked_pct"] == 50.0
+    assert metrics.flip_marking(errors, np.ones(7, bool), b)["flips_marked_pct"] == 100.0
+    no_flips = metrics.flip_marking(np.array([1.0, 80.0]), np.ones(2, bool), np.zeros(2, bool))
+    assert no_flips == {"flips": 0, "flips_marked_pct": None, "pairs_marked_pct": 100.0}
+
+
 def test_keypoint_spread_known_values():
     tri = np.array([[0, 0, 0], [1, 0, 0], [0.5, np.sqrt(3) / 2, 0]])  # side 1
     collapsed = np.full((10, 3), 0.3)
