@@ -16,6 +16,13 @@
     input_depth: 1
     publish_markers: true
     marker_diameter: 0.02
+    up_axis: []               # gravity UP in the cloud's frame, e.g. [0.0, -1.0, 0.0] for a
+                              # horizontal camera's optical frame; []: unknown (full 3D search)
+    tracking: true            # keep each stream's (frame_id + instance) front/back consistent
+    tracking_max_gap_sec: 1.0       # a longer gap between two clouds starts a new track
+    tracking_lock_in_frames: 15     # a new track follows the raw majority this long
+    tracking_relock_frames: 60      # then this many net disagreeing frames to give in
+    report_symmetries: true   # near-symmetry axes: pose_with_covariance + /diagnostics
     max_pose_residual: 0.0    # 0: publish every pose
     warn_throttle_sec: 5.0
     diagnostics_period: 1.0
@@ -24,3 +31,4 @@
     diag_reject_warn_ratio: 0.5     # WARN: rejected share of the window's clouds (1: off)
     diag_drop_warn_ratio: 0.5       # WARN: dropped share (inference slower than input; 1: off)
     diag_latency_budget_ms: 250.0   # WARN: p95 arrival-to-publish latency (0: off)
+    diag_confidence_warn: 0.5       # WARN: median frame confidence below this (0: off)

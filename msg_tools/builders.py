@@ -1,8 +1,9 @@
-"""numpy -> ROS messages: keypoint clouds, poses, RViz markers, and xyz clouds for tests/demo."""
+"""numpy -> ROS messages: keypoint clouds, poses (with covariance), RViz markers, and xyz clouds
+for tests/demo."""
 from __future__ import annotations
 
 import numpy as np
-from geometry_msgs.msg import Pose, PoseArray, PoseStamped
+from geometry_msgs.msg import Pose, PoseArray, PoseStamped, PoseWithCovarianceStamped
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Header
 from visualization_msgs.msg import Marker, MarkerArray
@@ -134,6 +135,20 @@ def _pose(R: np.ndarray, t: np.ndarray) -> Pose:
 def pose_to_msg(R: np.ndarray, t: np.ndarray, header: Header) -> PoseStamped:
     """Rotation (3, 3) + translation (3,) -> PoseStamped (normalised quaternion)."""
     return PoseStamped(header=header, pose=_pose(R, t))
+
+
+def pose_with_covariance_to_msg(R: np.ndarray, t: np.ndarray, covariance: np.ndarray,
+                                header: Header) -> PoseWithCovarianceStamped:
+    """Rotation (3, 3) + translation (3,) + covariance (6, 6), row-major (x, y, z, rotation
+    about X, Y, Z) -> PoseWithCovarianceStamped. ValueError for a covariance that is not 6 x 6
+    and finite (the message would silently carry garbage otherwise)."""
+    cov = np.asarray(covariance, np.float64)
+    if cov.shape != (6, 6) or not np.isfinite(cov).all():
+        raise ValueError(f"covariance must be a finite 6 x 6 matrix, got shape {cov.shape}")
+    msg = PoseWithCovarianceStamped(header=header)
+    msg.pose.pose = _pose(R, t)
+    msg.pose.covariance = [float(v) for v in cov.reshape(-1)]
+    return msg
 
 
 def poses_to_array(poses: list, header: Header) -> PoseArray:

@@ -1,9 +1,12 @@
 """The README's main job: run keypoint_node on the bundled model and sample clouds.
 
 Starts the real node as its own process (own ROS_DOMAIN_ID, localhost discovery), publishes
-each bundled sample cloud rotated, translated, noisy and decimated, prints the keypoints and
-poses that come back, compares each pose with the transform that was applied, and saves a
-picture (keypoints coloured by id over the cloud).
+each bundled sample cloud rotated, translated, noisy and decimated, whole and as a single-view
+partial cloud (what one depth camera sees), prints the keypoints, poses, frame confidence and
+near-symmetry axes that come back, compares each pose with the transform that was applied
+(strictly, and modulo a 180-degree turn about a reported symmetry axis), then plays a short
+turntable stream of partial views with tracking off and on, and saves a picture (keypoints
+coloured by id over the cloud).
 """
 from __future__ import annotations
 
@@ -14,6 +17,8 @@ from pathlib import Path
 import numpy as np
 
 SAMPLES = Path(__file__).resolve().parent / "samples"
+NODE = "/sc3k_demo/keypoint_node"
+LOCK_IN = 16  # first turntable frame judged (the tracker's lock-in is 15 frames)
 
 
 def _angle_deg(R1: np.ndarray, R2: np.ndarray) -> float:
@@ -27,54 +32,152 @@ def parse_args(argv=None):
     ap.add_argument("--samples", default=str(SAMPLES), help="folder of .pcd/.ply/.npy clouds")
     ap.add_argument("--noise", type=float, default=0.005, help="noise sigma (object units)")
     ap.add_argument("--points", type=int, default=1500, help="decimate each cloud to this")
+    ap.add_argument("--stream-frames", type=int, default=60,
+                    help="turntable frames (0: no stream)")
     ap.add_argument("--out", default="out/demo", help="folder for demo.png")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--timeout", type=float, default=60.0)
     return ap.parse_args(argv)
 
 
-def ask(live, pts: np.ndarray, frame: str, timeout: float):
-    """One cloud to the node -> (keypoints (K, 3), pose rotation (3, 3), round trip ms).
-    Re-sent every 0.5 s: the demo uses the node's default best-effort input."""
+def _axes_of(text: str) -> np.ndarray:
+    """'x y z; x y z' (the node's /diagnostics) -> (M, 3); 'none' -> (0, 3)."""
+    if not text or text == "none":
+        return np.zeros((0, 3))
+    return np.array([[float(v) for v in a.split()] for a in text.split(";")])
+
+
+def ask(live, pts: np.ndarray, frame: str, timeout: float) -> dict:
+    """One cloud to the node -> keypoints (K, 3), pose rotation R (3, 3), round trip ms, and
+    the frame confidence and symmetry axes (M, 3) the node's /diagnostics report for that very
+    message (matched by frame_id and stamp). Re-sent every 0.5 s: the demo uses the node's
+    default best-effort input."""
     from msg_tools.builders import xyz_to_cloud
     from msg_tools.cloud_decode import cloud_to_xyz
     from sc3k_ros.harness import pose_matrix
     c = live.client
-    answer = c.exchange(xyz_to_cloud(pts.astype(np.float32), c.header(frame)),
-                        ("keypoints", "pose"), timeout, resend_every=0.5)
+    msg = xyz_to_cloud(pts.astype(np.float32), c.header(frame))
+    answer = c.exchange(msg, ("keypoints", "pose"), timeout, resend_every=0.5)
     if answer is None:
         raise RuntimeError(f"no answer from keypoint_node for {frame}")
     c.forget(frame)
-    return (cloud_to_xyz(answer.messages["keypoints"]).xyz,
-            pose_matrix(answer.messages["pose"])[0], 1e3 * answer.latency_s)
+    stamp = f"{msg.header.stamp.sec}.{msg.header.stamp.nanosec:09d}"
+    diag = c.diagnostics_when(lambda d: d.get("last_frame_id") == frame
+                              and d.get("last_stamp") == stamp, timeout)
+    return {"keypoints": cloud_to_xyz(answer.messages["keypoints"]).xyz,
+            "R": pose_matrix(answer.messages["pose"])[0], "ms": 1e3 * answer.latency_s,
+            "confidence": float(diag.get("last_confidence", "nan")),
+            "axes": _axes_of(diag.get("last_symmetry_axes", ""))}
 
 
-def play(live, records, args) -> list[tuple]:
-    """Each sample as is and moved (rotated, translated, noisy, decimated): the pose of the
-    untouched canonical cloud is the baseline; the moved copy's pose must differ from it by
-    the applied transform. -> rows (name, points, pose error deg, round trip ms, normalised
-    cloud, normalised keypoints)."""
+def pose_errors(R_got: np.ndarray, R_expected: np.ndarray, axes: np.ndarray) -> tuple:
+    """(strict error, error modulo a 180-degree turn about one of the axes, that axis or None)
+    in degrees. Axes are in the sensor frame, through the object: a pose turned about one of
+    them describes an object that looks the same, so a grasp there is as good."""
+    strict = _angle_deg(R_got, R_expected)
+    best, axis = strict, None
+    for a in axes:
+        u = a / np.linalg.norm(a)
+        turn = 2.0 * np.outer(u, u) - np.eye(3)  # 180 degrees about u
+        err = _angle_deg(R_got, turn @ R_expected)
+        if err < best:
+            best, axis = err, a
+    return strict, best, axis
+
+
+def _views(rec, args, rng) -> tuple[np.ndarray, dict]:
+    """The sample moved (rotated, translated, noisy, decimated), whole and as one camera's
+    partial view of it (hidden point removal from a random direction, 2.5 radii away).
+    -> (applied rotation, {view name: points})."""
+    from sc3k_core.augment import hidden_point_removal
     from sc3k_core.geometry import random_rotations
-    from sc3k_core.preprocess import decimate, normalization_of
+    from sc3k_core.preprocess import decimate
+    R = random_rotations(1, "so3", rng)[0]
+    t = rng.uniform(-1.0, 1.0, 3)
+    moved = decimate(rec.points, min(args.points, len(rec.points)), "random", rng)
+    moved = moved @ R.T + t + rng.normal(0, args.noise, moved.shape)
+    direction = rng.normal(size=3)
+    radius = np.linalg.norm(moved - moved.mean(0), axis=1).max()
+    camera = moved.mean(0) + 2.5 * radius * direction / np.linalg.norm(direction)
+    return R, {"whole": moved, "partial": moved[hidden_point_removal(moved, camera)]}
+
+
+def play(live, records, args) -> list[dict]:
+    """Each sample's untouched canonical cloud gives the baseline pose; each moved view's
+    pose must differ from it by the applied rotation. -> one row per (sample, view)."""
+    from sc3k_core.preprocess import normalization_of
     rng = np.random.default_rng(args.seed)
     rows = []
     for i, rec in enumerate(records):
-        R = random_rotations(1, "so3", rng)[0]
-        t = rng.uniform(-1.0, 1.0, 3)
-        moved = decimate(rec.points, min(args.points, len(rec.points)), "random", rng)
-        moved = moved @ R.T + t + rng.normal(0, args.noise, moved.shape)
-        _, R_canon, _ = ask(live, rec.points, f"sample{i}_canonical", args.timeout)
-        kp_moved, R_moved, latency = ask(live, moved, f"sample{i}_moved", args.timeout)
-        err = _angle_deg(R_moved @ R_canon.T, R)
-        print(f"\n{rec.name}: {len(moved)} points, rotated + translated + noise "
-              f"{args.noise}; pose error vs applied rotation {err:.2f} deg; "
-              f"round trip {latency:.0f} ms")
-        print("  keypoints (id: x y z, sensor frame):")
-        for k, p in enumerate(kp_moved):
-            print(f"    {k}: {p[0]: .4f} {p[1]: .4f} {p[2]: .4f}")
-        norm = normalization_of(moved)
-        rows.append((rec.name, len(moved), err, latency, norm.apply(moved), norm.apply(kp_moved)))
+        R_canon = ask(live, rec.points, f"sample{i}_canonical", args.timeout)["R"]
+        R, views = _views(rec, args, rng)
+        for view, pts in views.items():
+            got = ask(live, pts, f"sample{i}_{view}", args.timeout)
+            strict, modulo, axis = pose_errors(got["R"], R @ R_canon, got["axes"])
+            norm = normalization_of(pts)
+            rows.append(dict(got, name=rec.name, view=view, points=len(pts), strict=strict,
+                             modulo=modulo, axis=axis, cloud=norm.apply(pts),
+                             kp_norm=norm.apply(got["keypoints"])))
+            _print_row(rows[-1], args.noise)
     return rows
+
+
+def _print_row(r: dict, noise: float) -> None:
+    axes = ", ".join("(" + " ".join(f"{v:.2f}" for v in a) + ")" for a in r["axes"]) or "none"
+    flip = (f"; {r['modulo']:.1f} deg modulo the 180-degree turn about symmetry axis "
+            f"({' '.join(f'{v:.2f}' for v in r['axis'])}): a symmetric flip, same shape"
+            if r["axis"] is not None and r["strict"] > 90 else "")
+    print(f"\n{r['name']} ({r['view']}): {r['points']} points, rotated + translated + noise "
+          f"{noise}; pose error vs applied rotation {r['strict']:.1f} deg{flip}; frame "
+          f"confidence {r['confidence']:.2f}; symmetry axes {axes}; round trip {r['ms']:.0f} ms")
+    print("  keypoints (id: x y z, sensor frame):")
+    for k, p in enumerate(r["keypoints"]):
+        print(f"    {k}: {p[0]: .4f} {p[1]: .4f} {p[2]: .4f}")
+
+
+def turntable(live, rec, frames: int) -> dict:
+    """A real object turning 1 degree per frame in front of a fixed camera, partial views at
+    15 Hz, once with tracking off and once on (one frame_id each: a track is a camera's
+    stream). -> {mode: stream metrics (flips after lock-in, jump p95, ...), answered}."""
+    from sc3k_core.streams import stream_pose_errors, turntable_views
+    from sc3k_ros.harness import StampedInbox, pose_matrix, set_parameters, stream_stamped
+    c = live.client
+    views = turntable_views(rec.points, frames, True, np.random.default_rng(1))
+    inbox = StampedInbox(c, ("pose",))
+    out = {}
+    for mode in ("off", "on"):
+        if not all(r.successful for r in set_parameters(c, NODE, {"tracking": mode == "on"})):
+            raise RuntimeError("keypoint_node refused the tracking parameter")
+        headers = stream_stamped(c, [v for v, _ in views], f"turntable_{mode}", 15.0, inbox,
+                                 lockstep=True, drain_timeout=2.0)
+        done = [k for k, h in enumerate(headers) if inbox.get("pose", h) is not None]
+        rotations = [pose_matrix(inbox.get("pose", headers[k]))[0] for k in done]
+        out[mode] = dict(stream_pose_errors(rotations, [views[k][1] for k in done], done,
+                                            LOCK_IN), answered=len(done), sent=len(headers))
+    return out
+
+
+def _print_summary(rows: list, stream: dict | None, rec_name: str, picture: Path) -> None:
+    print("\n| sample | view | points | pose error (deg) | modulo symmetry (deg) | confidence "
+          "| symmetry axes | round trip (ms) |\n|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['name']} | {r['view']} | {r['points']} | {r['strict']:.1f} | "
+              f"{r['modulo']:.1f} | {r['confidence']:.2f} | {len(r['axes'])} | {r['ms']:.0f} |")
+    for view in ("whole", "partial"):
+        strict = [r["strict"] for r in rows if r["view"] == view]
+        modulo = [r["modulo"] for r in rows if r["view"] == view]
+        print(f"{view}: median pose error {np.median(strict):.1f} deg strict, "
+              f"{np.median(modulo):.1f} deg modulo symmetry")
+    if stream:
+        print(f"\nturntable, {rec_name}: {stream['on']['sent']} partial views at 15 Hz, 1 "
+              f"degree per frame; judged from frame {LOCK_IN} on")
+        for mode in ("off", "on"):
+            s = stream[mode]
+            print(f"  tracking {mode:3}: answered {s['answered']}/{s['sent']}, front/back flips "
+                  f"{s.get('flips', 'n/a')}, frame-to-frame jump p95 "
+                  f"{s.get('jump_p95_deg', float('nan')):.1f} deg, median error "
+                  f"{s.get('median_error_deg', float('nan')):.1f} deg")
+    print(f"\npicture: {picture}")
 
 
 def main(argv=None) -> int:
@@ -87,25 +190,26 @@ def main(argv=None) -> int:
     except DataError as exc:
         print(f"sc3k-demo: error: {exc}", file=sys.stderr)
         return 2
-    params = {"publish_markers": False, **({"model_path": args.model} if args.model else {})}
+    params = {"publish_markers": False, "diagnostics_period": 0.1,
+              **({"model_path": args.model} if args.model else {})}
     try:
         # The node's own log lines go to this terminal (capture=False): its error line is
         # what a user needs when start-up fails.
         with LiveNode(params, reliable_input=False, client_name="sc3k_demo_player",
-                      capture=False, startup_timeout=args.timeout) as live:
+                      namespace="/sc3k_demo", capture=False,
+                      startup_timeout=args.timeout) as live:
             rows = play(live, records, args)
+            stream = turntable(live, records[0], args.stream_frames) \
+                if args.stream_frames > LOCK_IN + 1 else None
     except RuntimeError as exc:
         print(f"sc3k-demo: error: {exc}", file=sys.stderr)
         return 1
     finally:
         shutdown_ros()
-    out = plot_keypoints([r[4] for r in rows], [r[5] for r in rows],
-                         [f"{r[0]} ({r[2]:.1f} deg)" for r in rows],
+    out = plot_keypoints([r["cloud"] for r in rows], [r["kp_norm"] for r in rows],
+                         [f"{r['name']} {r['view']} ({r['strict']:.1f} deg)" for r in rows],
                          Path(args.out) / "demo.png", up_axis=-1)
-    print("\n| sample | points | pose error (deg) | round trip (ms) |\n|---|---|---|---|")
-    for name, n, err, lat, _, _ in rows:
-        print(f"| {name} | {n} | {err:.2f} | {lat:.0f} |")
-    print(f"\nmedian pose error {np.median([r[2] for r in rows]):.2f} deg; picture: {out}")
+    _print_summary(rows, stream, records[0].name, out)
     return 0
 
 

@@ -9,6 +9,9 @@ test suite all use it, so there is one publish-and-wait loop and one DDS set-up.
   comes back on `keypoints`, `pose`, `poses` (PoseArray, multi-object input) and
   `/diagnostics`; `exchange()` is the publish-and-wait loop, `stream()` publishes at a rate.
 - `LiveNode`: both together in one namespace, a context manager that shuts down cleanly.
+- `StampedInbox` + `stream_stamped()`: a camera-like stream that keeps one frame_id (what the
+  node's tracking keys on), answers matched by (frame_id, stamp), `pose_with_covariance`
+  included; `call_service()` and `set_parameters()` for the node's services and parameters.
 """
 from __future__ import annotations
 
@@ -407,3 +410,104 @@ def pose_matrix(pose_msg) -> tuple[np.ndarray, np.ndarray]:
     o, p = pose.orientation, pose.position
     return quaternion_to_matrix([o.w, o.x, o.y, o.z]), np.array([p.x, p.y, p.z])
 
+
+
+# --- streams that keep one frame_id (tracking), services, parameters ---------------------------
+class StampedInbox:
+    """What the node answers, keyed by (frame_id, stamp): for a stream that keeps one frame_id,
+    as a camera does and as tracking needs (a track is a frame_id's, plus instance), where the
+    Client's frame_id-keyed inbox keeps only the newest answer. Subscribes on the client's node
+    to `keypoints`, `pose` and `pose_with_covariance` (or the topics given)."""
+
+    def __init__(self, client: Client, topics=("keypoints", "pose", "pose_with_covariance")):
+        from geometry_msgs.msg import PoseArray, PoseStamped, PoseWithCovarianceStamped
+        from sensor_msgs.msg import PointCloud2
+        types = {"keypoints": PointCloud2, "pose": PoseStamped, "poses": PoseArray,
+                 "pose_with_covariance": PoseWithCovarianceStamped}
+        self.messages: dict = {t: {} for t in topics}  # topic -> key -> message
+        self.arrived: dict = {t: {} for t in topics}  # topic -> key -> perf_counter
+        self.sent_at: dict = {}  # key -> perf_counter at publish (stream_stamped)
+        for topic in topics:
+            client.node.create_subscription(types[topic], topic, self._collector(topic), 100)
+
+    @staticmethod
+    def key(header) -> tuple:
+        return header.frame_id, header.stamp.sec, header.stamp.nanosec
+
+    def _collector(self, topic: str):
+        store, arrived = self.messages[topic], self.arrived[topic]
+
+        def on_message(msg):
+            now = time.perf_counter()  # first: the latency must not include this callback
+            key = self.key(msg.header)
+            store[key], arrived[key] = msg, now
+        return on_message
+
+    def get(self, topic: str, header):
+        """The message on `topic` answering the cloud with this header, or None."""
+        return self.messages[topic].get(self.key(header))
+
+    def has(self, header, need) -> bool:
+        return all(self.key(header) in self.messages[t] for t in need)
+
+    def latency_s(self, topic: str, header) -> float | None:
+        """Publish (stream_stamped) -> arrival on topic, seconds; None if either is missing."""
+        key = self.key(header)
+        if key not in self.sent_at or key not in self.arrived[topic]:
+            return None
+        return self.arrived[topic][key] - self.sent_at[key]
+
+    def clear(self) -> None:
+        for store in (*self.messages.values(), *self.arrived.values(), self.sent_at):
+            store.clear()
+
+
+def stream_stamped(client: Client, clouds, frame_id: str, rate_hz: float, inbox: StampedInbox,
+                   need=("pose",), drain_timeout: float = 3.0, lockstep: bool = False) -> list:
+    """Publish clouds ((N, 3) arrays) as one camera stream: the same frame_id, each stamped
+    when it is published, at most rate_hz, servicing callbacks between slots; then wait until
+    the last one is answered on every topic in `need` or drain_timeout passes. lockstep: wait
+    for each answer (at most drain_timeout) before the next publish, so a loaded machine
+    slows the stream down instead of dropping frames (the stamps say when each was sent: the
+    node's tracker sees the real spacing). -> the headers sent, in order (answers: inbox)."""
+    from msg_tools.builders import xyz_to_cloud
+    period = 1.0 / rate_hz
+    start = time.perf_counter()
+    headers = []
+    for i, cloud in enumerate(clouds):
+        client.spin_until(start + i * period)  # returns at once when behind the schedule
+        msg = xyz_to_cloud(np.asarray(cloud, np.float32), client.header(frame_id))
+        inbox.sent_at[inbox.key(msg.header)] = time.perf_counter()
+        client.publish(msg)
+        headers.append(msg.header)
+        if lockstep:
+            client.wait_for(lambda: inbox.has(msg.header, need), drain_timeout)
+    if headers and not lockstep:
+        client.wait_for(lambda: inbox.has(headers[-1], need), drain_timeout)
+    return headers
+
+
+def call_service(client: Client, srv_type, service: str, request, timeout: float = 10.0):
+    """One service call from the client's node, spinning its executor until the answer.
+    -> the response; RuntimeError when the service is missing or silent."""
+    srv = client.node.create_client(srv_type, service)
+    try:
+        if not srv.wait_for_service(timeout_sec=timeout):
+            raise RuntimeError(f"service {service} not available within {timeout:.0f} s")
+        future = srv.call_async(request)
+        if not client.wait_for(future.done, timeout):
+            raise RuntimeError(f"service {service} did not answer within {timeout:.0f} s")
+        return future.result()
+    finally:
+        client.node.destroy_client(srv)
+
+
+def set_parameters(client: Client, node: str, values: dict, timeout: float = 10.0) -> list:
+    """Set parameters of a node (its full name, e.g. '/ns/keypoint_node') in one request.
+    values: name -> Python value (rclpy infers the type). -> SetParametersResult per value."""
+    from rcl_interfaces.srv import SetParameters
+    from rclpy.parameter import Parameter
+    request = SetParameters.Request(parameters=[Parameter(k, value=v).to_parameter_msg()
+                                                for k, v in values.items()])
+    return list(call_service(client, SetParameters, f"{node}/set_parameters", request,
+                             timeout).results)

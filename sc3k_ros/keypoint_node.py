@@ -1,8 +1,9 @@
 """keypoint_node: PointCloud2 in -> ordered 3D keypoints + object pose(s) out.
 
 Wiring only: parameters (node_params), QoS, callbacks, publishing, diagnostics
-(node_diagnostics decides the level). The pipeline is sc3k_core's KeypointEstimator; instance
-splitting is msg_tools.instances. Inference runs in a worker thread that always takes the
+(node_diagnostics decides the level). The pipeline is sc3k_core's KeypointEstimator, the frame
+decision along a stream sc3k_core.tracking, instance splitting msg_tools.instances and the
+pose covariance msg_tools.covariance. Inference runs in a worker thread that always takes the
 newest cloud, so when inference is slower than the input, stale clouds are dropped (and
 counted), never queued.
 """
@@ -11,13 +12,14 @@ from __future__ import annotations
 import sys
 import threading
 import time
-from collections import deque
+from collections import OrderedDict, deque
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import PoseArray, PoseStamped
+from geometry_msgs.msg import PoseArray, PoseStamped, PoseWithCovarianceStamped
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterValueException,
                               ParameterException)
@@ -32,16 +34,18 @@ from visualization_msgs.msg import MarkerArray
 
 from msg_tools.builders import (instance_keypoints_to_cloud, instance_markers,
                                 keypoints_to_cloud, keypoints_to_markers, pose_to_msg,
-                                poses_to_array)
+                                pose_with_covariance_to_msg, poses_to_array)
 from msg_tools.cloud_decode import CloudFormatError, cloud_to_xyz
+from msg_tools.covariance import pose_covariance
 from msg_tools.instances import check_labels, split_instances
 from sc3k_core.checkpoint import CheckpointError
 from sc3k_core.device import DeviceError, set_torch_threads
 from sc3k_core.estimator import EstimatorSettings, KeypointEstimator, SettingsError
 from sc3k_core.preprocess import InputError
+from sc3k_core.tracking import PoseTracker, track_estimate
 from sc3k_ros.node_diagnostics import HealthWindow, Thresholds, assess
-from sc3k_ros.node_params import (PARAMETERS, ParameterValueError, describe_changes,
-                                  validate_parameter)
+from sc3k_ros.node_params import (PARAMETERS, TRACK_RESET_PARAMETERS, ParameterValueError,
+                                  describe_changes, up_from_parameter, validate_parameter)
 
 # Re-exported: callers and tests import them from here.
 __all__ = ["KeypointNode", "PARAMETERS", "ParameterValueError", "validate_parameter", "main"]
@@ -52,7 +56,17 @@ STARTUP_ERRORS = (CheckpointError, DeviceError, ParameterValueError, SettingsErr
 COUNTERS = ("received", "processed", "dropped", "rejected", "pose_gated", "errors",
             "instances_processed", "instances_skipped_small", "instances_skipped_cap",
             "instances_degenerate", "label_dropped_nonfinite", "label_dropped_fractional",
-            "label_dropped_out_of_range")
+            "label_dropped_out_of_range", "tracks_started", "tracking_turned",
+            "tracking_relocks", "tracking_resets")
+# Streams whose tracks and counters are kept: the least recently seen beyond this are dropped,
+# so a publisher that gives every cloud its own frame_id cannot grow the node without bound.
+MAX_STREAMS = 256
+DIAG_STREAMS = 8  # streams listed one by one in /diagnostics (the most recently seen)
+TURN_NAMES = {0: "none", 1: "x", 2: "y", 3: "z"}  # tracking.TURNS: 180 degrees about that axis
+
+
+def _vector_text(v) -> str:
+    return " ".join(f"{float(x):.3f}" for x in v)
 
 
 class LabelError(ValueError):
@@ -65,6 +79,62 @@ class Job(NamedTuple):
     clouds: list  # PreparedCloud per object
     instances: list | None  # instance id per cloud; None = single-object mode
     stamp: float  # perf_counter at arrival (latency)
+    stamp_s: float = 0.0  # tracking time: header stamp (s), arrival time when it is zero
+
+
+@dataclass
+class ObjectReport:
+    """The quality of one object of the last processed message, for /diagnostics."""
+    instance: int | None
+    points: int
+    residual: float
+    confidence: float
+    turn: int  # the tracker's turn applied (0 = raw; -1 = not tracked)
+    axes: np.ndarray | None  # symmetry axes (M, 3); None = not computed (yet)
+    estimate: object = None  # kept for a symmetry test on demand (multi-object mode)
+    cloud: object = None
+
+
+class StreamCounts:
+    """Per stream (frame_id, instance): tracks started, frames of the current track, frames
+    published turned away from the raw estimate, relocks onto the raw estimate."""
+    __slots__ = ("tracks", "frames", "turned", "relocks")
+
+    def __init__(self):
+        self.tracks = self.frames = self.turned = self.relocks = 0
+
+
+class TrackingState:
+    """One PoseTracker and its per-stream counters. A reset swaps the whole object, so a worker
+    in the middle of a message finishes on the old one and nothing of it leaks into the new."""
+
+    def __init__(self, p: dict):
+        self.tracker = PoseTracker(max_gap_s=float(p["tracking_max_gap_sec"]),
+                                   lock_in_frames=int(p["tracking_lock_in_frames"]),
+                                   relock_evidence=float(p["tracking_relock_frames"]))
+        self.streams: OrderedDict = OrderedDict()  # key -> StreamCounts, newest last
+
+    def track(self, estimator, key, stamp_s: float, estimate):
+        """-> (estimate to publish, turn applied, new track started, relocked)."""
+        out, decision = track_estimate(self.tracker, estimator, key, stamp_s, estimate)
+        # A fresh track is the only one at frame 1 after update() (continuing tracks count on).
+        started = self.tracker.tracks[key].frames == 1
+        return out, decision.turn, started, decision.relocked
+
+    def count(self, key, turn: int, started: bool, relocked: bool) -> None:
+        """Update the stream's counters (call under the node's lock: diagnostics read them);
+        forget the least recently seen streams beyond MAX_STREAMS, tracks included."""
+        counts = self.streams.pop(key, None) or StreamCounts()
+        self.streams[key] = counts
+        if started:
+            counts.tracks += 1
+            counts.frames = 0
+        counts.frames += 1
+        counts.turned += turn != 0
+        counts.relocks += relocked
+        while len(self.streams) > MAX_STREAMS:
+            old, _ = self.streams.popitem(last=False)
+            self.tracker.tracks.pop(old, None)
 
 
 class KeypointNode(Node):
@@ -103,7 +173,11 @@ class KeypointNode(Node):
         self.reject_reasons: dict[str, int] = {}
         self.latencies_ms: deque = deque(maxlen=300)
         self.health = HealthWindow()
-        self._last_objects: list = []  # (instance or None, points, residual, confidence)
+        self._last_objects: list = []  # ObjectReport per object of the last message
+        self._last_header = None  # that message's header (frame_id + stamp in /diagnostics)
+        self.track_ms: deque = deque(maxlen=300)  # tracking time per message
+        self.symmetry_ms: deque = deque(maxlen=300)  # symmetry test time per message
+        self._tracking = TrackingState(self.p) if self.p["tracking"] else None
         self._last_warn = 0.0
         self._pending: Job | None = None
         self._take_reference = False
@@ -123,10 +197,13 @@ class KeypointNode(Node):
         self.pub_keypoints = self.create_publisher(PointCloud2, "keypoints", qos_out)
         self.pub_pose = self.create_publisher(PoseStamped, "pose", qos_out)
         self.pub_poses = self.create_publisher(PoseArray, "poses", qos_out)
+        self.pub_pose_cov = self.create_publisher(PoseWithCovarianceStamped,
+                                                  "pose_with_covariance", qos_out)
         self.pub_markers = self.create_publisher(MarkerArray, "markers", qos_out)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_subscription(PointCloud2, "cloud_in", self._on_cloud, qos_in)
         self.create_service(Trigger, "~/set_reference", self._on_set_reference)
+        self.create_service(Trigger, "~/reset_tracking", self._on_reset_tracking)
         self.create_timer(self.p["diagnostics_period"], self._publish_diagnostics)
 
     # --- parameters -----------------------------------------------------------------------
@@ -146,15 +223,32 @@ class KeypointNode(Node):
             return SetParametersResult(successful=False, reason=str(exc))
         for line in describe_changes(self.p, changes):
             self.get_logger().info(line)
-        with self._lock:
-            self.p = new
+        reset = self._frame_decision(new) != self._frame_decision(self.p)
+        # Settings first, tracks second: a message that starts after the reset is estimated
+        # with the new settings, one that started before it feeds the dropped tracker.
         self.estimator.settings = settings  # one atomic swap; a running call keeps its own
+        with self._lock:
+            old, self.p = self.p, new
+            if reset:
+                dropped = self._reset_tracking_locked()
+        if reset:
+            names = ", ".join(n for n in TRACK_RESET_PARAMETERS if old.get(n) != new.get(n))
+            self.get_logger().info(f"tracking reset ({names} changed): {dropped} track(s) "
+                                   "dropped")
         return SetParametersResult(successful=True)
+
+    @staticmethod
+    def _frame_decision(p: dict) -> tuple:
+        """What the tracks depend on: a change of any of it makes them stale (node_params,
+        TRACK_RESET_PARAMETERS). up_axis compared as the prior it means ([] = None)."""
+        return tuple(up_from_parameter(p[n]) if n == "up_axis" else p[n]
+                     for n in TRACK_RESET_PARAMETERS)
 
     @staticmethod
     def _estimator_settings(p: dict) -> EstimatorSettings:
         return EstimatorSettings(num_points=int(p["num_points"]), decimation=p["decimation"],
-                                 min_points=int(p["min_points"]))
+                                 min_points=int(p["min_points"]),
+                                 up=up_from_parameter(p["up_axis"]))
 
     # --- input ----------------------------------------------------------------------------
     def _on_cloud(self, msg: PointCloud2) -> None:
@@ -187,8 +281,9 @@ class KeypointNode(Node):
         min_points, degenerate) and normalisation, done once, on arrival."""
         field = self.p["instance_field"]
         decoded = cloud_to_xyz(msg, max_points=self.p["max_points"], field=field or None)
+        stamp_s = self._stream_time(msg.header)
         if not field:
-            return Job(msg.header, [self.estimator.prepare(decoded.xyz)], None, stamp)
+            return Job(msg.header, [self.estimator.prepare(decoded.xyz)], None, stamp, stamp_s)
         labels = check_labels(decoded.values)
         self._count(**{f"label_dropped_{k}": v for k, v in labels.dropped.items()})
         if len(labels.ids) == 0:
@@ -207,7 +302,14 @@ class KeypointNode(Node):
                 degenerate += 1
         self._count(instances_skipped_small=split.skipped_small,
                     instances_skipped_cap=split.skipped_cap, instances_degenerate=degenerate)
-        return Job(msg.header, clouds, instances, stamp)
+        return Job(msg.header, clouds, instances, stamp, stamp_s)
+
+    def _stream_time(self, header) -> float:
+        """Seconds on the stream's own clock (the header stamp), so the tracker's gap test sees
+        the sensor's timing, not the transport's; arrival time (node clock) when the publisher
+        leaves the stamp zero."""
+        t = header.stamp.sec + 1e-9 * header.stamp.nanosec
+        return t if t > 0 else 1e-9 * self.get_clock().now().nanoseconds
 
     def _on_set_reference(self, request, response):
         with self._lock:
@@ -215,6 +317,26 @@ class KeypointNode(Node):
         response.success = True
         response.message = "the next valid cloud's keypoints become the pose reference"
         return response
+
+    def _on_reset_tracking(self, request, response):
+        """Forget every track: the next cloud of each stream starts a new one (e.g. after the
+        object was picked up and put down again)."""
+        with self._lock:
+            tracking = self._tracking is not None
+            dropped = self._reset_tracking_locked()
+        response.success = True
+        response.message = (f"{dropped} track(s) dropped; the next cloud of each stream starts "
+                            "a new track" if tracking else "tracking is off: nothing to reset")
+        self.get_logger().info(f"reset_tracking: {response.message}")
+        return response
+
+    def _reset_tracking_locked(self) -> int:
+        """New, empty tracking state (or none when tracking is off); caller holds the lock.
+        -> the number of tracks dropped."""
+        dropped = len(self._tracking.tracker.tracks) if self._tracking is not None else 0
+        self._tracking = TrackingState(self.p) if self.p["tracking"] else None
+        self.stats["tracking_resets"] += 1
+        return dropped
 
     def _count(self, **deltas) -> None:
         with self._lock:
@@ -250,7 +372,7 @@ class KeypointNode(Node):
 
     def _process(self, job: Job) -> None:
         with self._lock:
-            take_reference = self._take_reference
+            take_reference, tracking, p = self._take_reference, self._tracking, self.p
         try:
             # One batched forward pass for every object of the message.
             results = self.estimator.estimate_many(job.clouds) if job.clouds else []
@@ -264,31 +386,83 @@ class KeypointNode(Node):
             with self._lock:
                 self._take_reference = False
             self.get_logger().info("pose reference set from the current cloud")
-        if job.instances is None:
-            self._publish_single(job.header, results[0])
+        t0 = time.perf_counter()
+        turns = self._track(tracking, job, results)
+        t1 = time.perf_counter()
+        single = job.instances is None
+        # Single object: the axes go into the covariance, so they are found now. Many objects:
+        # only /diagnostics shows them, so they are found when it is published (ObjectReport).
+        axes = self.estimator.symmetry_axes(results[0], job.clouds[0]) \
+            if single and p["report_symmetries"] else None
+        t2 = time.perf_counter()
+        if single:
+            self._publish_single(job.header, results[0], axes)
         else:
             self._publish_instances(job.header, job.instances, results)
+        self._record(job, results, turns, axes,
+                     1e3 * (t1 - t0) if tracking is not None else None,
+                     1e3 * (t2 - t1) if axes is not None else None)
+
+    def _record(self, job: Job, results: list, turns: list, axes, track_ms, symmetry_ms) -> None:
+        """Counts, latency, timings and the per-object report of a published message."""
         latency = 1e3 * (time.perf_counter() - job.stamp)
-        self.health.processed(latency)
-        objects = [(i, r.num_input_points, r.pose.residual, getattr(r, "confidence", None))
-                   for i, r in zip(job.instances or [None], results)]
+        self.health.processed(latency, [r.confidence for r in results])
+        single = job.instances is None
+        reports = [ObjectReport(i, r.num_input_points, r.pose.residual, r.confidence, turn,
+                                axes if single else None, None if single else r,
+                                None if single else c)
+                   for i, r, c, turn in zip(job.instances or [None], results, job.clouds, turns)]
         with self._lock:
             self.stats["processed"] += 1
-            self.stats["instances_processed"] += len(results) if job.instances is not None else 0
+            self.stats["instances_processed"] += 0 if single else len(results)
             self.latencies_ms.append(latency)
-            self._last_objects = objects
+            if track_ms is not None:
+                self.track_ms.append(track_ms)
+            if symmetry_ms is not None:
+                self.symmetry_ms.append(symmetry_ms)
+            self._last_objects, self._last_header = reports, job.header
+
+    def _track(self, tracking: TrackingState | None, job: Job, results: list) -> list[int]:
+        """Run each object's estimate through its stream's track (key: frame_id + instance),
+        replacing it in `results` by the hypothesis kept. -> the turn applied per object (-1:
+        not tracked). Gated estimates stay out: a poor alignment is no evidence about the
+        frame, and they publish no pose anyway."""
+        if tracking is None:
+            return [-1] * len(results)
+        turns = []
+        for k, (instance, result) in enumerate(zip(job.instances or [None], results)):
+            if self._gated(result):
+                turns.append(-1)
+                continue
+            key = (job.header.frame_id, instance)
+            results[k], turn, started, relocked = tracking.track(self.estimator, key,
+                                                                 job.stamp_s, result)
+            with self._lock:
+                tracking.count(key, turn, started, relocked)
+                self.stats["tracks_started"] += started
+                self.stats["tracking_turned"] += turn != 0
+                self.stats["tracking_relocks"] += relocked
+            turns.append(turn)
+        return turns
 
     def _gated(self, result) -> bool:
         gate = self.p["max_pose_residual"]
         return gate > 0 and result.pose.residual > gate
 
-    def _publish_single(self, header, result) -> None:
-        """The single-object contract: keypoints (x, y, z, id), pose unless gated, markers."""
+    def _publish_single(self, header, result, axes) -> None:
+        """The single-object contract: keypoints (x, y, z, id), pose and pose_with_covariance
+        unless gated, markers."""
         self.pub_keypoints.publish(keypoints_to_cloud(result.keypoints, header))
         if self._gated(result):
             self._count(pose_gated=1)
         else:
-            self.pub_pose.publish(pose_to_msg(result.pose.R, result.pose.t, header))
+            R, t = result.pose.R, result.pose.t
+            self.pub_pose.publish(pose_to_msg(R, t, header))
+            # The residual is measured in the cloud's unit sphere: its radius brings it back
+            # to the input's units, whichever pose reference (checkpoint or taught) is used.
+            cov = pose_covariance(result.pose.residual, result.normalization.scale,
+                                  result.confidence, axes)
+            self.pub_pose_cov.publish(pose_with_covariance_to_msg(R, t, cov, header))
         if self.p["publish_markers"]:
             self.pub_markers.publish(keypoints_to_markers(result.keypoints, header,
                                                           self.p["marker_diameter"]))
@@ -314,13 +488,16 @@ class KeypointNode(Node):
             stats = dict(self.stats)
             reasons = dict(self.reject_reasons)
             lat = np.array(self.latencies_ms) if self.latencies_ms else np.zeros(1)
-            objects = list(self._last_objects)
+            objects, header = list(self._last_objects), self._last_header
             p = dict(self.p)
+            tracking = self._tracking_values()
+            timings = {"tracking_ms": list(self.track_ms), "symmetry_ms": list(self.symmetry_ms)}
         thresholds = Thresholds.from_parameters(p)
         window = self.health.summary(thresholds.window_sec)
         level, message = assess(window, thresholds)
         status = DiagnosticStatus(name=f"{self.get_name()}: keypoints", hardware_id="sc3k_ros",
                                   level=bytes([level]), message=message)
+        up = up_from_parameter(p["up_axis"])
         values = {**stats, **{f"rejected_{k}": v for k, v in reasons.items()},
                   "latency_ms_p50": f"{np.percentile(lat, 50):.2f}",
                   "latency_ms_p95": f"{np.percentile(lat, 95):.2f}",
@@ -328,28 +505,73 @@ class KeypointNode(Node):
                   "seconds_since_input": f"{window.since_input_sec:.1f}",
                   "window_received": window.received,
                   "window_rejected": sum(window.rejected.values()),
-                  "window_dropped": window.dropped}
-        values.update(self._object_values(objects))
+                  "window_dropped": window.dropped,
+                  "window_confidence_median": "none" if window.confidence_median is None
+                  else f"{window.confidence_median:.3f}",
+                  "up_axis": "none" if up is None else _vector_text(up)}
+        for name, ms in timings.items():
+            if ms:
+                values[f"{name}_p50"] = f"{np.percentile(ms, 50):.3f}"
+                values[f"{name}_p95"] = f"{np.percentile(ms, 95):.3f}"
+        values.update(tracking)
+        if header is not None:  # lets a client match the per-object values to its message
+            values["last_frame_id"] = header.frame_id
+            values["last_stamp"] = f"{header.stamp.sec}.{header.stamp.nanosec:09d}"
+        values.update(self._object_values(objects, p["report_symmetries"]))
         status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
         msg = DiagnosticArray(status=[status])
         msg.header.stamp = self.get_clock().now().to_msg()
         self.pub_diag.publish(msg)
 
-    @staticmethod
-    def _object_values(objects: list) -> dict:
-        """Per-object quality of the last processed message: instance_<id>_residual (pose
-        alignment RMS, unit-sphere units), _confidence (frame choice), _points; 'last_' keys
-        in single-object mode."""
-        out = {}
-        if objects and objects[0][0] is not None:
-            out["last_instances"] = ",".join(str(o[0]) for o in objects)
-        for instance, points, residual, confidence in objects:
-            prefix = "last" if instance is None else f"instance_{instance}"
-            out[f"{prefix}_points"] = points
-            out[f"{prefix}_residual"] = f"{residual:.4f}"
-            if confidence is not None:
-                out[f"{prefix}_confidence"] = f"{confidence:.3f}"
+    def _tracking_values(self) -> dict:
+        """tracking on/off, active tracks and the most recently seen streams' counters:
+        track_<frame_id>[#<instance>]_tracks / _frames / _turned / _relocks. Caller holds the
+        lock (the worker updates the counters under it)."""
+        if self._tracking is None:
+            return {"tracking": "off"}
+        out = {"tracking": "on", "tracks_active": len(self._tracking.tracker.tracks)}
+        streams = list(self._tracking.streams.items())[-DIAG_STREAMS:]
+        for (frame, instance), c in reversed(streams):
+            label = frame if instance is None else f"{frame}#{instance}"
+            out.update({f"track_{label}_tracks": c.tracks, f"track_{label}_frames": c.frames,
+                        f"track_{label}_turned": c.turned, f"track_{label}_relocks": c.relocks})
         return out
+
+    def _object_values(self, objects: list, symmetries: bool) -> dict:
+        """Per-object quality of the last processed message: instance_<id>_residual (pose
+        alignment RMS, unit-sphere units), _confidence (frame choice), _points, _turn (the
+        tracker's 180-degree turn: none, x, y or z about the object's own axes; untracked),
+        _symmetry_axes (unit axes in the input frame, ';'-separated; none); 'last_' keys in
+        single-object mode."""
+        out = {}
+        if objects and objects[0].instance is not None:
+            out["last_instances"] = ",".join(str(o.instance) for o in objects)
+        for o in objects:
+            prefix = "last" if o.instance is None else f"instance_{o.instance}"
+            out[f"{prefix}_points"] = o.points
+            out[f"{prefix}_residual"] = f"{o.residual:.4f}"
+            out[f"{prefix}_confidence"] = f"{o.confidence:.3f}"
+            out[f"{prefix}_turn"] = TURN_NAMES.get(o.turn, "untracked")
+            if symmetries:
+                if o.axes is None and o.estimate is not None:
+                    o.axes = self._axes_on_demand(o)
+                if o.axes is not None:
+                    out[f"{prefix}_symmetry_axes"] = "; ".join(_vector_text(a) for a in o.axes) \
+                        or "none"
+        return out
+
+    def _axes_on_demand(self, report: ObjectReport) -> np.ndarray:
+        """Symmetry axes of one object of a multi-object message, found when /diagnostics is
+        published (once per message: the report keeps them): only /diagnostics shows them, so
+        the worker never waits for this ~2 ms-per-object test. A failure is counted as an
+        error and shows as no axes; it never ends the timer (nor the node)."""
+        try:
+            return self.estimator.symmetry_axes(report.estimate, report.cloud)
+        except Exception as exc:
+            self._count(errors=1)
+            self.get_logger().warning(f"symmetry test failed: {type(exc).__name__}: {exc}",
+                                      throttle_duration_sec=10.0)
+            return np.zeros((0, 3))
 
     def destroy_node(self):
         if hasattr(self, "_worker"):  # start-up may have failed before the worker existed

@@ -4,7 +4,8 @@ decision of the diagnostics level and message from it (no ROS here; the node pub
 Levels (the worst one wins; the message lists every condition found, worst first):
   ERROR  internal errors in the window, or NONFINITE_ERROR_COUNT or more non-finite results;
   WARN   no input for diag_stale_input_sec (also when no cloud ever arrived), the rejected or
-         dropped share of the window's clouds above its ratio, p95 latency above the budget;
+         dropped share of the window's clouds above its ratio, p95 latency above the budget,
+         the median frame confidence of the window's estimates below diag_confidence_warn;
   OK     "ok".
 """
 from __future__ import annotations
@@ -30,11 +31,13 @@ class Thresholds:
     reject_warn_ratio: float = 0.5  # 1 = off
     drop_warn_ratio: float = 0.5  # 1 = off
     latency_budget_ms: float = 250.0  # 0 = off
+    confidence_warn: float = 0.5  # 0 = off
 
     @classmethod
     def from_parameters(cls, p: dict) -> "Thresholds":
         return cls(p["diag_stale_input_sec"], p["diag_window_sec"], p["diag_reject_warn_ratio"],
-                   p["diag_drop_warn_ratio"], p["diag_latency_budget_ms"])
+                   p["diag_drop_warn_ratio"], p["diag_latency_budget_ms"],
+                   p["diag_confidence_warn"])
 
 
 class Summary(NamedTuple):
@@ -47,6 +50,9 @@ class Summary(NamedTuple):
     since_input_sec: float  # seconds since the last cloud (since start if none arrived)
     ever_received: bool
     last_error: str  # the newest internal error's text, "" if none in the window
+    # Median frame confidence of the objects estimated in the window (None: none estimated).
+    # The median, not the minimum: one ambiguous view is normal, a run of them is a condition.
+    confidence_median: float | None = None
 
 
 def _pct(part: int, whole: int) -> str:
@@ -79,6 +85,11 @@ def assess(s: Summary, t: Thresholds) -> tuple[int, str]:
             and s.latency_p95_ms > t.latency_budget_ms):
         found.append((WARN, f"latency p95 {s.latency_p95_ms:.1f} ms over the last "
                             f"{s.window_sec:g} s exceeds the {t.latency_budget_ms:g} ms budget"))
+    if (t.confidence_warn > 0 and s.confidence_median is not None
+            and s.confidence_median < t.confidence_warn):
+        found.append((WARN, f"median frame confidence {s.confidence_median:.2f} over the last "
+                            f"{s.window_sec:g} s is below {t.confidence_warn:g} (the object's "
+                            "front/back is ambiguous from these views)"))
     if not found:
         return OK, "ok"
     found.sort(key=lambda lt: -lt[0])  # stable: same-level conditions keep the order above
@@ -109,9 +120,11 @@ class HealthWindow:
         with self._lock:
             self._events.append((self._clock(), "dropped", None))
 
-    def processed(self, latency_ms: float) -> None:
+    def processed(self, latency_ms: float, confidences=()) -> None:
+        """One message published; confidences: the frame confidence of each of its objects."""
         with self._lock:
-            self._events.append((self._clock(), "processed", float(latency_ms)))
+            self._events.append((self._clock(), "processed",
+                                 (float(latency_ms), tuple(float(c) for c in confidences))))
 
     def summary(self, window_sec: float) -> Summary:
         """The last window_sec seconds; older events are forgotten."""
@@ -122,13 +135,15 @@ class HealthWindow:
             events = list(self._events)
             last_input = self._last_input
         received, dropped, rejected, latencies, last_error = 0, 0, {}, [], ""
+        confidences: list = []
         for _, kind, detail in events:
             if kind == "received":
                 received += 1
             elif kind == "dropped":
                 dropped += 1
             elif kind == "processed":
-                latencies.append(detail)
+                latencies.append(detail[0])
+                confidences.extend(detail[1])
             else:
                 reason, text = detail
                 rejected[reason] = rejected.get(reason, 0) + 1
@@ -136,5 +151,6 @@ class HealthWindow:
                     last_error = text
         p95 = float(np.percentile(latencies, 95)) if latencies else None
         since = now - (last_input if last_input is not None else self._started)
+        median = float(np.median(confidences)) if confidences else None
         return Summary(window_sec, received, rejected, dropped, p95, since,
-                       last_input is not None, last_error)
+                       last_input is not None, last_error, median)

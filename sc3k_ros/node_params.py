@@ -2,7 +2,9 @@
 express. No node machinery, so the table is importable (and testable) on its own."""
 from __future__ import annotations
 
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange
+import math
+
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterType
 
 from sc3k_core.device import DeviceError, check_device_name
 from sc3k_core.preprocess import DECIMATION_METHODS
@@ -20,6 +22,13 @@ def _int_range(lo: int, hi: int) -> list:
 
 def _float_range(lo: float, hi: float) -> list:
     return [FloatingPointRange(from_value=lo, to_value=hi, step=0.0)]
+
+
+# up_axis is declared with dynamic typing: an empty default would make rclpy infer a byte
+# array and then refuse `-p up_axis:=[0.0,-1.0,0.0]` as the wrong type; `[]` in a params file
+# or on the command line arrives as NOT_SET (None), and `[0,-1,0]` as an integer array. All of
+# them are accepted here and checked by up_from_parameter, with a reason when refused.
+_UP_DESCRIPTOR = {"type": ParameterType.PARAMETER_DOUBLE_ARRAY, "dynamic_typing": True}
 
 
 # name -> (default, description, extra descriptor fields, read_only)
@@ -53,6 +62,23 @@ PARAMETERS = {
     "publish_markers": (True, "publish a MarkerArray on 'markers' for RViz", {}, False),
     "marker_diameter": (0.02, "marker sphere diameter in the input frame's units (m)",
                         {"floating_point_range": _float_range(1e-6, 100.0)}, False),
+    "up_axis": ([], "gravity UP direction in the cloud's frame, 3 numbers (any length), e.g. "
+                "[0.0, -1.0, 0.0] for a horizontal camera's optical frame; empty = unknown "
+                "(full 3D rotation search). Changing it restarts every track",
+                _UP_DESCRIPTOR, False),
+    "tracking": (True, "keep each stream's frame choice (front/back) consistent from cloud to "
+                 "cloud; stream = frame_id (+ instance id)", {}, False),
+    "tracking_max_gap_sec": (1.0, "a longer gap between two clouds of one stream (header "
+                             "stamps; arrival time when the stamp is zero) starts a new track",
+                             {"floating_point_range": _float_range(0.0, 3600.0)}, False),
+    "tracking_lock_in_frames": (15, "a new track follows the majority of the raw estimates "
+                                "for this many frames", {"integer_range": _int_range(0, 10000)},
+                                False),
+    "tracking_relock_frames": (60, "after lock-in, this many net frames of disagreement make "
+                               "the track give in to the raw estimate",
+                               {"integer_range": _int_range(1, 100000)}, False),
+    "report_symmetries": (True, "find the observed cloud's 180-degree near-symmetries (~2 ms "
+                          "per object): in the covariance and /diagnostics", {}, False),
     "max_pose_residual": (0.0, "pose gate: the pose is not published when the keypoint "
                           "alignment residual (unit-sphere units) exceeds it; 0 = off",
                           {"floating_point_range": _float_range(0.0, 10.0)}, False),
@@ -71,14 +97,51 @@ PARAMETERS = {
                              "received in the window was dropped (inference slower than the "
                              "input); 1 = off", {"floating_point_range": _float_range(0.0, 1.0)},
                              False),
+    "diag_confidence_warn": (0.5, "diagnostics WARN when the median frame confidence of the "
+                             "window's estimates is below it; 0 = off",
+                             {"floating_point_range": _float_range(0.0, 1.0)}, False),
     "diag_latency_budget_ms": (250.0, "diagnostics WARN when the p95 arrival-to-publish latency "
                                "in the window exceeds it; 0 = off",
                                {"floating_point_range": _float_range(0.0, 600000.0)}, False),
 }
 
 
+# Parameters whose change alters the frame decision itself: the tracks made under the old
+# value describe another decision and are dropped (model_path is read-only; set_reference does
+# not count: tracking works against the checkpoint's own reference).
+TRACK_RESET_PARAMETERS = ("up_axis", "tracking", "tracking_max_gap_sec",
+                          "tracking_lock_in_frames", "tracking_relock_frames")
+
+
+def up_from_parameter(value) -> tuple | None:
+    """up_axis parameter value -> None (unknown) or a 3-tuple of floats; ParameterValueError
+    (with the reason) for anything else. None / [] mean unknown: rclpy delivers `[]` from a
+    params file or the command line as NOT_SET, and the empty default as a byte array."""
+    if value is None:
+        return None
+    if isinstance(value, (str, bytes, bool, int, float)) or not hasattr(value, "__len__"):
+        raise ParameterValueError("up_axis must be an array of 3 numbers (e.g. [0.0, -1.0, 0.0])"
+                                  " or empty (unknown)")
+    items = list(value)
+    if not items:
+        return None
+    if len(items) != 3:
+        raise ParameterValueError(f"up_axis must be 3 numbers or empty, got {len(items)}")
+    if any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in items):
+        raise ParameterValueError("up_axis must be 3 numbers (integer or double array)")
+    up = tuple(float(v) for v in items)
+    if not all(math.isfinite(v) for v in up):
+        raise ParameterValueError("up_axis must be finite")
+    if math.sqrt(sum(v * v for v in up)) < 1e-9:
+        raise ParameterValueError("up_axis must not be all zero (use [] for unknown)")
+    return up
+
+
 def validate_parameter(name: str, value) -> None:
     """Raise ParameterValueError with a reason for values the descriptors cannot express."""
+    if name == "up_axis":
+        up_from_parameter(value)
+        return
     if name == "decimation" and value not in DECIMATION_METHODS:
         raise ParameterValueError(f"decimation must be one of {', '.join(DECIMATION_METHODS)}")
     if name == "device":
@@ -102,6 +165,15 @@ def validate_parameter(name: str, value) -> None:
 
 def describe_changes(old: dict, new: dict) -> list[str]:
     """One log line per accepted change, e.g. 'parameter num_points: 0 -> 1024'."""
-    return [f"parameter {name}: {old.get(name)!r} -> {value!r}" if isinstance(value, str)
-            else f"parameter {name}: {old.get(name)} -> {value}"
+    return [f"parameter {name}: {_shown(old.get(name))} -> {_shown(value)}"
             for name, value in new.items() if old.get(name) != value]
+
+
+def _shown(value) -> str:
+    """A parameter value as a log line shows it: strings quoted, arrays as lists (rclpy hands
+    integer and double arrays over as array.array)."""
+    if isinstance(value, str):
+        return repr(value)
+    if hasattr(value, "tolist"):
+        return str(value.tolist())
+    return str(value)

@@ -13,8 +13,9 @@ from visualization_msgs.msg import Marker
 
 from msg_tools.builders import (instance_keypoints_to_cloud, instance_markers,
                                 keypoints_to_cloud, keypoints_to_markers, pose_to_msg,
-                                poses_to_array, xyz_to_cloud)
+                                pose_with_covariance_to_msg, poses_to_array, xyz_to_cloud)
 from msg_tools.cloud_decode import CloudFormatError, cloud_to_xyz
+from msg_tools.covariance import RESIDUAL_FLOOR, pose_covariance
 from msg_tools.instances import check_labels, split_instances
 from msg_tools.rotation import matrix_to_quaternion, quaternion_to_matrix
 
@@ -326,3 +327,46 @@ def test_instance_keypoint_cloud_poses_and_markers():
     assert sorted({m.ns for m in spheres}) == ["sc3k_keypoints/3", "sc3k_keypoints/8"]
     assert len(spheres) == 20 and len(markers) == 41
     assert {m.text for m in markers if m.type == Marker.TEXT_VIEW_FACING} >= {"3:0", "8:9"}
+
+
+def test_pose_covariance_formula_and_symmetry_axis():
+    axis = np.array([0.0, 3.0, 4.0])  # not unit: normalised by the function
+    cov = pose_covariance(0.02, 0.5, 0.8, [axis])
+    assert cov.shape == (6, 6)
+    np.testing.assert_allclose(cov, cov.T, atol=0)
+    assert np.linalg.eigvalsh(cov).min() >= -1e-12
+    np.testing.assert_allclose(np.diag(cov)[:3], (0.02 * 0.5) ** 2)
+    iso = 0.02 ** 2 + (0.2 * math.pi / 2) ** 2
+    a = axis / 5.0
+    rot = cov[3:, 3:]
+    np.testing.assert_allclose(a @ rot @ a, iso + math.pi ** 2)  # free about the axis
+    perp = np.array([1.0, 0.0, 0.0])
+    np.testing.assert_allclose(perp @ rot @ perp, iso)
+    assert not cov[:3, 3:].any() and not cov[3:, :3].any()
+
+
+def test_pose_covariance_floor_confidence_clip_and_bad_values():
+    tight = pose_covariance(0.0, 2.0, 1.0)  # perfect fit, sure frame: the floor, never 0
+    np.testing.assert_allclose(np.diag(tight), [(RESIDUAL_FLOOR * 2.0) ** 2] * 3
+                               + [RESIDUAL_FLOOR ** 2] * 3)
+    unsure = pose_covariance(0.0, 1.0, -3.0)  # clipped to confidence 0: about 90 degrees
+    np.testing.assert_allclose(unsure[3, 3], RESIDUAL_FLOOR ** 2 + (math.pi / 2) ** 2)
+    three = pose_covariance(0.01, 1.0, 1.0, np.eye(3))
+    np.testing.assert_allclose(np.diag(three)[3:], 1e-4 + math.pi ** 2)
+    junk = pose_covariance(float("nan"), float("inf"), float("nan"),
+                           [[0.0, 0.0, 0.0], [np.nan, 1.0, 0.0]])
+    assert np.isfinite(junk).all() and np.linalg.eigvalsh(junk).min() > 0
+
+
+def test_pose_with_covariance_builder():
+    from sc3k_core.geometry import random_rotations  # test-only use of the core
+    R = random_rotations(1, "so3", np.random.default_rng(4))[0]
+    cov = pose_covariance(0.05, 1.0, 0.6, [R[:, 1]])
+    msg = pose_with_covariance_to_msg(R, np.array([1.0, -2.0, 0.5]), cov, Header(frame_id="c"))
+    assert msg.header.frame_id == "c"
+    assert msg.pose.pose == pose_to_msg(R, np.array([1.0, -2.0, 0.5]), Header()).pose
+    np.testing.assert_array_equal(np.array(msg.pose.covariance).reshape(6, 6), cov)
+    with pytest.raises(ValueError, match="6 x 6"):
+        pose_with_covariance_to_msg(R, np.zeros(3), np.eye(3), Header())
+    with pytest.raises(ValueError, match="finite"):
+        pose_with_covariance_to_msg(R, np.zeros(3), np.full((6, 6), np.nan), Header())

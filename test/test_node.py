@@ -413,12 +413,15 @@ def _keypoint_rows(msg) -> np.ndarray:
 
 
 def test_params_file_applies_to_a_renamed_node(node_exe, install_env, tmp_path):
-    """The shipped file is keyed /**, so `-r __node:=kp2` picks it up; changes are logged."""
+    """The shipped file is keyed /**, so `-r __node:=kp2` picks it up (up_axis, an array
+    declared with dynamic typing, included); changes are logged."""
     from rcl_interfaces.srv import GetParameters
     share = install_env["AMENT_PREFIX_PATH"].split(":")[0] + "/share/sc3k_ros/config"
     shipped = yaml.safe_load(open(share + "/keypoint_node.yaml"))
     assert list(shipped) == ["/**"]
-    shipped["/**"]["ros__parameters"].update(num_points=512, diagnostics_period=0.2)
+    assert shipped["/**"]["ros__parameters"]["up_axis"] == []  # unknown: rclpy reads NOT_SET
+    shipped["/**"]["ros__parameters"].update(num_points=512, diagnostics_period=0.2,
+                                             up_axis=[0.0, -1.0, 0.0])
     params_file = tmp_path / "kp2.yaml"
     params_file.write_text(yaml.safe_dump(shipped))
     proc = subprocess.Popen([str(node_exe), "--ros-args", "--params-file", str(params_file),
@@ -432,6 +435,7 @@ def test_params_file_applies_to_a_renamed_node(node_exe, install_env, tmp_path):
         assert got.values[0].integer_value == 512 and got.values[1].double_value == 10.0
         assert _spin_until(client, lambda: client.latest_diagnostics().get("num_points")
                            == "512", 10)  # the estimator really uses it
+        assert client.latest_diagnostics()["up_axis"] == "0.000 -1.000 0.000"
         result = _call(client, SetParameters, "/pf/kp2/set_parameters", SetParameters.Request(
             parameters=[Parameter(name="num_points", value=ParameterValue(
                 type=ParameterType.PARAMETER_INTEGER, integer_value=1024))]))

@@ -72,6 +72,26 @@ def test_error_on_internal_errors_and_repeated_nonfinite_results():
         ERROR, f"{NONFINITE_ERROR_COUNT} non-finite results over the last 10 s")
 
 
+def test_warn_when_the_median_frame_confidence_is_low():
+    assert assess(_summary(confidence_median=0.314), T) == (
+        WARN, "median frame confidence 0.31 over the last 10 s is below 0.5 (the object's "
+              "front/back is ambiguous from these views)")
+    assert assess(_summary(confidence_median=0.5), T)[0] == OK  # at the threshold: not below
+    assert assess(_summary(confidence_median=None), T)[0] == OK  # nothing estimated
+    assert assess(_summary(confidence_median=0.0), Thresholds(confidence_warn=0.0))[0] == OK
+
+
+def test_health_window_confidence_is_the_median_over_every_object():
+    now = [0.0]
+    window = HealthWindow(clock=lambda: now[0])
+    window.processed(10.0, [0.9, 0.2])  # two objects of one message
+    window.processed(10.0, [0.4])
+    window.processed(10.0)  # a message without estimates (all instances skipped)
+    assert window.summary(10.0).confidence_median == 0.4
+    now[0] = 20.0
+    assert window.summary(10.0).confidence_median is None
+
+
 def test_worst_level_first_and_every_condition_listed():
     level, message = assess(_summary(received=4, rejected={"internal_error": 3},
                                      since_input_sec=6.0, last_error="E"), T)
@@ -204,14 +224,22 @@ def test_each_level_over_dds(diag_node, cloud):
     assert status.message.startswith("latency p95 ")
     _set(client, "diag_latency_budget_ms", 250.0)
 
-    # 5. a burst faster than inference: the newest cloud wins, the rest are dropped
+    # 5. a confidence floor this cloud does not reach (its frame confidence is 0.74)
+    _set(client, "diag_confidence_warn", 0.9)
+    status = _wait_level(client, statuses, b"\x01", "median frame confidence", feed=good)
+    assert "is below 0.9" in status.message
+    assert float({kv.key: kv.value for kv in status.values}["last_confidence"]) < 0.9
+    _set(client, "diag_confidence_warn", 0.5)
+    _wait_level(client, statuses, b"\x00", "ok", feed=good)
+
+    # 6. a burst faster than inference: the newest cloud wins, the rest are dropped
     def burst():
         for _ in range(30):
             good()
 
     _wait_level(client, statuses, b"\x01", "of clouds dropped", feed=burst)
 
-    # 6. input stops: WARN stale (after input, so "no input for"; the value is rounded to 0.1)
+    # 7. input stops: WARN stale (after input, so "no input for"; the value is rounded to 0.1)
     status = _wait_level(client, statuses, b"\x01", "no input for ")
     values = {kv.key: kv.value for kv in status.values}
     assert float(values["seconds_since_input"]) >= 1.5 and int(values["processed"]) > 0

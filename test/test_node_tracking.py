@@ -1,0 +1,280 @@
+"""keypoint_node's frame decision along a stream, gravity prior and pose uncertainty, over real
+DDS against the real node process, fed real KeypointNet bathtubs:
+
+- a turntable stream (sc3k_core.streams, the same views the core tracking test uses) with
+  tracking on holds the frame (no flip after lock-in, small jumps) where the same stream with
+  tracking off flips front/back;
+- ~/reset_tracking and the per-stream counters in /diagnostics;
+- up_axis from the command line, a params file and at run time, and refused values;
+- pose_with_covariance: the pose of `pose`, a PSD covariance that is wide about the object's
+  near-symmetry axis, and the pose gate.
+"""
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import yaml
+from rcl_interfaces.msg import ParameterType
+from rcl_interfaces.srv import GetParameters
+from std_srvs.srv import Trigger
+
+from conftest import ROOT
+from sc3k_core.geometry import random_rotations, rotation_angle_deg
+from sc3k_core.streams import stream_pose_errors, turntable_views
+from sc3k_ros.harness import (Client, LiveNode, NodeProcess, StampedInbox, call_service,
+                              pose_matrix, set_parameters, stream_stamped)
+
+pytestmark = pytest.mark.timeout(300)
+NS, NAME = "/trk", "trk_node"
+NODE = f"{NS}/{NAME}"
+LOCK_IN = 16  # first frame the stream metrics judge (the tracker's lock-in is 15 frames)
+
+
+@pytest.fixture(scope="module")
+def live():
+    """One node for the whole file (reliable input, fast diagnostics); each test sets the
+    parameters it needs and puts them back."""
+    with LiveNode({"diagnostics_period": 0.2, "input_depth": 10, "publish_markers": False},
+                  name=NAME, namespace=NS, client_name="trk_client") as node:
+        inbox = StampedInbox(node.client)
+        # Warm-up: torch's first call is slow, and the first reliable sample can race discovery.
+        stream_stamped(node.client, [np.random.default_rng(0).normal(size=(500, 3))],
+                       "warmup", 1.0, inbox, lockstep=True, drain_timeout=30.0)
+        yield node, inbox
+        rc, out, err = node.close()
+    assert "Traceback" not in err, err
+
+
+def _stamp_text(header) -> str:
+    return f"{header.stamp.sec}.{header.stamp.nanosec:09d}"
+
+
+def _diagnostics_for(client, header, timeout=10.0) -> dict:
+    """The node's /diagnostics once they describe the message with this header."""
+    d = client.diagnostics_when(lambda d: d.get("last_frame_id") == header.frame_id
+                                and d.get("last_stamp") == _stamp_text(header), timeout)
+    assert d.get("last_stamp") == _stamp_text(header), "diagnostics never showed the message"
+    return d
+
+
+def _set(client, **values):
+    results = set_parameters(client, NODE, values)
+    assert all(r.successful for r in results), [r.reason for r in results]
+
+
+def _run_stream(live, views, frame_id) -> tuple[dict, int, list]:
+    """The views through the node as one camera stream -> (stream pose metrics, frames
+    answered, headers)."""
+    node, inbox = live
+    headers = stream_stamped(node.client, [v for v, _ in views], frame_id, 15.0, inbox,
+                             need=("pose",), lockstep=True, drain_timeout=10.0)
+    answered = [k for k, h in enumerate(headers) if inbox.get("pose", h) is not None]
+    rotations = [pose_matrix(inbox.get("pose", headers[k]))[0] for k in answered]
+    metrics = stream_pose_errors(rotations, [views[k][1] for k in answered], answered, LOCK_IN)
+    return metrics, len(answered), headers
+
+
+def test_turntable_stream_tracked_holds_the_frame_raw_flips(live, bathtub_records):
+    """Two real bathtubs turning 1 degree per frame, whole noisy resampled views (as in
+    test_tracking at core level, where the raw estimate flips on 15 and 21 of these frames).
+    Tracked: no flip after lock-in, p95 frame-to-frame jump <= 5 degrees, one track through
+    the whole stream that really turned frames back. Untracked: the flips are there."""
+    node, inbox = live
+    frames, raw_flips = 60, 0
+    try:
+        for i in (1, 2):
+            views = turntable_views(bathtub_records[i].points, frames, False,
+                                    np.random.default_rng(1))
+            _set(node.client, tracking=True)
+            tracked, n_tracked, headers = _run_stream(live, views, f"turntable{i}")
+            d = _diagnostics_for(node.client, headers[-1])
+            _set(node.client, tracking=False)
+            raw, n_raw, _ = _run_stream(live, views, f"turntable{i}_raw")
+            assert min(n_tracked, n_raw) >= 0.9 * frames, (n_tracked, n_raw)
+            assert tracked["frames_evaluated"] >= 0.9 * (frames - LOCK_IN) - 1
+            assert tracked["flips"] == 0, tracked
+            assert tracked["jump_p95_deg"] <= 5.0, tracked
+            label = f"track_turntable{i}"
+            assert int(d[f"{label}_tracks"]) == 1 and int(d[f"{label}_frames"]) == n_tracked
+            assert int(d[f"{label}_turned"]) > 0  # the tracker, not luck, held the frame
+            assert d["tracking"] == "on" and float(d["tracking_ms_p95"]) < 20.0
+            raw_flips += raw["flips"]
+    finally:
+        _set(node.client, tracking=True)
+    assert raw_flips > 0  # the problem tracking solves is real on these clouds
+
+
+def test_reset_tracking_starts_a_new_track(live, bathtub_records):
+    node, inbox = live
+    c = node.client
+    cloud = bathtub_records[0].points
+    headers = stream_stamped(c, [cloud] * 3, "reset_cam", 15.0, inbox, lockstep=True)
+    d = _diagnostics_for(c, headers[-1])
+    assert (int(d["track_reset_cam_tracks"]), int(d["track_reset_cam_frames"])) == (1, 3)
+    before = {k: int(d[k]) for k in ("tracks_started", "tracking_resets")}
+    answer = call_service(c, Trigger, f"{NODE}/reset_tracking", Trigger.Request())
+    assert answer.success and "track(s) dropped" in answer.message
+    headers = stream_stamped(c, [cloud], "reset_cam", 15.0, inbox, lockstep=True)
+    d = _diagnostics_for(c, headers[-1])
+    # a new track: its frame count restarts, one more track started, one more reset
+    assert (int(d["track_reset_cam_tracks"]), int(d["track_reset_cam_frames"])) == (1, 1)
+    assert int(d["tracks_started"]) == before["tracks_started"] + 1
+    assert int(d["tracking_resets"]) == before["tracking_resets"] + 1
+    headers = stream_stamped(c, [cloud], "reset_cam", 15.0, inbox, lockstep=True)
+    assert int(_diagnostics_for(c, headers[-1])["track_reset_cam_frames"]) == 2  # continues
+
+
+def test_zero_stamps_track_on_arrival_time(live, bathtub_records):
+    """A publisher that leaves the stamp zero still gets one track (arrival time)."""
+    node, inbox = live
+    c = node.client
+    from msg_tools.builders import xyz_to_cloud
+    sync = stream_stamped(c, [bathtub_records[0].points], "zero_sync", 15.0, inbox,
+                          lockstep=True)[0]
+    processed = int(_diagnostics_for(c, sync)["processed"])  # exact: same snapshot
+    for k in (1, 2):
+        msg = xyz_to_cloud(bathtub_records[0].points, c.header("zero_cam"))
+        msg.header.stamp.sec, msg.header.stamp.nanosec = 0, 0
+        c.publish(msg)
+        d = c.diagnostics_when(lambda d: int(d.get("processed", 0)) >= processed + k, 10.0)
+    assert int(d["processed"]) == processed + 2 and d["last_frame_id"] == "zero_cam"
+    assert (int(d["track_zero_cam_tracks"]), int(d["track_zero_cam_frames"])) == (1, 2)
+
+
+def test_up_axis_maps_the_canonical_up_to_the_given_up(live, bathtub_records):
+    """Each cloud turned at random, its true up (R e_y: ShapeNet's up is y) given at run time:
+    the pose maps the canonical up onto it (measured at core level: 0.8-3.5 degrees)."""
+    node, inbox = live
+    c = node.client
+    rng = np.random.default_rng(5)
+    errors = []
+    try:
+        for i, R in enumerate(random_rotations(3, "so3", rng)):
+            up = R[:, 1]
+            _set(c, up_axis=[float(v) for v in up])
+            cloud = (bathtub_records[i].points @ R.T).astype(np.float32)
+            h = stream_stamped(c, [cloud], f"up{i}", 15.0, inbox, lockstep=True)[0]
+            d = _diagnostics_for(c, h)
+            assert d["up_axis"] == " ".join(f"{v:.3f}" for v in up)
+            R_est = pose_matrix(inbox.get("pose", h))[0]
+            errors.append(float(np.degrees(np.arccos(np.clip(R_est[:, 1] @ up, -1, 1)))))
+    finally:
+        _set(c, up_axis=[])
+    assert max(errors) < 5.0, errors
+    assert c.diagnostics_when(lambda d: d.get("up_axis") == "none")["up_axis"] == "none"
+
+
+@pytest.mark.parametrize("value,reason", [
+    ([0.0, 0.0, 0.0], "must not be all zero"),
+    ([0.0, 1.0], "3 numbers or empty, got 2"),
+    ([float("nan"), 1.0, 0.0], "finite"),
+    ("up", "array of 3 numbers"),
+    ([True, False, True], "3 numbers"),
+])
+def test_invalid_up_axis_is_refused_with_the_reason(live, value, reason):
+    node, _ = live
+    result = set_parameters(node.client, NODE, {"up_axis": value})[0]
+    assert not result.successful and reason in result.reason, result.reason
+    got = call_service(node.client, GetParameters, f"{NODE}/get_parameters",
+                       GetParameters.Request(names=["up_axis"])).values[0]
+    # still the empty (unknown) value: the refused one left no trace
+    empty_types = (ParameterType.PARAMETER_BYTE_ARRAY, ParameterType.PARAMETER_NOT_SET,
+                   ParameterType.PARAMETER_DOUBLE_ARRAY)
+    assert got.type in empty_types and not got.byte_array_value \
+        and not got.double_array_value, got
+
+
+def test_up_axis_from_the_command_line_and_a_params_file(tmp_path):
+    """`-p up_axis:=[0.0,-1.0,0.0]` and params files (the shipped one, whose `up_axis: []`
+    rclpy reads as NOT_SET, then one with an integer list) both start the node with that up."""
+    override = tmp_path / "up.yaml"
+    override.write_text(yaml.safe_dump({"/**": {"ros__parameters": {"up_axis": [0, 0, 1]}}}))
+    shipped = ROOT / "config" / "keypoint_node.yaml"
+    assert yaml.safe_load(shipped.read_text())["/**"]["ros__parameters"]["up_axis"] == []
+    cli = NodeProcess(params={"up_axis": "[0.0,-1.0,0.0]", "diagnostics_period": 0.2},
+                      name="up_cli", namespace="/up_cli")
+    # NodeProcess passes -p only; the params files need their own command line.
+    from_file = subprocess.Popen(
+        [sys.executable, "-m", "sc3k_ros.keypoint_node", "--ros-args", "--params-file",
+         str(shipped), "--params-file", str(override), "-p", "diagnostics_period:=0.2",
+         "-r", "__node:=up_file", "-r", "__ns:=/up_file"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    clients = [Client("up_cli_client", "/up_cli", node_name="up_cli"),
+               Client("up_file_client", "/up_file", node_name="up_file")]
+    try:
+        clients[0].watch(cli)
+        for client, want in zip(clients, ("0.000 -1.000 0.000", "0.000 0.000 1.000")):
+            d = client.diagnostics_when(lambda d: "up_axis" in d, 60.0)
+            assert d.get("up_axis") == want, (d.get("up_axis"), from_file.poll())
+        got = call_service(clients[0], GetParameters, "/up_cli/up_cli/get_parameters",
+                           GetParameters.Request(names=["up_axis"])).values[0]
+        assert got.type == ParameterType.PARAMETER_DOUBLE_ARRAY
+        assert list(got.double_array_value) == [0.0, -1.0, 0.0]
+    finally:
+        for client in clients:
+            client.close()
+        from_file.terminate()
+        _, err = from_file.communicate(timeout=15)
+        rc, _, err_cli = cli.stop()
+    assert "Traceback" not in err + err_cli, err + err_cli
+
+
+def _rotation_block(msg) -> np.ndarray:
+    cov = np.array(msg.pose.covariance).reshape(6, 6)
+    np.testing.assert_allclose(cov, cov.T, atol=1e-12)
+    assert np.linalg.eigvalsh(cov).min() >= -1e-12  # positive semi-definite
+    return cov
+
+
+def test_pose_with_covariance_matches_pose_and_is_wide_about_symmetry_axes(live,
+                                                                           bathtub_records):
+    node, inbox = live
+    c = node.client
+    R = random_rotations(1, "so3", np.random.default_rng(2))[0]
+    cloud = (bathtub_records[1].points @ R.T + 0.5).astype(np.float32)
+    h = stream_stamped(c, [cloud], "cov_cam", 15.0, inbox, need=("pose", "pose_with_covariance"),
+                       lockstep=True)[0]
+    pose, pwc = inbox.get("pose", h), inbox.get("pose_with_covariance", h)
+    assert pwc is not None and pwc.header == pose.header
+    assert pwc.pose.pose == pose.pose  # the very same pose
+    cov = _rotation_block(pwc)
+    d = _diagnostics_for(c, h)
+    text = d["last_symmetry_axes"]
+    assert text != "none"  # this bathtub is near-symmetric about its up axis (core: 1 axis)
+    axes = np.array([[float(x) for x in a.split()] for a in text.split(";")])
+    rot = cov[3:, 3:]
+    conf, res = float(d["last_confidence"]), float(d["last_residual"])
+    iso = max(res, 1e-3) ** 2 + ((1 - conf) * np.pi / 2) ** 2
+    for a in axes:  # free about each symmetry axis (the diagnostics round to 3-4 digits)
+        np.testing.assert_allclose(a @ rot @ a, iso + np.pi ** 2, rtol=1e-2)
+    if len(axes) < 3:  # perpendicular to every axis: the isotropic variance only
+        perp = np.linalg.svd(axes)[2][-1]
+        np.testing.assert_allclose(perp @ rot @ perp, iso, rtol=1e-2)
+        assert iso < np.pi ** 2 / 4
+    assert np.all(np.diag(cov)[:3] > 0)
+
+
+def test_no_symmetry_term_when_off_and_gated_poses_publish_nothing(live, bathtub_records):
+    node, inbox = live
+    c = node.client
+    cloud = bathtub_records[1].points
+    try:
+        _set(c, report_symmetries=False)
+        h = stream_stamped(c, [cloud], "nosym_cam", 15.0, inbox,
+                           need=("pose", "pose_with_covariance"), lockstep=True)[0]
+        rot = _rotation_block(inbox.get("pose_with_covariance", h))[3:, 3:]
+        np.testing.assert_allclose(rot, np.eye(3) * rot[0, 0], atol=1e-12)  # isotropic
+        assert rot[0, 0] < np.pi ** 2 / 4
+        d = _diagnostics_for(c, h)
+        assert "last_symmetry_axes" not in d
+        before = int(d["pose_gated"])
+        _set(c, max_pose_residual=1e-6)  # no real alignment is this good
+        h = stream_stamped(c, [cloud], "gated_cam", 15.0, inbox, need=("keypoints",),
+                           lockstep=True)[0]
+        d = _diagnostics_for(c, h)  # processed: every output of the message is out by now
+        assert int(d["pose_gated"]) == before + 1 and d["last_turn"] == "untracked"
+        assert inbox.get("keypoints", h) is not None
+        assert inbox.get("pose", h) is None and inbox.get("pose_with_covariance", h) is None
+    finally:
+        _set(c, report_symmetries=True, max_pose_residual=0.0)
