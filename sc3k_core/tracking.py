@@ -34,6 +34,7 @@ class TrackDecision(NamedTuple):
     raw_disagrees: bool  # the raw estimate was not the hypothesis nearest the track
     relocked: bool  # the track was given up for the raw estimate on this frame
     jump_deg: float  # angle between the kept pose and the previous one
+    new_track: bool = False  # this frame started a track (first frame of a key, or after a gap)
 
 
 @dataclass
@@ -66,12 +67,16 @@ class PoseTracker:
     def reset(self) -> None:
         self.tracks.clear()
 
+    def forget(self, key) -> None:
+        """Drop one stream's track (a caller bounding how many streams it keeps)."""
+        self.tracks.pop(key, None)
+
     def update(self, key, stamp: float, R_raw: np.ndarray) -> TrackDecision:
         """Decide which hypothesis of the raw object rotation R_raw (3, 3) to keep."""
         track = self.tracks.get(key)
         if track is None or not 0.0 <= stamp - track.stamp <= self.max_gap_s:
             self.tracks[key] = _Track(R_raw.copy(), stamp)
-            return TrackDecision(0, R_raw, False, False, 0.0)
+            return TrackDecision(0, R_raw, False, False, 0.0, True)
         hyps = R_raw[None] @ TURNS  # (4, 3, 3)
         angles = rotation_angle_deg(hyps, track.R[None])
         best = int(np.argmin(angles))

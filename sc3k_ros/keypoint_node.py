@@ -117,9 +117,7 @@ class TrackingState:
     def track(self, estimator, key, stamp_s: float, estimate):
         """-> (estimate to publish, turn applied, new track started, relocked)."""
         out, decision = track_estimate(self.tracker, estimator, key, stamp_s, estimate)
-        # A fresh track is the only one at frame 1 after update() (continuing tracks count on).
-        started = self.tracker.tracks[key].frames == 1
-        return out, decision.turn, started, decision.relocked
+        return out, decision.turn, decision.new_track, decision.relocked
 
     def count(self, key, turn: int, started: bool, relocked: bool) -> None:
         """Update the stream's counters (call under the node's lock: diagnostics read them);
@@ -134,7 +132,7 @@ class TrackingState:
         counts.relocks += relocked
         while len(self.streams) > MAX_STREAMS:
             old, _ = self.streams.popitem(last=False)
-            self.tracker.tracks.pop(old, None)
+            self.tracker.forget(old)
 
 
 class KeypointNode(Node):

@@ -40,10 +40,14 @@ def test_lock_in_follows_the_majority_then_the_track_holds():
 
 def test_a_gap_or_another_key_starts_a_new_track():
     tracker = PoseTracker(max_gap_s=0.5)
-    tracker.update("a", 0.0, np.eye(3))
-    assert tracker.update("a", 0.1, TURNS[1]).turn == 1
-    assert tracker.update("a", 1.0, TURNS[1]).turn == 0  # gap 0.9 s > 0.5 s
+    assert tracker.update("a", 0.0, np.eye(3)).new_track
+    d = tracker.update("a", 0.1, TURNS[1])
+    assert d.turn == 1 and not d.new_track
+    d = tracker.update("a", 1.0, TURNS[1])  # gap 0.9 s > 0.5 s
+    assert d.turn == 0 and d.new_track
     assert tracker.update("b", 1.0, TURNS[3]).turn == 0
+    tracker.forget("b")
+    assert set(tracker.tracks) == {"a"}
     tracker.reset()
     assert tracker.tracks == {}
 
