@@ -24,6 +24,7 @@ test: setup
 
 eval: setup
 	$(VENV)/bin/sc3k-eval --split test --sweeps all --out docs/results
+	$(VENV)/bin/sc3k-eval --split test --conditions deployment --out docs/results_deployment
 
 bench: setup
-	$(VENV)/bin/sc3k-bench --soak-minutes 10 --out docs/bench
+	$(VENV)/bin/sc3k-bench --stream --soak-minutes 10 --out docs/bench

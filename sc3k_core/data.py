@@ -148,6 +148,8 @@ def read_bag(path: str | Path, topic: str = "", limit: int = 0) -> list[CloudRec
 
 def load_records(source: str, root: str, split: str = "train", category: str = "bathtub",
                  topic: str = "", limit: int = 0) -> list[CloudRecord]:
+    """Records of a data source; root may start with ~ (a config value is not shell-expanded)."""
+    root = str(Path(root).expanduser())
     if source == "keypointnet":
         return read_keypointnet(root, category, split, limit)
     if source == "folder":

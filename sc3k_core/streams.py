@@ -61,4 +61,23 @@ def stream_pose_errors(rotations: list, truths: list, frames: list[int], lock_in
             "p95_error_deg": float(np.percentile(rel, 95)), "flips": int((rel > 90).sum()),
             "within_10_pct": float(100.0 * np.mean(rel < 10.0)),
             "jump_p95_deg": float(np.percentile(jumps, 95)),
-            "jump_max_deg": float(jumps.max())}
+            "jump_max_deg": float(jumps.max()),
+            "errors_deg": rel.round(3).tolist(), "jumps_deg": jumps.round(3).tolist()}
+
+
+def pool_streams(runs: list[dict]) -> dict:
+    """Several streams' stream_pose_errors (+ sent / answered counts) pooled into one row:
+    counts summed, medians and percentiles over all evaluated frames."""
+    rel = np.concatenate([r.get("errors_deg", []) for r in runs]).astype(np.float64)
+    jumps = np.concatenate([r.get("jumps_deg", []) for r in runs]).astype(np.float64)
+    out = {"streams": len(runs), "sent": sum(r.get("sent", 0) for r in runs),
+           "answered": sum(r.get("answered", 0) for r in runs),
+           "frames_evaluated": int(len(rel)), "flips": int((rel > 90).sum()),
+           "streams_with_flips": sum(1 for r in runs if r.get("flips", 0) > 0)}
+    if len(rel):
+        out.update(median_error_deg=float(np.median(rel)),
+                   within_10_pct=float(100.0 * np.mean(rel < 10.0)))
+    if len(jumps):
+        out.update(jump_p95_deg=float(np.percentile(jumps, 95)),
+                   jumps_over_30_pct=float(100.0 * np.mean(jumps > 30.0)))
+    return out

@@ -23,8 +23,9 @@ from sc3k_core import bench as core
 from sc3k_core import bench_report
 from sc3k_core.checkpoint import CheckpointError
 from sc3k_ros.demo import SAMPLES
-from sc3k_core.streams import stream_pose_errors, turntable_views
-from sc3k_ros.harness import LiveNode, pose_matrix, shutdown_ros
+from sc3k_core.streams import pool_streams, stream_pose_errors, turntable_views
+from sc3k_ros.harness import (LiveNode, StampedInbox, pose_matrix, shutdown_ros,
+                              stream_stamped)
 
 MULTI_COUNTS = (1, 4, 10, 20)
 MULTI_TARGET_P50_MS = 60.0  # issue 11: 10 objects in one message (reported, not asserted)
@@ -253,37 +254,51 @@ def multi_summary(res: dict, counts, wrong: dict, proto: dict) -> dict:
 
 
 # --- turntable stream: a real object turning in front of a fixed camera ----------------------
-def turntable_run(args, views: list, tag: str, rate_hz: float) -> dict:
-    """A fresh node (its state: only this stream) fed the views at rate_hz; -> counts,
-    latency (publish -> pose), pose errors."""
-    with LiveNode(node_params(args, **args.stream_params), namespace=f"/{tag}",
+def turntable_run(args, views: list, tag: str, rate_hz: float, params: dict) -> dict:
+    """A fresh node (its state: only this stream) with `params` fed the views at rate_hz as
+    one camera stream (one frame_id, stamped at publish: what tracking keys on);
+    -> counts, latencies (publish -> pose, ms), pose errors."""
+    with LiveNode(node_params(args, **{**args.stream_params, **params}), namespace=f"/{tag}",
                   client_name=f"sc3k_bench_{tag}", depth=1) as live:
         c = live.client
         for _ in range(max(1, args.warmup)):  # first inference pays torch's lazy set-up
             c.round_trip(cloud_message(views[0][0]), f"{tag}_warm", need=("pose",), timeout=30)
-        msgs = [c.restamp(cloud_message(pts), tag) for pts, _ in views]
-        res = c.stream(msgs, rate_hz, need="pose")
+        # (the warm-up's frame_id differs from the stream's: the stream starts its own track)
+        inbox = StampedInbox(c, ("pose",))
+        headers = stream_stamped(c, [v for v, _ in views], f"{tag}_camera", rate_hz, inbox,
+                                 need=("pose",))
         diag = c.diagnostics_after_all_received()
-    order = [k for k, m in enumerate(msgs) if m.header.frame_id in res.answers]
-    rotations = [pose_matrix(res.answers[msgs[k].header.frame_id])[0] for k in order]
-    lat = res.latencies_s()
-    return {"sent": res.sent, "answered": res.answered, "dropped": res.sent - res.answered,
+    order = [k for k, h in enumerate(headers) if inbox.get("pose", h) is not None]
+    rotations = [pose_matrix(inbox.get("pose", headers[k]))[0] for k in order]
+    latencies = [inbox.latency_s("pose", headers[k]) for k in order]
+    return {"sent": len(headers), "answered": len(order), "dropped": len(headers) - len(order),
             "node_dropped": int(diag.get("dropped", -1)),
-            "latency": core.summarize(lat) if lat else None,
+            "latencies_ms": [1e3 * x for x in latencies if x is not None],
             **stream_pose_errors(rotations, [views[k][1] for k in order], order,
                                  args.lock_in)}
 
 
 def bench_turntable(args, quick: bool) -> dict:
-    """issue 10: whole and partial views of a turning object at 15 Hz, tracked over DDS."""
+    """issue 10: each bundled (test-split) bathtub on a turntable at 15 Hz, whole and partial
+    views, the node's tracking on and off, over DDS; rows pool the objects' streams."""
     frames = 30 if quick else args.stream_frames
+    clouds = sample_clouds()[:1 if quick else args.stream_objects]
     out = {"frames": frames, "rate_hz": 15.0, "deg_per_frame": 1.0, "elevation_deg": 40.0,
            "points": 1500, "noise_sigma": 0.005, "lock_in_frame": args.lock_in,
-           "node_params": args.stream_params}
+           "objects": len(clouds), "node_params": args.stream_params}
     for variant in ("whole", "partial"):
-        views = turntable_views(sample_clouds()[0], frames, variant == "partial",
-                                np.random.default_rng(1))
-        out[variant] = turntable_run(args, views, f"turntable_{variant}", 15.0)
+        for tracking in (True, False):
+            runs = []
+            for i, cloud in enumerate(clouds):
+                views = turntable_views(cloud, frames, variant == "partial",
+                                        np.random.default_rng(1 + i))
+                tag = f"tt_{variant}_{'trk' if tracking else 'raw'}_{i}"
+                runs.append(turntable_run(args, views, tag, 15.0, {"tracking": tracking}))
+            lat = [x for r in runs for x in r.pop("latencies_ms")]
+            row = pool_streams(runs)
+            row["latency"] = core.summarize([x / 1e3 for x in lat]) if lat else None
+            row["per_stream"] = runs
+            out[f"{variant}_{'tracking' if tracking else 'raw'}"] = row
     return out
 
 
@@ -437,19 +452,27 @@ def multi_markdown(mo: dict) -> list[str]:
 
 
 def turntable_markdown(tt: dict) -> list[str]:
-    L = ["", f"| turntable stream ({tt['frames']} frames at {tt['rate_hz']:.0f} Hz, "
-         f"{tt['deg_per_frame']:.0f} deg/frame, camera at {tt['elevation_deg']:.0f} deg, "
-         f"{tt['points']} points, noise {tt['noise_sigma']}) | answered | dropped | "
-         "median error deg | flips (> 90 deg) | jump p95 deg | latency p50 ms | p95 ms |",
-         "|---|---|---|---|---|---|---|---|"]
-    for variant in ("whole", "partial"):
-        r = tt[variant]
-        L.append(f"| {variant} | {r['answered']}/{r['sent']} | {r['dropped']} | "
-                 f"{r.get('median_error_deg', float('nan')):.1f} | {r.get('flips', '-')} | "
-                 f"{r.get('jump_p95_deg', float('nan')):.1f} | {_ms(r['latency'], 'p50_ms'):.1f}"
-                 f" | {_ms(r['latency'], 'p95_ms'):.1f} |")
-    L += ["", f"Pose error: relative rotation against the first answered frame at or after "
-          f"frame {tt['lock_in_frame']} (lock-in), node parameters {tt['node_params'] or '{}'}."]
+    L = ["", f"| turntable stream ({tt['objects']} objects x {tt['frames']} frames at "
+         f"{tt['rate_hz']:.0f} Hz, {tt['deg_per_frame']:.0f} deg/frame, camera at "
+         f"{tt['elevation_deg']:.0f} deg, {tt['points']} points, noise {tt['noise_sigma']}) | "
+         "answered | median error deg | within 10 deg % | flips (> 90 deg) | streams with "
+         "flips | jump p95 deg | jumps > 30 deg % | latency p50 ms | p95 ms |",
+         "|---|---|---|---|---|---|---|---|---|---|"]
+    labels = {"whole_tracking": "whole, tracking on", "whole_raw": "whole, tracking off",
+              "partial_tracking": "partial, tracking on", "partial_raw": "partial, tracking off"}
+    nan = float("nan")
+    for key, label in labels.items():
+        r = tt.get(key)
+        if r is None:
+            continue
+        L.append(f"| {label} | {r['answered']}/{r['sent']} | {r.get('median_error_deg', nan):.1f}"
+                 f" | {r.get('within_10_pct', nan):.1f} | {r['flips']}/{r['frames_evaluated']} | "
+                 f"{r['streams_with_flips']}/{r['streams']} | {r.get('jump_p95_deg', nan):.1f} | "
+                 f"{r.get('jumps_over_30_pct', nan):.1f} | {_ms(r['latency'], 'p50_ms'):.1f} | "
+                 f"{_ms(r['latency'], 'p95_ms'):.1f} |")
+    L += ["", f"Pose error: relative rotation of each answered frame against the first answered "
+          f"frame at or after frame {tt['lock_in_frame']} (lock-in); other node parameters "
+          f"{tt['node_params'] or '{}'}."]
     return L
 
 
@@ -488,7 +511,9 @@ def parse_args(argv=None):
                     help="seconds to wait for `poses` before skipping the multi-object bench")
     ap.add_argument("--stream", action="store_true", help="add the turntable stream bench")
     ap.add_argument("--stream-frames", type=int, default=200)
-    ap.add_argument("--lock-in", type=int, default=10, help="turntable: first frame evaluated")
+    ap.add_argument("--lock-in", type=int, default=16, help="turntable: first frame evaluated")
+    ap.add_argument("--stream-objects", type=int, default=4,
+                    help="turntable: how many bundled sample objects (each its own stream)")
     ap.add_argument("--stream-param", dest="stream_params", action="append", default=[],
                     type=_node_param, metavar="NAME=VALUE",
                     help="keypoint_node parameter for the turntable stream (e.g. tracking=true)")

@@ -316,22 +316,29 @@ class Client:
         self.forget(frame)
         return answer
 
+    def paced(self, count: int, rate_hz: float, send) -> None:
+        """The one publish-at-rate loop: send(i) for i < count at most rate_hz, servicing
+        callbacks between slots (returns at once for a slot already passed)."""
+        start = time.perf_counter()
+        for i in range(count):
+            self.spin_until(start + i / rate_hz)
+            send(i)
+
     def stream(self, msgs, rate_hz: float, need: str = "keypoints", drain_timeout: float = 3.0,
                on_tick=None) -> StreamResult:
         """Publish msgs (distinct frame_ids) at rate_hz, servicing callbacks between slots, then
         wait until the last one is answered (the node always works on the newest cloud) or
         drain_timeout passes. on_tick(i) runs after the i-th publish (e.g. RSS sampling)."""
         res = StreamResult()
-        period = 1.0 / rate_hz
-        start = time.perf_counter()
-        for i, msg in enumerate(msgs):
-            self.spin_until(start + i * period)
-            res.sent_at[msg.header.frame_id] = time.perf_counter()
-            self.publish(msg)
+
+        def send(i):
+            res.sent_at[msgs[i].header.frame_id] = time.perf_counter()
+            self.publish(msgs[i])
             if on_tick is not None:
                 on_tick(i)
+        self.paced(len(msgs), rate_hz, send)
         if res.sent_at:
-            last = msg.header.frame_id
+            last = msgs[-1].header.frame_id
             self.wait_for(lambda: self._answered(last, (need,)), drain_timeout)
         for frame in res.sent_at:
             if need in self.arrivals.get(frame, {}):
@@ -471,17 +478,17 @@ def stream_stamped(client: Client, clouds, frame_id: str, rate_hz: float, inbox:
     slows the stream down instead of dropping frames (the stamps say when each was sent: the
     node's tracker sees the real spacing). -> the headers sent, in order (answers: inbox)."""
     from msg_tools.builders import xyz_to_cloud
-    period = 1.0 / rate_hz
-    start = time.perf_counter()
+    clouds = list(clouds)
     headers = []
-    for i, cloud in enumerate(clouds):
-        client.spin_until(start + i * period)  # returns at once when behind the schedule
-        msg = xyz_to_cloud(np.asarray(cloud, np.float32), client.header(frame_id))
+
+    def send(i):
+        msg = xyz_to_cloud(np.asarray(clouds[i], np.float32), client.header(frame_id))
         inbox.sent_at[inbox.key(msg.header)] = time.perf_counter()
         client.publish(msg)
         headers.append(msg.header)
         if lockstep:
             client.wait_for(lambda: inbox.has(msg.header, need), drain_timeout)
+    client.paced(len(clouds), rate_hz, send)
     if headers and not lockstep:
         client.wait_for(lambda: inbox.has(headers[-1], need), drain_timeout)
     return headers

@@ -50,9 +50,7 @@ def test_bench_quick_writes_json_and_markdown(tmp_path):
 
 
 def _check_multi_object(mo, md):
-    if "skipped" in mo:  # a keypoint_node without multi-object input: said so, not hidden
-        assert "poses" in mo["skipped"] and "Multi-object benchmark skipped" in md
-        return
+    assert "skipped" not in mo, mo.get("skipped")  # the node takes many objects per message
     assert set(mo["objects"]) == {"1", "4", "10"}
     for n, r in mo["objects"].items():
         assert r["lost"] == 0 and r["wrong_pose_count"] == 0, (n, r)
@@ -64,10 +62,12 @@ def _check_multi_object(mo, md):
 
 
 def _check_turntable(tt, md):
-    for variant in ("whole", "partial"):
-        r = tt[variant]
-        assert r["sent"] == 30 and r["answered"] > 0
-        assert r["answered"] + r["dropped"] == r["sent"]
-        assert r["frames_evaluated"] > 0 and 0 <= r["median_error_deg"] <= 180
+    assert tt["objects"] == 1 and tt["lock_in_frame"] == 16
+    for key in ("whole_tracking", "whole_raw", "partial_tracking", "partial_raw"):
+        r = tt[key]
+        assert r["sent"] == 30 and r["answered"] > 0 and r["streams"] == 1
+        # frames 16..29 answered: 16 is the reference, 13 are evaluated against it
+        assert r["frames_evaluated"] == 13 if r["answered"] == 30 else r["frames_evaluated"] > 0
+        assert 0 <= r["median_error_deg"] <= 180 and 0 <= r["flips"] <= r["frames_evaluated"]
         assert r["latency"]["p50_ms"] > 0
-    assert "turntable stream" in md
+    assert "turntable stream" in md and "partial, tracking off" in md
