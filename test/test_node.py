@@ -135,7 +135,7 @@ def test_set_reference_makes_the_next_pose_identity(live, cloud):
 
 
 def malformed_messages(cloud, client):
-    """One message of every kind the node must reject (README, "Topics": the node's input contract)."""
+    """One message of every kind the node must reject (the input contract, README "Topics")."""
     out = {}
     good = xyz_to_cloud(cloud[:100], client.header("bad"))
     m = xyz_to_cloud(np.zeros((0, 3)), client.header("bad"))
