@@ -12,8 +12,9 @@ from .geometry import axis_rotation
 from .preprocess import decimate
 
 # Katz, Tal & Basri 2007 spherical-flip radius, in units of the largest point distance from the
-# viewpoint (docs/ARCHITECTURE.md, Evaluation). Larger radii call more points visible; at 100 a bathtub seen from
-# 3 radii keeps ~36 % of its points, at 10^2.5 ~48 % (about the near half, as a camera sees).
+# viewpoint (docs/ARCHITECTURE.md, Evaluation). Larger radii call more points visible; at 100
+# a bathtub seen from 3 radii keeps ~36 % of its points, at 10^2.5 ~48 % (about the near half,
+# as a camera sees).
 HPR_RADIUS_FACTOR = 10 ** 2.5
 CAMERA_DISTANCE = 3.0  # object radii from the object's centre
 TABLE_ELEVATION_DEG = (15.0, 75.0)  # camera height above the horizon, table protocol

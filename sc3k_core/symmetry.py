@@ -1,4 +1,5 @@
-"""Self-symmetries of an object from its cloud alone (docs/ARCHITECTURE.md, Evaluation: "modulo self-symmetry").
+"""Self-symmetries of an object from its cloud alone (docs/ARCHITECTURE.md, Evaluation:
+"modulo self-symmetry").
 
 A cloud is a sample of a surface, so even a perfectly symmetric object never maps point for
 point onto itself. The test therefore compares against the sampling floor: split the points

@@ -1,4 +1,5 @@
-"""docs/ARCHITECTURE.md, The layers: sc3k_core never imports rclpy or *_msgs; msg_tools never imports torch."""
+"""docs/ARCHITECTURE.md, The layers: sc3k_core never imports rclpy or *_msgs; msg_tools never
+imports torch."""
 import subprocess
 import sys
 
