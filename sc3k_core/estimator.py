@@ -148,18 +148,34 @@ class KeypointEstimator:
         """Model inputs (B, n, 3) [+ up (B, 3) or (3,)] -> keypoints (B, K, 3) float64 and the
         frame confidence (B,): the frame scorer's probability on candidate frames within 90
         degrees of the chosen one (1 for models without a scorer)."""
+        clouds = np.asarray(clouds, np.float32)
+        ups = None if up is None else \
+            np.broadcast_to(np.asarray(up, np.float32), (len(clouds), 3))
+        # Chunks of at most CHUNK_POINTS points: on a CPU a larger batch leaves the caches
+        # (the frame scorer's activations are 24 candidate clouds per object) and costs more
+        # per cloud than a chunked loop (measured 1.3-2.5x at 10 objects; sc3k-bench).
+        step = max(1, self.CHUNK_POINTS // max(1, clouds.shape[1])) if self.device.type == \
+            "cpu" else len(clouds)
+        parts = [self._forward_chunk(clouds[i:i + step], None if ups is None else ups[i:i + step])
+                 for i in range(0, len(clouds), step)]
+        return np.concatenate([k for k, _ in parts]), np.concatenate([c for _, c in parts])
+
+    CHUNK_POINTS = 4096
+
+    def _forward_chunk(self, clouds: np.ndarray, up: np.ndarray | None
+                       ) -> tuple[np.ndarray, np.ndarray]:
+        """One batched forward of model inputs (b, n, 3) [+ up (b, 3)]: see _forward."""
         with torch.inference_mode():
-            x = torch.as_tensor(np.asarray(clouds, np.float32), device=self.device)
-            up_t = None if up is None else torch.as_tensor(
-                np.broadcast_to(np.asarray(up, np.float32), (len(x), 3)).copy(),
-                device=self.device)
+            x = torch.as_tensor(clouds, device=self.device)
+            up_t = None if up is None else torch.as_tensor(np.ascontiguousarray(up),
+                                                           device=self.device)
             out = self.model(x, up=up_t)
             kp = out.keypoints.double().cpu().numpy()
             if out.frame_logits is None:
                 return kp, np.ones(len(kp))
-            prob = torch.softmax(out.frame_logits.double(), 1)  # (B, C)
-            cands = out.frame_candidates.double()  # (B, C, 3, 3)
-            chosen = cands[torch.arange(len(x)), prob.argmax(1)]  # (B, 3, 3)
+            prob = torch.softmax(out.frame_logits.double(), 1)  # (b, C)
+            cands = out.frame_candidates.double()  # (b, C, 3, 3)
+            chosen = cands[torch.arange(len(x)), prob.argmax(1)]  # (b, 3, 3)
             # angle(C_chosen, C_j) <= 90 degrees  <=>  trace(C_chosen^T C_j) >= 1
             near = torch.einsum("bij,bcij->bc", chosen, cands) >= 1.0 - 1e-6
             return kp, (prob * near).sum(1).cpu().numpy()
