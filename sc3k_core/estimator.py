@@ -167,7 +167,7 @@ class KeypointEstimator:
         """One batched forward of model inputs (b, n, 3) [+ up (b, 3)]: see _forward."""
         with torch.inference_mode():
             x = torch.as_tensor(clouds, device=self.device)
-            up_t = None if up is None else torch.as_tensor(np.ascontiguousarray(up),
+            up_t = None if up is None else torch.as_tensor(np.array(up, np.float32),
                                                            device=self.device)
             out = self.model(x, up=up_t)
             kp = out.keypoints.double().cpu().numpy()
