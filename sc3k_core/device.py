@@ -29,7 +29,12 @@ def resolve_device(name: str) -> torch.device:
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name.startswith("cuda") and not torch.cuda.is_available():
         raise DeviceError(f"device '{name}' requested but CUDA is not available")
-    return torch.device(name)
+    device = torch.device(name)
+    if device.type == "cuda" and device.index is not None and \
+            device.index >= torch.cuda.device_count():
+        raise DeviceError(f"device '{name}' requested but only {torch.cuda.device_count()} "
+                          "CUDA device(s) are present")
+    return device
 
 
 def set_torch_threads(threads: int) -> None:

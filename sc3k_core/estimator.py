@@ -79,8 +79,18 @@ class Estimate(NamedTuple):
     timings_ms: dict  # stage -> milliseconds (per batch for estimate_many)
     normalization: Normalization  # the cloud's centre and scale (pose_for reuses it)
     # Share of the frame scorer's probability on candidate frames within 90 degrees of the
-    # chosen one (1 = no discrete alternative is plausible); 1.0 for models without a scorer.
+    # published frame (1 = no discrete alternative is plausible); 1.0 without a scorer.
     confidence: float = 1.0
+    frame: np.ndarray | None = None  # (3, 3) the canonical frame the pose stands on
+    frame_probs: np.ndarray | None = None  # (C,) the scorer's probabilities of its candidates
+    frame_candidates: np.ndarray | None = None  # (C, 3, 3) those candidate frames
+
+
+def frame_confidence(probs: np.ndarray, candidates: np.ndarray, frame: np.ndarray) -> float:
+    """The scorer's probability mass (probs (C,)) on candidates (C, 3, 3) within 90 degrees
+    of frame (3, 3): angle <= 90 deg  <=>  trace(frame^T C_j) >= 1."""
+    near = np.einsum("ij,cij->c", frame, candidates) >= 1.0 - 1e-6
+    return float((probs * near).sum())
 
 
 class KeypointEstimator:
@@ -94,15 +104,20 @@ class KeypointEstimator:
         self.reference = self.checkpoint_reference
         self.settings = (settings or EstimatorSettings()).validate()
 
+    def set_settings(self, settings: EstimatorSettings) -> EstimatorSettings:
+        """Validate and swap in a whole settings object (one atomic assignment: a call that
+        started with the old settings finishes with them)."""
+        self.settings = settings.validate()
+        return self.settings
+
     # --- settings and reference -------------------------------------------------------------
     def configure(self, **changes) -> EstimatorSettings:
         """Validate and apply setting changes (EstimatorSettings field names) at once."""
         try:
-            new = dataclasses.replace(self.settings, **changes).validate()
+            new = dataclasses.replace(self.settings, **changes)
         except TypeError as exc:
             raise SettingsError(str(exc)) from None
-        self.settings = new
-        return new
+        return self.set_settings(new)
 
     @property
     def num_points(self) -> int:
@@ -143,27 +158,29 @@ class KeypointEstimator:
         up: optional (B, 3) or (3,) gravity direction in those frames."""
         return self._forward(clouds, up)[0]
 
-    def _forward(self, clouds: np.ndarray, up: np.ndarray | None = None
-                 ) -> tuple[np.ndarray, np.ndarray]:
-        """Model inputs (B, n, 3) [+ up (B, 3) or (3,)] -> keypoints (B, K, 3) float64 and the
-        frame confidence (B,): the frame scorer's probability on candidate frames within 90
-        degrees of the chosen one (1 for models without a scorer)."""
+    # On a CPU a larger batch leaves the caches (the frame scorer's activations are 24
+    # candidate clouds per object) and costs more per cloud than a loop over chunks of this
+    # many points (measured: scorer 5 -> 15 ms per object at 10 objects in one batch).
+    CHUNK_POINTS = 4096
+
+    def _forward(self, clouds: np.ndarray, up: np.ndarray | None = None):
+        """Model inputs (B, n, 3) [+ up (B, 3) or (3,)] -> keypoints (B, K, 3) float64, the
+        frame scorer's probabilities (B, C) and candidate frames (B, C, 3, 3) (both None for
+        models without a scorer), and the chosen frames (B, 3, 3) or None. One call; on a CPU
+        the batch runs in chunks of CHUNK_POINTS points."""
         clouds = np.asarray(clouds, np.float32)
         ups = None if up is None else \
             np.broadcast_to(np.asarray(up, np.float32), (len(clouds), 3))
-        # Chunks of at most CHUNK_POINTS points: on a CPU a larger batch leaves the caches
-        # (the frame scorer's activations are 24 candidate clouds per object) and costs more
-        # per cloud than a chunked loop (measured 1.3-2.5x at 10 objects; sc3k-bench).
-        step = max(1, self.CHUNK_POINTS // max(1, clouds.shape[1])) if self.device.type == \
-            "cpu" else len(clouds)
+        step = len(clouds) if self.device.type != "cpu" else \
+            max(1, self.CHUNK_POINTS // max(1, clouds.shape[1]))
         parts = [self._forward_chunk(clouds[i:i + step], None if ups is None else ups[i:i + step])
                  for i in range(0, len(clouds), step)]
-        return np.concatenate([k for k, _ in parts]), np.concatenate([c for _, c in parts])
+        kp = np.concatenate([p[0] for p in parts])
+        if parts[0][1] is None:
+            return kp, None, None
+        return kp, np.concatenate([p[1] for p in parts]), np.concatenate([p[2] for p in parts])
 
-    CHUNK_POINTS = 4096
-
-    def _forward_chunk(self, clouds: np.ndarray, up: np.ndarray | None
-                       ) -> tuple[np.ndarray, np.ndarray]:
+    def _forward_chunk(self, clouds: np.ndarray, up: np.ndarray | None):
         """One batched forward of model inputs (b, n, 3) [+ up (b, 3)]: see _forward."""
         with torch.inference_mode():
             x = torch.as_tensor(clouds, device=self.device)
@@ -172,22 +189,20 @@ class KeypointEstimator:
             out = self.model(x, up=up_t)
             kp = out.keypoints.double().cpu().numpy()
             if out.frame_logits is None:
-                return kp, np.ones(len(kp))
-            prob = torch.softmax(out.frame_logits.double(), 1)  # (b, C)
-            cands = out.frame_candidates.double()  # (b, C, 3, 3)
-            chosen = cands[torch.arange(len(x)), prob.argmax(1)]  # (b, 3, 3)
-            # angle(C_chosen, C_j) <= 90 degrees  <=>  trace(C_chosen^T C_j) >= 1
-            near = torch.einsum("bij,bcij->bc", chosen, cands) >= 1.0 - 1e-6
-            return kp, (prob * near).sum(1).cpu().numpy()
+                return kp, None, None
+            prob = torch.softmax(out.frame_logits.double(), 1).cpu().numpy()  # (b, C)
+            return kp, prob, out.frame_candidates.double().cpu().numpy()  # (b, C, 3, 3)
 
     def __call__(self, points: np.ndarray | PreparedCloud) -> Estimate:
         """Keypoints and pose of one cloud: (N, 3) points or an already prepared cloud."""
         return self.estimate_many([points])[0]
 
-    def estimate_many(self, clouds: list, up: np.ndarray | None = None) -> list[Estimate]:
+    def estimate_many(self, clouds: list, up: np.ndarray | None = None,
+                      skip_nonfinite: bool = False) -> list[Estimate | None]:
         """Keypoints and poses of several clouds ((N_i, 3) arrays or PreparedClouds, e.g. the
-        objects of one camera frame) in one batched forward pass. Raises InputError if any
-        cloud is unusable; callers that must skip bad clouds prepare them first.
+        objects of one camera frame) through one batched forward. Raises InputError if any
+        cloud is unusable; callers that must skip bad clouds prepare them first. A cloud whose
+        result is not finite raises InputError too, or with skip_nonfinite is None in the list.
         up: gravity direction, (3,) for all clouds or (B, 3) per cloud, in the clouds'
         frames; default: settings.up (None = unknown)."""
         s, reference = self.settings, self.reference
@@ -198,32 +213,37 @@ class KeypointEstimator:
         t1 = time.perf_counter()
         inputs = [self.model_input(p, s) for p in prepared]
         t2 = time.perf_counter()
-        kp_local, confidence = self._forward(np.stack([m.points for m in inputs]), up)
+        kp_local, probs, cands = self._forward(np.stack([m.points for m in inputs]), up)
         t3 = time.perf_counter()
         out = []
-        for p, kp in zip(prepared, kp_local):
+        for i, (p, kp) in enumerate(zip(prepared, kp_local)):
             keypoints = p.normalization.invert(kp)
             pose = self._pose(kp, p.normalization, reference)
             if not (np.isfinite(keypoints).all() and np.isfinite(pose.R).all()
                     and np.isfinite(pose.t).all() and np.isfinite(pose.scale)):
+                if skip_nonfinite:
+                    out.append(None)
+                    continue
                 raise InputError("non-finite result (degenerate cloud)")
-            out.append([keypoints, pose, len(p.points), p])
+            est = Estimate(keypoints, pose, len(p.points), {}, p.normalization)
+            if probs is not None:
+                frame = cands[i, int(probs[i].argmax())]
+                est = est._replace(confidence=frame_confidence(probs[i], cands[i], frame),
+                                   frame=frame, frame_probs=probs[i], frame_candidates=cands[i])
+            out.append(est)
         t4 = time.perf_counter()
         timings = {"decimate": 1e3 * (t2 - t1), "network": 1e3 * (t3 - t2),
                    "pose": 1e3 * (t4 - t3)}
-        return [Estimate(kp, pose, n, dict(timings, preprocess=p.prepare_ms,
-                                           total=p.prepare_ms + 1e3 * (t4 - t1)),
-                         p.normalization, float(c))
-                for (kp, pose, n, p), c in zip(out, confidence)]
+        return [None if e is None else e._replace(timings_ms=dict(
+            timings, preprocess=p.prepare_ms, total=p.prepare_ms + 1e3 * (t4 - t1)))
+            for e, p in zip(out, prepared)]
 
     def object_pose(self, estimate: Estimate) -> Pose:
         """The pose of an estimate against the checkpoint's reference (the object's own frame,
         whatever reference the caller taught): what tracking and symmetry axes work in."""
         if self.reference.frame == "object":
             return estimate.pose
-        norm = estimate.normalization
-        return self._pose(norm.apply(estimate.keypoints).astype(np.float64), norm,
-                          self.checkpoint_reference)
+        return self._pose_against(estimate, self.checkpoint_reference)
 
     def turned(self, estimate: Estimate, turn: np.ndarray) -> Estimate:
         """The estimate turned by `turn` (3, 3), a rotation in the object's frame, about the
@@ -233,7 +253,13 @@ class KeypointEstimator:
         M = obj.R @ turn @ obj.R.T
         keypoints = (estimate.keypoints - obj.t) @ M.T + obj.t
         moved = estimate._replace(keypoints=keypoints)
-        return moved._replace(pose=self.pose_for(moved))
+        moved = moved._replace(pose=self.pose_for(moved))
+        if estimate.frame is None:
+            return moved
+        # The scorer's belief in the turned frame, not in the one it chose.
+        frame = estimate.frame @ turn
+        return moved._replace(frame=frame, confidence=frame_confidence(
+            estimate.frame_probs, estimate.frame_candidates, frame))
 
     def symmetry_axes(self, estimate: Estimate, cloud: PreparedCloud,
                       ratio: float = DEFAULT_RATIO, max_points: int = 512) -> np.ndarray:
@@ -258,9 +284,11 @@ class KeypointEstimator:
 
     def pose_for(self, estimate: Estimate) -> Pose:
         """The pose of an earlier estimate against the current reference (no new inference)."""
+        return self._pose_against(estimate, self.reference)
+
+    def _pose_against(self, estimate: Estimate, reference: PoseReference) -> Pose:
         norm = estimate.normalization
-        return self._pose(norm.apply(estimate.keypoints).astype(np.float64), norm,
-                          self.reference)
+        return self._pose(norm.apply(estimate.keypoints).astype(np.float64), norm, reference)
 
     @staticmethod
     def _pose(kp_local: np.ndarray, norm: Normalization, reference: PoseReference) -> Pose:

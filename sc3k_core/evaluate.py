@@ -1,5 +1,6 @@
-"""Evaluation of a checkpoint (DESIGN.md s.6): canonical inputs, the `upright` and `so3`
-rotation protocols, the deployment protocols (`table`, partial `so3`) and robustness sweeps.
+"""Evaluation of a checkpoint (docs/ARCHITECTURE.md, Evaluation): canonical inputs, the
+`upright` and `so3` rotation protocols, the deployment protocols (`table`, partial `so3`) and
+robustness sweeps.
 
 Every condition runs the node's own pipeline: each perturbed, rotated view (raw points, any
 size) goes through ``KeypointEstimator.estimate_many`` (the node's decimation and
@@ -219,7 +220,7 @@ def view_estimates(est: KeypointEstimator, views: list[np.ndarray], decimation: 
                 conf.append(e.confidence)
                 n_axes.append(len(est.symmetry_axes(e, p)) if axes else 0)
     finally:
-        est.settings = saved  # settings are immutable: swapping the object back restores them
+        est.set_settings(saved)  # immutable settings: swapping the object back restores them
     return ViewAnswers(np.stack(kp), np.asarray(conf, np.float64), np.asarray(n_axes))
 
 

@@ -1,5 +1,5 @@
-"""Evaluation metrics of SC3K (DESIGN.md s.6). Inputs are numpy arrays in the normalised frame
-(cloud centred, unit sphere) unless stated; percentages are 0-100."""
+"""Evaluation metrics of SC3K (docs/ARCHITECTURE.md, Evaluation). Inputs are numpy arrays in
+the normalised frame (cloud centred, unit sphere) unless stated; percentages are 0-100."""
 from __future__ import annotations
 
 import itertools
@@ -97,7 +97,8 @@ def with_identity(turns: list[np.ndarray]) -> np.ndarray:
 
 def sym_pose_errors_deg(kp_a: np.ndarray, kp_b: np.ndarray, R_a: np.ndarray, R_b: np.ndarray,
                         turns: np.ndarray) -> np.ndarray:
-    """Pose error modulo the object's self-symmetries (DESIGN.md s.6), (P,) degrees.
+    """Pose error modulo the object's self-symmetries (docs/ARCHITECTURE.md, Evaluation), (P,)
+    degrees.
 
     turns: (P, T, 3, 3) from with_identity, in the object's canonical frame. If view b is taken
     for the object turned by S (S X = X, so the two views look the same), the keypoints give

@@ -21,7 +21,9 @@ def turntable_views(cloud: np.ndarray, frames: int, partial: bool, rng: np.rando
     fresh view (hidden point removal when partial), a random `points` subset, Gaussian noise
     (object radii), in the camera's optical frame.
 
-    -> [(view (points, 3) float32, the object's rotation in the camera frame (3, 3))]."""
+    -> [(view (points, 3) float32, the turntable's rotation C R C^T (3, 3) written in the
+    camera frame)]: the rotation of frame k relative to frame j is truth_k truth_j^T, which is
+    all the stream metrics use (the object's absolute rotation in the camera is C R)."""
     # A dense copy of the surface, so a partial view still has more than `points` points.
     base = cloud.astype(np.float64) - cloud.mean(0)
     base /= np.linalg.norm(base, axis=1).max()

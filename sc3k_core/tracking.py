@@ -22,10 +22,10 @@ from typing import NamedTuple
 import numpy as np
 
 from .geometry import rotation_angle_deg
+from .symmetry import AXIS_TURNS
 
-# The 180-degree turns about the object frame's axes x, y, z (and the identity first).
-TURNS = np.stack([np.eye(3), np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]),
-                  np.diag([-1.0, -1.0, 1.0])])
+# The identity, then the 180-degree turns about the object frame's axes x, y, z.
+TURNS = np.concatenate([np.eye(3)[None], AXIS_TURNS])
 
 
 class TrackDecision(NamedTuple):
@@ -41,6 +41,7 @@ class TrackDecision(NamedTuple):
 class _Track:
     R: np.ndarray
     stamp: float
+    position: np.ndarray | None = None  # the object's origin in the input frame
     frames: int = 1
     # Net count of frames where the raw estimate disagreed with the track (+1) or agreed
     # (-1), floored at -evidence_floor so a long good run does not make the track deaf.
@@ -56,12 +57,17 @@ class PoseTracker:
     `relock_evidence` net disagreements: a near-symmetric object seen from some directions
     gets a flipped raw estimate for many frames in a row, and a gripper must not follow that.
     max_gap_s: a longer gap between two clouds of one key starts a new track.
+    max_jump: so does an object origin that moved more than max_jump object radii since the
+    key's previous cloud: with one message per object, several objects of one camera share a
+    frame_id (and segmentation instance ids are not always stable), and one object's track
+    must not turn another object's pose.
     """
     max_gap_s: float = 1.0
     lock_in_frames: int = 15
     lock_in_evidence: float = 2.0
     relock_evidence: float = 60.0
     evidence_floor: float = 10.0
+    max_jump: float = 0.5
     tracks: dict = field(default_factory=dict)
 
     def reset(self) -> None:
@@ -71,11 +77,16 @@ class PoseTracker:
         """Drop one stream's track (a caller bounding how many streams it keeps)."""
         self.tracks.pop(key, None)
 
-    def update(self, key, stamp: float, R_raw: np.ndarray) -> TrackDecision:
-        """Decide which hypothesis of the raw object rotation R_raw (3, 3) to keep."""
+    def update(self, key, stamp: float, R_raw: np.ndarray, position: np.ndarray | None = None,
+               size: float = 1.0) -> TrackDecision:
+        """Decide which hypothesis of the raw object rotation R_raw (3, 3) to keep. position
+        (3,): the object's origin in the input frame, size: its radius (same units)."""
         track = self.tracks.get(key)
-        if track is None or not 0.0 <= stamp - track.stamp <= self.max_gap_s:
-            self.tracks[key] = _Track(R_raw.copy(), stamp)
+        pos = None if position is None else np.asarray(position, np.float64)
+        jumped = (track is not None and pos is not None and track.position is not None
+                  and np.linalg.norm(pos - track.position) > self.max_jump * size)
+        if track is None or jumped or not 0.0 <= stamp - track.stamp <= self.max_gap_s:
+            self.tracks[key] = _Track(R_raw.copy(), stamp, pos)
             return TrackDecision(0, R_raw, False, False, 0.0, True)
         hyps = R_raw[None] @ TURNS  # (4, 3, 3)
         angles = rotation_angle_deg(hyps, track.R[None])
@@ -89,13 +100,15 @@ class PoseTracker:
             best, track.evidence = 0, 0.0
         jump = float(angles[best])
         track.R, track.stamp, track.frames = hyps[best].copy(), stamp, track.frames + 1
+        track.position = pos
         return TrackDecision(best, hyps[best], disagrees, relocked, jump)
 
 
 def track_estimate(tracker: PoseTracker, estimator, key, stamp: float, estimate):
     """Run one estimate (sc3k_core.estimator.Estimate) of stream `key` at time `stamp` (s)
     through the tracker -> (the estimate to publish, TrackDecision)."""
-    decision = tracker.update(key, stamp, estimator.object_pose(estimate).R)
+    obj = estimator.object_pose(estimate)
+    decision = tracker.update(key, stamp, obj.R, obj.t, estimate.normalization.scale)
     if decision.turn == 0:
         return estimate, decision
     return estimator.turned(estimate, TURNS[decision.turn]), decision

@@ -434,7 +434,8 @@ def finalise(run: TrainingRun) -> Path:
     if not run.best_path.is_file() and run.last_path.is_file():
         raise TrainingError(f"no best checkpoint was written in {run.out_dir}")
     try:
-        model, _, meta, _ = load_model(run.best_path, run.device)
+        loaded = load_model(run.best_path, run.device)
+        model, meta = loaded.model, loaded.meta
     except CheckpointError as exc:
         raise TrainingError(str(exc)) from None
     clouds = run.reference_clouds

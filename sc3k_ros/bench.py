@@ -335,10 +335,12 @@ def run_core(args, est, clouds: dict) -> dict:
     res["model_stages_2048_p50_ms"] = core.bench_model_stages(est.model, 2048, reps)
     res["estimator"] = {}
     default_settings = est.settings
-    for method in ("fps", "random_fps"):
-        est.configure(decimation=method)
-        res["estimator"][method] = core.bench_estimator(est, clouds, reps)
-    est.settings = default_settings
+    try:
+        for method in ("fps", "random_fps"):
+            est.configure(decimation=method)
+            res["estimator"][method] = core.bench_estimator(est, clouds, reps)
+    finally:
+        est.set_settings(default_settings)
     return res
 
 

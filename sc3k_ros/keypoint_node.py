@@ -224,7 +224,7 @@ class KeypointNode(Node):
         reset = self._frame_decision(new) != self._frame_decision(self.p)
         # Settings first, tracks second: a message that starts after the reset is estimated
         # with the new settings, one that started before it feeds the dropped tracker.
-        self.estimator.settings = settings  # one atomic swap; a running call keeps its own
+        self.estimator.set_settings(settings)  # one atomic swap; a running call keeps its own
         with self._lock:
             old, self.p = self.p, new
             if reset:

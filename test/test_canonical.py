@@ -198,3 +198,32 @@ def test_checkpoint_layout_is_the_bundled_models(name, bundled_model_path):
     other = KeypointModel(cfg)
     other.load_state_dict(state)
     assert torch.equal(other.canonicalizer.template, torch.full((cfg.template_points, 3), 0.5))
+
+
+def test_upright_frames_put_the_canonical_up_on_gravity_and_rotate_with_the_cloud(
+        bathtub_records):
+    from sc3k_core.canonical import keep_upright, upright_frames
+    rng = np.random.default_rng(5)
+    pts = bathtub_records[1].points.astype(np.float32)
+    x = torch.from_numpy(pts - pts.mean(0))[None]
+    up = torch.tensor([[0.3, 0.9, -0.2]])
+    up = up / up.norm()
+    F = upright_frames(x, up, up_axis=1)  # (1, 24, 3, 3)
+    assert F.shape == (1, 24, 3, 3)
+    assert torch.allclose(F[0, :, :, 1], up.expand(24, 3), atol=1e-5)  # column 1 is up
+    assert torch.allclose(torch.linalg.det(F[0]), torch.ones(24), atol=1e-5)
+    assert torch.allclose(F[0].transpose(1, 2) @ F[0], torch.eye(3).expand(24, 3, 3), atol=1e-5)
+    yaws = torch.rad2deg(torch.atan2(F[0, :, 2, 0], F[0, :, 0, 0]))  # 24 distinct yaws
+    assert len(torch.unique(torch.round(yaws))) == 24
+    # rotating the cloud and the up together rotates the set of frames with them
+    R = torch.from_numpy(random_rotations(1, "so3", rng)).float()
+    G = upright_frames(x @ R.transpose(1, 2), up @ R[0].T, up_axis=1)
+    moved = R[0] @ F[0]  # (24, 3, 3)
+    d = torch.cdist(moved.reshape(24, 9), G[0].reshape(24, 9))
+    assert d.min(1).values.max() < 1e-4  # the same 24 frames, up to order
+    # keep_upright: a tilted frame is brought back to gravity, its yaw kept
+    tilt = torch.from_numpy(random_rotations(1, "so3", np.random.default_rng(1))).float()
+    Q = keep_upright(F[:, 3] @ (0.9 * torch.eye(3) + 0.1 * tilt[0]), up, up_axis=1)
+    assert torch.allclose(Q[0, :, 1], up[0], atol=1e-5)
+    assert torch.allclose(torch.linalg.det(Q), torch.ones(1), atol=1e-5)
+    assert float((Q[0, :, 0] * F[0, 3, :, 0]).sum()) > 0.95

@@ -94,3 +94,25 @@ def test_set_reference_makes_pose_identity(bathtub_records):
         assert np.allclose(r.pose.t, 0, atol=1e-5) and abs(r.pose.scale - 1) < 1e-6
     with pytest.raises(InputError):
         e.set_reference(np.zeros((3, 3)))
+
+
+def test_symmetry_axes_are_the_object_axes_of_a_symmetric_cloud(bathtub_records):
+    """A real bathtub made exactly symmetric about its up axis (one half plus that half
+    turned): the up axis is reported, in the input frame; half a bathtub reports nothing."""
+    from sc3k_core.symmetry import AXIS_TURNS
+    e = KeypointEstimator(device="cpu")
+    pts = bathtub_records[0].points.astype(np.float64)
+    pts = pts - pts.mean(0)
+    half = pts[pts[:, 0] > 0]
+    sym = np.concatenate([half, half @ AXIS_TURNS[1].T]).astype(np.float32)
+    R = random_rotations(1, "so3", np.random.default_rng(2))[0]
+    moved = (sym @ R.T).astype(np.float32)
+    prepared = e.prepare(moved)
+    est = e(prepared)
+    axes = e.symmetry_axes(est, prepared)
+    assert axes.shape[1] == 3 and np.allclose(np.linalg.norm(axes, axis=1), 1.0)
+    # the true up axis of the object, in the input frame, is among them (sign free)
+    assert np.abs(axes @ (R @ np.array([0.0, 1.0, 0.0]))).max() > 0.98
+    part = (half[half[:, 2] > 0] @ R.T).astype(np.float32)  # a quarter: no symmetry
+    p2 = e.prepare(part)
+    assert len(e.symmetry_axes(e(p2), p2)) == 0

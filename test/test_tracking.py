@@ -48,6 +48,17 @@ def test_a_gap_or_another_key_starts_a_new_track():
     assert tracker.update("b", 1.0, TURNS[3]).turn == 0
     tracker.forget("b")
     assert set(tracker.tracks) == {"a"}
+
+
+def test_an_object_elsewhere_on_the_same_frame_id_starts_its_own_track():
+    """One message per object from one camera: two objects share the frame_id."""
+    tracker = PoseTracker(lock_in_frames=0)
+    R_a, R_b = np.eye(3), TURNS[2]  # object b stands turned relative to a
+    tracker.update("cam", 0.0, R_a, np.zeros(3), 0.3)
+    d = tracker.update("cam", 0.03, R_b, np.array([1.0, 0.0, 0.0]), 0.3)  # 1 m away
+    assert d.new_track and d.turn == 0  # b's pose is not turned towards a's
+    d = tracker.update("cam", 0.06, R_b @ TURNS[2], np.array([1.02, 0.0, 0.0]), 0.3)
+    assert not d.new_track and d.turn == 2  # b itself moved 2 cm: tracked
     tracker.reset()
     assert tracker.tracks == {}
 
@@ -57,12 +68,17 @@ def est():
     return KeypointEstimator(device="cpu")
 
 
-def _stream(est, cloud, partial, frames, tracked):
+def _stream(est, cloud, partial, frames, tracked, inject=()):
+    """A turntable stream through the estimator (and the tracker); frames in `inject` get
+    their raw estimate flipped by a 180-degree turn about the object's up axis, the error a
+    near-symmetric object gets under resampling."""
     tracker = PoseTracker()
     rotations, truths = [], []
     views = turntable_views(cloud, frames, partial, np.random.default_rng(1))
     for k, (view, truth) in enumerate(views):
         e = est(view)
+        if k in inject:
+            e = est.turned(e, TURNS[2])
         if tracked:
             e, _ = track_estimate(tracker, est, "obj", k / 15.0, e)
         rotations.append(e.pose.R)
@@ -70,27 +86,29 @@ def _stream(est, cloud, partial, frames, tracked):
     return stream_pose_errors(rotations, truths, list(range(frames)), lock_in=16)
 
 
-def test_turntable_whole_clouds_flip_raw_and_hold_tracked(est, bathtub_records):
-    """Resampling + noise flip the near-symmetric bathtubs front/back on many frames; the
-    tracked stream has no flip after lock-in and no jump a gripper could not follow."""
-    raw_flips, tracked = 0, []
-    for rec in bathtub_records[:3]:
-        raw_flips += _stream(est, rec.points, False, 60, tracked=False)["flips"]
-        tracked.append(_stream(est, rec.points, False, 60, tracked=True))
-    assert raw_flips > 0  # the problem the tracker exists for is real on these clouds
-    assert sum(t["flips"] for t in tracked) == 0
-    assert max(t["jump_p95_deg"] for t in tracked) <= 5.0
-    assert max(t["median_error_deg"] for t in tracked) < 5.0
+def test_turntable_whole_clouds_hold_their_frame_when_tracked(est, bathtub_records):
+    """Real bathtubs, fresh noisy resampled views: the tracked stream has no flip after
+    lock-in and no jump a gripper could not follow, also when a block of raw frames flips."""
+    flipped = set(range(25, 40)) | {44, 47, 50}
+    for rec in bathtub_records[:2]:
+        raw = _stream(est, rec.points, False, 60, tracked=False, inject=flipped)
+        tracked = _stream(est, rec.points, False, 60, tracked=True, inject=flipped)
+        assert raw["flips"] > 0  # untracked, the injected flips do show
+        assert tracked["flips"] == 0
+        assert tracked["jump_p95_deg"] <= 5.0 and tracked["median_error_deg"] < 5.0
 
 
-def test_turntable_estimate_turned_keeps_keypoints_on_the_object(est, bathtub_records):
+def test_turned_estimate_is_the_exact_turn_about_the_object_origin(est, bathtub_records):
     view, _ = turntable_views(bathtub_records[0].points, 1, False, np.random.default_rng(0))[0]
     e = est(view)
+    R, t = e.pose.R, e.pose.t
     for turn in TURNS[1:]:
-        t = est.turned(e, turn)
-        # turned pose = raw pose @ turn, same scale; keypoints stay within the object's extent
-        assert rotation_angle_deg(t.pose.R, e.pose.R @ turn) < 1e-3
-        assert abs(t.pose.scale - e.pose.scale) < 1e-6 * e.pose.scale
-        lo, hi = view.min(0), view.max(0)
-        span = hi - lo
-        assert ((t.keypoints > lo - 0.25 * span) & (t.keypoints < hi + 0.25 * span)).all()
+        tu = est.turned(e, turn)
+        M = R @ turn @ R.T
+        np.testing.assert_allclose(tu.keypoints, (e.keypoints - t) @ M.T + t, atol=1e-9)
+        assert rotation_angle_deg(tu.pose.R, R @ turn) < 1e-3
+        assert abs(tu.pose.scale - e.pose.scale) < 1e-6 * e.pose.scale
+        assert abs(tu.pose.residual - e.pose.residual) < 1e-6  # the same layout, turned
+        # the confidence is the scorer's belief in the turned frame, not the chosen one
+        near = np.einsum("ij,cij->c", e.frame @ turn, e.frame_candidates) >= 1 - 1e-6
+        assert tu.confidence == pytest.approx(float(e.frame_probs[near].sum()))
