@@ -218,9 +218,10 @@ class KeypointEstimator:
         out = []
         for i, (p, kp) in enumerate(zip(prepared, kp_local)):
             keypoints = p.normalization.invert(kp)
-            pose = self._pose(kp, p.normalization, reference)
-            if not (np.isfinite(keypoints).all() and np.isfinite(pose.R).all()
-                    and np.isfinite(pose.t).all() and np.isfinite(pose.scale)):
+            # No Procrustes on non-finite keypoints (its SVD raises instead of answering).
+            pose = self._pose(kp, p.normalization, reference) if np.isfinite(kp).all() else None
+            if pose is None or not (np.isfinite(keypoints).all() and np.isfinite(pose.R).all()
+                                    and np.isfinite(pose.t).all() and np.isfinite(pose.scale)):
                 if skip_nonfinite:
                     out.append(None)
                     continue

@@ -68,10 +68,13 @@ def _param_text(value) -> str:
 
 
 def node_command(executable: str | Path | None = None, params: dict | None = None,
-                 name: str = "", namespace: str = "") -> list[str]:
-    """argv that starts keypoint_node: the installed executable or this interpreter's module."""
+                 name: str = "", namespace: str = "", args=()) -> list[str]:
+    """argv that starts keypoint_node: the installed executable or this interpreter's module.
+    args: further ROS arguments (e.g. "--params-file", path), placed before the -p values,
+    which take precedence over params files whatever the order."""
     cmd = [str(executable)] if executable else [sys.executable, "-m", "sc3k_ros.keypoint_node"]
     cmd.append("--ros-args")
+    cmd += [str(a) for a in args]
     for key, value in (params or {}).items():
         cmd += ["-p", f"{key}:={_param_text(value)}"]
     if name:
@@ -89,14 +92,14 @@ class NodeProcess:
 
     def __init__(self, executable: str | Path | None = None, params: dict | None = None,
                  name: str = "", namespace: str = "", env: dict | None = None,
-                 capture: bool = True):
+                 capture: bool = True, args=()):
         isolate_dds()
         env = dict(os.environ if env is None else env)
         for key in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE"):
             env.setdefault(key, os.environ[key])  # a given env still stays in our domain
         self.name = name or "keypoint_node"
         pipe = subprocess.PIPE if capture else None
-        self.proc = subprocess.Popen(node_command(executable, params, name, namespace),
+        self.proc = subprocess.Popen(node_command(executable, params, name, namespace, args),
                                      env=env, stdout=pipe, stderr=pipe, text=True)
         self._out: list[str] = []
         self._err: list[str] = []
@@ -196,7 +199,10 @@ class Client:
         self.pose_arrays: dict = {}    # PoseArray on `poses`
         self.inbox = {"keypoints": self.keypoints, "pose": self.poses, "poses": self.pose_arrays}
         self.arrivals: dict[str, dict[str, float]] = {}  # frame_id -> topic -> perf_counter
+        # /diagnostics is one topic for every node: only those with this node's status are
+        # kept and counted, so "a fresh message" means one of this node's.
         self.diagnostics: deque = deque(maxlen=diagnostics_kept)
+        self.diagnostics_count = 0  # this node's /diagnostics messages received so far
         self.published = 0
         self.process: NodeProcess | None = None  # watched while waiting, see watch()
         self._frames = count()
@@ -222,7 +228,9 @@ class Client:
         return on_message
 
     def _on_diagnostics(self, msg) -> None:
-        self.diagnostics.append(msg)
+        if any(s.name.startswith(self.node_name + ":") for s in msg.status):
+            self.diagnostics.append(msg)
+            self.diagnostics_count += 1
 
     def watch(self, process: NodeProcess) -> None:
         """While waiting, raise NodeExited as soon as this process ends (instead of timing out)."""
@@ -356,6 +364,15 @@ class Client:
                     return {kv.key: kv.value for kv in status.values}
         return {}
 
+    def statuses_since(self, count: int) -> list:
+        """The node's DiagnosticStatus entries (level, message, values) of its /diagnostics
+        messages received after the first `count` (a diagnostics_count taken earlier), oldest
+        first; at most the diagnostics_kept newest messages."""
+        new = self.diagnostics_count - count
+        arrays = list(self.diagnostics)[-new:] if new > 0 else []
+        return [s for arr in arrays for s in arr.status
+                if s.name.startswith(self.node_name + ":")]
+
     def diagnostics_when(self, predicate, timeout: float = 10.0) -> dict:
         """Spin until the latest diagnostics satisfy predicate(dict) (or timeout); -> them."""
         self.wait_for(lambda: predicate(self.latest_diagnostics()), timeout)
@@ -385,11 +402,11 @@ class LiveNode:
                  name: str = "", namespace: str = "", env: dict | None = None,
                  reliable_input: bool = True, depth: int | None = None,
                  client_name: str = "sc3k_client", capture: bool = True,
-                 startup_timeout: float = 60.0):
+                 startup_timeout: float = 60.0, args=()):
         params = dict(params or {})
         if reliable_input:
             params.setdefault("input_reliability", "reliable")
-        self.process = NodeProcess(executable, params, name, namespace, env, capture)
+        self.process = NodeProcess(executable, params, name, namespace, env, capture, args)
         try:
             self.client = Client(client_name, namespace, reliable_input,
                                  node_name=name or "keypoint_node", depth=depth)

@@ -55,7 +55,7 @@ STARTUP_ERRORS = (CheckpointError, DeviceError, ParameterValueError, SettingsErr
                   ParameterException)
 COUNTERS = ("received", "processed", "dropped", "rejected", "pose_gated", "errors",
             "instances_processed", "instances_skipped_small", "instances_skipped_cap",
-            "instances_degenerate", "label_dropped_nonfinite", "label_dropped_fractional",
+            "instances_degenerate", "instances_nonfinite", "label_dropped_nonfinite", "label_dropped_fractional",
             "label_dropped_out_of_range", "tracks_started", "tracking_turned",
             "tracking_relocks", "tracking_resets")
 # Streams whose tracks and counters are kept: the least recently seen beyond this are dropped,
@@ -90,9 +90,7 @@ class ObjectReport:
     residual: float
     confidence: float
     turn: int  # the tracker's turn applied (0 = raw; -1 = not tracked)
-    axes: np.ndarray | None  # symmetry axes (M, 3); None = not computed (yet)
-    estimate: object = None  # kept for a symmetry test on demand (multi-object mode)
-    cloud: object = None
+    axes: np.ndarray | None  # symmetry axes (M, 3); None = not computed (off, or gated)
 
 
 class StreamCounts:
@@ -152,6 +150,9 @@ class KeypointNode(Node):
         self.p = {name: self.get_parameter(name).value for name in PARAMETERS}
         for name, value in self.p.items():
             validate_parameter(name, value)
+        # The estimator's own checks (num_points, decimation, up) before the model is loaded,
+        # so a bad value is the one error line, whatever the model file.
+        self._estimator_settings(self.p).validate()
         # The node is the process: it owns torch's process-wide thread count.
         set_torch_threads(self.p["threads"])
         self.estimator = KeypointEstimator(self.p["model_path"] or None, self.p["device"],
@@ -346,10 +347,15 @@ class KeypointNode(Node):
             self.stats["rejected"] += 1
             self.reject_reasons[reason] = self.reject_reasons.get(reason, 0) + 1
         self.health.rejected(reason, detail)
+        self._warn_throttled(f"rejected cloud ({reason}): {detail}")
+
+    def _warn_throttled(self, text: str) -> None:
+        """A warning at most every warn_throttle_sec (rclpy's own throttle cannot follow a
+        parameter: its settings must not change between calls)."""
         now = time.monotonic()
         if now - self._last_warn >= self.p["warn_throttle_sec"]:
             self._last_warn = now
-            self.get_logger().warning(f"rejected cloud ({reason}): {detail}")
+            self.get_logger().warning(text)
 
     # --- inference worker -----------------------------------------------------------------
     def _work(self) -> None:
@@ -370,46 +376,85 @@ class KeypointNode(Node):
 
     def _process(self, job: Job) -> None:
         with self._lock:
-            take_reference, tracking, p = self._take_reference, self._tracking, self.p
+            # Test-and-clear in one step: a ~/set_reference arriving while this message is
+            # processed stays set for the next message instead of being cleared with this one.
+            take_reference, self._take_reference = self._take_reference, False
+            tracking, p = self._tracking, self.p
+        taught = False
         try:
-            # One batched forward pass for every object of the message.
-            results = self.estimator.estimate_many(job.clouds) if job.clouds else []
-        except InputError as exc:  # prepared clouds only fail here on a non-finite result
-            self._reject("nonfinite", str(exc))
-            return
-        if take_reference and results:
-            # Multi-object: the lowest instance id teaches the reference shared by all.
-            self.estimator.set_reference(results[0].keypoints)
-            results = [r._replace(pose=self.estimator.pose_for(r)) for r in results]
-            with self._lock:
-                self._take_reference = False
-            self.get_logger().info("pose reference set from the current cloud")
-        t0 = time.perf_counter()
-        turns = self._track(tracking, job, results)
-        t1 = time.perf_counter()
-        single = job.instances is None
-        # Single object: the axes go into the covariance, so they are found now. Many objects:
-        # only /diagnostics shows them, so they are found when it is published (ObjectReport).
-        axes = self.estimator.symmetry_axes(results[0], job.clouds[0]) \
-            if single and p["report_symmetries"] else None
-        t2 = time.perf_counter()
-        if single:
-            self._publish_single(job.header, results[0], axes)
-        else:
-            self._publish_instances(job.header, job.instances, results)
-        self._record(job, results, turns, axes,
-                     1e3 * (t1 - t0) if tracking is not None else None,
-                     1e3 * (t2 - t1) if axes is not None else None)
+            job, results = self._estimate(job, p)
+            if results is None:
+                return  # rejected: every result of a single-object message was non-finite
+            t0 = time.perf_counter()
+            turns = self._track(tracking, job, results, p)
+            t1 = time.perf_counter()
+            if take_reference and results:
+                # After tracking: the published (possibly turned) keypoints are taught, so the
+                # taught cloud's published pose is the identity and later ones agree with it.
+                results = self._teach(results)
+                taught = True
+            axes = self._symmetries(job, results, p)
+            t2 = time.perf_counter()
+            if job.instances is None:
+                self._publish_single(job.header, results[0], axes[0], p)
+            else:
+                self._publish_instances(job.header, job.instances, results, p)
+            self._record(job, results, turns, axes,
+                         1e3 * (t1 - t0) if tracking is not None else None,
+                         1e3 * (t2 - t1) if any(a is not None for a in axes) else None)
+        finally:
+            if take_reference and not taught:
+                with self._lock:  # nothing to teach from: the next valid cloud teaches
+                    self._take_reference = True
 
-    def _record(self, job: Job, results: list, turns: list, axes, track_ms, symmetry_ms) -> None:
+    def _estimate(self, job: Job, p: dict) -> tuple[Job, list | None]:
+        """One batched forward pass for every object of the message. A non-finite result
+        rejects a single-object message (-> results None); with instances only that object is
+        skipped and counted (instances_nonfinite), and the rest are published. Both feed the
+        health window's repeated-non-finite ERROR rule. -> (job without skipped objects,
+        results)."""
+        results = self.estimator.estimate_many(job.clouds, skip_nonfinite=True) \
+            if job.clouds else []
+        bad = sum(r is None for r in results)
+        if not bad:
+            return job, results
+        if job.instances is None:
+            self._reject("nonfinite", "non-finite result (the model's output is not finite)")
+            return job, None
+        keep = [k for k, r in enumerate(results) if r is not None]
+        self._count(instances_nonfinite=bad)
+        self.health.nonfinite(bad)
+        self._warn_throttled(f"{bad} instance(s) of a message skipped: non-finite result")
+        job = job._replace(clouds=[job.clouds[k] for k in keep],
+                           instances=[job.instances[k] for k in keep])
+        return job, [results[k] for k in keep]
+
+    def _teach(self, results: list) -> list:
+        """Make the first object's keypoints the pose reference (multi-object: the lowest
+        instance id teaches the reference shared by all) -> results posed against it."""
+        self.estimator.set_reference(results[0].keypoints)
+        self.get_logger().info("pose reference set from the current cloud")
+        return [r._replace(pose=self.estimator.pose_for(r)) for r in results]
+
+    def _symmetries(self, job: Job, results: list, p: dict) -> list:
+        """Symmetry axes per object (None: report_symmetries off, or the pose is gated), found
+        here on the worker for every published pose, ~2 ms each: the single object's go into
+        the covariance; with instances they go to /diagnostics only, at up to max_instances x
+        ~2 ms per message, which the worker (not the executor thread) pays. A failure is an
+        internal error like any other of the message (reported, never fatal)."""
+        if not p["report_symmetries"]:
+            return [None] * len(results)
+        return [None if self._gated(r, p) else self.estimator.symmetry_axes(r, c)
+                for r, c in zip(results, job.clouds)]
+
+    def _record(self, job: Job, results: list, turns: list, axes: list, track_ms,
+                symmetry_ms) -> None:
         """Counts, latency, timings and the per-object report of a published message."""
         latency = 1e3 * (time.perf_counter() - job.stamp)
         self.health.processed(latency, [r.confidence for r in results])
         single = job.instances is None
-        reports = [ObjectReport(i, r.num_input_points, r.pose.residual, r.confidence, turn,
-                                axes if single else None, None if single else r,
-                                None if single else c)
-                   for i, r, c, turn in zip(job.instances or [None], results, job.clouds, turns)]
+        reports = [ObjectReport(i, r.num_input_points, r.pose.residual, r.confidence, turn, a)
+                   for i, r, turn, a in zip(job.instances or [None], results, turns, axes)]
         with self._lock:
             self.stats["processed"] += 1
             self.stats["instances_processed"] += 0 if single else len(results)
@@ -420,7 +465,8 @@ class KeypointNode(Node):
                 self.symmetry_ms.append(symmetry_ms)
             self._last_objects, self._last_header = reports, job.header
 
-    def _track(self, tracking: TrackingState | None, job: Job, results: list) -> list[int]:
+    def _track(self, tracking: TrackingState | None, job: Job, results: list,
+               p: dict) -> list[int]:
         """Run each object's estimate through its stream's track (key: frame_id + instance),
         replacing it in `results` by the hypothesis kept. -> the turn applied per object (-1:
         not tracked). Gated estimates stay out: a poor alignment is no evidence about the
@@ -429,7 +475,7 @@ class KeypointNode(Node):
             return [-1] * len(results)
         turns = []
         for k, (instance, result) in enumerate(zip(job.instances or [None], results)):
-            if self._gated(result):
+            if self._gated(result, p):
                 turns.append(-1)
                 continue
             key = (job.header.frame_id, instance)
@@ -443,15 +489,18 @@ class KeypointNode(Node):
             turns.append(turn)
         return turns
 
-    def _gated(self, result) -> bool:
-        gate = self.p["max_pose_residual"]
+    @staticmethod
+    def _gated(result, p: dict) -> bool:
+        """The pose gate, read from the message's parameter snapshot p (a change arriving
+        mid-message applies to the next one, never to half of this one)."""
+        gate = p["max_pose_residual"]
         return gate > 0 and result.pose.residual > gate
 
-    def _publish_single(self, header, result, axes) -> None:
+    def _publish_single(self, header, result, axes, p: dict) -> None:
         """The single-object contract: keypoints (x, y, z, id), pose and pose_with_covariance
         unless gated, markers."""
         self.pub_keypoints.publish(keypoints_to_cloud(result.keypoints, header))
-        if self._gated(result):
+        if self._gated(result, p):
             self._count(pose_gated=1)
         else:
             R, t = result.pose.R, result.pose.t
@@ -461,24 +510,23 @@ class KeypointNode(Node):
             cov = pose_covariance(result.pose.residual, result.normalization.scale,
                                   result.confidence, axes)
             self.pub_pose_cov.publish(pose_with_covariance_to_msg(R, t, cov, header))
-        if self.p["publish_markers"]:
+        if p["publish_markers"]:
             self.pub_markers.publish(keypoints_to_markers(result.keypoints, header,
-                                                          self.p["marker_diameter"]))
+                                                          p["marker_diameter"]))
 
-    def _publish_instances(self, header, instances: list, results: list) -> None:
+    def _publish_instances(self, header, instances: list, results: list, p: dict) -> None:
         """Multi-object: keypoints with an instance field and a PoseArray, both in ascending
         instance id, so poses[i] belongs to the i-th instance of the keypoint cloud. A gated
         instance is left out of every output (so that pairing holds); an empty message (all
         instances skipped) still publishes empty outputs: downstream sees the frame."""
-        kept = [(i, r) for i, r in zip(instances, results) if not self._gated(r)]
+        kept = [(i, r) for i, r in zip(instances, results) if not self._gated(r, p)]
         self._count(pose_gated=len(results) - len(kept))
         ids = [i for i, _ in kept]
         kp = np.array([r.keypoints for _, r in kept]) if kept else np.zeros((0, 0, 3))
         self.pub_keypoints.publish(instance_keypoints_to_cloud(kp, ids, header))
         self.pub_poses.publish(poses_to_array([(r.pose.R, r.pose.t) for _, r in kept], header))
-        if self.p["publish_markers"]:
-            self.pub_markers.publish(instance_markers(kp, ids, header,
-                                                      self.p["marker_diameter"]))
+        if p["publish_markers"]:
+            self.pub_markers.publish(instance_markers(kp, ids, header, p["marker_diameter"]))
 
     # --- diagnostics ----------------------------------------------------------------------
     def _publish_diagnostics(self) -> None:
@@ -515,7 +563,7 @@ class KeypointNode(Node):
         if header is not None:  # lets a client match the per-object values to its message
             values["last_frame_id"] = header.frame_id
             values["last_stamp"] = f"{header.stamp.sec}.{header.stamp.nanosec:09d}"
-        values.update(self._object_values(objects, p["report_symmetries"]))
+        values.update(self._object_values(objects))
         status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
         msg = DiagnosticArray(status=[status])
         msg.header.stamp = self.get_clock().now().to_msg()
@@ -535,7 +583,7 @@ class KeypointNode(Node):
                         f"track_{label}_turned": c.turned, f"track_{label}_relocks": c.relocks})
         return out
 
-    def _object_values(self, objects: list, symmetries: bool) -> dict:
+    def _object_values(self, objects: list) -> dict:
         """Per-object quality of the last processed message: instance_<id>_residual (pose
         alignment RMS, unit-sphere units), _confidence (frame choice), _points, _turn (the
         tracker's 180-degree turn: none, x, y or z about the object's own axes; untracked),
@@ -550,26 +598,10 @@ class KeypointNode(Node):
             out[f"{prefix}_residual"] = f"{o.residual:.4f}"
             out[f"{prefix}_confidence"] = f"{o.confidence:.3f}"
             out[f"{prefix}_turn"] = TURN_NAMES.get(o.turn, "untracked")
-            if symmetries:
-                if o.axes is None and o.estimate is not None:
-                    o.axes = self._axes_on_demand(o)
-                if o.axes is not None:
-                    out[f"{prefix}_symmetry_axes"] = "; ".join(_vector_text(a) for a in o.axes) \
-                        or "none"
+            if o.axes is not None:
+                out[f"{prefix}_symmetry_axes"] = "; ".join(_vector_text(a) for a in o.axes) \
+                    or "none"
         return out
-
-    def _axes_on_demand(self, report: ObjectReport) -> np.ndarray:
-        """Symmetry axes of one object of a multi-object message, found when /diagnostics is
-        published (once per message: the report keeps them): only /diagnostics shows them, so
-        the worker never waits for this ~2 ms-per-object test. A failure is counted as an
-        error and shows as no axes; it never ends the timer (nor the node)."""
-        try:
-            return self.estimator.symmetry_axes(report.estimate, report.cloud)
-        except Exception as exc:
-            self._count(errors=1)
-            self.get_logger().warning(f"symmetry test failed: {type(exc).__name__}: {exc}",
-                                      throttle_duration_sec=10.0)
-            return np.zeros((0, 3))
 
     def destroy_node(self):
         if hasattr(self, "_worker"):  # start-up may have failed before the worker existed

@@ -2,7 +2,8 @@
 decision of the diagnostics level and message from it (no ROS here; the node publishes).
 
 Levels (the worst one wins; the message lists every condition found, worst first):
-  ERROR  internal errors in the window, or NONFINITE_ERROR_COUNT or more non-finite results;
+  ERROR  internal errors in the window, or NONFINITE_ERROR_COUNT or more non-finite results
+         (single-object messages rejected as non-finite plus instances skipped as such);
   WARN   no input for diag_stale_input_sec (also when no cloud ever arrived), the rejected or
          dropped share of the window's clouds above its ratio, p95 latency above the budget,
          the median frame confidence of the window's estimates below diag_confidence_warn;
@@ -53,6 +54,9 @@ class Summary(NamedTuple):
     # Median frame confidence of the objects estimated in the window (None: none estimated).
     # The median, not the minimum: one ambiguous view is normal, a run of them is a condition.
     confidence_median: float | None = None
+    # Non-finite results: single-object messages rejected for it plus instances of
+    # multi-object messages skipped for it (their message is still published).
+    nonfinite: int = 0
 
 
 def _pct(part: int, whole: int) -> str:
@@ -66,9 +70,9 @@ def assess(s: Summary, t: Thresholds) -> tuple[int, str]:
     if errors:
         found.append((ERROR, f"{errors} internal error{'s' * (errors > 1)} over the last "
                              f"{s.window_sec:g} s (last: {s.last_error})"))
-    nonfinite = s.rejected.get("nonfinite", 0)
-    if nonfinite >= NONFINITE_ERROR_COUNT:
-        found.append((ERROR, f"{nonfinite} non-finite results over the last {s.window_sec:g} s"))
+    if s.nonfinite >= NONFINITE_ERROR_COUNT:
+        found.append((ERROR, f"{s.nonfinite} non-finite results over the last "
+                             f"{s.window_sec:g} s"))
     if t.stale_input_sec > 0 and s.since_input_sec > t.stale_input_sec:
         found.append((WARN, f"no input for {s.since_input_sec:.1f} s" if s.ever_received
                       else f"no input since start ({s.since_input_sec:.1f} s)"))
@@ -120,6 +124,12 @@ class HealthWindow:
         with self._lock:
             self._events.append((self._clock(), "dropped", None))
 
+    def nonfinite(self, count: int = 1) -> None:
+        """Objects of a published multi-object message skipped for a non-finite result (a
+        rejected single-object message is recorded by rejected("nonfinite") instead)."""
+        with self._lock:
+            self._events.append((self._clock(), "nonfinite", int(count)))
+
     def processed(self, latency_ms: float, confidences=()) -> None:
         """One message published; confidences: the frame confidence of each of its objects."""
         with self._lock:
@@ -136,11 +146,14 @@ class HealthWindow:
             last_input = self._last_input
         received, dropped, rejected, latencies, last_error = 0, 0, {}, [], ""
         confidences: list = []
+        nonfinite = 0
         for _, kind, detail in events:
             if kind == "received":
                 received += 1
             elif kind == "dropped":
                 dropped += 1
+            elif kind == "nonfinite":
+                nonfinite += detail
             elif kind == "processed":
                 latencies.append(detail[0])
                 confidences.extend(detail[1])
@@ -152,5 +165,6 @@ class HealthWindow:
         p95 = float(np.percentile(latencies, 95)) if latencies else None
         since = now - (last_input if last_input is not None else self._started)
         median = float(np.median(confidences)) if confidences else None
+        nonfinite += rejected.get("nonfinite", 0)
         return Summary(window_sec, received, rejected, dropped, p95, since,
-                       last_input is not None, last_error, median)
+                       last_input is not None, last_error, median, nonfinite)

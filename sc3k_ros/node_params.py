@@ -2,8 +2,6 @@
 express. No node machinery, so the table is importable (and testable) on its own."""
 from __future__ import annotations
 
-import math
-
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterType
 
 from sc3k_core.device import DeviceError, check_device_name
@@ -77,8 +75,9 @@ PARAMETERS = {
     "tracking_relock_frames": (60, "after lock-in, this many net frames of disagreement make "
                                "the track give in to the raw estimate",
                                {"integer_range": _int_range(1, 100000)}, False),
-    "report_symmetries": (True, "find the observed cloud's 180-degree near-symmetries (~2 ms "
-                          "per object): in the covariance and /diagnostics", {}, False),
+    "report_symmetries": (True, "find the observed cloud's 180-degree near-symmetries of each "
+                          "published pose (~2 ms per object, on the inference worker): in the "
+                          "covariance and /diagnostics", {}, False),
     "max_pose_residual": (0.0, "pose gate: the pose is not published when the keypoint "
                           "alignment residual (unit-sphere units) exceeds it; 0 = off",
                           {"floating_point_range": _float_range(0.0, 10.0)}, False),
@@ -115,8 +114,10 @@ TRACK_RESET_PARAMETERS = ("up_axis", "tracking", "tracking_max_gap_sec",
 
 def up_from_parameter(value) -> tuple | None:
     """up_axis parameter value -> None (unknown) or a 3-tuple of floats; ParameterValueError
-    (with the reason) for anything else. None / [] mean unknown: rclpy delivers `[]` from a
-    params file or the command line as NOT_SET, and the empty default as a byte array."""
+    (with the reason) for what is not 3 numbers. None / [] mean unknown: rclpy delivers `[]`
+    from a params file or the command line as NOT_SET, and the empty default as a byte array.
+    Whether the 3 numbers are a usable direction (finite, not all zero) is
+    EstimatorSettings.validate's to say."""
     if value is None:
         return None
     if isinstance(value, (str, bytes, bool, int, float)) or not hasattr(value, "__len__"):
@@ -129,21 +130,17 @@ def up_from_parameter(value) -> tuple | None:
         raise ParameterValueError(f"up_axis must be 3 numbers or empty, got {len(items)}")
     if any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in items):
         raise ParameterValueError("up_axis must be 3 numbers (integer or double array)")
-    up = tuple(float(v) for v in items)
-    if not all(math.isfinite(v) for v in up):
-        raise ParameterValueError("up_axis must be finite")
-    if math.sqrt(sum(v * v for v in up)) < 1e-9:
-        raise ParameterValueError("up_axis must not be all zero (use [] for unknown)")
-    return up
+    return tuple(float(v) for v in items)
 
 
 def validate_parameter(name: str, value) -> None:
-    """Raise ParameterValueError with a reason for values the descriptors cannot express."""
+    """Raise ParameterValueError with a reason for values the descriptors cannot express and
+    the node's own parameters. The estimator's settings (num_points, decimation, min_points,
+    the values of up) are checked by EstimatorSettings.validate, whose SettingsError message
+    the node passes on as the reason."""
     if name == "up_axis":
         up_from_parameter(value)
         return
-    if name == "decimation" and value not in DECIMATION_METHODS:
-        raise ParameterValueError(f"decimation must be one of {', '.join(DECIMATION_METHODS)}")
     if name == "device":
         try:
             check_device_name(value)
@@ -151,8 +148,6 @@ def validate_parameter(name: str, value) -> None:
             raise ParameterValueError(str(exc)) from None
     if name == "input_reliability" and value not in RELIABILITY:
         raise ParameterValueError("input_reliability must be best_effort or reliable")
-    if name == "num_points" and value != 0 and value < 16:
-        raise ParameterValueError("num_points must be 0 (model default) or >= 16")
     if name == "instance_field" and value in ("x", "y", "z"):
         raise ParameterValueError("instance_field cannot be a coordinate (x, y or z)")
     spec = PARAMETERS.get(name)

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import os
-import random
 import sys
 from pathlib import Path
 
@@ -12,12 +11,14 @@ ROOT = Path(__file__).resolve().parent.parent
 FIXTURES = Path(__file__).resolve().parent / "fixtures"
 KEYPOINTNET = FIXTURES / "keypointnet"
 
-# Every test run gets its own DDS domain and stays on this host, so parallel runs never meet.
-os.environ.setdefault("ROS_DOMAIN_ID", str(random.Random(os.getpid()).randint(1, 200)))
-os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-os.environ.setdefault("OMP_NUM_THREADS", "2")
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
+# Every test run gets its own DDS domain and stays on this host, so parallel runs never meet.
+# Set here, before any test module imports rclpy (the harness imports it only when used).
+from sc3k_ros.harness import isolate_dds  # noqa: E402
+
+isolate_dds()
+os.environ.setdefault("OMP_NUM_THREADS", "2")
 
 
 @pytest.fixture(scope="session")

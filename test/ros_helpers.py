@@ -52,9 +52,9 @@ class NodeProcess(harness.NodeProcess):
     """keypoint_node started from an installed executable (what `ros2 run` runs)."""
 
     def __init__(self, exe: Path, env: dict, params: dict | None = None, name: str = "",
-                 namespace: str = ""):
+                 namespace: str = "", args=()):
         # namespace: own topics, so a client never talks to another test's node by mistake
-        super().__init__(exe, params, name, namespace, env)
+        super().__init__(exe, params, name, namespace, env, args=args)
 
 
 class Client(harness.Client):

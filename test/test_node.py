@@ -4,14 +4,11 @@ import re
 import signal
 import subprocess
 import sys
-import time
 
 import yaml
 
 import numpy as np
 import pytest
-from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
-from rcl_interfaces.srv import SetParameters
 from sensor_msgs.msg import PointField
 from std_srvs.srv import Trigger
 
@@ -19,6 +16,7 @@ from conftest import KEYPOINTNET, ROOT
 from msg_tools.builders import xyz_to_cloud
 from msg_tools.cloud_decode import cloud_to_xyz
 from ros_helpers import Client, NodeProcess, colcon_install, pose_matrix, ros2_run_executable
+from sc3k_ros.harness import call_service, set_parameters
 from sc3k_core.data import read_cloud_file
 from sc3k_core.geometry import random_rotations
 
@@ -116,13 +114,8 @@ def test_rigid_transform_moves_pose_and_keypoints_with_it(live, cloud):
 
 def test_set_reference_makes_the_next_pose_identity(live, cloud):
     node, client = live
-    srv = client.node.create_client(Trigger, "/live/keypoint_node/set_reference")
-    assert srv.wait_for_service(timeout_sec=10)
-    future = srv.call_async(Trigger.Request())
-    end = time.monotonic() + 10
-    while not future.done() and time.monotonic() < end:
-        client.spin(0.05)
-    assert future.result().success
+    assert call_service(client, Trigger, "/live/keypoint_node/set_reference",
+                        Trigger.Request()).success
     R = random_rotations(1, "so3", np.random.default_rng(3))[0]
     moved = (cloud @ R.T + 1.0).astype(np.float32)
     _, pose = client.exchange(xyz_to_cloud(moved, client.header("teach")))
@@ -185,19 +178,28 @@ def strict(node_exe, install_env):
     assert "Traceback" not in err
 
 
-def _counts_after(client, received_target, timeout=20.0):
-    end = time.monotonic() + timeout
-    diag = {}
-    while time.monotonic() < end and int(diag.get("received", -1)) < received_target:
-        client.spin(0.2)
-        diag = client.latest_diagnostics()
+def _counts(diag: dict) -> dict:
     return {k: int(v) for k, v in diag.items() if v.lstrip("-").isdigit()}
 
 
+def _fresh_diagnostics(client, predicate=lambda d: True, timeout=20.0) -> dict:
+    """The newest /diagnostics satisfying predicate, from the second message published after
+    this call: the first may have been taken before the worker counted a message whose
+    answer has already arrived (it publishes, then counts)."""
+    seen = client.diagnostics_count
+    client.wait_for(lambda: client.diagnostics_count >= seen + 2
+                    and predicate(client.latest_diagnostics()), timeout)
+    assert client.diagnostics_count >= seen + 2, "no fresh /diagnostics"
+    return client.latest_diagnostics()
+
+
+def _counts_after(client, received_target, timeout=20.0):
+    return _counts(_fresh_diagnostics(
+        client, lambda d: int(d.get("received", -1)) >= received_target, timeout))
+
+
 def _baseline(client):
-    client.spin(0.5)
-    d = client.latest_diagnostics()
-    return {k: int(v) for k, v in d.items() if v.lstrip("-").isdigit()}
+    return _counts(_fresh_diagnostics(client))
 
 
 def test_malformed_burst_is_counted_and_the_node_answers_the_next_cloud(strict, cloud):
@@ -308,28 +310,21 @@ def test_degenerate_clouds_never_publish_nan(strict, name, points):
 
 def test_parameters_are_validated_at_runtime(live):
     node, client = live
-    srv = client.node.create_client(SetParameters, "/live/keypoint_node/set_parameters")
-    assert srv.wait_for_service(timeout_sec=10)
 
     def set_param(name, value):
-        p = Parameter(name=name, value=value)
-        fut = srv.call_async(SetParameters.Request(parameters=[p]))
-        end = time.monotonic() + 10
-        while not fut.done() and time.monotonic() < end:
-            client.spin(0.05)
-        return fut.result().results[0]
+        return set_parameters(client, "/live/keypoint_node", {name: value})[0]
 
-    bad = set_param("decimation", ParameterValue(type=ParameterType.PARAMETER_STRING,
-                                                 string_value="magic"))
+    # The estimator's own checks (EstimatorSettings.validate) give the reason.
+    bad = set_param("decimation", "magic")
     assert not bad.successful and "decimation must be one of" in bad.reason
-    bad = set_param("min_points", ParameterValue(type=ParameterType.PARAMETER_INTEGER,
-                                                 integer_value=1))
+    bad = set_param("num_points", 5)
+    assert not bad.successful and "num_points must be 0 (model default) or in [16, 65536]" \
+        in bad.reason, bad.reason
+    bad = set_param("min_points", 1)
     assert not bad.successful
-    ok = set_param("decimation", ParameterValue(type=ParameterType.PARAMETER_STRING,
-                                                string_value="voxel_fps"))
-    assert ok.successful
-    ro = set_param("model_path", ParameterValue(type=ParameterType.PARAMETER_STRING,
-                                                string_value="/x"))
+    assert set_param("decimation", "voxel_fps").successful
+    assert set_param("decimation", "random_fps").successful  # back: the module's node is shared
+    ro = set_param("model_path", "/x")
     assert not ro.successful  # read-only
 
 
@@ -367,43 +362,6 @@ def test_sigterm_shuts_down_cleanly(node_exe, install_env, cloud):
     assert "Traceback" not in err
 
 
-# --- helpers local to this file (candidates for test/ros_helpers.py) ----------------------
-def _call(client, srv_type, service: str, request, timeout: float = 10.0):
-    """One service call on the client's node, spinning until the answer (or the deadline)."""
-    srv = client.node.create_client(srv_type, service)
-    assert srv.wait_for_service(timeout_sec=timeout), f"{service} never appeared"
-    future = srv.call_async(request)
-    end = time.monotonic() + timeout
-    while not future.done() and time.monotonic() < end:
-        client.spin(0.05)
-    assert future.done(), f"{service} did not answer within {timeout} s"
-    return future.result()
-
-
-def _spin_until(client, predicate, timeout: float, step=None) -> bool:
-    """Spin (calling step() every 0.25 s, e.g. to publish) until predicate() or the deadline."""
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if step is not None:
-            step()
-        client.spin(0.25)
-        if predicate():
-            return True
-    return False
-
-
-class _PoseArrays:
-    """Collects PoseArray messages on `poses` by frame_id."""
-
-    def __init__(self, client):
-        from geometry_msgs.msg import PoseArray
-        self.by_frame: dict = {}
-        client.node.create_subscription(PoseArray, "poses", self._on, 50)
-
-    def _on(self, msg):
-        self.by_frame[msg.header.frame_id] = msg
-
-
 def _keypoint_rows(msg) -> np.ndarray:
     """Keypoint cloud -> structured rows (x, y, z, id, instance), read independently."""
     dtype = np.dtype({"names": ["x", "y", "z", "id", "instance"],
@@ -424,29 +382,26 @@ def test_params_file_applies_to_a_renamed_node(node_exe, install_env, tmp_path):
                                              up_axis=[0.0, -1.0, 0.0])
     params_file = tmp_path / "kp2.yaml"
     params_file.write_text(yaml.safe_dump(shipped))
-    proc = subprocess.Popen([str(node_exe), "--ros-args", "--params-file", str(params_file),
-                             "-r", "__node:=kp2", "-r", "__ns:=/pf"], env=install_env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    node = NodeProcess(node_exe, install_env, name="kp2", namespace="/pf",
+                       args=["--params-file", params_file])
     client = Client("pf_client", node_name="kp2", namespace="/pf")
+    client.watch(node)
     try:
         client.wait_for_subscriber()
-        got = _call(client, GetParameters, "/pf/kp2/get_parameters",
-                    GetParameters.Request(names=["num_points", "diag_window_sec"]))
+        got = call_service(client, GetParameters, "/pf/kp2/get_parameters",
+                           GetParameters.Request(names=["num_points", "diag_window_sec"]))
         assert got.values[0].integer_value == 512 and got.values[1].double_value == 10.0
-        assert _spin_until(client, lambda: client.latest_diagnostics().get("num_points")
-                           == "512", 10)  # the estimator really uses it
-        assert client.latest_diagnostics()["up_axis"] == "0.000 -1.000 0.000"
-        result = _call(client, SetParameters, "/pf/kp2/set_parameters", SetParameters.Request(
-            parameters=[Parameter(name="num_points", value=ParameterValue(
-                type=ParameterType.PARAMETER_INTEGER, integer_value=1024))]))
-        assert result.results[0].successful
-        assert _spin_until(client, lambda: client.latest_diagnostics().get("num_points")
-                           == "1024", 10)
+        d = client.diagnostics_when(lambda d: d.get("num_points") == "512", 10)
+        assert d.get("num_points") == "512"  # the estimator really uses it
+        assert d["up_axis"] == "0.000 -1.000 0.000"
+        result = set_parameters(client, "/pf/kp2", {"num_points": 1024})[0]
+        assert result.successful, result.reason
+        d = client.diagnostics_when(lambda d: d.get("num_points") == "1024", 10)
+        assert d.get("num_points") == "1024"
     finally:
         client.close()
-        proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=15)
-    assert proc.returncode == 0, err
+        rc, out, err = node.stop()
+    assert rc == 0, err
     info = [line for line in err.splitlines() if "parameter num_points: 512 -> 1024" in line]
     assert info and "[INFO]" in info[0]
 
@@ -461,9 +416,8 @@ def multi(node_exe, install_env):
                        name="multi_node", namespace="/multi")
     client = Client("multi_client", reliable_input=True, node_name="multi_node",
                     namespace="/multi")
-    poses = _PoseArrays(client)
     client.wait_for_subscriber()
-    yield node, client, poses
+    yield node, client
     client.close()
     rc, out, err = node.stop()
     assert "Traceback" not in err
@@ -486,17 +440,17 @@ def _scene(cloud):
 
 
 def test_many_objects_one_message(multi, cloud):
-    node, client, poses = multi
+    node, client = multi
     before = _baseline(client)
     points, labels, offsets = _scene(cloud)
     msg = xyz_to_cloud(points, client.header("scene"), fields={"label": labels})
     kp_msg, _ = client.exchange(msg, need_pose=False, resend=False)
-    assert _spin_until(client, lambda: "scene" in poses.by_frame, 5)
+    assert client.wait_for(lambda: "scene" in client.pose_arrays, 5)
     assert [f.name for f in kp_msg.fields] == ["x", "y", "z", "id", "instance"]
     rows = _keypoint_rows(kp_msg)
     assert rows["instance"].tolist() == [3] * 10 + [7] * 10  # the two largest, ascending
     assert rows["id"].tolist() == list(range(10)) * 2
-    arr = poses.by_frame["scene"]
+    arr = client.pose_arrays["scene"]
     assert arr.header.stamp == msg.header.stamp and len(arr.poses) == 2
     # the same object moved by a translation: same keypoints and pose, moved by it
     kp3 = np.c_[rows["x"], rows["y"], rows["z"]][:10].astype(np.float64)
@@ -517,14 +471,14 @@ def test_many_objects_one_message(multi, cloud):
 
 
 def test_objects_all_too_small_publish_empty_outputs_and_bad_labels_are_rejected(multi, cloud):
-    node, client, poses = multi
+    node, client = multi
     before = _baseline(client)
     n = 5000  # one point per instance
     msg = xyz_to_cloud(np.resize(cloud, (n, 3)), client.header("dust"),
                        fields={"label": np.arange(n, dtype=np.uint32)})
     kp_msg, _ = client.exchange(msg, need_pose=False, resend=False)
-    assert _spin_until(client, lambda: "dust" in poses.by_frame, 5)
-    assert kp_msg.width == 0 and len(poses.by_frame["dust"].poses) == 0
+    assert client.wait_for(lambda: "dust" in client.pose_arrays, 5)
+    assert kp_msg.width == 0 and len(client.pose_arrays["dust"].poses) == 0
     nan_labels = xyz_to_cloud(cloud, client.header("nan"),
                               fields={"label": np.full(len(cloud), np.nan, np.float32)})
     no_field = xyz_to_cloud(cloud, client.header("nofield"))

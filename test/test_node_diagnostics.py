@@ -1,26 +1,23 @@
-"""keypoint_node's /diagnostics levels: the decision as a pure function (every branch, ERROR
-included) and each reachable level over real DDS from a real node process.
+"""keypoint_node's /diagnostics levels: the decision as a pure function (every branch) and
+every level over real DDS from a real node process: OK and each WARN from outside, and ERROR
+for repeated non-finite results from a real checkpoint whose keypoint head overflows.
 
-ERROR is driven by internal errors and repeated non-finite results. Neither can be caused
-from outside without a fault injected into the node: every input is validated on arrival
-(test_fuzz, test_node), and the estimator rejects degenerate clouds before inference
-(a 3e38-coordinate cloud, denormals, coincident and collinear clouds were tried). So the
-ERROR branches are tested on assess() directly, and the wiring assess() -> /diagnostics is
-proven over DDS by the OK and WARN levels, which take the same path.
+Valid input cannot cause a non-finite result with the bundled model: every input is
+validated on arrival (test_fuzz, test_node) and the estimator rejects degenerate clouds
+before inference. A checkpoint can: load_model refuses NaN/Inf weights, but finite huge ones
+load, and logits over float32's range make the softmax NaN, as a diverged training run would.
 """
-import subprocess
-import sys
-import time
-
+import numpy as np
 import pytest
-from diagnostic_msgs.msg import DiagnosticArray
-from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
-from rcl_interfaces.srv import SetParameters
+import torch
 
-from conftest import KEYPOINTNET, ROOT
+from conftest import KEYPOINTNET
 from msg_tools.builders import xyz_to_cloud
-from ros_helpers import Client
+from sc3k_core.config import Config
 from sc3k_core.data import read_cloud_file
+from sc3k_core.estimator import DEFAULT_MODEL
+from sc3k_core.model_io import load_model, save_model
+from sc3k_ros.harness import LiveNode, set_parameters
 from sc3k_ros.node_diagnostics import (ERROR, NONFINITE_ERROR_COUNT, OK, WARN, HealthWindow,
                                        Summary, Thresholds, assess)
 
@@ -67,9 +64,21 @@ def test_error_on_internal_errors_and_repeated_nonfinite_results():
                             T)
     assert (level, message) == (ERROR, "2 internal errors over the last 10 s "
                                        "(last: KeyError: 'x')")
-    assert assess(_summary(rejected={"nonfinite": NONFINITE_ERROR_COUNT - 1}), T)[0] == OK
-    assert assess(_summary(rejected={"nonfinite": NONFINITE_ERROR_COUNT}), T) == (
+    assert assess(_summary(nonfinite=NONFINITE_ERROR_COUNT - 1), T)[0] == OK
+    assert assess(_summary(nonfinite=NONFINITE_ERROR_COUNT), T) == (
         ERROR, f"{NONFINITE_ERROR_COUNT} non-finite results over the last 10 s")
+
+
+def test_health_window_counts_rejected_messages_and_skipped_instances_as_nonfinite():
+    now = [0.0]
+    window = HealthWindow(clock=lambda: now[0])
+    window.rejected("nonfinite", "non-finite result")  # a single-object message
+    window.nonfinite(2)  # two instances of a published multi-object message
+    s = window.summary(10.0)
+    assert s.nonfinite == 3 and s.rejected == {"nonfinite": 1}
+    assert assess(s, T)[0] == ERROR
+    now[0] = 20.0
+    assert window.summary(10.0).nonfinite == 0
 
 
 def test_warn_when_the_median_frame_confidence_is_low():
@@ -120,90 +129,66 @@ def test_health_window_forgets_old_events():
 
 
 # --- over DDS ------------------------------------------------------------------------------
-class Statuses:
-    """The node's own DiagnosticStatus entries (level + message), newest last."""
-
-    def __init__(self, client, node_name: str):
-        self.items: list = []
-        self.node_name = node_name
-        client.node.create_subscription(DiagnosticArray, "/diagnostics", self._on, 50)
-
-    def _on(self, msg):
-        self.items += [s for s in msg.status if s.name.startswith(self.node_name + ":")]
-
-    def latest(self):
-        return self.items[-1] if self.items else None
-
-
 @pytest.fixture(scope="module")
 def cloud():
     path = sorted((KEYPOINTNET / "pcds" / "02808440").glob("*.pcd"))[0]
     return read_cloud_file(path)
 
 
-@pytest.fixture(scope="module")
-def diag_node():
-    """The real node process (python -m, as sc3k-bench starts it) with short diagnostics
-    periods so each level shows within seconds."""
-    params = {"input_reliability": "reliable", "input_depth": 100, "diagnostics_period": 0.2,
-              "diag_stale_input_sec": 1.5, "diag_window_sec": 2.0, "warn_throttle_sec": 60.0}
-    args = [sys.executable, "-m", "sc3k_ros.keypoint_node", "--ros-args",
-            "-r", "__node:=diag_node", "-r", "__ns:=/diag"]
-    for k, v in params.items():
-        args += ["-p", f"{k}:={v}"]
-    proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
-    client = Client("diag_client", reliable_input=True, node_name="diag_node",
-                    namespace="/diag")
-    statuses = Statuses(client, "diag_node")
-    yield proc, client, statuses
-    client.close()
-    proc.terminate()
-    _, err = proc.communicate(timeout=15)
-    assert "Traceback" not in err
+def _wait_level(client, level: bytes, text: str, timeout: float = 20.0, feed=None,
+                where=None):
+    """Spin (calling feed() before each wait of up to 0.2 s) until the node reports `level`
+    with `text` in its message (and where(values) true, if given); returns that status, or
+    fails with the last one seen."""
+    start = client.diagnostics_count
+    found = []
 
+    def match(s):
+        return s.level == level and text in s.message and (
+            where is None or where({kv.key: kv.value for kv in s.values}))
 
-def _wait_level(client, statuses, level: bytes, text: str, timeout: float = 20.0, feed=None):
-    """Spin (calling feed() every 0.2 s) until the node reports `level` with `text` in its
-    message; returns that status, or fails with the last one seen."""
-    end = time.monotonic() + timeout
-    start = len(statuses.items)
-    while time.monotonic() < end:
+    def reported():
         if feed is not None:
             feed()
-        client.spin(0.2)
-        for status in statuses.items[start:]:
-            if status.level == level and text in status.message:
-                return status
-    last = statuses.latest()
+        client.wait_for(lambda: client.diagnostics_count > start + len(found), 0.2)
+        found[:] = client.statuses_since(start)
+        return any(match(s) for s in found)
+
+    if client.wait_for(reported, timeout):
+        return next(s for s in found if match(s))
+    last = found[-1] if found else None
     pytest.fail(f"no {level!r} '{text}' within {timeout} s; last: "
                 f"{last.level if last else None!r} {last.message if last else ''!r}")
 
 
 def _set(client, name: str, value: float):
-    srv = client.node.create_client(SetParameters, "/diag/diag_node/set_parameters")
-    assert srv.wait_for_service(timeout_sec=10)
-    future = srv.call_async(SetParameters.Request(parameters=[Parameter(
-        name=name, value=ParameterValue(type=ParameterType.PARAMETER_DOUBLE,
-                                        double_value=value))]))
-    end = time.monotonic() + 10
-    while not future.done() and time.monotonic() < end:
-        client.spin(0.05)
-    assert future.result().results[0].successful
+    result = set_parameters(client, "/diag/diag_node", {name: value})[0]
+    assert result.successful, result.reason
+
+
+@pytest.fixture(scope="module")
+def diag_node():
+    """The real node process (python -m, as sc3k-bench starts it) with short diagnostics
+    periods so each level shows within seconds."""
+    params = {"input_depth": 100, "diagnostics_period": 0.2, "diag_stale_input_sec": 1.5,
+              "diag_window_sec": 2.0, "warn_throttle_sec": 60.0}
+    with LiveNode(params, name="diag_node", namespace="/diag", client_name="diag_client") as node:
+        yield node
+        rc, out, err = node.close()
+    assert "Traceback" not in err, err
 
 
 def test_each_level_over_dds(diag_node, cloud):
-    proc, client, statuses = diag_node
-    client.wait_for_subscriber()
+    client = diag_node.client
     # 1. started, nothing sent yet: WARN, not "ok"
-    _wait_level(client, statuses, b"\x01", "no input since start")
+    _wait_level(client, b"\x01", "no input since start")
     frames = iter(range(10 ** 6))
 
     def good():
-        client.pub.publish(xyz_to_cloud(cloud, client.header(f"g{next(frames)}")))
+        client.publish(xyz_to_cloud(cloud, client.header(f"g{next(frames)}")))
 
     # 2. good input: OK
-    _wait_level(client, statuses, b"\x00", "ok", feed=good)
+    _wait_level(client, b"\x00", "ok", feed=good)
 
     # 3. mostly malformed input: WARN naming the reason and the share
     bad = xyz_to_cloud(cloud[:100], client.header("bad"))
@@ -212,35 +197,87 @@ def test_each_level_over_dds(diag_node, cloud):
     def mostly_bad():
         good()
         for _ in range(4):
-            client.pub.publish(bad)
+            client.publish(bad)
 
-    status = _wait_level(client, statuses, b"\x01", "of clouds rejected", feed=mostly_bad)
+    status = _wait_level(client, b"\x01", "of clouds rejected", feed=mostly_bad)
     assert "over the last 2 s (format:" in status.message
-    _wait_level(client, statuses, b"\x00", "ok", feed=good)  # recovers
+    _wait_level(client, b"\x00", "ok", feed=good)  # recovers
 
     # 4. a latency budget nothing can meet: WARN latency
     _set(client, "diag_latency_budget_ms", 0.001)
-    status = _wait_level(client, statuses, b"\x01", "exceeds the 0.001 ms budget", feed=good)
+    status = _wait_level(client, b"\x01", "exceeds the 0.001 ms budget", feed=good)
     assert status.message.startswith("latency p95 ")
     _set(client, "diag_latency_budget_ms", 250.0)
 
     # 5. a confidence floor this cloud does not reach (its frame confidence is 0.74)
     _set(client, "diag_confidence_warn", 0.9)
-    status = _wait_level(client, statuses, b"\x01", "median frame confidence", feed=good)
+    status = _wait_level(client, b"\x01", "median frame confidence", feed=good)
     assert "is below 0.9" in status.message
     assert float({kv.key: kv.value for kv in status.values}["last_confidence"]) < 0.9
     _set(client, "diag_confidence_warn", 0.5)
-    _wait_level(client, statuses, b"\x00", "ok", feed=good)
+    _wait_level(client, b"\x00", "ok", feed=good)
 
     # 6. a burst faster than inference: the newest cloud wins, the rest are dropped
     def burst():
         for _ in range(30):
             good()
 
-    _wait_level(client, statuses, b"\x01", "of clouds dropped", feed=burst)
+    _wait_level(client, b"\x01", "of clouds dropped", feed=burst)
 
     # 7. input stops: WARN stale (after input, so "no input for"; the value is rounded to 0.1)
-    status = _wait_level(client, statuses, b"\x01", "no input for ")
+    status = _wait_level(client, b"\x01", "no input for ")
     values = {kv.key: kv.value for kv in status.values}
     assert float(values["seconds_since_input"]) >= 1.5 and int(values["processed"]) > 0
-    assert proc.poll() is None
+    assert diag_node.process.alive()
+
+
+@pytest.fixture(scope="module")
+def overflowing_model(tmp_path_factory):
+    """The bundled checkpoint with its keypoint head's final layer scaled by 1e38: still
+    finite (|w| <= 0.31e38 < float32's 3.4e38, so load_model accepts it), but its logits
+    overflow to +-inf, so the softmax over the points, and every keypoint, is NaN. (1e30
+    is not enough: the logits stay finite and the softmax just becomes one-hot.)"""
+    loaded = load_model(DEFAULT_MODEL)
+    head = loaded.model.network.head[-1]
+    with torch.no_grad():
+        head.weight.mul_(1e38)
+    assert torch.isfinite(head.weight).all()
+    path = tmp_path_factory.mktemp("overflow") / "overflow.safetensors"
+    save_model(path, loaded.model, Config.from_dict(loaded.meta["config"]), loaded.reference,
+               loaded.meta)
+    return path
+
+
+def test_repeated_nonfinite_results_are_an_error_over_dds(overflowing_model, cloud):
+    """Single object: each message is rejected as non-finite, and 3 in the window are ERROR.
+    Many objects: the non-finite instances are skipped and counted, the message is still
+    answered (empty: no instance was usable), and they feed the same ERROR rule."""
+    params = {"model_path": str(overflowing_model), "input_depth": 100,
+              "diagnostics_period": 0.2, "diag_window_sec": 3.0, "warn_throttle_sec": 60.0}
+    with LiveNode(params, name="nan_node", namespace="/nan", client_name="nan_client") as node:
+        c = node.client
+        frames = iter(range(10 ** 6))
+        status = _wait_level(c, b"\x02", "non-finite results over the last 3 s", feed=lambda:
+                             c.publish(xyz_to_cloud(cloud, c.header(f"n{next(frames)}"))))
+        values = {kv.key: kv.value for kv in status.values}
+        assert int(values["rejected_nonfinite"]) >= NONFINITE_ERROR_COUNT
+        assert int(values["processed"]) == 0 and int(values["errors"]) == 0
+        assert not c.poses and not c.keypoints  # nothing non-finite was published
+        # Many objects: two copies of the cloud, labels 1 and 2.
+        assert set_parameters(c, "/nan/nan_node", {"instance_field": "label"})[0].successful
+        points = np.concatenate([cloud, cloud + np.float32(3.0)])
+        labels = np.repeat(np.array([1, 2], np.float32), len(cloud))
+        answer = c.exchange(xyz_to_cloud(points, c.header("scene"), fields={"label": labels}),
+                            need=("keypoints", "poses"), timeout=20.0)
+        assert answer is not None, "the multi-object message was not answered"
+        assert answer.messages["keypoints"].width == 0
+        assert len(answer.messages["poses"].poses) == 0
+        d = c.diagnostics_when(lambda d: d.get("last_frame_id") == "scene", 10.0)
+        assert int(d["instances_nonfinite"]) == 2 and int(d["instances_processed"]) == 0
+        assert "rejected_nonfinite" in d and int(d["errors"]) == 0
+        # ERROR from skipped instances alone: a window without a rejected message.
+        _wait_level(c, b"\x02", "non-finite results", timeout=20.0, feed=lambda: c.publish(
+            xyz_to_cloud(points, c.header(f"s{next(frames)}"), fields={"label": labels})),
+            where=lambda v: v["window_rejected"] == "0")
+        rc, out, err = node.close()
+    assert "Traceback" not in err, err
