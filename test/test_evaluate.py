@@ -128,10 +128,12 @@ def test_up_prior_row_sees_the_same_views_and_follows_the_given_up(est, objects)
 def test_flip_marking_matches_the_views_own_marks(est, objects):
     """flips_marked_pct of a real condition, recomputed from the per-view answers by hand: the
     pair bookkeeping (object-major views, pairs within an object) is the one pair_metrics uses."""
-    cond, n_views, threshold = ev.parse_condition("table_partial_n0.005_up"), 3, 0.9
-    r = ev.run_condition(est, objects, cond, n_views, seed=0, confidence_threshold=threshold)
+    cond, n_views = ev.parse_condition("table_partial_n0.005_up"), 3
     views, R = ev.condition_views(objects, cond, n_views, seed=0)
     answers = ev.view_estimates(est, views, ups=R[:, :, est.model.cfg.up_axis])
+    # The median confidence as the threshold: some views marked, some not, whatever the model.
+    threshold = float(np.median(answers.confidence)) + 1e-9
+    r = ev.run_condition(est, objects, cond, n_views, seed=0, confidence_threshold=threshold)
     marked = ev.ambiguous_views(answers, threshold).reshape(len(objects), n_views)
     kp = answers.keypoints.reshape(len(objects), n_views, -1, 3)
     R = R.reshape(len(objects), n_views, 3, 3)
