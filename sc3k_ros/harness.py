@@ -175,6 +175,15 @@ class StreamResult:
         return self.answered / (max(self.arrived_at.values()) - min(self.sent_at.values()))
 
 
+def output_types() -> dict:
+    """keypoint_node's output topics -> their message types (imported on first use: this
+    module must not load rclpy before isolate_dds has set the environment)."""
+    from geometry_msgs.msg import PoseArray, PoseStamped, PoseWithCovarianceStamped
+    from sensor_msgs.msg import PointCloud2
+    return {"keypoints": PointCloud2, "pose": PoseStamped, "poses": PoseArray,
+            "pose_with_covariance": PoseWithCovarianceStamped}
+
+
 class Client:
     """An rclpy node that publishes clouds on `cloud_in` and collects the node's outputs by
     the input's frame_id (`keypoints`, `poses` (PoseStamped), `pose_arrays`, `diagnostics`)."""
@@ -184,7 +193,6 @@ class Client:
                  depth: int | None = None, diagnostics_kept: int = 2000):
         ensure_ros()
         from diagnostic_msgs.msg import DiagnosticArray
-        from geometry_msgs.msg import PoseArray, PoseStamped
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.node import Node
         from rclpy.qos import QoSProfile, QoSReliabilityPolicy, qos_profile_sensor_data
@@ -206,9 +214,9 @@ class Client:
         self.published = 0
         self.process: NodeProcess | None = None  # watched while waiting, see watch()
         self._frames = count()
-        for topic, msg_type in (("keypoints", PointCloud2), ("pose", PoseStamped),
-                                ("poses", PoseArray)):
-            self.node.create_subscription(msg_type, topic, self._collector(topic), 100)
+        types = output_types()
+        for topic in ("keypoints", "pose", "poses"):
+            self.node.create_subscription(types[topic], topic, self._collector(topic), 100)
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 50)
         if reliable_input:
             qos = QoSProfile(depth=depth or 1000, reliability=QoSReliabilityPolicy.RELIABLE)
@@ -444,10 +452,7 @@ class StampedInbox:
     to `keypoints`, `pose` and `pose_with_covariance` (or the topics given)."""
 
     def __init__(self, client: Client, topics=("keypoints", "pose", "pose_with_covariance")):
-        from geometry_msgs.msg import PoseArray, PoseStamped, PoseWithCovarianceStamped
-        from sensor_msgs.msg import PointCloud2
-        types = {"keypoints": PointCloud2, "pose": PoseStamped, "poses": PoseArray,
-                 "pose_with_covariance": PoseWithCovarianceStamped}
+        types = output_types()
         self.messages: dict = {t: {} for t in topics}  # topic -> key -> message
         self.arrived: dict = {t: {} for t in topics}  # topic -> key -> perf_counter
         self.sent_at: dict = {}  # key -> perf_counter at publish (stream_stamped)

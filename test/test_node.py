@@ -161,21 +161,28 @@ def malformed_messages(cloud, client):
     return out
 
 
-@pytest.fixture(scope="module")
-def strict(node_exe, install_env):
-    """A node with reliable input QoS and a deep queue, so every message sent is received and
-    the diagnostics counts can be compared exactly."""
+def _reliable_node(node_exe, install_env, tag: str, params: dict | None = None):
+    """A node `<tag>_node` in namespace /<tag> with reliable input and a deep queue (every
+    message sent is received, so counts compare exactly) and its client; yields (node,
+    client), then checks the node stopped without a traceback."""
     node = NodeProcess(node_exe, install_env, {"input_reliability": "reliable",
                                                "input_depth": 100, "diagnostics_period": 0.2,
-                                               "warn_throttle_sec": 60.0},
-                       name="strict_node", namespace="/strict")
-    client = Client("strict_client", reliable_input=True, node_name="strict_node",
-                    namespace="/strict")
+                                               "warn_throttle_sec": 60.0, **(params or {})},
+                       name=f"{tag}_node", namespace=f"/{tag}")
+    client = Client(f"{tag}_client", reliable_input=True, node_name=f"{tag}_node",
+                    namespace=f"/{tag}")
     client.wait_for_subscriber()
     yield node, client
     client.close()
     rc, out, err = node.stop()
     assert "Traceback" not in err
+
+
+@pytest.fixture(scope="module")
+def strict(node_exe, install_env):
+    """A node with reliable input QoS and a deep queue, so every message sent is received and
+    the diagnostics counts can be compared exactly."""
+    yield from _reliable_node(node_exe, install_env, "strict")
 
 
 def _counts(diag: dict) -> dict:
@@ -409,18 +416,8 @@ def test_params_file_applies_to_a_renamed_node(node_exe, install_env, tmp_path):
 @pytest.fixture(scope="module")
 def multi(node_exe, install_env):
     """Many objects per message: instance field 'label', at most 2 instances."""
-    node = NodeProcess(node_exe, install_env, {"instance_field": "label", "max_instances": 2,
-                                               "input_reliability": "reliable",
-                                               "input_depth": 100, "diagnostics_period": 0.2,
-                                               "warn_throttle_sec": 60.0},
-                       name="multi_node", namespace="/multi")
-    client = Client("multi_client", reliable_input=True, node_name="multi_node",
-                    namespace="/multi")
-    client.wait_for_subscriber()
-    yield node, client
-    client.close()
-    rc, out, err = node.stop()
-    assert "Traceback" not in err
+    yield from _reliable_node(node_exe, install_env, "multi",
+                              {"instance_field": "label", "max_instances": 2})
 
 
 def _scene(cloud):
