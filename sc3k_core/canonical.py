@@ -87,9 +87,7 @@ def upright_frames(x: torch.Tensor, up: torch.Tensor, up_axis: int = 1, n_yaw: i
     b = torch.cross(u, a, dim=1)
     yaw = torch.arange(n_yaw, device=x.device, dtype=x.dtype) * (2 * torch.pi / n_yaw)
     h1 = torch.cos(yaw)[None, :, None] * a[:, None] + torch.sin(yaw)[None, :, None] * b[:, None]
-    uu = u[:, None].expand_as(h1)
-    cols = {up_axis: uu, (up_axis + 1) % 3: h1, (up_axis + 2) % 3: torch.cross(uu, h1, dim=2)}
-    return torch.stack([cols[0], cols[1], cols[2]], dim=3)
+    return _upright_frame(u[:, None].expand_as(h1), h1, up_axis)
 
 
 def keep_upright(Q: torch.Tensor, up: torch.Tensor, up_axis: int = 1) -> torch.Tensor:
@@ -99,8 +97,14 @@ def keep_upright(Q: torch.Tensor, up: torch.Tensor, up_axis: int = 1) -> torch.T
     h1 = Q[:, :, (up_axis + 1) % 3]
     h1 = h1 - (h1 * u).sum(1, keepdim=True) * u
     h1 = h1 / h1.norm(dim=1, keepdim=True).clamp_min(1e-12)
-    cols = {up_axis: u, (up_axis + 1) % 3: h1, (up_axis + 2) % 3: torch.cross(u, h1, dim=1)}
-    return torch.stack([cols[0], cols[1], cols[2]], dim=2)
+    return _upright_frame(u, h1, up_axis)
+
+
+def _upright_frame(up: torch.Tensor, h1: torch.Tensor, up_axis: int) -> torch.Tensor:
+    """Right-handed frames (..., 3, 3) from unit up (..., 3) and a unit horizontal h1 (..., 3)
+    orthogonal to it: column up_axis = up, the next column (cyclically) h1, the last up x h1."""
+    cols = {up_axis: up, (up_axis + 1) % 3: h1, (up_axis + 2) % 3: torch.cross(up, h1, dim=-1)}
+    return torch.stack([cols[0], cols[1], cols[2]], dim=-1)
 
 
 def nearest_candidate(cands: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
