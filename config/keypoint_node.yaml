@@ -6,6 +6,8 @@
     model_path: ""            # empty: the bundled bathtub model
     num_points: 0             # 0: the model's own (2048)
     decimation: random_fps    # random_fps | fps | voxel_fps | random
+    precision: float32        # float32 | bfloat16 (faster on CPUs with AMX / AVX-512 BF16:
+                              # many objects per message; not exactly rotation-equivariant)
     min_points: 32            # fewer finite points: cloud rejected / instance skipped
     max_points: 2000000
     instance_field: ""        # e.g. label: many objects per message; "": one object

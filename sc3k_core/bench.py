@@ -203,3 +203,36 @@ def bench_estimator(estimator, clouds: dict, repeats: int = 20) -> dict:
         t["stage_p50_ms"] = {k: float(np.median(v)) for k, v in stages.items()}
         out[name] = t
     return out
+
+
+# Estimator settings the batch benchmark compares (the node's precision / num_points).
+BATCH_SETTINGS = {"float32": {}, "bfloat16": {"precision": "bfloat16"},
+                  "bfloat16_1024": {"precision": "bfloat16", "num_points": 1024}}
+
+
+def bench_batch_settings(estimator, clouds: list, repeats: int = 20, blocks: int = 3) -> dict:
+    """estimate_many of 1 and of all `clouds` (each (N_i, 3), e.g. ten ~3,000-point objects)
+    under each BATCH_SETTINGS entry, the settings interleaved block by block so a drift of the
+    machine hits all of them alike -> {setting: {"1": summary, "<len>": summary}} (summaries
+    as summarize_repeats: pooled p50 / p95 and each block's p50)."""
+    saved = estimator.settings
+    prepared = [estimator.prepare(c) for c in clouds]
+    batches = {"1": prepared[:1], str(len(prepared)): prepared}
+    samples = {s: {b: [] for b in batches} for s in BATCH_SETTINGS}
+    try:
+        for _ in range(blocks):
+            for name, changes in BATCH_SETTINGS.items():
+                estimator.set_settings(saved)
+                estimator.configure(**changes)
+                for b, batch in batches.items():
+                    estimator.estimate_many(batch)  # warm-up (allocations, weight casts)
+                    block = []
+                    for _ in range(repeats):
+                        t0 = time.perf_counter()
+                        estimator.estimate_many(batch)
+                        block.append(time.perf_counter() - t0)
+                    samples[name][b].append(block)
+    finally:
+        estimator.set_settings(saved)
+    return {name: {b: summarize_repeats(blocks_) for b, blocks_ in per.items()}
+            for name, per in samples.items()}

@@ -75,6 +75,22 @@ def _pipeline_lines(res: dict) -> list[str]:
           ", ".join(f"{k.replace('_', ' ')} {v:.2f}" for k, v in st.items()) + "."]
     L += ["", "Quality of each sampler on dense clouds: `sc3k-eval --sweeps dense` "
           "(docs/PERFORMANCE.md)."]
+    if "batch_settings" in res:
+        L += _batch_lines(res["batch_settings"])
+    return L
+
+
+def _batch_lines(bs: dict) -> list[str]:
+    """estimate_many of one and of many ~3,000-point objects per estimator setting."""
+    sizes = list(next(iter(bs.values())))
+    L = ["", "| estimate_many, ~3,000-point objects | " +
+         " | ".join(f"{n} object(s) p50 ms (per object)" for n in sizes) +
+         " | block p50s (ms) |", "|---|" + "---|" * (len(sizes) + 1)]
+    for name, per in bs.items():
+        cells = [f"{per[n]['p50_ms']:.1f} ({per[n]['p50_ms'] / int(n):.1f})" for n in sizes]
+        blocks = "; ".join(", ".join(f"{v:.1f}" for v in per[n]["repeats"]["p50_ms"])
+                           for n in sizes)
+        L.append(f"| {name} | " + " | ".join(cells) + f" | {blocks} |")
     return L
 
 

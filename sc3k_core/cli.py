@@ -81,6 +81,12 @@ def _eval_parser() -> argparse.ArgumentParser:
                       "true up direction (protocols none, upright, table)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--num-points", type=int, default=0, help="points fed to the network per "
+                    "cloud (the node's num_points; 0: the model's own)")
+    ap.add_argument("--precision", default="float32", help="float32 or bfloat16 (the node's "
+                    "precision parameter)")
+    ap.add_argument("--decimation", default="random_fps", help="the node's decimation "
+                    "parameter: fps, random_fps, voxel_fps or random")
     ap.add_argument("--out", default="out/eval", help="folder for results.json and pictures")
     ap.add_argument("--pictures", type=int, default=4, help="objects drawn in keypoints.png")
     ap.add_argument("--quiet", action="store_true")
@@ -109,7 +115,7 @@ def _eval_conditions(args):
 
 def _eval(argv) -> int:
     from .data import load_records
-    from .estimator import KeypointEstimator
+    from .estimator import KeypointEstimator, SettingsError
     from .evaluate import (SWEEPS, evaluate, markdown_table, prepare_objects, symmetry_census,
                            warn_degenerate)
     args = _eval_parser().parse_args(argv)
@@ -123,6 +129,11 @@ def _eval(argv) -> int:
         raise InputError(f"unknown sweep(s): {', '.join(sorted(unknown))}")
     conditions = _eval_conditions(args)
     est = KeypointEstimator(args.model, device=args.device)
+    try:
+        est.configure(num_points=args.num_points, precision=args.precision,
+                      decimation=args.decimation)
+    except SettingsError as exc:
+        raise InputError(f"--num-points / --precision / --decimation: {exc}") from None
     records = load_records(args.source, args.data, args.split, args.category, args.topic,
                            args.limit)
     up_axis = int(est.meta.get("config", {}).get("augment", {}).get("up_axis", 1))

@@ -23,6 +23,8 @@ from .preprocess import (DECIMATION_METHODS, InputError, ModelInput, Normalizati
                          PreparedCloud, model_input, prepare_cloud)
 
 DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "sc3k_bathtub.safetensors"
+# Matmul precision of the keypoint network and the frame scorer (model.set_compute_dtype).
+PRECISIONS = {"float32": None, "bfloat16": torch.bfloat16}
 
 
 class SettingsError(ValueError):
@@ -40,12 +42,18 @@ class EstimatorSettings:
     # Gravity prior: the up direction (3 numbers, any length) in the clouds' frame, or None
     # (unknown: the full SO(3) frame search). With it only the yaw is searched.
     up: tuple | None = None
+    # "float32", or "bfloat16": the MLPs' matmuls in bfloat16 (float32 accumulation), several
+    # times faster on CPUs with AMX / AVX-512 BF16; geometry stays float32 / float64.
+    # docs/PERFORMANCE.md and RESULTS.md give its speed and its quality cost.
+    precision: str = "float32"
 
     def validate(self) -> "EstimatorSettings":
         if self.up is not None:
             up = np.asarray(self.up, np.float64)
             if up.shape != (3,) or not np.isfinite(up).all() or np.linalg.norm(up) < 1e-9:
                 raise SettingsError("up must be 3 finite numbers, not all zero (or unset)")
+        if self.precision not in PRECISIONS:
+            raise SettingsError(f"precision must be one of {', '.join(PRECISIONS)}")
         if self.decimation not in DECIMATION_METHODS:
             raise SettingsError(f"decimation must be one of {', '.join(DECIMATION_METHODS)}")
         if self.num_points != 0 and not 16 <= self.num_points <= 65536:
@@ -156,18 +164,22 @@ class KeypointEstimator:
     def keypoints_batch(self, clouds: np.ndarray, up: np.ndarray | None = None) -> np.ndarray:
         """Model inputs (B, n, 3), each in its unit sphere -> keypoints (B, K, 3), same frames.
         up: optional (B, 3) or (3,) gravity direction in those frames."""
-        return self._forward(clouds, up)[0]
+        return self._forward(clouds, up, self.settings.precision)[0]
 
     # On a CPU a larger batch leaves the caches (the frame scorer's activations are 24
     # candidate clouds per object) and costs more per cloud than a loop over chunks of this
     # many points (measured: scorer 5 -> 15 ms per object at 10 objects in one batch).
     CHUNK_POINTS = 4096
 
-    def _forward(self, clouds: np.ndarray, up: np.ndarray | None = None):
+    def _forward(self, clouds: np.ndarray, up: np.ndarray | None = None,
+                 precision: str = "float32"):
         """Model inputs (B, n, 3) [+ up (B, 3) or (3,)] -> keypoints (B, K, 3) float64, the
         frame scorer's probabilities (B, C) and candidate frames (B, C, 3, 3) (both None for
-        models without a scorer), and the chosen frames (B, 3, 3) or None. One call; on a CPU
-        the batch runs in chunks of CHUNK_POINTS points."""
+        models without a scorer). One call; on a CPU the batch runs in chunks of CHUNK_POINTS
+        points. precision: a PRECISIONS name."""
+        # Set here, by the one thread that runs forwards, from the caller's settings snapshot
+        # (a settings swap never changes the precision in the middle of a forward).
+        self.model.set_compute_dtype(PRECISIONS[precision])
         clouds = np.asarray(clouds, np.float32)
         ups = None if up is None else \
             np.broadcast_to(np.asarray(up, np.float32), (len(clouds), 3))
@@ -213,13 +225,18 @@ class KeypointEstimator:
         t1 = time.perf_counter()
         inputs = [self.model_input(p, s) for p in prepared]
         t2 = time.perf_counter()
-        kp_local, probs, cands = self._forward(np.stack([m.points for m in inputs]), up)
+        kp_local, probs, cands = self._forward(np.stack([m.points for m in inputs]), up,
+                                               s.precision)
         t3 = time.perf_counter()
+        # One batched Procrustes for every cloud, none on non-finite keypoints (the SVD raises
+        # instead of answering).
+        finite = [i for i, kp in enumerate(kp_local) if np.isfinite(kp).all()]
+        poses = dict(zip(finite, self._poses(kp_local[finite], [
+            prepared[i].normalization for i in finite], reference))) if finite else {}
         out = []
         for i, (p, kp) in enumerate(zip(prepared, kp_local)):
             keypoints = p.normalization.invert(kp)
-            # No Procrustes on non-finite keypoints (its SVD raises instead of answering).
-            pose = self._pose(kp, p.normalization, reference) if np.isfinite(kp).all() else None
+            pose = poses.get(i)
             if pose is None or not (np.isfinite(keypoints).all() and np.isfinite(pose.R).all()
                                     and np.isfinite(pose.t).all() and np.isfinite(pose.scale)):
                 if skip_nonfinite:
@@ -294,16 +311,31 @@ class KeypointEstimator:
     @staticmethod
     def _pose(kp_local: np.ndarray, norm: Normalization, reference: PoseReference) -> Pose:
         """Similarity Procrustes of the reference onto keypoints kp_local (K, 3), given in the
-        cloud's normalised frame (well-conditioned whatever the input units), mapped to the
-        input frame: keypoints = scale * kp_local + centre."""
+        cloud's normalised frame (see _poses)."""
+        return KeypointEstimator._poses(kp_local[None], [norm], reference)[0]
+
+    @staticmethod
+    def _poses(kp_local: np.ndarray, norms: list, reference: PoseReference) -> list[Pose]:
+        """Similarity Procrustes of the reference onto each cloud's keypoints, kp_local
+        (B, K, 3) given in the clouds' normalised frames (well-conditioned whatever the input
+        units; norms: their B Normalizations), mapped to the input frames: keypoints =
+        scale * kp_local + centre. One batched fit (the same numbers as B single fits)."""
         in_object_frame = reference.frame == "object"
-        ref_local = reference.keypoints if in_object_frame else \
-            (reference.keypoints - norm.centre) / norm.scale
-        fit = procrustes(torch.from_numpy(ref_local), torch.from_numpy(kp_local), with_scale=True)
         if in_object_frame:
-            scale = float(fit.s) * norm.scale
-            t = norm.scale * fit.T.numpy() + norm.centre
-        else:  # reference in the input frame: undo its normalisation too
-            scale = float(fit.s)
-            t = norm.scale * fit.T.numpy() + norm.centre - scale * (fit.R.numpy() @ norm.centre)
-        return Pose(fit.R.numpy(), t, scale, float(fit.residual))
+            ref_local = np.repeat(reference.keypoints[None], len(kp_local), 0)
+        else:
+            ref_local = np.stack([(reference.keypoints - n.centre) / n.scale for n in norms])
+        fit = procrustes(torch.from_numpy(np.ascontiguousarray(ref_local, np.float64)),
+                         torch.from_numpy(np.ascontiguousarray(kp_local, np.float64)),
+                         with_scale=True)
+        R, T, s, residual = (v.numpy() for v in fit)
+        poses = []
+        for i, norm in enumerate(norms):
+            if in_object_frame:
+                scale = float(s[i]) * norm.scale
+                t = norm.scale * T[i] + norm.centre
+            else:  # reference in the input frame: undo its normalisation too
+                scale = float(s[i])
+                t = norm.scale * T[i] + norm.centre - scale * (R[i] @ norm.centre)
+            poses.append(Pose(R[i].copy(), t, scale, float(residual[i])))
+        return poses

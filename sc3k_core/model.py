@@ -12,7 +12,7 @@ from torch import nn
 
 from .canonical import build_canonicalizer
 from .config import ModelConfig
-from .network import build_network
+from .network import FrameScorer, build_network, reduced_precision
 
 # The canonicaliser's state (its `template` buffer, pca_learned's `frame_head.*`) is saved
 # under these top-level names, as it was before the canonicaliser became its own module: the
@@ -52,6 +52,15 @@ class KeypointModel(nn.Module):
         self.canonicalizer = build_canonicalizer(cfg)
         self.register_state_dict_post_hook(_flatten_canonicalizer_keys)
         self.register_load_state_dict_pre_hook(_nest_canonicalizer_keys)
+        self.compute_dtype: torch.dtype | None = None  # set_compute_dtype
+
+    def set_compute_dtype(self, dtype: torch.dtype | None) -> None:
+        """Run the keypoint network's and the frame scorer's matmuls in dtype (None: float32,
+        torch.bfloat16: network.reduced_precision). An inference setting: nothing is saved."""
+        self.compute_dtype = dtype
+        for module in self.modules():
+            if isinstance(module, FrameScorer):
+                module.compute_dtype = dtype
 
     @property
     def canonicalizes(self) -> bool:
@@ -82,7 +91,9 @@ class KeypointModel(nn.Module):
             Q = Q @ jitter
         Q = Q.detach()
         xc = x @ Q
-        weights = torch.softmax(self.network(xc), dim=2)  # (B,K,N)
+        with reduced_precision(xc, self.compute_dtype):
+            logits = self.network(xc)
+        weights = torch.softmax(logits.float(), dim=2)  # (B,K,N)
         kc = weights @ xc
         keypoints = (kc @ Q.transpose(1, 2)) * scale + centre
         return ModelOutput(keypoints, weights, xc, kc, frame.logits, frame.target,

@@ -11,16 +11,33 @@ on CPU, oneDNN's kernel-1 convolution is 3-4x slower than the same product as a 
 """
 from __future__ import annotations
 
+import contextlib
+
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 
 def _fold_bn(conv: nn.Conv1d, bn: nn.BatchNorm1d) -> tuple[torch.Tensor, torch.Tensor]:
-    """Weight (out, in) and bias (out,) of conv followed by bn with its running statistics."""
+    """Weight (out, in) and bias (out,) of conv followed by bn with its running statistics.
+
+    Without autograd (inference) the pair is kept on the conv and reused until any of the
+    tensors it comes from changes (a load_state_dict, an optimiser step, a move to another
+    device: their version counters and storage say so)."""
+    sources = [t for t in (conv.weight, conv.bias, bn.weight, bn.bias, bn.running_mean,
+                           bn.running_var) if t is not None]
+    # Inference tensors (a model built under inference_mode) keep no version counter: no cache.
+    cacheable = not torch.is_grad_enabled() and not any(t.is_inference() for t in sources)
+    key = tuple((t.data_ptr(), t._version) for t in sources) + (bn.eps,) if cacheable else None
+    cached = getattr(conv, "_folded", None)
+    if cacheable and cached is not None and cached[0] == key:
+        return cached[1]
     s = bn.weight / torch.sqrt(bn.running_var + bn.eps)
     bias = conv.bias if conv.bias is not None else torch.zeros_like(bn.running_mean)
-    return conv.weight[:, :, 0] * s[:, None], (bias - bn.running_mean) * s + bn.bias
+    folded = conv.weight[:, :, 0] * s[:, None], (bias - bn.running_mean) * s + bn.bias
+    if cacheable:
+        conv._folded = (key, folded)
+    return folded
 
 
 def max_over_points(x: torch.Tensor, keepdim: bool = False) -> torch.Tensor:
@@ -31,6 +48,56 @@ def max_over_points(x: torch.Tensor, keepdim: bool = False) -> torch.Tensor:
     if torch.is_grad_enabled() and x.requires_grad:
         return x.max(1, keepdim=keepdim).values
     return x.amax(1, keepdim=keepdim)
+
+
+def _fused_dtype(x: torch.Tensor) -> torch.dtype | None:
+    """The reduced dtype when x's linear layers may use oneDNN's fused linear + ReLU: CPU,
+    inference, bfloat16 autocast (reduced_precision) on; else None."""
+    if (x.device.type != "cpu" or torch.is_grad_enabled() or not torch.is_autocast_enabled("cpu")
+            or not _HAS_FUSED_LINEAR):
+        return None
+    dtype = torch.get_autocast_dtype("cpu")
+    return dtype if dtype == torch.bfloat16 else None
+
+
+_HAS_FUSED_LINEAR = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn,
+                                                                      "_linear_pointwise")
+
+
+def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None,
+           relu: bool = False) -> torch.Tensor:
+    """F.linear, then ReLU if asked: (..., C_in) -> (..., C_out).
+
+    In bfloat16 on a CPU (reduced_precision) the bias and the ReLU run as the GEMM's oneDNN
+    post-ops (the op PyTorch's own compiler emits for linear + ReLU): a separate bfloat16
+    ReLU pass over the activations costs more than the AMX GEMM itself (measured 8.5 ms
+    against 6.1 ms for a 61,440 x 128 -> 256 layer on one core)."""
+    dtype = _fused_dtype(x)
+    if dtype is not None:
+        return torch.ops.mkldnn._linear_pointwise(
+            x.to(dtype).contiguous(), weight.to(dtype), None if bias is None else bias.to(dtype),
+            "relu" if relu else "none", [], "")
+    y = F.linear(x, weight, bias)
+    if not relu:
+        return y
+    # Out of place under autograd: in place on the reshaped view makes the backward copy
+    # whole activations (CopySlices), measured +40 % step time.
+    return torch.relu_(y) if not torch.is_grad_enabled() else torch.relu(y)
+
+
+def max_pool_block(block: "PointwiseSequential", x: torch.Tensor) -> torch.Tensor:
+    """max over the points of block(x), block a Conv1d-BatchNorm1d-ReLU (conv_bn_relu):
+    (B, N, C_in) -> (B, C_out).
+
+    In inference the folded bias and the ReLU are applied to the pooled (B, C_out) features
+    rather than to every point: both are monotone in each channel, so they commute with the
+    max (fl(x + b) is monotone too: the same float32 values), and the largest activation of
+    the network is never written twice."""
+    conv, bn, _ = block
+    if bn.training or torch.is_grad_enabled():
+        return max_over_points(block(x))
+    weight, bias = _fold_bn(conv, bn)
+    return torch.relu(linear(x, weight, None).amax(1).float() + bias)
 
 
 class PointwiseSequential(nn.Sequential):
@@ -46,15 +113,15 @@ class PointwiseSequential(nn.Sequential):
             nxt = layers[i + 1] if i + 1 < len(layers) else None
             if isinstance(m, nn.Conv1d):
                 if isinstance(nxt, nn.BatchNorm1d) and not nxt.training:
-                    x = F.linear(x, *_fold_bn(m, nxt))
-                    i += 1
+                    i += 1  # conv + folded BN (+ the ReLU after it: one fused call)
+                    relu = i + 1 < len(layers) and isinstance(layers[i + 1], nn.ReLU)
+                    x = linear(x, *_fold_bn(m, nxt), relu=relu)
+                    i += relu
                 else:
                     x = pointwise(m, x)
             elif isinstance(m, nn.BatchNorm1d):  # training: batch statistics over B * N
                 x = m(x.reshape(-1, x.shape[-1])).reshape(x.shape)
             elif isinstance(m, nn.ReLU):
-                # Out of place under autograd: in place on the reshaped view makes the
-                # backward copy whole activations (CopySlices), measured +40 % step time.
                 x = torch.relu_(x) if not torch.is_grad_enabled() else torch.relu(x)
             else:
                 x = m(x)
@@ -62,9 +129,19 @@ class PointwiseSequential(nn.Sequential):
         return x
 
 
+def reduced_precision(x: torch.Tensor, dtype: torch.dtype | None):
+    """Context in which the matrix multiplies on x's device run in dtype (torch.bfloat16:
+    AMX / AVX-512 BF16 kernels on CPUs that have them, tensor cores on CUDA), accumulating in
+    float32; None: full precision. Only the MLPs use it: geometry (frames, ICP, weighted
+    means, Procrustes) always stays in float32 / float64."""
+    if dtype is None:
+        return contextlib.nullcontext()
+    return torch.autocast(x.device.type, dtype=dtype)
+
+
 def pointwise(conv: nn.Conv1d, x: torch.Tensor) -> torch.Tensor:
     """A kernel-1 Conv1d on channel-last x: (B, N, C_in) -> (B, N, C_out)."""
-    return F.linear(x, conv.weight[:, :, 0], conv.bias)
+    return linear(x, conv.weight[:, :, 0], conv.bias)
 
 
 def conv_bn_relu(c_in: int, c_out: int) -> PointwiseSequential:
@@ -148,9 +225,22 @@ class FastNet(nn.Module):
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         f1 = self.c1(points)  # (B,N,64)
         f2 = self.c2(f1)
-        glob = max_over_points(self.c3(f2), keepdim=True)  # (B,1,256)
-        feat = torch.cat([f1, f2, glob.expand(-1, f1.shape[1], -1)], 2)  # (B,N,448)
-        return self.head(feat).transpose(1, 2)
+        glob = max_pool_block(self.c3, f2)  # (B,256)
+        block = self.head[0]  # conv_bn_relu(448, 128) on [f1, f2, glob]
+        if block[1].training or torch.is_grad_enabled():
+            feat = torch.cat([f1, f2, glob[:, None].expand(-1, f1.shape[1], -1)], 2)  # (B,N,448)
+            return self.head(feat).transpose(1, 2)
+        # Inference: the global columns of the first head layer act on one vector per cloud,
+        # so they become a per-cloud bias instead of 256 of 448 input channels at every point
+        # (a third of the network's multiply-adds; the same sums in another order).
+        weight, bias = _fold_bn(block[0], block[1])
+        local = 64 + 128
+        per_cloud = F.linear(glob, weight[:, local:], bias)  # (B,128)
+        feat = torch.cat([f1, f2], 2)  # (B,N,192)
+        hidden = torch.relu_(torch.baddbmm(per_cloud[:, None].to(feat.dtype), feat,
+                                           weight[:, :local].T.to(feat.dtype).expand(
+                                               len(feat), -1, -1)))
+        return pointwise(self.head[1], hidden).transpose(1, 2)
 
 
 class FrameScorer(nn.Module):
@@ -166,11 +256,15 @@ class FrameScorer(nn.Module):
         self.features = PointwiseSequential(conv_bn_relu(3, 64), conv_bn_relu(64, 128),
                                             conv_bn_relu(128, 256))
         self.head = nn.Sequential(nn.Linear(256, 128), nn.ReLU(inplace=True), nn.Linear(128, 1))
+        # None: float32; torch.bfloat16: reduced-precision matmuls (KeypointModel sets it).
+        self.compute_dtype: torch.dtype | None = None
 
     def forward(self, candidates: torch.Tensor) -> torch.Tensor:
         B, C, n, _ = candidates.shape
-        feat = max_over_points(self.features(candidates.reshape(B * C, n, 3)))
-        return self.head(feat).view(B, C)
+        with reduced_precision(candidates, self.compute_dtype):
+            hidden = self.features[:-1](candidates.reshape(B * C, n, 3))
+            logits = self.head(max_pool_block(self.features[-1], hidden))
+        return logits.float().view(B, C)
 
 
 ARCHITECTURES = {"paper": PaperNet, "fast": FastNet}

@@ -29,6 +29,11 @@ from sc3k_ros.harness import (LiveNode, StampedInbox, pose_matrix, shutdown_ros,
 
 MULTI_COUNTS = (1, 4, 10, 20)
 MULTI_TARGET_P50_MS = 60.0  # issue 11: 10 objects in one message (reported, not asserted)
+# The many-objects settings the multi-object bench also runs (README, "Many objects per
+# message"; their accuracy: docs/RESULTS.md, Precision and points per object): bfloat16
+# matmuls and 1024 points per object, then also a uniform random decimation.
+MULTI_FAST_SETTINGS = ({"precision": "bfloat16", "num_points": 1024},
+                       {"precision": "bfloat16", "num_points": 1024, "decimation": "random"})
 
 
 def sample_clouds() -> list[np.ndarray]:
@@ -210,18 +215,20 @@ def multi_conditions(multi: LiveNode, single: LiveNode, scenes: dict, wrong: dic
     return conds
 
 
-def bench_multi(args, quick: bool) -> dict:
+def bench_multi(args, quick: bool, params: dict | None = None) -> dict:
     """Batched multi-object inference over DDS (node parameter instance_field), next to the
-    single-object path in the same run. Skipped, with a note, when the node does not publish
-    `poses` (a keypoint_node without multi-object support)."""
+    single-object path in the same run, both nodes with the extra node `params`. Skipped, with
+    a note, when the node does not publish `poses` (a keypoint_node without multi-object
+    support)."""
+    params = dict(params or {})
     counts = (1, 4, 10) if quick else MULTI_COUNTS
     rng = np.random.default_rng(0)
     scenes = {n: object_scene(n, 3000, rng) for n in counts}
     count = 3 if quick else args.repeats
     wrong = {str(n): 0 for n in counts}
-    with LiveNode(node_params(args), namespace="/single", client_name="sc3k_bench_single",
-                  depth=1) as single, \
-            LiveNode(node_params(args, instance_field="label"), namespace="/multi",
+    with LiveNode(node_params(args, **params), namespace="/single",
+                  client_name="sc3k_bench_single", depth=1) as single, \
+            LiveNode(node_params(args, instance_field="label", **params), namespace="/multi",
                      client_name="sc3k_bench_multi", depth=1) as multi:
         conds = multi_conditions(multi, single, scenes, wrong)
         probe = multi.client.exchange(multi.client.restamp(cloud_message(
@@ -232,11 +239,11 @@ def bench_multi(args, quick: bool) -> dict:
                                f"{args.multi_probe_timeout:.0f} s with instance_field=label: "
                                "this node has no multi-object input yet"}
         res = measure_blocks(conds, count, args.node_repeats, args.warmup)
-    return multi_summary(res, counts, wrong, protocol(args, count))
+    return multi_summary(res, counts, wrong, protocol(args, count), params)
 
 
-def multi_summary(res: dict, counts, wrong: dict, proto: dict) -> dict:
-    out = {"points_per_object": 3000, "protocol": proto,
+def multi_summary(res: dict, counts, wrong: dict, proto: dict, params: dict) -> dict:
+    out = {"points_per_object": 3000, "protocol": proto, "node_params": params,
            "objects": {str(n): dict(res[str(n)], wrong_pose_count=wrong[str(n)])
                        for n in counts},
            "single_object": res["single"]}
@@ -341,6 +348,9 @@ def run_core(args, est, clouds: dict) -> dict:
             res["estimator"][method] = core.bench_estimator(est, clouds, reps)
     finally:
         est.set_settings(default_settings)
+    objects = object_scene(4 if quick else 10, 3000, np.random.default_rng(0))[2]
+    res["batch_settings"] = core.bench_batch_settings(est, objects, 3 if quick else 10,
+                                                      1 if quick else 3)
     return res
 
 
@@ -371,12 +381,16 @@ def run(args) -> dict:
     clouds = {"2048": surface_cloud(2048), "50000": surface_cloud(50_000)}
     if not args.quick:
         clouds["200000"] = surface_cloud(200_000)
-    if not args.no_core:
+    if not args.no_core and not args.only_multi:
         res.update(run_core(args, est, clouds))
     try:
         if not args.no_node:
-            res["node"] = bench_node(args, clouds, args.quick)
+            if not args.only_multi:
+                res["node"] = bench_node(args, clouds, args.quick)
             res["multi_object"] = bench_multi(args, args.quick)
+            if not args.quick:  # the same comparison with the many-objects settings
+                res["multi_object_fast"] = [bench_multi(args, args.quick, params)
+                                            for params in MULTI_FAST_SETTINGS]
         if args.stream:
             res["turntable"] = bench_turntable(args, args.quick)
     finally:
@@ -434,7 +448,10 @@ def node_markdown(nd: dict) -> list[str]:
 def multi_markdown(mo: dict) -> list[str]:
     if "skipped" in mo:
         return ["", f"Multi-object benchmark skipped: {mo['skipped']}."]
-    L = ["", f"| multi-object over DDS ({mo['points_per_object']} points each): publish -> "
+    params = mo.get("node_params") or {}
+    shown = ", ".join(f"{k}={v}" for k, v in params.items()) or "default parameters"
+    L = ["", f"| multi-object over DDS ({mo['points_per_object']} points each; {shown}): "
+         "publish -> "
          "poses | p50 ms | p95 ms | p50 per object ms | p50 of each repeat (ms) | spread (ms) |",
          "|---|---|---|---|---|---|"]
     rows = [(f"{n} objects in one message", t, int(n)) for n, t in mo["objects"].items()]
@@ -483,8 +500,9 @@ def markdown(res: dict) -> str:
         [bench_report.machine_line(res)]
     if "node" in res:
         L += node_markdown(res["node"])
-    if "multi_object" in res:
-        L += multi_markdown(res["multi_object"])
+    runs = [res["multi_object"]] if "multi_object" in res else []
+    for mo in runs + res.get("multi_object_fast", []):
+        L += multi_markdown(mo)
     if "turntable" in res:
         L += turntable_markdown(res["turntable"])
     return "\n".join(L)
@@ -522,6 +540,8 @@ def parse_args(argv=None):
     ap.add_argument("--skip-train-step", action="store_true")
     ap.add_argument("--no-node", action="store_true", help="core only (no ROS graph)")
     ap.add_argument("--no-core", action="store_true", help="node benchmarks only")
+    ap.add_argument("--only-multi", action="store_true",
+                    help="the multi-object benchmark only (default and many-objects settings)")
     ap.add_argument("--quick", action="store_true", help="tiny configuration (tests)")
     ap.add_argument("--out", default="out/bench")
     args = ap.parse_args(argv)

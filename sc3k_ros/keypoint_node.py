@@ -246,7 +246,7 @@ class KeypointNode(Node):
     @staticmethod
     def _estimator_settings(p: dict) -> EstimatorSettings:
         return EstimatorSettings(num_points=int(p["num_points"]), decimation=p["decimation"],
-                                 min_points=int(p["min_points"]),
+                                 precision=p["precision"], min_points=int(p["min_points"]),
                                  up=up_from_parameter(p["up_axis"]))
 
     # --- input ----------------------------------------------------------------------------
@@ -387,21 +387,29 @@ class KeypointNode(Node):
                 return  # rejected: every result of a single-object message was non-finite
             t0 = time.perf_counter()
             turns = self._track(tracking, job, results, p)
-            t1 = time.perf_counter()
+            track_ms = 1e3 * (time.perf_counter() - t0) if tracking is not None else None
             if take_reference and results:
                 # After tracking: the published (possibly turned) keypoints are taught, so the
                 # taught cloud's published pose is the identity and later ones agree with it.
                 results = self._teach(results)
                 taught = True
-            axes = self._symmetries(job, results, p)
-            t2 = time.perf_counter()
-            if job.instances is None:
+            single = job.instances is None
+            # The single object's axes travel in its pose_with_covariance: found before it is
+            # published. With instances they only reach /diagnostics, so the poses go out
+            # first and the test (~1 ms per object) runs after them, off the pose latency.
+            t1 = time.perf_counter()
+            axes = self._symmetries(job, results, p) if single else None
+            symmetry_s = time.perf_counter() - t1
+            if single:
                 self._publish_single(job.header, results[0], axes[0], p)
             else:
                 self._publish_instances(job.header, job.instances, results, p)
-            self._record(job, results, turns, axes,
-                         1e3 * (t1 - t0) if tracking is not None else None,
-                         1e3 * (t2 - t1) if any(a is not None for a in axes) else None)
+            published = time.perf_counter()
+            if not single:
+                axes = self._symmetries(job, results, p)
+                symmetry_s = time.perf_counter() - published
+            self._record(job, results, turns, axes, published, track_ms,
+                         1e3 * symmetry_s if any(a is not None for a in axes) else None)
         finally:
             if take_reference and not taught:
                 with self._lock:  # nothing to teach from: the next valid cloud teaches
@@ -438,19 +446,21 @@ class KeypointNode(Node):
 
     def _symmetries(self, job: Job, results: list, p: dict) -> list:
         """Symmetry axes per object (None: report_symmetries off, or the pose is gated), found
-        here on the worker for every published pose, ~2 ms each: the single object's go into
+        here on the worker for every published pose, ~1 ms each: the single object's go into
         the covariance; with instances they go to /diagnostics only, at up to max_instances x
-        ~2 ms per message, which the worker (not the executor thread) pays. A failure is an
-        internal error like any other of the message (reported, never fatal)."""
+        ~1 ms per message, which the worker (not the executor thread) pays after publishing.
+        A failure is an internal error like any other of the message (reported, never
+        fatal)."""
         if not p["report_symmetries"]:
             return [None] * len(results)
         return [None if self._gated(r, p) else self.estimator.symmetry_axes(r, c)
                 for r, c in zip(results, job.clouds)]
 
-    def _record(self, job: Job, results: list, turns: list, axes: list, track_ms,
-                symmetry_ms) -> None:
-        """Counts, latency, timings and the per-object report of a published message."""
-        latency = 1e3 * (time.perf_counter() - job.stamp)
+    def _record(self, job: Job, results: list, turns: list, axes: list, published: float,
+                track_ms, symmetry_ms) -> None:
+        """Counts, latency (arrival to publish, perf_counter `published`), timings and the
+        per-object report of a published message."""
+        latency = 1e3 * (published - job.stamp)
         self.health.processed(latency, [r.confidence for r in results])
         single = job.instances is None
         reports = [ObjectReport(i, r.num_input_points, r.pose.residual, r.confidence, turn, a)

@@ -40,6 +40,11 @@ PARAMETERS = {
     # faster at 50k-200k points (sc3k-bench).
     "decimation": ("random_fps", f"decimation method: {', '.join(DECIMATION_METHODS)}", {},
                    False),
+    # bfloat16: several times faster on CPUs with AMX / AVX-512 BF16 (many objects per
+    # message); same accuracy on noisy and partial clouds, but exact rotation equivariance on
+    # clean whole clouds is lost (docs/RESULTS.md, Precision).
+    "precision": ("float32", "network matmul precision: float32 or bfloat16 (faster on CPUs "
+                  "with AMX / AVX-512 BF16; not exactly rotation-equivariant)", {}, False),
     "min_points": (32, "clouds (instances) with fewer finite points are rejected (skipped)",
                    {"integer_range": _int_range(3, 1_000_000)}, False),
     "max_points": (2_000_000, "clouds with more points (width*height) are rejected before "
@@ -135,7 +140,8 @@ def up_from_parameter(value) -> tuple | None:
 
 def validate_parameter(name: str, value) -> None:
     """Raise ParameterValueError with a reason for values the descriptors cannot express and
-    the node's own parameters. The estimator's settings (num_points, decimation, min_points,
+    the node's own parameters. The estimator's settings (num_points, decimation, precision,
+    min_points,
     the values of up) are checked by EstimatorSettings.validate, whose SettingsError message
     the node passes on as the reason."""
     if name == "up_axis":

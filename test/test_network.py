@@ -8,7 +8,8 @@ import pytest
 import torch
 from torch import nn
 
-from sc3k_core.network import FrameScorer, PointwiseSequential, build_network, macs_per_cloud
+from sc3k_core.network import (FrameScorer, PointwiseSequential, build_network, macs_per_cloud,
+                               reduced_precision)
 
 
 def classic(seq: nn.Sequential, x_bcn: torch.Tensor) -> torch.Tensor:
@@ -88,3 +89,70 @@ def test_macs_count_matches_the_layer_sizes():
     assert macs_per_cloud("fast", 10, n) == fast
     assert macs_per_cloud("paper", 10, n) > 10 * fast
     assert np.isclose(macs_per_cloud("fast", 10, 2 * n), 2 * fast)
+
+
+def _bundled_model(path):
+    from sc3k_core.model_io import load_model
+    return load_model(path, torch.device("cpu")).model.eval()
+
+
+def _inputs(gen, b=3, n=512):
+    x = torch.randn(b, n, 3, generator=gen)
+    return x / x.norm(dim=2).amax(1)[:, None, None]
+
+
+def test_inference_rewrites_give_the_plain_layers_values(bundled_model_path):
+    """In inference the folded bias and ReLU of the last layer follow the max over the points,
+    and FastNet's global feature is a per-cloud bias (network.max_pool_block, FastNet.forward):
+    the bundled model's logits and frame scores equal the plain layer-by-layer computation
+    (which autograd mode runs) to float32 rounding."""
+    model = _bundled_model(bundled_model_path)
+    gen = torch.Generator().manual_seed(0)
+    x = _inputs(gen)
+    cands = torch.randn(2, 24, 256, 3, generator=gen) * 0.5
+    with torch.inference_mode():
+        fast_logits, fast_scores = model.network(x), model.canonicalizer.frame_head(cands)
+    with torch.enable_grad():
+        plain_logits = model.network(x.clone().requires_grad_(True)).detach()
+        plain_scores = model.canonicalizer.frame_head(cands.clone().requires_grad_(True)).detach()
+    torch.testing.assert_close(fast_logits, plain_logits, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(fast_scores, plain_scores, rtol=1e-5, atol=1e-5)
+
+
+def test_folded_weights_follow_a_weight_change(bundled_model_path):
+    """The folded conv + BatchNorm weights are reused between inference calls, and rebuilt as
+    soon as a parameter or running statistic changes in place (load_state_dict, optimiser)."""
+    model = _bundled_model(bundled_model_path)
+    x = _inputs(torch.Generator().manual_seed(1))
+    with torch.inference_mode():
+        before = model.network(x)
+    other = build_network("fast", model.cfg.num_keypoints).eval()
+    _randomise_bn(other, torch.Generator().manual_seed(2))
+    model.network.load_state_dict(other.state_dict())
+    with torch.inference_mode():
+        after, expected = model.network(x), other(x)
+    assert not torch.allclose(before, after)
+    torch.testing.assert_close(after, expected, rtol=1e-5, atol=1e-5)
+
+
+def test_bfloat16_matmuls_stay_close_to_float32(bundled_model_path):
+    """reduced_precision (model.set_compute_dtype): float32 out, within bfloat16's rounding
+    of the float32 logits; the frame scorer ranks candidates nearly alike."""
+    model = _bundled_model(bundled_model_path)
+    gen = torch.Generator().manual_seed(3)
+    x = _inputs(gen)
+    cands = torch.randn(2, 24, 256, 3, generator=gen) * 0.5
+    with torch.inference_mode():
+        ref_logits, ref_scores = model.network(x), model.canonicalizer.frame_head(cands)
+        model.set_compute_dtype(torch.bfloat16)
+        try:
+            with reduced_precision(x, torch.bfloat16):  # as KeypointModel.forward runs it
+                logits = model.network(x)
+            scores = model.canonicalizer.frame_head(cands)
+        finally:
+            model.set_compute_dtype(None)
+    assert scores.dtype == torch.float32
+    scale = ref_logits.abs().max()
+    assert (logits.float() - ref_logits).abs().max() < 0.03 * scale
+    assert (scores - ref_scores).abs().max() < 0.03 * ref_scores.abs().max()
+    assert model.canonicalizer.frame_head.compute_dtype is None  # reset

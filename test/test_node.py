@@ -329,6 +329,10 @@ def test_parameters_are_validated_at_runtime(live):
         in bad.reason, bad.reason
     bad = set_param("min_points", 1)
     assert not bad.successful
+    bad = set_param("precision", "float16")
+    assert not bad.successful and "precision must be one of float32, bfloat16" in bad.reason
+    assert set_param("precision", "bfloat16").successful
+    assert set_param("precision", "float32").successful
     assert set_param("decimation", "voxel_fps").successful
     assert set_param("decimation", "random_fps").successful  # back: the module's node is shared
     ro = set_param("model_path", "/x")
@@ -465,6 +469,8 @@ def test_many_objects_one_message(multi, cloud):
     assert delta["label_dropped_fractional"] == 4 and delta["rejected"] == 0
     diag = client.latest_diagnostics()
     assert diag["last_instances"] == "3,7" and float(diag["instance_3_residual"]) >= 0
+    # found after the poses went out (off their latency), still reported per instance
+    assert "instance_3_symmetry_axes" in diag and "instance_7_symmetry_axes" in diag
 
 
 def test_objects_all_too_small_publish_empty_outputs_and_bad_labels_are_rejected(multi, cloud):

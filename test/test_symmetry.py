@@ -87,3 +87,17 @@ def test_bad_clouds_are_refused():
         half_chamfer_ratio(np.zeros((3, 3)), Y_TURN, np.random.default_rng(0))
     with pytest.raises(ValueError):
         half_chamfer_ratio(np.ones((100, 3)), Y_TURN, np.random.default_rng(0))
+
+
+def test_turn_ratios_equal_one_distance_per_turn():
+    """turn_ratios' two-tree form (a's neighbours in S b found as a @ S in b) gives the
+    numbers of symmetric_nn_distance computed turn by turn, also for general rotations."""
+    cloud = _cloud()
+    turns = np.concatenate([AXIS_TURNS, random_rotations(2, "so3", np.random.default_rng(4))])
+    got = turn_ratios(cloud, turns, np.random.default_rng(5))
+    perm = np.random.default_rng(5).permutation(len(cloud))
+    centred = cloud - cloud.mean(0)
+    a, b = centred[perm[: len(cloud) // 2]], centred[perm[len(cloud) // 2:]]
+    floor = symmetric_nn_distance(a, b)
+    expected = [symmetric_nn_distance(a, b @ S.T) / floor for S in turns]
+    np.testing.assert_allclose(got, expected, rtol=1e-12)
