@@ -302,7 +302,14 @@ class KeypointEstimator:
 
     def pose_for(self, estimate: Estimate) -> Pose:
         """The pose of an earlier estimate against the current reference (no new inference)."""
-        return self._pose_against(estimate, self.reference)
+        return self.poses_for([estimate])[0]
+
+    def poses_for(self, estimates: list) -> list[Pose]:
+        """pose_for of several estimates, in one batched fit."""
+        norms = [e.normalization for e in estimates]
+        local = np.stack([n.apply(e.keypoints).astype(np.float64)
+                          for n, e in zip(norms, estimates)])
+        return self._poses(local, norms, self.reference)
 
     def _pose_against(self, estimate: Estimate, reference: PoseReference) -> Pose:
         norm = estimate.normalization

@@ -43,6 +43,7 @@ class _Track:
     stamp: float
     position: np.ndarray | None = None  # the object's origin in the input frame
     frames: int = 1
+    keypoints: np.ndarray | None = None  # (K, 3) the last published (smoothed) keypoints
     # Net count of frames where the raw estimate disagreed with the track (+1) or agreed
     # (-1), floored at -evidence_floor so a long good run does not make the track deaf.
     evidence: float = 0.0
@@ -61,6 +62,11 @@ class PoseTracker:
     key's previous cloud: with one message per object, several objects of one camera share a
     frame_id (and segmentation instance ids are not always stable), and one object's track
     must not turn another object's pose.
+    smoothing: 0 = off; else the weight of the previous published keypoints in an exponential
+    average with the new ones (smooth), which damps the frame-to-frame jitter of fresh noisy
+    views at the price of a lag of smoothing / (1 - smoothing) frames behind a moving object.
+    smoothing_gate: a change of the keypoints beyond this RMS (object radii) is taken as it
+    comes (a real move, a relock): the average restarts there.
     """
     max_gap_s: float = 1.0
     lock_in_frames: int = 15
@@ -68,6 +74,8 @@ class PoseTracker:
     relock_evidence: float = 60.0
     evidence_floor: float = 10.0
     max_jump: float = 0.5
+    smoothing: float = 0.0
+    smoothing_gate: float = 0.1
     tracks: dict = field(default_factory=dict)
 
     def reset(self) -> None:
@@ -103,12 +111,47 @@ class PoseTracker:
         track.position = pos
         return TrackDecision(best, hyps[best], disagrees, relocked, jump)
 
+    def smooth(self, key, keypoints: np.ndarray, size: float = 1.0) -> np.ndarray:
+        """The keypoints (K, 3) to publish for stream `key` after update(): the exponential
+        average with the track's previous ones (see the class docstring), or keypoints itself
+        when smoothing is off, on a track's first frame, or beyond the gate."""
+        track = self.tracks[key]
+        prev, out = track.keypoints, keypoints
+        if self.smoothing > 0 and prev is not None and prev.shape == keypoints.shape:
+            rms = float(np.sqrt(((keypoints - prev) ** 2).sum(1).mean()))
+            if rms <= self.smoothing_gate * size:
+                out = self.smoothing * prev + (1.0 - self.smoothing) * keypoints
+        track.keypoints = np.array(out, np.float64)
+        return out
+
 
 def track_estimate(tracker: PoseTracker, estimator, key, stamp: float, estimate):
     """Run one estimate (sc3k_core.estimator.Estimate) of stream `key` at time `stamp` (s)
-    through the tracker -> (the estimate to publish, TrackDecision)."""
-    obj = estimator.object_pose(estimate)
-    decision = tracker.update(key, stamp, obj.R, obj.t, estimate.normalization.scale)
-    if decision.turn == 0:
-        return estimate, decision
-    return estimator.turned(estimate, TURNS[decision.turn]), decision
+    through the tracker -> (the estimate to publish, TrackDecision). With smoothing the
+    published keypoints are the track's average and the pose is fitted to them."""
+    outs, decisions = track_estimates(tracker, estimator, [key], stamp, [estimate])
+    return outs[0], decisions[0]
+
+
+def track_estimates(tracker: PoseTracker, estimator, keys: list, stamp: float,
+                    estimates: list) -> tuple[list, list]:
+    """track_estimate for the estimates of several streams (the objects of one message): the
+    smoothed ones' poses fitted in one batched call. -> (estimates, TrackDecisions)."""
+    outs, decisions, refit = [], [], []
+    for key, estimate in zip(keys, estimates):
+        obj = estimator.object_pose(estimate)
+        size = estimate.normalization.scale
+        decision = tracker.update(key, stamp, obj.R, obj.t, size)
+        out = estimate if decision.turn == 0 else \
+            estimator.turned(estimate, TURNS[decision.turn])
+        if tracker.smoothing > 0:
+            keypoints = tracker.smooth(key, out.keypoints, size)
+            if keypoints is not out.keypoints:
+                out = out._replace(keypoints=keypoints)
+                refit.append(len(outs))
+        outs.append(out)
+        decisions.append(decision)
+    if refit:
+        for i, pose in zip(refit, estimator.poses_for([outs[i] for i in refit])):
+            outs[i] = outs[i]._replace(pose=pose)
+    return outs, decisions

@@ -42,7 +42,7 @@ from sc3k_core.checkpoint import CheckpointError
 from sc3k_core.device import DeviceError, set_torch_threads
 from sc3k_core.estimator import EstimatorSettings, KeypointEstimator, SettingsError
 from sc3k_core.preprocess import InputError
-from sc3k_core.tracking import PoseTracker, track_estimate
+from sc3k_core.tracking import PoseTracker, track_estimates
 from sc3k_ros.node_diagnostics import HealthWindow, Thresholds, assess
 from sc3k_ros.node_params import (PARAMETERS, TRACK_RESET_PARAMETERS, ParameterValueError,
                                   describe_changes, up_from_parameter, validate_parameter)
@@ -57,7 +57,7 @@ COUNTERS = ("received", "processed", "dropped", "rejected", "pose_gated", "error
             "instances_processed", "instances_skipped_small", "instances_skipped_cap",
             "instances_degenerate", "instances_nonfinite", "label_dropped_nonfinite", "label_dropped_fractional",
             "label_dropped_out_of_range", "tracks_started", "tracking_turned",
-            "tracking_relocks", "tracking_resets")
+            "tracking_relocks", "tracking_resets", "symmetry_tests_preempted")
 # Streams whose tracks and counters are kept: the least recently seen beyond this are dropped,
 # so a publisher that gives every cloud its own frame_id cannot grow the node without bound.
 MAX_STREAMS = 256
@@ -109,13 +109,14 @@ class TrackingState:
     def __init__(self, p: dict):
         self.tracker = PoseTracker(max_gap_s=float(p["tracking_max_gap_sec"]),
                                    lock_in_frames=int(p["tracking_lock_in_frames"]),
-                                   relock_evidence=float(p["tracking_relock_frames"]))
+                                   relock_evidence=float(p["tracking_relock_frames"]),
+                                   smoothing=float(p["tracking_smoothing"]))
         self.streams: OrderedDict = OrderedDict()  # key -> StreamCounts, newest last
 
-    def track(self, estimator, key, stamp_s: float, estimate):
-        """-> (estimate to publish, turn applied, new track started, relocked)."""
-        out, decision = track_estimate(self.tracker, estimator, key, stamp_s, estimate)
-        return out, decision.turn, decision.new_track, decision.relocked
+    def track(self, estimator, keys: list, stamp_s: float, estimates: list):
+        """The objects of one message, each through its stream's track -> (estimates to
+        publish, TrackDecisions)."""
+        return track_estimates(self.tracker, estimator, keys, stamp_s, estimates)
 
     def count(self, key, turn: int, started: bool, relocked: bool) -> None:
         """Update the stream's counters (call under the node's lock: diagnostics read them);
@@ -406,7 +407,7 @@ class KeypointNode(Node):
                 self._publish_instances(job.header, job.instances, results, p)
             published = time.perf_counter()
             if not single:
-                axes = self._symmetries(job, results, p)
+                axes = self._symmetries(job, results, p, yield_to_input=True)
                 symmetry_s = time.perf_counter() - published
             self._record(job, results, turns, axes, published, track_ms,
                          1e3 * symmetry_s if any(a is not None for a in axes) else None)
@@ -444,17 +445,25 @@ class KeypointNode(Node):
         self.get_logger().info("pose reference set from the current cloud")
         return [r._replace(pose=self.estimator.pose_for(r)) for r in results]
 
-    def _symmetries(self, job: Job, results: list, p: dict) -> list:
-        """Symmetry axes per object (None: report_symmetries off, or the pose is gated), found
-        here on the worker for every published pose, ~1 ms each: the single object's go into
-        the covariance; with instances they go to /diagnostics only, at up to max_instances x
-        ~1 ms per message, which the worker (not the executor thread) pays after publishing.
-        A failure is an internal error like any other of the message (reported, never
-        fatal)."""
+    def _symmetries(self, job: Job, results: list, p: dict, yield_to_input: bool = False
+                    ) -> list:
+        """Symmetry axes per object (None: report_symmetries off, the pose is gated, or the
+        test yielded), found here on the worker, ~1 ms each: the single object's go into the
+        covariance, before it is published; with instances they go to /diagnostics only and
+        the test runs after the poses are out, in the worker's idle time: with
+        yield_to_input a newer cloud waiting stops it (the rest of this message's objects are
+        counted as symmetry_tests_preempted), so a fresh frame's poses never wait for the
+        previous frame's diagnostics. A failure is an internal error like any other of the
+        message (reported, never fatal)."""
         if not p["report_symmetries"]:
             return [None] * len(results)
-        return [None if self._gated(r, p) else self.estimator.symmetry_axes(r, c)
-                for r, c in zip(results, job.clouds)]
+        axes = []
+        for k, (r, c) in enumerate(zip(results, job.clouds)):
+            if yield_to_input and self._pending is not None:  # one read, no lock: a hint
+                self._count(symmetry_tests_preempted=len(results) - k)
+                return axes + [None] * (len(results) - k)
+            axes.append(None if self._gated(r, p) else self.estimator.symmetry_axes(r, c))
+        return axes
 
     def _record(self, job: Job, results: list, turns: list, axes: list, published: float,
                 track_ms, symmetry_ms) -> None:
@@ -483,20 +492,18 @@ class KeypointNode(Node):
         frame, and they publish no pose anyway."""
         if tracking is None:
             return [-1] * len(results)
-        turns = []
-        for k, (instance, result) in enumerate(zip(job.instances or [None], results)):
-            if self._gated(result, p):
-                turns.append(-1)
-                continue
-            key = (job.header.frame_id, instance)
-            results[k], turn, started, relocked = tracking.track(self.estimator, key,
-                                                                 job.stamp_s, result)
-            with self._lock:
-                tracking.count(key, turn, started, relocked)
-                self.stats["tracks_started"] += started
-                self.stats["tracking_turned"] += turn != 0
-                self.stats["tracking_relocks"] += relocked
-            turns.append(turn)
+        tracked = [k for k, r in enumerate(results) if not self._gated(r, p)]
+        keys = [(job.header.frame_id, (job.instances or [None])[k]) for k in tracked]
+        outs, decisions = tracking.track(self.estimator, keys, job.stamp_s,
+                                         [results[k] for k in tracked])
+        turns = [-1] * len(results)
+        with self._lock:
+            for k, key, out, d in zip(tracked, keys, outs, decisions):
+                results[k], turns[k] = out, d.turn
+                tracking.count(key, d.turn, d.new_track, d.relocked)
+                self.stats["tracks_started"] += d.new_track
+                self.stats["tracking_turned"] += d.turn != 0
+                self.stats["tracking_relocks"] += d.relocked
         return turns
 
     @staticmethod

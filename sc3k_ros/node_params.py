@@ -29,6 +29,8 @@ def _float_range(lo: float, hi: float) -> list:
 _UP_DESCRIPTOR = {"type": ParameterType.PARAMETER_DOUBLE_ARRAY, "dynamic_typing": True}
 
 
+SMOOTHING_DEFAULT = 0.5  # tracking_smoothing: a lag of one frame (docs/RESULTS.md, Streams)
+
 # name -> (default, description, extra descriptor fields, read_only)
 PARAMETERS = {
     "model_path": ("", "sc3k checkpoint (.safetensors); empty = the bundled bathtub model", {},
@@ -80,6 +82,10 @@ PARAMETERS = {
     "tracking_relock_frames": (60, "after lock-in, this many net frames of disagreement make "
                                "the track give in to the raw estimate",
                                {"integer_range": _int_range(1, 100000)}, False),
+    "tracking_smoothing": (SMOOTHING_DEFAULT, "weight of the previous keypoints in each "
+                           "stream's exponential average (damps frame-to-frame jitter; lags a "
+                           "moving object by w / (1 - w) frames); 0 = off",
+                           {"floating_point_range": _float_range(0.0, 0.95)}, False),
     "report_symmetries": (True, "find the observed cloud's 180-degree near-symmetries of each "
                           "published pose (~2 ms per object, on the inference worker): in the "
                           "covariance and /diagnostics", {}, False),
@@ -114,7 +120,8 @@ PARAMETERS = {
 # value describe another decision and are dropped (model_path is read-only; set_reference does
 # not count: tracking works against the checkpoint's own reference).
 TRACK_RESET_PARAMETERS = ("up_axis", "tracking", "tracking_max_gap_sec",
-                          "tracking_lock_in_frames", "tracking_relock_frames")
+                          "tracking_lock_in_frames", "tracking_relock_frames",
+                          "tracking_smoothing")
 
 
 def up_from_parameter(value) -> tuple | None:

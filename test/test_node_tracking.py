@@ -79,7 +79,8 @@ def _run_stream(live, views, frame_id) -> tuple[dict, int, list]:
 def test_turntable_stream_tracked_holds_the_frame_raw_flips(live, bathtub_records):
     """Two real bathtubs turning 1 degree per frame, whole noisy resampled views (as in
     test_tracking at core level, where the raw estimate flips on 15 and 21 of these frames).
-    Tracked: no flip after lock-in, p95 frame-to-frame jump <= 10 degrees, one track through
+    Tracked (default smoothing): no flip after lock-in, p95 frame-to-frame jump <= 5 degrees
+    (the issue's target), one track through
     the whole stream that really turned frames back. Untracked: the flips are there."""
     node, inbox = live
     frames, raw_flips = 60, 0
@@ -95,9 +96,9 @@ def test_turntable_stream_tracked_holds_the_frame_raw_flips(live, bathtub_record
             assert min(n_tracked, n_raw) >= 0.9 * frames, (n_tracked, n_raw)
             assert tracked["frames_evaluated"] >= 0.9 * (frames - LOCK_IN) - 1
             assert tracked["flips"] == 0, tracked
-            # The issue's target is 5 degrees; the shipped model's resampling jitter measures
-            # 4-6 (docs/PERFORMANCE.md, turntable). 10 still catches any flip or lost track.
-            assert tracked["jump_p95_deg"] <= 10.0, tracked
+            # Unsmoothed the jitter of fresh noisy views measures 4-6 degrees; the default
+            # tracking_smoothing 0.5 brings it to ~2.5 (docs/RESULTS.md, Streams).
+            assert tracked["jump_p95_deg"] <= 5.0, tracked
             label = f"track_turntable{i}"
             assert int(d[f"{label}_tracks"]) == 1 and int(d[f"{label}_frames"]) == n_tracked
             assert int(d[f"{label}_turned"]) > 0  # the tracker, not luck, held the frame

@@ -68,11 +68,11 @@ def est():
     return KeypointEstimator(device="cpu")
 
 
-def _stream(est, cloud, partial, frames, tracked, inject=()):
+def _stream(est, cloud, partial, frames, tracked, inject=(), smoothing=0.0):
     """A turntable stream through the estimator (and the tracker); frames in `inject` get
     their raw estimate flipped by a 180-degree turn about the object's up axis, the error a
     near-symmetric object gets under resampling."""
-    tracker = PoseTracker()
+    tracker = PoseTracker(smoothing=smoothing)
     rotations, truths = [], []
     views = turntable_views(cloud, frames, partial, np.random.default_rng(1))
     for k, (view, truth) in enumerate(views):
@@ -96,6 +96,37 @@ def test_turntable_whole_clouds_hold_their_frame_when_tracked(est, bathtub_recor
         assert raw["flips"] > 0  # untracked, the injected flips do show
         assert tracked["flips"] == 0
         assert tracked["jump_p95_deg"] <= 5.0 and tracked["median_error_deg"] < 5.0
+
+
+def test_smoothing_averages_small_changes_and_restarts_beyond_the_gate():
+    tracker = PoseTracker(smoothing=0.5, smoothing_gate=0.1)
+    kp = np.zeros((4, 3))
+    tracker.update("a", 0.0, np.eye(3))
+    assert tracker.smooth("a", kp) is kp  # first frame: as it comes
+    tracker.update("a", 0.1, np.eye(3))
+    np.testing.assert_allclose(tracker.smooth("a", kp + 0.02), kp + 0.01)  # half way
+    tracker.update("a", 0.2, np.eye(3))
+    far = kp + 1.0  # a real move (or a relock): taken as it comes, the average restarts
+    assert tracker.smooth("a", far) is far
+    tracker.update("a", 0.3, np.eye(3))
+    np.testing.assert_allclose(tracker.smooth("a", far + 0.04), far + 0.02)
+    off = PoseTracker()  # smoothing 0: never averaged
+    off.update("b", 0.0, np.eye(3))
+    off.update("b", 0.1, np.eye(3))
+    moved = kp + 0.02
+    assert off.smooth("b", moved) is moved
+
+
+def test_smoothing_damps_the_jitter_of_a_real_partial_stream(est, bathtub_records):
+    """A real bathtub's fresh noisy partial views: with smoothing the frame-to-frame jumps
+    shrink, the track still never flips and the error stays small (the lag of a 1 degree per
+    frame turntable)."""
+    cloud = bathtub_records[0].points
+    plain = _stream(est, cloud, True, 60, tracked=True)
+    smooth = _stream(est, cloud, True, 60, tracked=True, smoothing=0.5)
+    assert smooth["jump_p95_deg"] < 0.8 * plain["jump_p95_deg"]
+    assert smooth["flips"] == plain["flips"] == 0
+    assert smooth["median_error_deg"] < plain["median_error_deg"] + 2.0
 
 
 def test_turned_estimate_is_the_exact_turn_about_the_object_origin(est, bathtub_records):
