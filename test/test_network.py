@@ -101,15 +101,20 @@ def _inputs(gen, b=3, n=512):
     return x / x.norm(dim=2).amax(1)[:, None, None]
 
 
+def _model_and_inputs(path, seed: int):
+    """The bundled model in eval mode, unit-sphere clouds (3, 512, 3) and frame-scorer
+    candidate clouds (2, 24, 256, 3)."""
+    gen = torch.Generator().manual_seed(seed)
+    x = _inputs(gen)
+    return _bundled_model(path), x, torch.randn(2, 24, 256, 3, generator=gen) * 0.5
+
+
 def test_inference_rewrites_give_the_plain_layers_values(bundled_model_path):
     """In inference the folded bias and ReLU of the last layer follow the max over the points,
     and FastNet's global feature is a per-cloud bias (network.max_pool_block, FastNet.forward):
     the bundled model's logits and frame scores equal the plain layer-by-layer computation
     (which autograd mode runs) to float32 rounding."""
-    model = _bundled_model(bundled_model_path)
-    gen = torch.Generator().manual_seed(0)
-    x = _inputs(gen)
-    cands = torch.randn(2, 24, 256, 3, generator=gen) * 0.5
+    model, x, cands = _model_and_inputs(bundled_model_path, 0)
     with torch.inference_mode():
         fast_logits, fast_scores = model.network(x), model.canonicalizer.frame_head(cands)
     with torch.enable_grad():
@@ -138,10 +143,7 @@ def test_folded_weights_follow_a_weight_change(bundled_model_path):
 def test_bfloat16_matmuls_stay_close_to_float32(bundled_model_path):
     """reduced_precision (model.set_compute_dtype): float32 out, within bfloat16's rounding
     of the float32 logits; the frame scorer ranks candidates nearly alike."""
-    model = _bundled_model(bundled_model_path)
-    gen = torch.Generator().manual_seed(3)
-    x = _inputs(gen)
-    cands = torch.randn(2, 24, 256, 3, generator=gen) * 0.5
+    model, x, cands = _model_and_inputs(bundled_model_path, 3)
     with torch.inference_mode():
         ref_logits, ref_scores = model.network(x), model.canonicalizer.frame_head(cands)
         model.set_compute_dtype(torch.bfloat16)
