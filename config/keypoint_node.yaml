@@ -23,7 +23,7 @@
     tracking: true            # keep each stream's (frame_id + instance) front/back consistent
     tracking_max_gap_sec: 1.0       # a longer gap between two clouds starts a new track
     tracking_lock_in_frames: 15     # a new track follows the raw majority this long
-    tracking_relock_frames: 60      # then this many net disagreeing frames to give in
+    tracking_relock_frames: 240     # then this many net disagreeing frames to give in
     tracking_smoothing: 0.5         # weight of the previous keypoints (damps jitter, lags a
                                     # moving object by w / (1 - w) frames); 0: off
     report_symmetries: true   # near-symmetry axes: pose_with_covariance + /diagnostics

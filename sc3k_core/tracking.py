@@ -71,7 +71,7 @@ class PoseTracker:
     max_gap_s: float = 1.0
     lock_in_frames: int = 15
     lock_in_evidence: float = 2.0
-    relock_evidence: float = 60.0
+    relock_evidence: float = 240.0
     evidence_floor: float = 10.0
     max_jump: float = 0.5
     smoothing: float = 0.0

@@ -79,7 +79,7 @@ PARAMETERS = {
     "tracking_lock_in_frames": (15, "a new track follows the majority of the raw estimates "
                                 "for this many frames", {"integer_range": _int_range(0, 10000)},
                                 False),
-    "tracking_relock_frames": (60, "after lock-in, this many net frames of disagreement make "
+    "tracking_relock_frames": (240, "after lock-in, this many net frames of disagreement make "
                                "the track give in to the raw estimate",
                                {"integer_range": _int_range(1, 100000)}, False),
     "tracking_smoothing": (SMOOTHING_DEFAULT, "weight of the previous keypoints in each "
