@@ -184,6 +184,17 @@ def output_types() -> dict:
             "pose_with_covariance": PoseWithCovarianceStamped}
 
 
+def collector(key_of, store: dict, arrived: dict):
+    """A subscription callback that keeps each message in store[key_of(msg.header)] and its
+    arrival time (perf_counter) in arrived under the same key. The time is taken first, so a
+    latency never includes this callback's own work."""
+    def on_message(msg):
+        now = time.perf_counter()
+        key = key_of(msg.header)
+        store[key], arrived[key] = msg, now
+    return on_message
+
+
 class Client:
     """An rclpy node that publishes clouds on `cloud_in` and collects the node's outputs by
     the input's frame_id (`keypoints`, `poses` (PoseStamped), `pose_arrays`, `diagnostics`)."""
@@ -206,7 +217,8 @@ class Client:
         self.poses: dict = {}          # PoseStamped on `pose`
         self.pose_arrays: dict = {}    # PoseArray on `poses`
         self.inbox = {"keypoints": self.keypoints, "pose": self.poses, "poses": self.pose_arrays}
-        self.arrivals: dict[str, dict[str, float]] = {}  # frame_id -> topic -> perf_counter
+        # topic -> frame_id -> perf_counter at arrival
+        self.arrivals: dict[str, dict[str, float]] = {t: {} for t in self.inbox}
         # /diagnostics is one topic for every node: only those with this node's status are
         # kept and counted, so "a fresh message" means one of this node's.
         self.diagnostics: deque = deque(maxlen=diagnostics_kept)
@@ -216,24 +228,14 @@ class Client:
         self._frames = count()
         types = output_types()
         for topic in ("keypoints", "pose", "poses"):
-            self.node.create_subscription(types[topic], topic, self._collector(topic), 100)
+            self.node.create_subscription(types[topic], topic, collector(
+                lambda header: header.frame_id, self.inbox[topic], self.arrivals[topic]), 100)
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 50)
         if reliable_input:
             qos = QoSProfile(depth=depth or 1000, reliability=QoSReliabilityPolicy.RELIABLE)
         else:
             qos = qos_profile_sensor_data
         self.pub = self.node.create_publisher(PointCloud2, "cloud_in", qos)
-
-    def _collector(self, topic: str):
-        store = self.inbox[topic]
-
-        def on_message(msg):
-            # Arrival time first: the latency must not include this callback's own work.
-            now = time.perf_counter()
-            frame = msg.header.frame_id
-            store[frame] = msg
-            self.arrivals.setdefault(frame, {})[topic] = now
-        return on_message
 
     def _on_diagnostics(self, msg) -> None:
         if any(s.name.startswith(self.node_name + ":") for s in msg.status):
@@ -294,13 +296,11 @@ class Client:
 
     def forget(self, frame: str) -> None:
         """Drop what is stored for frame (long runs would otherwise keep every answer)."""
-        for store in self.inbox.values():
+        for store in (*self.inbox.values(), *self.arrivals.values()):
             store.pop(frame, None)
-        self.arrivals.pop(frame, None)
 
     def _answered(self, frame: str, need) -> bool:
-        got = self.arrivals.get(frame, {})
-        return all(topic in got for topic in need)
+        return all(frame in self.arrivals[topic] for topic in need)
 
     def exchange(self, msg, need=("keypoints", "pose"), timeout: float = 30.0,
                  resend_every: float | None = None) -> Answer | None:
@@ -318,9 +318,8 @@ class Client:
             if resend_every is not None:
                 wait = min(wait, resend_every)
             if self.wait_for(lambda: self._answered(frame, need), wait):
-                got = self.arrivals[frame]
                 return Answer({t: self.inbox[t][frame] for t in need},
-                              max(got[t] for t in need) - sent)
+                              max(self.arrivals[t][frame] for t in need) - sent)
             if resend_every is None or time.monotonic() >= deadline:
                 return None
 
@@ -357,9 +356,9 @@ class Client:
             last = msgs[-1].header.frame_id
             self.wait_for(lambda: self._answered(last, (need,)), drain_timeout)
         for frame in res.sent_at:
-            if need in self.arrivals.get(frame, {}):
+            if frame in self.arrivals[need]:
                 res.answers[frame] = self.inbox[need][frame]
-                res.arrived_at[frame] = self.arrivals[frame][need]
+                res.arrived_at[frame] = self.arrivals[need][frame]
             self.forget(frame)
         return res
 
@@ -457,20 +456,12 @@ class StampedInbox:
         self.arrived: dict = {t: {} for t in topics}  # topic -> key -> perf_counter
         self.sent_at: dict = {}  # key -> perf_counter at publish (stream_stamped)
         for topic in topics:
-            client.node.create_subscription(types[topic], topic, self._collector(topic), 100)
+            client.node.create_subscription(types[topic], topic, collector(
+                self.key, self.messages[topic], self.arrived[topic]), 100)
 
     @staticmethod
     def key(header) -> tuple:
         return header.frame_id, header.stamp.sec, header.stamp.nanosec
-
-    def _collector(self, topic: str):
-        store, arrived = self.messages[topic], self.arrived[topic]
-
-        def on_message(msg):
-            now = time.perf_counter()  # first: the latency must not include this callback
-            key = self.key(msg.header)
-            store[key], arrived[key] = msg, now
-        return on_message
 
     def get(self, topic: str, header):
         """The message on `topic` answering the cloud with this header, or None."""
