@@ -22,10 +22,14 @@ def _fold_bn(conv: nn.Conv1d, bn: nn.BatchNorm1d) -> tuple[torch.Tensor, torch.T
     """Weight (out, in) and bias (out,) of conv followed by bn with its running statistics.
 
     Without autograd (inference) the pair is kept on the conv and reused until any of the
-    tensors it comes from changes (a load_state_dict, an optimiser step, a move to another
-    device: their version counters and storage say so)."""
+    tensors it comes from changes (a load_state_dict, an optimiser step, a train-mode
+    forward, a move to another device: their version counters and storage say so). Not
+    seen: writes that bypass the version counters (`.data` edits, fused optimisers); after
+    those, delete the convs' `_folded` attributes."""
+    # num_batches_tracked: a train-mode forward updates the running statistics inside the
+    # kernel without bumping their version counters, but it does bump this counter.
     sources = [t for t in (conv.weight, conv.bias, bn.weight, bn.bias, bn.running_mean,
-                           bn.running_var) if t is not None]
+                           bn.running_var, bn.num_batches_tracked) if t is not None]
     # Inference tensors (a model built under inference_mode) keep no version counter: no cache.
     cacheable = not torch.is_grad_enabled() and not any(t.is_inference() for t in sources)
     key = tuple((t.data_ptr(), t._version) for t in sources) + (bn.eps,) if cacheable else None

@@ -104,8 +104,8 @@ class PoseTracker:
         limit = self.lock_in_evidence if track.frames < self.lock_in_frames \
             else self.relock_evidence
         relocked = disagrees and track.evidence >= limit
-        if relocked:
-            best, track.evidence = 0, 0.0
+        if relocked:  # the raw estimate's frame from here: the smoothing restarts too
+            best, track.evidence, track.keypoints = 0, 0.0, None
         jump = float(angles[best])
         track.R, track.stamp, track.frames = hyps[best].copy(), stamp, track.frames + 1
         track.position = pos

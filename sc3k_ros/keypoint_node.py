@@ -386,8 +386,11 @@ class KeypointNode(Node):
             job, results = self._estimate(job, p)
             if results is None:
                 return  # rejected: every result of a single-object message was non-finite
+            # The gate decides once, on the raw estimates: tracking's smoothing and a taught
+            # reference refit the pose (another residual), and must not flip the decision.
+            gated = [self._gated(r, p) for r in results]
             t0 = time.perf_counter()
-            turns = self._track(tracking, job, results, p)
+            turns = self._track(tracking, job, results, gated)
             track_ms = 1e3 * (time.perf_counter() - t0) if tracking is not None else None
             if take_reference and results:
                 # After tracking: the published (possibly turned) keypoints are taught, so the
@@ -399,15 +402,15 @@ class KeypointNode(Node):
             # published. With instances they only reach /diagnostics, so the poses go out
             # first and the test (~1 ms per object) runs after them, off the pose latency.
             t1 = time.perf_counter()
-            axes = self._symmetries(job, results, p) if single else None
+            axes = self._symmetries(job, results, gated, p) if single else None
             symmetry_s = time.perf_counter() - t1
             if single:
-                self._publish_single(job.header, results[0], axes[0], p)
+                self._publish_single(job.header, results[0], gated[0], axes[0], p)
             else:
-                self._publish_instances(job.header, job.instances, results, p)
+                self._publish_instances(job.header, job.instances, results, gated, p)
             published = time.perf_counter()
             if not single:
-                axes = self._symmetries(job, results, p, yield_to_input=True)
+                axes = self._symmetries_after_publishing(job, results, gated, p)
                 symmetry_s = time.perf_counter() - published
             self._record(job, results, turns, axes, published, track_ms,
                          1e3 * symmetry_s if any(a is not None for a in axes) else None)
@@ -445,8 +448,20 @@ class KeypointNode(Node):
         self.get_logger().info("pose reference set from the current cloud")
         return [r._replace(pose=self.estimator.pose_for(r)) for r in results]
 
-    def _symmetries(self, job: Job, results: list, p: dict, yield_to_input: bool = False
-                    ) -> list:
+    def _symmetries_after_publishing(self, job: Job, results: list, gated: list,
+                                     p: dict) -> list:
+        """_symmetries for a multi-object message whose poses are out: a failure now costs
+        only the axes (counted as an error and warned, the message stays processed)."""
+        try:
+            return self._symmetries(job, results, gated, p, yield_to_input=True)
+        except Exception as exc:
+            self._count(errors=1)
+            self._warn_throttled(f"symmetry test failed after publishing: "
+                                 f"{type(exc).__name__}: {exc}")
+            return [None] * len(results)
+
+    def _symmetries(self, job: Job, results: list, gated: list, p: dict,
+                    yield_to_input: bool = False) -> list:
         """Symmetry axes per object (None: report_symmetries off, the pose is gated, or the
         test yielded), found here on the worker, ~1 ms each: the single object's go into the
         covariance, before it is published; with instances they go to /diagnostics only and
@@ -460,9 +475,9 @@ class KeypointNode(Node):
         axes = []
         for k, (r, c) in enumerate(zip(results, job.clouds)):
             if yield_to_input and self._pending is not None:  # one read, no lock: a hint
-                self._count(symmetry_tests_preempted=len(results) - k)
+                self._count(symmetry_tests_preempted=gated[k:].count(False))
                 return axes + [None] * (len(results) - k)
-            axes.append(None if self._gated(r, p) else self.estimator.symmetry_axes(r, c))
+            axes.append(None if gated[k] else self.estimator.symmetry_axes(r, c))
         return axes
 
     def _record(self, job: Job, results: list, turns: list, axes: list, published: float,
@@ -485,14 +500,14 @@ class KeypointNode(Node):
             self._last_objects, self._last_header = reports, job.header
 
     def _track(self, tracking: TrackingState | None, job: Job, results: list,
-               p: dict) -> list[int]:
+               gated: list) -> list[int]:
         """Run each object's estimate through its stream's track (key: frame_id + instance),
         replacing it in `results` by the hypothesis kept. -> the turn applied per object (-1:
         not tracked). Gated estimates stay out: a poor alignment is no evidence about the
         frame, and they publish no pose anyway."""
         if tracking is None:
             return [-1] * len(results)
-        tracked = [k for k, r in enumerate(results) if not self._gated(r, p)]
+        tracked = [k for k, g in enumerate(gated) if not g]
         keys = [(job.header.frame_id, (job.instances or [None])[k]) for k in tracked]
         outs, decisions = tracking.track(self.estimator, keys, job.stamp_s,
                                          [results[k] for k in tracked])
@@ -513,11 +528,11 @@ class KeypointNode(Node):
         gate = p["max_pose_residual"]
         return gate > 0 and result.pose.residual > gate
 
-    def _publish_single(self, header, result, axes, p: dict) -> None:
+    def _publish_single(self, header, result, gated: bool, axes, p: dict) -> None:
         """The single-object contract: keypoints (x, y, z, id), pose and pose_with_covariance
         unless gated, markers."""
         self.pub_keypoints.publish(keypoints_to_cloud(result.keypoints, header))
-        if self._gated(result, p):
+        if gated:
             self._count(pose_gated=1)
         else:
             R, t = result.pose.R, result.pose.t
@@ -531,12 +546,13 @@ class KeypointNode(Node):
             self.pub_markers.publish(keypoints_to_markers(result.keypoints, header,
                                                           p["marker_diameter"]))
 
-    def _publish_instances(self, header, instances: list, results: list, p: dict) -> None:
+    def _publish_instances(self, header, instances: list, results: list, gated: list,
+                           p: dict) -> None:
         """Multi-object: keypoints with an instance field and a PoseArray, both in ascending
         instance id, so poses[i] belongs to the i-th instance of the keypoint cloud. A gated
         instance is left out of every output (so that pairing holds); an empty message (all
         instances skipped) still publishes empty outputs: downstream sees the frame."""
-        kept = [(i, r) for i, r in zip(instances, results) if not self._gated(r, p)]
+        kept = [(i, r) for i, r, g in zip(instances, results, gated) if not g]
         self._count(pose_gated=len(results) - len(kept))
         ids = [i for i, _ in kept]
         kp = np.array([r.keypoints for _, r in kept]) if kept else np.zeros((0, 0, 3))

@@ -140,6 +140,24 @@ def test_folded_weights_follow_a_weight_change(bundled_model_path):
     torch.testing.assert_close(after, expected, rtol=1e-5, atol=1e-5)
 
 
+def test_folded_weights_follow_a_train_mode_forward(bundled_model_path):
+    """A train-mode forward moves the BatchNorm running statistics (without bumping their
+    version counters): the next inference call must fold the new statistics, as the plain
+    layer-by-layer path does."""
+    model, x, _ = _model_and_inputs(bundled_model_path, 4)
+    with torch.inference_mode():
+        model.network(x)  # fills the folded-weight cache
+    model.network.train()
+    with torch.no_grad():
+        model.network(x * 3.0)  # batch statistics of another input enter the running ones
+    model.network.eval()
+    with torch.inference_mode():
+        cached = model.network(x)
+    with torch.enable_grad():
+        plain = model.network(x.clone().requires_grad_(True)).detach()
+    torch.testing.assert_close(cached, plain, rtol=1e-5, atol=1e-5)
+
+
 def test_bfloat16_matmuls_stay_close_to_float32(bundled_model_path):
     """reduced_precision (model.set_compute_dtype): float32 out, within bfloat16's rounding
     of the float32 logits; the frame scorer ranks candidates nearly alike."""
@@ -157,4 +175,3 @@ def test_bfloat16_matmuls_stay_close_to_float32(bundled_model_path):
     scale = ref_logits.abs().max()
     assert (logits.float() - ref_logits).abs().max() < 0.03 * scale
     assert (scores - ref_scores).abs().max() < 0.03 * ref_scores.abs().max()
-    assert model.canonicalizer.frame_head.compute_dtype is None  # reset

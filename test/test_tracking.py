@@ -117,6 +117,19 @@ def test_smoothing_averages_small_changes_and_restarts_beyond_the_gate():
     assert off.smooth("b", moved) is moved
 
 
+def test_smoothing_restarts_when_the_track_relocks():
+    """A relock adopts the raw estimate's frame: the keypoint average starts again from the
+    raw keypoints instead of mixing the two layouts."""
+    tracker = PoseTracker(lock_in_frames=0, relock_evidence=3, smoothing=0.5, smoothing_gate=10.0)
+    kp = np.zeros((4, 3))
+    tracker.update("a", 0.0, np.eye(3))
+    tracker.smooth("a", kp)
+    flipped, moved = TURNS[2], kp + 0.5  # within the (wide) gate: only the relock restarts
+    decisions = [tracker.update("a", 0.1 * k, flipped) for k in range(1, 4)]
+    assert [d.relocked for d in decisions] == [False, False, True]
+    assert tracker.smooth("a", moved) is moved
+
+
 def test_smoothing_damps_the_jitter_of_a_real_partial_stream(est, bathtub_records):
     """A real bathtub's fresh noisy partial views: with smoothing the frame-to-frame jumps
     shrink, the track still never flips and the error stays small (the lag of a 1 degree per
