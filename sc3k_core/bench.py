@@ -5,6 +5,8 @@ end-to-end numbers are in sc3k_ros.bench.
 """
 from __future__ import annotations
 
+import dataclasses
+
 import time
 
 import numpy as np
@@ -212,27 +214,43 @@ BATCH_SETTINGS = {"float32": {}, "bfloat16": {"precision": "bfloat16"},
 
 def bench_batch_settings(estimator, clouds: list, repeats: int = 20, blocks: int = 3) -> dict:
     """estimate_many of 1 and of all `clouds` (each (N_i, 3), e.g. ten ~3,000-point objects)
-    under each BATCH_SETTINGS entry, the settings interleaved block by block so a drift of the
-    machine hits all of them alike -> {setting: {"1": summary, "<len>": summary}} (summaries
-    as summarize_repeats: pooled p50 / p95 and each block's p50)."""
+    under each BATCH_SETTINGS entry, all conditions interleaved block by block
+    (measure_blocks) -> {setting: {"1": summary, "<len>": summary}}."""
     saved = estimator.settings
     prepared = [estimator.prepare(c) for c in clouds]
     batches = {"1": prepared[:1], str(len(prepared)): prepared}
-    samples = {s: {b: [] for b in batches} for s in BATCH_SETTINGS}
+    settings = {name: dataclasses.replace(saved, **changes).validate()
+                for name, changes in BATCH_SETTINGS.items()}
+
+    def timed_call(name, batch):
+        def fn():
+            estimator.set_settings(settings[name])  # outside the timing
+            t0 = time.perf_counter()
+            estimator.estimate_many(batch)
+            return time.perf_counter() - t0
+        return fn
+    conditions = {(name, b): timed_call(name, batch) for name in settings
+                  for b, batch in batches.items()}
     try:
-        for _ in range(blocks):
-            for name, changes in BATCH_SETTINGS.items():
-                estimator.set_settings(saved)
-                estimator.configure(**changes)
-                for b, batch in batches.items():
-                    estimator.estimate_many(batch)  # warm-up (allocations, weight casts)
-                    block = []
-                    for _ in range(repeats):
-                        t0 = time.perf_counter()
-                        estimator.estimate_many(batch)
-                        block.append(time.perf_counter() - t0)
-                    samples[name][b].append(block)
+        res = measure_blocks(conditions, repeats, blocks, warmup=1)
     finally:
         estimator.set_settings(saved)
-    return {name: {b: summarize_repeats(blocks_) for b, blocks_ in per.items()}
-            for name, per in samples.items()}
+    return {name: {b: res[(name, b)] for b in batches} for name in settings}
+
+
+def measure_blocks(conditions: dict, count: int, repeats: int, warmup: int) -> dict:
+    """conditions: name -> fn() returning seconds or None (no answer). Every condition is
+    warmed up first, then measured as `repeats` interleaved blocks of `count` (A B C A B C...),
+    so slow drift of the machine shows up as each condition's spread, not as a difference
+    between conditions. -> name -> summarize_repeats(...)."""
+    for fn in conditions.values():
+        for _ in range(warmup):
+            fn()
+    blocks = {name: [] for name in conditions}
+    lost = dict.fromkeys(conditions, 0)
+    for _ in range(repeats):
+        for name, fn in conditions.items():
+            block = [t for _ in range(count) if (t := fn()) is not None]
+            lost[name] += count - len(block)
+            blocks[name].append(block)
+    return {name: summarize_repeats(blocks[name], lost[name]) for name in conditions}

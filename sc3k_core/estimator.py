@@ -261,7 +261,7 @@ class KeypointEstimator:
         whatever reference the caller taught): what tracking and symmetry axes work in."""
         if self.reference.frame == "object":
             return estimate.pose
-        return self._pose_against(estimate, self.checkpoint_reference)
+        return self.poses_for([estimate], self.checkpoint_reference)[0]
 
     def turned(self, estimate: Estimate, turn: np.ndarray) -> Estimate:
         """The estimate turned by `turn` (3, 3), a rotation in the object's frame, about the
@@ -304,22 +304,14 @@ class KeypointEstimator:
         """The pose of an earlier estimate against the current reference (no new inference)."""
         return self.poses_for([estimate])[0]
 
-    def poses_for(self, estimates: list) -> list[Pose]:
-        """pose_for of several estimates, in one batched fit."""
+    def poses_for(self, estimates: list, reference: PoseReference | None = None
+                  ) -> list[Pose]:
+        """pose_for of several estimates, in one batched fit, against `reference` (default:
+        the current one)."""
         norms = [e.normalization for e in estimates]
         local = np.stack([n.apply(e.keypoints).astype(np.float64)
                           for n, e in zip(norms, estimates)])
-        return self._poses(local, norms, self.reference)
-
-    def _pose_against(self, estimate: Estimate, reference: PoseReference) -> Pose:
-        norm = estimate.normalization
-        return self._pose(norm.apply(estimate.keypoints).astype(np.float64), norm, reference)
-
-    @staticmethod
-    def _pose(kp_local: np.ndarray, norm: Normalization, reference: PoseReference) -> Pose:
-        """Similarity Procrustes of the reference onto keypoints kp_local (K, 3), given in the
-        cloud's normalised frame (see _poses)."""
-        return KeypointEstimator._poses(kp_local[None], [norm], reference)[0]
+        return self._poses(local, norms, reference or self.reference)
 
     @staticmethod
     def _poses(kp_local: np.ndarray, norms: list, reference: PoseReference) -> list[Pose]:

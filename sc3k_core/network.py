@@ -82,11 +82,13 @@ def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None,
             x.to(dtype).contiguous(), weight.to(dtype), None if bias is None else bias.to(dtype),
             "relu" if relu else "none", [], "")
     y = F.linear(x, weight, bias)
-    if not relu:
-        return y
-    # Out of place under autograd: in place on the reshaped view makes the backward copy
-    # whole activations (CopySlices), measured +40 % step time.
-    return torch.relu_(y) if not torch.is_grad_enabled() else torch.relu(y)
+    return _relu(y) if relu else y
+
+
+def _relu(x: torch.Tensor) -> torch.Tensor:
+    """ReLU in place in inference, out of place under autograd: in place on a reshaped view
+    makes the backward copy whole activations (CopySlices), measured +40 % step time."""
+    return torch.relu_(x) if not torch.is_grad_enabled() else torch.relu(x)
 
 
 def max_pool_block(block: "PointwiseSequential", x: torch.Tensor) -> torch.Tensor:
@@ -126,7 +128,7 @@ class PointwiseSequential(nn.Sequential):
             elif isinstance(m, nn.BatchNorm1d):  # training: batch statistics over B * N
                 x = m(x.reshape(-1, x.shape[-1])).reshape(x.shape)
             elif isinstance(m, nn.ReLU):
-                x = torch.relu_(x) if not torch.is_grad_enabled() else torch.relu(x)
+                x = _relu(x)
             else:
                 x = m(x)
             i += 1

@@ -53,24 +53,6 @@ def latency(answer) -> float | None:
     return None if answer is None else answer.latency_s
 
 
-def measure_blocks(conditions: dict, count: int, repeats: int, warmup: int) -> dict:
-    """conditions: name -> fn() returning seconds or None (no answer). Every condition is
-    warmed up first, then measured as `repeats` interleaved blocks of `count` (A B C A B C...),
-    so slow drift of the machine shows up as each condition's spread, not as a difference
-    between conditions. -> name -> core.summarize_repeats(...)."""
-    for fn in conditions.values():
-        for _ in range(warmup):
-            fn()
-    blocks = {name: [] for name in conditions}
-    lost = dict.fromkeys(conditions, 0)
-    for _ in range(repeats):
-        for name, fn in conditions.items():
-            block = [t for _ in range(count) if (t := fn()) is not None]
-            lost[name] += count - len(block)
-            blocks[name].append(block)
-    return {name: core.summarize_repeats(blocks[name], lost[name]) for name in conditions}
-
-
 def node_params(args, **extra) -> dict:
     params = {"device": args.device, "publish_markers": False, "diagnostics_period": 0.5}
     if args.threads:
@@ -93,7 +75,7 @@ def bench_node(args, clouds: dict, quick: bool) -> dict:
         c = live.client
         out = {"rss_mb_start": live.process.rss_mb(), "protocol": protocol(args, count)}
         msgs = {name: cloud_message(pts) for name, pts in clouds.items()}
-        out["round_trip"] = measure_blocks(
+        out["round_trip"] = core.measure_blocks(
             {name: (lambda m=m, tag=f"rt_{name}": latency(c.round_trip(m, tag)))
              for name, m in msgs.items()}, count, args.node_repeats, args.warmup)
         size = "2048" if quick else "50000"
@@ -136,7 +118,7 @@ def bench_threads(args, pts: np.ndarray) -> dict:
             lives[str(t)] = LiveNode(node_params(args, threads=t), namespace=f"/thr{t}",
                                      client_name=f"sc3k_bench_thr{t}", depth=1)
         msgs = {t: cloud_message(pts) for t in lives}
-        rts = measure_blocks({t: (lambda lv=lv, m=msgs[t], tag=f"thr{t}":
+        rts = core.measure_blocks({t: (lambda lv=lv, m=msgs[t], tag=f"thr{t}":
                                   latency(lv.client.round_trip(m, tag)))
                               for t, lv in lives.items()},
                              args.repeats, args.node_repeats, args.warmup)
@@ -238,7 +220,7 @@ def bench_multi(args, quick: bool, params: dict | None = None) -> dict:
             return {"skipped": f"keypoint_node published no `poses` (PoseArray) within "
                                f"{args.multi_probe_timeout:.0f} s with instance_field=label: "
                                "this node has no multi-object input yet"}
-        res = measure_blocks(conds, count, args.node_repeats, args.warmup)
+        res = core.measure_blocks(conds, count, args.node_repeats, args.warmup)
     return multi_summary(res, counts, wrong, protocol(args, count), params)
 
 
