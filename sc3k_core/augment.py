@@ -132,11 +132,27 @@ def augment_view(points: np.ndarray, rotation: np.ndarray, rng: np.random.Genera
                  decimate_to: int = 0) -> np.ndarray:
     """One training / evaluation view: (partial) -> (decimate) -> rotate -> noise, resampled
     to exactly num_points. points: (N, 3); rotation: (3, 3). Returns (num_points, 3)."""
-    pts = points
-    if partial:
-        pts = single_view_partial(pts, rng)
-    if decimate_to and decimate_to < len(pts):
-        pts = decimate(pts, decimate_to, "fps", rng)
-    pts = decimate(pts, num_points, "fps", rng) if len(pts) != num_points else pts
+    pts = single_view_partial(points, rng) if partial else points
+    pts = _resampled(pts, num_points, decimate_to, rng)
     pts = (pts.astype(np.float64) @ rotation.T).astype(np.float32)
     return add_noise(pts, noise_sigma, rng)
+
+
+def table_training_view(points: np.ndarray, rng: np.random.Generator, num_points: int,
+                        noise_sigma: float = 0.0, decimate_to: int = 0, up_axis: int = 1
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """A training view as the deployment's camera sees it: table_view's partial view of the
+    upright object (N, 3) -> (decimate) -> noise, resampled to num_points. Returns (view
+    (num_points, 3), R (3, 3)) with view ~ points @ R.T (R: the yaw and the camera, drawn
+    here)."""
+    view, R = table_view(points, rng, up_axis, partial=True)
+    return add_noise(_resampled(view, num_points, decimate_to, rng), noise_sigma, rng), R
+
+
+def _resampled(pts: np.ndarray, num_points: int, decimate_to: int, rng: np.random.Generator
+               ) -> np.ndarray:
+    """Optionally decimated to decimate_to points, then to exactly num_points (FPS, or even
+    padding when fewer)."""
+    if decimate_to and decimate_to < len(pts):
+        pts = decimate(pts, decimate_to, "fps", rng)
+    return decimate(pts, num_points, "fps", rng) if len(pts) != num_points else pts

@@ -60,6 +60,9 @@ class AugmentConfig:
     # Train on what the node sees: half the views single-view partial clouds, some decimated
     # (docs/RESULTS.md: the recipe and its measurement).
     partial_prob: float = 0.5
+    # Share of the views drawn by the `table` deployment protocol instead (upright object, a
+    # camera 15-75 degrees above the horizon, partial): what a robot's camera sees.
+    table_prob: float = 0.25
     decimate_prob: float = 0.2
     # Share of training batches whose canonicaliser is given the true up direction, so the
     # frame scorer also learns to rate the yaw-only candidates of the gravity prior.

@@ -46,6 +46,9 @@ PROTOCOLS = ("none", "upright", "so3", "table")
 # knows; under `so3` the object's own up is not gravity, so a prior there would be a leak.
 UP_PROTOCOLS = ("none", "upright", "table")
 CONFIDENCE_THRESHOLD = 0.5  # a view whose frame confidence is below this is marked ambiguous
+# Also reported per condition ("marking_sweep"): how many flips each confidence threshold
+# would mark, and at what share of the pairs; a pick task chooses its threshold from it.
+MARKING_SWEEP = (0.5, 0.6, 0.7, 0.8, 0.9)
 BATCH = 32  # views per batched forward
 # A model whose keypoints collapsed must never read as a perfect one (ME 0, pose error 0):
 # below these the condition is flagged. Object radius is 1; a bathtub's keypoints sit ~1 apart.
@@ -269,7 +272,9 @@ def run_condition(est: KeypointEstimator, objects: list[EvalObject], cond: Condi
                 "points_per_view_mean": float(np.mean([len(v) for v in views])),
                 **view_marking(answers, confidence_threshold)})
     if n_views > 1:
-        out.update(pair_metrics(kp, R, objects, marked.reshape(n_obj, n_views)))
+        sweep = {th: ambiguous_views(answers, th).reshape(n_obj, n_views)
+                 for th in MARKING_SWEEP}
+        out.update(pair_metrics(kp, R, objects, marked.reshape(n_obj, n_views), sweep))
     out.update(degeneracy(back, out))
     return out
 
@@ -310,10 +315,11 @@ def surface_metrics(back: np.ndarray, objects: list[EvalObject]) -> dict:
 
 
 def pair_metrics(kp: np.ndarray, R: np.ndarray, objects: list[EvalObject],
-                 marked: np.ndarray | None = None) -> dict:
+                 marked: np.ndarray | None = None, sweep: dict | None = None) -> dict:
     """ME and pose error over all view pairs of each object, strict and modulo the object's
     self-symmetries; with marked (O, V) bool (ambiguous_views) also how many strict flips fall
-    on a marked pair. kp: (O, V, K, 3) in the view frames; R: (O, V, 3, 3)."""
+    on a marked pair, and with sweep (threshold -> (O, V) bool) the same per confidence
+    threshold ("marking_sweep"). kp: (O, V, K, 3) in the view frames; R: (O, V, 3, 3)."""
     pairs = list(itertools.combinations(range(kp.shape[1]), 2))
     a_idx, b_idx = (list(t) for t in zip(*pairs))
     K = kp.shape[2]
@@ -329,6 +335,9 @@ def pair_metrics(kp: np.ndarray, R: np.ndarray, objects: list[EvalObject],
     if marked is not None:
         out.update(metrics.flip_marking(strict, marked[:, a_idx].reshape(-1),
                                         marked[:, b_idx].reshape(-1)))
+    if sweep:
+        out["marking_sweep"] = {f"{th:g}": metrics.flip_marking(
+            strict, m[:, a_idx].reshape(-1), m[:, b_idx].reshape(-1)) for th, m in sweep.items()}
     out.update(metrics.pose_error_summary(metrics.sym_pose_errors_deg(ka, kb, Ra, Rb, turns),
                                           "_sym"))
     out["pairs"] = len(ka)

@@ -26,7 +26,7 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, RandomSampler
 from tqdm import tqdm
 
-from .augment import augment_view
+from .augment import augment_view, table_training_view
 from .canonical import CanonicalizerError
 from .checkpoint import CheckpointError
 from .config import Config
@@ -82,13 +82,16 @@ class RotationPairs(Dataset):
         rng = np.random.default_rng([self.seed, self.epoch, i])
         R = random_rotations(2, a.rotation, rng, a.up_axis, a.elevation_deg)
         views = []
-        for r in R:
-            noisy = rng.random() < a.noise_prob
-            views.append(augment_view(
-                self.clouds[i], r, rng, self.cfg.model.num_points,
-                noise_sigma=a.noise_sigma if noisy else 0.0,
-                partial=rng.random() < a.partial_prob,
-                decimate_to=self._decimation_target(rng)))
+        for k in range(2):
+            noise = a.noise_sigma if rng.random() < a.noise_prob else 0.0
+            if rng.random() < a.table_prob:  # the view draws its own rotation
+                view, R[k] = table_training_view(self.clouds[i], rng, self.cfg.model.num_points,
+                                                 noise, self._decimation_target(rng), a.up_axis)
+            else:
+                view = augment_view(self.clouds[i], R[k], rng, self.cfg.model.num_points,
+                                    noise_sigma=noise, partial=rng.random() < a.partial_prob,
+                                    decimate_to=self._decimation_target(rng))
+            views.append(view)
         J = small_rotations(2, a.canon_jitter_deg if self.jitter else 0.0, rng)
         f = lambda x: torch.as_tensor(np.asarray(x, np.float32))  # noqa: E731
         return f(views[0]), f(views[1]), f(R[0]), f(R[1]), f(J[0]), f(J[1])

@@ -83,3 +83,20 @@ def test_any_view_and_random_subset(tub):
     assert sub.shape == (500, 3) and len(np.unique(sub, axis=0)) == 500 and _rows_of(sub, tub)
     assert augment.random_subset(tub, 0, rng) is tub
     assert augment.random_subset(tub[:100], 500, rng).shape == (100, 3)
+
+
+def test_table_training_view_is_the_table_protocol_resampled(tub):
+    rng = np.random.default_rng(3)
+    for decimate_to in (0, 300):
+        view, R = augment.table_training_view(tub, rng, 2048, noise_sigma=0.0,
+                                              decimate_to=decimate_to)
+        assert view.shape == (2048, 3) and _is_rotation(R)
+        assert _rows_of(view @ R, tub)  # view ~ points @ R.T, as the losses assume
+        unique = len(np.unique(view, axis=0))
+        assert unique < 0.8 * len(tub)  # a partial view, padded back to 2048 points
+        assert unique <= 300 if decimate_to else unique > 300
+        # the object stands upright: its up seen from 15-75 degrees above the horizon
+        assert np.sin(np.radians(15)) - 1e-9 <= -R[2, 1] <= np.sin(np.radians(75)) + 1e-9
+    noisy, R = augment.table_training_view(tub, np.random.default_rng(4), 2048, noise_sigma=0.01)
+    d = cKDTree(tub @ R.T).query(noisy)[0]
+    assert 0.005 < np.median(d) < 0.03  # sigma 0.01 per coordinate: ~0.015 off the surface

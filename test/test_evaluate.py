@@ -156,6 +156,17 @@ def test_flip_marking_matches_the_views_own_marks(est, objects):
     assert r["pairs_marked_pct"] >= r["marked_pct"] - 1e-9
     assert r["confidence_median"] == pytest.approx(np.median(answers.confidence))
     assert 0 < r["confidence_median"] <= 1
+    # the threshold sweep: each entry is the same bookkeeping at its own threshold
+    sweep = r["marking_sweep"]
+    assert sorted(float(t) for t in sweep) == list(ev.MARKING_SWEEP)
+    for th in ev.MARKING_SWEEP:
+        m = ev.ambiguous_views(answers, th).reshape(len(objects), n_views)
+        either = [bool(m[o, a] or m[o, b]) for o in range(len(objects))
+                  for a, b in ((0, 1), (0, 2), (1, 2))]
+        assert sweep[f"{th:g}"]["pairs_marked_pct"] == pytest.approx(100.0 * np.mean(either))
+        assert sweep[f"{th:g}"]["flips"] == flips
+    marked_shares = [sweep[f"{th:g}"]["pairs_marked_pct"] for th in ev.MARKING_SWEEP]
+    assert marked_shares == sorted(marked_shares)  # a higher threshold marks more
 
 
 def test_eval_command_writes_numbers_tables_and_pictures(tmp_path):
