@@ -162,10 +162,12 @@ class EvalObject(NamedTuple):
 
 def prepare_objects(records: list[CloudRecord], seed: int = 0) -> list[EvalObject]:
     """Records (raw points, any frame) -> EvalObjects: normalised by preprocess.prepare_cloud,
-    the same normalisation the estimator applies."""
-    rng = np.random.default_rng(seed)
+    the same normalisation the estimator applies. Each object's symmetry test draws from its
+    own stream (seed, name), so an object's symmetries do not depend on which others are
+    evaluated (--limit)."""
     out = []
     for rec in records:
+        rng = condition_seed(seed, rec.name)
         prepared = prepare_cloud(rec.points)
         norm = prepared.normalization
         has_ann = rec.keypoints is not None and len(rec.keypoints) > 0

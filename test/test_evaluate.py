@@ -10,7 +10,7 @@ import torch
 
 from conftest import KEYPOINTNET, ROOT
 from sc3k_core import evaluate as ev
-from sc3k_core import metrics
+from sc3k_core import metrics, symmetry
 from sc3k_core.augment import dense_resample
 from sc3k_core.estimator import KeypointEstimator
 from sc3k_core.geometry import random_rotations
@@ -31,6 +31,22 @@ def est(bundled_model_path):
 @pytest.fixture(scope="module")
 def objects(bathtub_records):
     return ev.prepare_objects(bathtub_records[:4])
+
+
+def test_an_objects_symmetries_do_not_depend_on_the_others(bathtub_records, objects):
+    """The symmetry test of each object draws from its own random stream: the same turns
+    whether it is evaluated with the others (--limit 4) or after a shorter list."""
+    later = ev.prepare_objects(bathtub_records[2:4])
+    for a, b in zip(objects[2:], later):
+        assert a.name == b.name and a.turns.shape == b.turns.shape
+        np.testing.assert_array_equal(a.turns, b.turns)
+    assert sum(len(o.turns) for o in objects) > 0  # the test compares some symmetries
+    # the stream is (seed, name): the ratios, not only the turns they select, are the same
+    for o in objects:
+        mine = symmetry.turn_ratios(o.cloud, symmetry.AXIS_TURNS, ev.condition_seed(0, o.name))
+        np.testing.assert_array_equal(symmetry.self_symmetries(
+            o.cloud, rng=ev.condition_seed(0, o.name)), o.turns)
+        assert (mine <= symmetry.DEFAULT_RATIO).sum() == len(o.turns)
 
 
 def test_evaluation_keypoints_are_the_nodes_answer(est, objects):
