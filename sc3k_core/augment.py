@@ -151,8 +151,8 @@ def table_training_view(points: np.ndarray, rng: np.random.Generator, num_points
 
 def _resampled(pts: np.ndarray, num_points: int, decimate_to: int, rng: np.random.Generator
                ) -> np.ndarray:
-    """Optionally decimated to decimate_to points, then to exactly num_points (FPS, or even
-    padding when fewer)."""
+    """Optionally decimated to decimate_to points, then to exactly num_points (FPS, or padded
+    by repeats when fewer)."""
     if decimate_to and decimate_to < len(pts):
         pts = decimate(pts, decimate_to, "fps", rng)
     return decimate(pts, num_points, "fps", rng) if len(pts) != num_points else pts

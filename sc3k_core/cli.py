@@ -50,6 +50,7 @@ def _train(argv) -> int:
 
 
 def _eval_parser() -> argparse.ArgumentParser:
+    from .evaluate import CONFIDENCE_THRESHOLD
     ap = argparse.ArgumentParser(prog="sc3k-eval", description="Evaluate a checkpoint. Every "
                                  "condition runs the node's own pipeline (estimator defaults).")
     ap.add_argument("--model", default=None, help="checkpoint (default: bundled model)")
@@ -68,8 +69,9 @@ def _eval_parser() -> argparse.ArgumentParser:
                     "[_n<sigma>][_p<points>][_r<points>][_up] (e.g. table_partial_n0.005; _up: "
                     "the estimator gets each view's true up, none/upright/table only) or "
                     "'deployment' (the issue-10 target rows)")
-    ap.add_argument("--confidence-threshold", type=float, default=0.5, help="a view whose "
-                    "frame confidence is below this counts as marked ambiguous (flips marked %%)")
+    ap.add_argument("--confidence-threshold", type=float, default=CONFIDENCE_THRESHOLD,
+                    help="a view whose frame confidence is below this counts as marked "
+                    "ambiguous (flips marked %%; default chosen on the val split)")
     cond = ap.add_argument_group("one condition by flags (added to --conditions)")
     cond.add_argument("--protocol", choices=["none", "upright", "so3", "table"])
     cond.add_argument("--partial", action="store_true", help="single view, hidden points removed")

@@ -61,8 +61,9 @@ class AugmentConfig:
     # (docs/RESULTS.md: the recipe and its measurement).
     partial_prob: float = 0.5
     # Share of the views drawn by the `table` deployment protocol instead (upright object, a
-    # camera 15-75 degrees above the horizon, partial): what a robot's camera sees.
-    table_prob: float = 0.25
+    # camera 15-75 degrees above the horizon, partial). Off in the shipped recipe: at 0.25 it
+    # cost partial table views precision on the val split (docs/RESULTS.md, tried).
+    table_prob: float = 0.0
     decimate_prob: float = 0.2
     # Share of training batches whose canonicaliser is given the true up direction, so the
     # frame scorer also learns to rate the yaw-only candidates of the gravity prior.

@@ -45,7 +45,11 @@ PROTOCOLS = ("none", "upright", "so3", "table")
 # Protocols where the object stands upright, so its canonical up is a gravity direction a robot
 # knows; under `so3` the object's own up is not gravity, so a prior there would be a leak.
 UP_PROTOCOLS = ("none", "upright", "table")
-CONFIDENCE_THRESHOLD = 0.5  # a view whose frame confidence is below this is marked ambiguous
+# A view whose frame confidence is below this is marked ambiguous. Chosen on the val split
+# (docs/RESULTS.md, The ambiguity report): the lowest of MARKING_SWEEP at which the marks catch
+# 90 % of the strict flips of both noisy conditions; a pick task reading the node's confidence
+# uses the same cut.
+CONFIDENCE_THRESHOLD = 0.7
 # Also reported per condition ("marking_sweep"): how many flips each confidence threshold
 # would mark, and at what share of the pairs; a pick task chooses its threshold from it.
 MARKING_SWEEP = (0.5, 0.6, 0.7, 0.8, 0.9)

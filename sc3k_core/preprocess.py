@@ -73,23 +73,6 @@ def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     return np.sort(idx)
 
 
-def pad_evenly(pts: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-    """(N, 3) with N < n -> (n, 3): every point n // N times, a random n % N of them once more.
-
-    Why not n - N random repeats: the network's softmax-weighted means and the principal axes
-    weigh each copy, so random repeats (Poisson multiplicities) tilt both at random; with even
-    multiplicities the padded cloud weighs its points as the cloud itself does (exactly when N
-    divides n)."""
-    N = len(pts)
-    reps, extra = divmod(n, N)
-    # The copies after the first in a random order: the canonicaliser scores and aligns an
-    # evenly strided subset of the points, which would otherwise pick the same point in each
-    # copy.
-    order = [np.arange(N)] + [rng.permutation(N) for _ in range(reps - 1)]
-    order.append(rng.choice(N, extra, replace=False))
-    return pts[np.concatenate(order)]
-
-
 def decimate(points: np.ndarray, n: int, method: str = "fps",
              rng: np.random.Generator | None = None) -> np.ndarray:
     """(N, 3) -> (n, 3) float32.
@@ -105,7 +88,8 @@ def decimate(points: np.ndarray, n: int, method: str = "fps",
     if N == 0:
         raise InputError("cannot decimate an empty cloud")
     if N < n:
-        return pad_evenly(pts, n, rng)
+        extra = rng.integers(0, N, n - N)
+        return np.concatenate([pts, pts[extra]], 0)
     if method == "random":
         return pts[rng.choice(N, n, replace=False)]
     if method == "random_fps" and N > 4 * n:

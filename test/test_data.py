@@ -107,17 +107,6 @@ def test_preprocessing_shared_by_training_and_inference():
     padded = decimate(pts[:100], 256)
     assert padded.shape == (256, 3)
     assert set(map(tuple, padded)) <= set(map(tuple, pts[:100]))
-    # padding weighs the points evenly: each 2 or 3 times (256 = 2 x 100 + 56)
-    _, counts = np.unique(padded, axis=0, return_counts=True)
-    assert len(counts) == 100 and set(counts) == {2, 3} and (counts == 3).sum() == 56
-    # when N divides n every point counts the same, so the weighted statistics the network
-    # and the principal axes see are the cloud's own
-    tiled = decimate(pts[:128], 256)
-    np.testing.assert_allclose(np.cov(tiled.T), np.cov(pts[:128].T) * 127 / 128 * 256 / 255,
-                               rtol=1e-5, atol=1e-7)
-    # the canonicaliser's evenly strided subsets do not pick the same point in each copy
-    strided = tiled[np.linspace(0, 255, 64).astype(int)]
-    assert len(np.unique(strided, axis=0)) >= 56
     big = np.random.default_rng(1).normal(size=(60000, 3)).astype(np.float32)
     for method in ("fps", "random_fps", "voxel_fps", "random"):
         assert decimate(big, 2048, method).shape == (2048, 3)
