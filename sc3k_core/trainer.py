@@ -84,7 +84,8 @@ class RotationPairs(Dataset):
         views = []
         for k in range(2):
             noise = a.noise_sigma if rng.random() < a.noise_prob else 0.0
-            if rng.random() < a.table_prob:  # the view draws its own rotation
+            # (table_prob 0 draws nothing: the default recipe's random stream is unchanged)
+            if a.table_prob > 0 and rng.random() < a.table_prob:  # its own rotation
                 view, R[k] = table_training_view(self.clouds[i], rng, self.cfg.model.num_points,
                                                  noise, self._decimation_target(rng), a.up_axis)
             else:

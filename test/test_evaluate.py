@@ -33,20 +33,29 @@ def objects(bathtub_records):
     return ev.prepare_objects(bathtub_records[:4])
 
 
-def test_an_objects_symmetries_do_not_depend_on_the_others(bathtub_records, objects):
-    """The symmetry test of each object draws from its own random stream: the same turns
-    whether it is evaluated with the others (--limit 4) or after a shorter list."""
+def test_an_objects_symmetries_do_not_depend_on_the_others(bathtub_records, monkeypatch):
+    """The symmetry test of each object draws from its own random stream (seed, name): the same
+    draws whether it is evaluated after other objects (--limit 4) or first."""
+    seen = {}
+    real = ev.self_symmetries
+
+    def spy(points, rng=None, **kw):
+        state = rng.bit_generator.state["state"]["state"]
+        turns = real(points, rng=rng, **kw)
+        seen.setdefault(len(seen), []).append(state)
+        return turns
+
+    monkeypatch.setattr(ev, "self_symmetries", spy)
     later = ev.prepare_objects(bathtub_records[2:4])
+    first = [seen.pop(k)[0] for k in sorted(seen)]
+    objects = ev.prepare_objects(bathtub_records[:4])
+    after = [seen.pop(k)[0] for k in sorted(seen)]
+    assert first == after[2:]  # objects 2 and 3 start from the same state either way
+    assert len(set(after)) == 4  # and each object has a stream of its own
+    for o, state in zip(objects, after):
+        assert state == ev.condition_seed(0, o.name).bit_generator.state["state"]["state"]
     for a, b in zip(objects[2:], later):
-        assert a.name == b.name and a.turns.shape == b.turns.shape
         np.testing.assert_array_equal(a.turns, b.turns)
-    assert sum(len(o.turns) for o in objects) > 0  # the test compares some symmetries
-    # the stream is (seed, name): the ratios, not only the turns they select, are the same
-    for o in objects:
-        mine = symmetry.turn_ratios(o.cloud, symmetry.AXIS_TURNS, ev.condition_seed(0, o.name))
-        np.testing.assert_array_equal(symmetry.self_symmetries(
-            o.cloud, rng=ev.condition_seed(0, o.name)), o.turns)
-        assert (mine <= symmetry.DEFAULT_RATIO).sum() == len(o.turns)
 
 
 def test_evaluation_keypoints_are_the_nodes_answer(est, objects):
@@ -154,11 +163,13 @@ def test_flip_marking_matches_the_views_own_marks(est, objects):
     kp = answers.keypoints.reshape(len(objects), n_views, -1, 3)
     R = R.reshape(len(objects), n_views, 3, 3)
     flips, flips_marked, pairs_marked = 0, 0, 0
+    flipped = []  # per pair, in the sweep's order below
     for o in range(len(objects)):
         for a, b in ((0, 1), (0, 2), (1, 2)):
             err = metrics.pose_errors_deg(kp[o, a][None], kp[o, b][None], R[o, a][None],
                                           R[o, b][None])[0]
             either = bool(marked[o, a] or marked[o, b])
+            flipped.append(err > 90.0)
             flips += err > 90.0
             flips_marked += err > 90.0 and either
             pairs_marked += either
@@ -177,10 +188,12 @@ def test_flip_marking_matches_the_views_own_marks(est, objects):
     assert sorted(float(t) for t in sweep) == list(ev.MARKING_SWEEP)
     for th in ev.MARKING_SWEEP:
         m = ev.ambiguous_views(answers, th).reshape(len(objects), n_views)
-        either = [bool(m[o, a] or m[o, b]) for o in range(len(objects))
-                  for a, b in ((0, 1), (0, 2), (1, 2))]
+        either = np.array([bool(m[o, a] or m[o, b]) for o in range(len(objects))
+                           for a, b in ((0, 1), (0, 2), (1, 2))])
         assert sweep[f"{th:g}"]["pairs_marked_pct"] == pytest.approx(100.0 * np.mean(either))
         assert sweep[f"{th:g}"]["flips"] == flips
+        assert sweep[f"{th:g}"]["flips_marked_pct"] == pytest.approx(
+            100.0 * either[flipped].sum() / flips)
     marked_shares = [sweep[f"{th:g}"]["pairs_marked_pct"] for th in ev.MARKING_SWEEP]
     assert marked_shares == sorted(marked_shares)  # a higher threshold marks more
 
@@ -217,14 +230,15 @@ def test_eval_deployment_preset_and_flag_condition(tmp_path):
     out = tmp_path / "dep"
     proc = _sc3k_eval("--limit", "3", "--rotations", "2", "--conditions", "deployment",
                       "--protocol", "table", "--partial", "--noise", "0.01", "--subset", "800",
-                      "--up-prior", "--confidence-threshold", "0.7", "--out", out,
+                      "--up-prior", "--confidence-threshold", "0.6", "--out", out,
                       "--pictures", "0", "--quiet")
     assert proc.returncode == 0, proc.stderr
     assert "warning" not in proc.stderr
     report = json.loads((out / "results.json").read_text())
     res = report["results"]
     assert list(res) == list(ev.DEPLOYMENT) + ["table_partial_n0.01_p800_up"]
-    assert "table_partial_n0.005_up" in res and report["confidence_threshold"] == 0.7
+    assert "table_partial_n0.005_up" in res and report["confidence_threshold"] == 0.6
+    assert ev.CONFIDENCE_THRESHOLD != 0.6  # the flag, not the default, set it
     assert res["table_partial_n0.01_p800_up"]["points_per_view_mean"] <= 800
     for r in res.values():
         assert r["flips_marked_pct"] is None if r["flips"] == 0 else \

@@ -208,3 +208,30 @@ def test_data_summary_says_how_folder_data_was_split(tmp_path, bathtub_records, 
     assert run.data_summary == (f"data: 4 train clouds, 1 val clouds (folder {folder}: the "
                                 "first 1 of 5 held out, data.val_fraction=0.2)")
     assert {r.name for r in run.train_recs}.isdisjoint(r.name for r in run.val_recs)
+
+
+def test_rotation_pairs_with_table_views_and_the_default_stream(bathtub_records):
+    """augment.table_prob: a view drawn by the table protocol carries its own rotation (view ~
+    cloud @ R.T, the object upright under a camera 15-75 degrees above the horizon); at the
+    default 0 the pairs are those of the recipe without the option (no extra random draw)."""
+    from scipy.spatial import cKDTree
+    from sc3k_core.config import Config
+    from sc3k_core.trainer import RotationPairs, prepare_clouds
+    clouds = prepare_clouds(bathtub_records[:2], 2048, 0)
+    cfg = Config()
+    cfg.augment.table_prob, cfg.augment.noise_prob = 1.0, 0.0
+    va, vb, Ra, Rb, _, _ = RotationPairs(clouds, cfg, 0)[1]
+    for view, R in ((va, Ra), (vb, Rb)):
+        R = R.double().numpy()
+        assert np.allclose(R @ R.T, np.eye(3), atol=1e-6)
+        assert cKDTree(clouds[1] @ R.T).query(view.numpy())[0].max() < 1e-4
+        up = R[:, cfg.model.up_axis]  # the canonical up in the view frame, as _train_step reads it
+        assert np.sin(np.radians(15)) - 1e-6 <= -up[2] <= np.sin(np.radians(75)) + 1e-6
+    assert not np.allclose(Ra.numpy(), Rb.numpy())  # each view its own camera and yaw
+    # table_prob 0 (the default) draws nothing: a tiny non-zero share, never a table view,
+    # still draws and so shifts every later random number; 0 keeps the recipe's stream
+    off, tiny = Config(), Config()
+    tiny.augment.table_prob = 1e-12
+    assert off.augment.table_prob == 0.0
+    views_off, views_tiny = RotationPairs(clouds, off, 0)[0], RotationPairs(clouds, tiny, 0)[0]
+    assert not torch.equal(views_off[0], views_tiny[0])
