@@ -338,12 +338,13 @@ def pair_metrics(kp: np.ndarray, R: np.ndarray, objects: list[EvalObject],
            "me_mean_sym": float(me_sym.mean()), "me_std_sym": float(me_sym.std())}
     strict = metrics.pose_errors_deg(ka, kb, Ra, Rb)
     out.update(metrics.pose_error_summary(strict))
+    def marking(m: np.ndarray) -> dict:  # per-view marks (O, V) -> flip_marking of the pairs
+        return metrics.flip_marking(strict, m[:, a_idx].reshape(-1), m[:, b_idx].reshape(-1))
+
     if marked is not None:
-        out.update(metrics.flip_marking(strict, marked[:, a_idx].reshape(-1),
-                                        marked[:, b_idx].reshape(-1)))
+        out.update(marking(marked))
     if sweep:
-        out["marking_sweep"] = {f"{th:g}": metrics.flip_marking(
-            strict, m[:, a_idx].reshape(-1), m[:, b_idx].reshape(-1)) for th, m in sweep.items()}
+        out["marking_sweep"] = {f"{th:g}": marking(m) for th, m in sweep.items()}
     out.update(metrics.pose_error_summary(metrics.sym_pose_errors_deg(ka, kb, Ra, Rb, turns),
                                           "_sym"))
     out["pairs"] = len(ka)

@@ -10,7 +10,7 @@ import torch
 
 from conftest import KEYPOINTNET, ROOT
 from sc3k_core import evaluate as ev
-from sc3k_core import metrics, symmetry
+from sc3k_core import metrics
 from sc3k_core.augment import dense_resample
 from sc3k_core.estimator import KeypointEstimator
 from sc3k_core.geometry import random_rotations
@@ -36,20 +36,18 @@ def objects(bathtub_records):
 def test_an_objects_symmetries_do_not_depend_on_the_others(bathtub_records, monkeypatch):
     """The symmetry test of each object draws from its own random stream (seed, name): the same
     draws whether it is evaluated after other objects (--limit 4) or first."""
-    seen = {}
+    states = []  # the RNG state each symmetry test starts from, in call order
     real = ev.self_symmetries
 
     def spy(points, rng=None, **kw):
-        state = rng.bit_generator.state["state"]["state"]
-        turns = real(points, rng=rng, **kw)
-        seen.setdefault(len(seen), []).append(state)
-        return turns
+        states.append(rng.bit_generator.state["state"]["state"])
+        return real(points, rng=rng, **kw)
 
     monkeypatch.setattr(ev, "self_symmetries", spy)
     later = ev.prepare_objects(bathtub_records[2:4])
-    first = [seen.pop(k)[0] for k in sorted(seen)]
+    first = states[:]
     objects = ev.prepare_objects(bathtub_records[:4])
-    after = [seen.pop(k)[0] for k in sorted(seen)]
+    after = states[len(first):]
     assert first == after[2:]  # objects 2 and 3 start from the same state either way
     assert len(set(after)) == 4  # and each object has a stream of its own
     for o, state in zip(objects, after):
