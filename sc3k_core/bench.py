@@ -166,15 +166,20 @@ def bench_decimation(sizes=(10_000, 50_000, 200_000), target: int = 2048, repeat
 
 def bench_model_stages(model, n: int = 2048, repeats: int = 20) -> dict:
     """Where the model's forward time goes at batch 1 (eval, inference mode): the principal
-    frames and 24 candidates, the frame scorer (24 x score points), the ICP refinement, the
-    keypoint network, and the whole forward for reference."""
-    from .canonical import LearnedCanonicalizer, candidate_clouds, candidate_frames, icp_refine
+    frames and 24 candidates, the frame scorer (24 x score points), the re-rating of the best
+    candidates over all n points (the estimator's default frame_rescore), the ICP refinement,
+    the keypoint network, and the whole forward for reference (with the default
+    frame_rescore)."""
+    from .canonical import (LearnedCanonicalizer, candidate_clouds, candidate_frames,
+                            icp_refine, rescored_logits)
+    from .estimator import EstimatorSettings
     canon = model.canonicalizer
     dev = canon.template.device
     x = torch.randn(1, n, 3, device=dev)
     x = x / x.norm(dim=2).amax()
     cfg = model.cfg
     out = {}
+    model.set_frame_rescore(EstimatorSettings.frame_rescore)
     with torch.inference_mode():
         out["whole_forward"] = timed(lambda: model(x), repeats, device=dev)
         if model.canonicalizes:
@@ -184,6 +189,11 @@ def bench_model_stages(model, n: int = 2048, repeats: int = 20) -> dict:
                 moved = candidate_clouds(x, cands, 2 * cfg.score_points)
                 out["frame_scorer"] = timed(lambda: canon.frame_head(moved), repeats,
                                             device=dev)
+                logits = canon.frame_head(moved)
+                top = EstimatorSettings.frame_rescore
+                out["frame_rescore"] = timed(lambda: rescored_logits(
+                    canon.frame_head, x, cands, logits, top, 2 * cfg.score_points), repeats,
+                    device=dev)
             out["icp_refine"] = timed(lambda: icp_refine(x, cands[:, 0], canon.template,
                                                          2 * cfg.score_points, cfg.icp_iters),
                                       repeats, device=dev)
@@ -209,7 +219,8 @@ def bench_estimator(estimator, clouds: dict, repeats: int = 20) -> dict:
 
 # Estimator settings the batch benchmark compares (the node's precision / num_points).
 BATCH_SETTINGS = {"float32": {}, "bfloat16": {"precision": "bfloat16"},
-                  "bfloat16_1024": {"precision": "bfloat16", "num_points": 1024}}
+                  "bfloat16_1024": {"precision": "bfloat16", "num_points": 1024,
+                                    "frame_rescore": 0}}
 
 
 def bench_batch_settings(estimator, clouds: list, repeats: int = 20, blocks: int = 3) -> dict:

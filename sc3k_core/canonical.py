@@ -113,6 +113,35 @@ def nearest_candidate(cands: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
     return torch.diagonal(rel, dim1=-2, dim2=-1).sum(-1).argmax(1)  # max trace = min angle
 
 
+def rescored_logits(scorer: nn.Module, x: torch.Tensor, cands: torch.Tensor,
+                    logits: torch.Tensor, top: int, n: int) -> torch.Tensor:
+    """The scores (B, C) of the `top` best candidate frames (B, C, 3, 3) re-rated as the mean
+    of the scorer's scores over S = N // n interleaved subsets of x (B, N, 3) (points s, s + S,
+    s + 2S, ...: together every point once); the other candidates keep their first scores,
+    `logits` (B, C), which rated one strided n-point subset.
+
+    Why: the first score depends on which n points the one subset holds, so under noise and
+    resampling the choice between close candidates (a front/back turn) varies; the mean over
+    subsets of every point is a steadier function of the whole cloud. Each subset keeps about
+    n points, the size the scorer was trained on: one max-pool over all N points instead was
+    as good on mild noise but broke down on strong noise (max-pooling picks the outliers), and
+    re-rating only the best few keeps the cost at top x N points (docs/RESULTS.md,
+    Re-rating the best candidates)."""
+    B, N, _ = x.shape
+    S = N // n
+    if S <= 1 or top <= 0:
+        return logits
+    top = min(top, cands.shape[1])
+    best = logits.topk(top, 1).indices  # (B, top)
+    chosen = cands[torch.arange(B, device=x.device)[:, None], best]  # (B, top, 3, 3)
+    m = N // S  # points per subset; the last N - S * m (< S) points are left out
+    subsets = x[:, :S * m].reshape(B, m, S, 3).transpose(1, 2)  # (B, S, m, 3): x[:, s::S]
+    moved = torch.einsum("bsnj,bcjk->bscnk", subsets, chosen)  # (B, S, top, m, 3)
+    # One scorer call for all S x top clouds.
+    rerated = scorer(moved.reshape(B, S * top, m, 3)).view(B, S, top).mean(1)  # (B, top)
+    return logits.scatter(1, best, rerated)
+
+
 @torch.no_grad()
 def template_choice(x: torch.Tensor, cands: torch.Tensor, template: torch.Tensor,
                     score_points: int = 128) -> torch.Tensor:
@@ -279,9 +308,16 @@ class LearnedCanonicalizer(_PrincipalCanonicalizer):
     def __init__(self, cfg: ModelConfig):
         super().__init__(cfg)
         self.frame_head = FrameScorer()
+        # Inference setting (KeypointModel.set_frame_rescore; nothing saved): in eval mode the
+        # best `rescore` candidates are re-rated over all the points (rescored_logits). 0 =
+        # off, as in training, so a training run's validation is what it always was.
+        self.rescore = 0
 
     def choose(self, x, cands, true_rotation, teacher_forcing):
-        logits = self.frame_head(candidate_clouds(x, cands, 2 * self.cfg.score_points))
+        n = 2 * self.cfg.score_points
+        logits = self.frame_head(candidate_clouds(x, cands, n))
+        if self.rescore and not self.training:
+            logits = rescored_logits(self.frame_head, x, cands, logits, self.rescore, n)
         choice, target = logits.argmax(1), None
         if true_rotation is not None:
             target = nearest_candidate(cands, true_rotation)

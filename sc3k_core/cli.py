@@ -50,6 +50,7 @@ def _train(argv) -> int:
 
 
 def _eval_parser() -> argparse.ArgumentParser:
+    from .estimator import EstimatorSettings
     from .evaluate import CONFIDENCE_THRESHOLD
     ap = argparse.ArgumentParser(prog="sc3k-eval", description="Evaluate a checkpoint. Every "
                                  "condition runs the node's own pipeline (estimator defaults).")
@@ -89,6 +90,9 @@ def _eval_parser() -> argparse.ArgumentParser:
                     "precision parameter)")
     ap.add_argument("--decimation", default="random_fps", help="the node's decimation "
                     "parameter: fps, random_fps, voxel_fps or random")
+    ap.add_argument("--frame-rescore", type=int, default=EstimatorSettings.frame_rescore,
+                    help="best candidate frames re-rated over all the points (the node's "
+                    "frame_rescore; 0: off)")
     ap.add_argument("--out", default="out/eval", help="folder for results.json and pictures")
     ap.add_argument("--pictures", type=int, default=4, help="objects drawn in keypoints.png")
     ap.add_argument("--quiet", action="store_true")
@@ -133,9 +137,10 @@ def _eval(argv) -> int:
     est = KeypointEstimator(args.model, device=args.device)
     try:
         est.configure(num_points=args.num_points, precision=args.precision,
-                      decimation=args.decimation)
+                      decimation=args.decimation, frame_rescore=args.frame_rescore)
     except SettingsError as exc:
-        raise InputError(f"--num-points / --precision / --decimation: {exc}") from None
+        raise InputError(f"--num-points / --precision / --decimation / --frame-rescore: {exc}"
+                         ) from None
     records = load_records(args.source, args.data, args.split, args.category, args.topic,
                            args.limit)
     up_axis = int(est.meta.get("config", {}).get("augment", {}).get("up_axis", 1))

@@ -46,6 +46,11 @@ class EstimatorSettings:
     # times faster on CPUs with AMX / AVX-512 BF16; geometry stays float32 / float64.
     # docs/PERFORMANCE.md and RESULTS.md give its speed and its quality cost.
     precision: str = "float32"
+    # pca_learned: the best this many of the 24 candidate frames are re-rated over all the
+    # points the network gets, not one strided subset (canonical.rescored_logits): fewer flips
+    # on noisy, partial and resampled clouds for a few ms per object (docs/RESULTS.md,
+    # Re-rating the best candidates). 0 = off (the pipeline of sessions 1-5).
+    frame_rescore: int = 4
 
     def validate(self) -> "EstimatorSettings":
         if self.up is not None:
@@ -58,6 +63,8 @@ class EstimatorSettings:
             raise SettingsError(f"decimation must be one of {', '.join(DECIMATION_METHODS)}")
         if self.num_points != 0 and not 16 <= self.num_points <= 65536:
             raise SettingsError("num_points must be 0 (model default) or in [16, 65536]")
+        if not 0 <= self.frame_rescore <= 24:
+            raise SettingsError("frame_rescore must be in [0, 24] (0 = off)")
         if self.min_points < 3:
             raise SettingsError("min_points must be >= 3")
         return self
@@ -164,22 +171,23 @@ class KeypointEstimator:
     def keypoints_batch(self, clouds: np.ndarray, up: np.ndarray | None = None) -> np.ndarray:
         """Model inputs (B, n, 3), each in its unit sphere -> keypoints (B, K, 3), same frames.
         up: optional (B, 3) or (3,) gravity direction in those frames."""
-        return self._forward(clouds, up, self.settings.precision)[0]
+        return self._forward(clouds, up, self.settings)[0]
 
     # On a CPU a larger batch leaves the caches (the frame scorer's activations are 24
     # candidate clouds per object) and costs more per cloud than a loop over chunks of this
     # many points (measured: scorer 5 -> 15 ms per object at 10 objects in one batch).
     CHUNK_POINTS = 4096
 
-    def _forward(self, clouds: np.ndarray, up: np.ndarray | None = None,
-                 precision: str = "float32"):
+    def _forward(self, clouds: np.ndarray, up: np.ndarray | None,
+                 settings: EstimatorSettings):
         """Model inputs (B, n, 3) [+ up (B, 3) or (3,)] -> keypoints (B, K, 3) float64, the
         frame scorer's probabilities (B, C) and candidate frames (B, C, 3, 3) (both None for
         models without a scorer). One call; on a CPU the batch runs in chunks of CHUNK_POINTS
-        points. precision: a PRECISIONS name."""
+        points. settings: the caller's snapshot (precision, frame_rescore)."""
         # Set here, by the one thread that runs forwards, from the caller's settings snapshot
-        # (a settings swap never changes the precision in the middle of a forward).
-        self.model.set_compute_dtype(PRECISIONS[precision])
+        # (a settings swap never changes them in the middle of a forward).
+        self.model.set_compute_dtype(PRECISIONS[settings.precision])
+        self.model.set_frame_rescore(settings.frame_rescore)
         clouds = np.asarray(clouds, np.float32)
         ups = None if up is None else \
             np.broadcast_to(np.asarray(up, np.float32), (len(clouds), 3))
@@ -225,8 +233,7 @@ class KeypointEstimator:
         t1 = time.perf_counter()
         inputs = [self.model_input(p, s) for p in prepared]
         t2 = time.perf_counter()
-        kp_local, probs, cands = self._forward(np.stack([m.points for m in inputs]), up,
-                                               s.precision)
+        kp_local, probs, cands = self._forward(np.stack([m.points for m in inputs]), up, s)
         t3 = time.perf_counter()
         # One batched Procrustes for every cloud, none on non-finite keypoints (the SVD raises
         # instead of answering).

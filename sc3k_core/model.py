@@ -62,6 +62,13 @@ class KeypointModel(nn.Module):
             if isinstance(module, FrameScorer):
                 module.compute_dtype = dtype
 
+    def set_frame_rescore(self, top: int) -> None:
+        """In eval mode, re-rate the best `top` candidate frames over all the input points
+        (canonical.rescored_logits; 0 = off). An inference setting: nothing is saved; a model
+        without a frame scorer ignores it."""
+        if hasattr(self.canonicalizer, "rescore"):
+            self.canonicalizer.rescore = int(top)
+
     @property
     def canonicalizes(self) -> bool:
         return self.cfg.canonicalizer != "none"

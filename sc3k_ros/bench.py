@@ -31,9 +31,10 @@ MULTI_COUNTS = (1, 4, 10, 20)
 MULTI_TARGET_P50_MS = 60.0  # issue 11: 10 objects in one message (reported, not asserted)
 # The many-objects settings the multi-object bench also runs (README, "Many objects per
 # message"; their accuracy: docs/RESULTS.md, Precision and points per object): bfloat16
-# matmuls and 1024 points per object, then also a uniform random decimation.
-MULTI_FAST_SETTINGS = ({"precision": "bfloat16", "num_points": 1024},
-                       {"precision": "bfloat16", "num_points": 1024, "decimation": "random"})
+# matmuls, 1024 points per object and no re-rating of the best candidate frames, then also a
+# uniform random decimation.
+MANY_OBJECTS = {"precision": "bfloat16", "num_points": 1024, "frame_rescore": 0}
+MULTI_FAST_SETTINGS = (MANY_OBJECTS, {**MANY_OBJECTS, "decimation": "random"})
 
 
 def sample_clouds() -> list[np.ndarray]:

@@ -248,6 +248,7 @@ class KeypointNode(Node):
     def _estimator_settings(p: dict) -> EstimatorSettings:
         return EstimatorSettings(num_points=int(p["num_points"]), decimation=p["decimation"],
                                  precision=p["precision"], min_points=int(p["min_points"]),
+                                 frame_rescore=int(p["frame_rescore"]),
                                  up=up_from_parameter(p["up_axis"]))
 
     # --- input ----------------------------------------------------------------------------

@@ -31,8 +31,8 @@ def test_bench_quick_writes_json_and_markdown(tmp_path):
     assert set(res["decimation_to_2048"]["10000"]) == {"fps", "random_fps", "voxel_fps", "random"}
     assert res["estimator"]["random_fps"]["50000"]["stage_p50_ms"]["network"] > 0
     stages = res["model_stages_2048_p50_ms"]
-    assert set(stages) == {"whole_forward", "candidate_frames", "frame_scorer", "icp_refine",
-                           "keypoint_network"} and min(stages.values()) > 0
+    assert set(stages) == {"whole_forward", "candidate_frames", "frame_scorer", "frame_rescore",
+                           "icp_refine", "keypoint_network"} and min(stages.values()) > 0
     node = res["node"]
     assert node["round_trip"]["2048"]["lost"] < 3 and node["rss_mb_peak"] > 0
     assert node["stream_30hz"]["sent"] == 60 and node["stream_30hz"]["answered"] > 0

@@ -8,8 +8,8 @@ import torch
 from sc3k_core.canonical import (CANONICALIZER_TYPES, CanonicalizerError, LearnedCanonicalizer,
                                  NoCanonicalizer, TemplateCanonicalizer, _chamfer,
                                  aligned_template, build_canonicalizer, canonical_rotation,
-                                 candidate_frames, fit_template, icp_refine, nearest_candidate,
-                                 template_choice)
+                                 candidate_clouds, candidate_frames, fit_template, icp_refine,
+                                 nearest_candidate, rescored_logits, template_choice)
 from sc3k_core.checkpoint import load_checkpoint
 from sc3k_core.config import CANONICALIZERS, Config
 from sc3k_core.geometry import axis_angle_to_matrix, geodesic_angle, random_rotations
@@ -132,6 +132,47 @@ def test_learned_choice_teacher_forcing_and_the_bundled_head(clouds, models):
     # free: the head's own choice; right well above chance (1 in 24) on these test clouds
     assert torch.equal(free.logits, forced.logits)
     assert int((free.logits.argmax(1) == free.target).sum()) >= 3
+
+
+def test_rescoring_rerates_the_best_candidates_over_every_point(clouds, models):
+    """rescored_logits: the top candidates get the mean score of the N // n interleaved
+    n-point subsets (every point once), the others keep their first scores; no re-rating when
+    the cloud has no more than n points; the choice stays rotation-equivariant; training never
+    re-rates."""
+    import copy
+    canon = models["pca_learned"].canonicalizer
+    n = 2 * canon.cfg.score_points
+    x = torch.from_numpy(clouds)
+    R = _rotations(len(x), 7)
+    xr = x @ R.transpose(1, 2)
+    cands = candidate_frames(xr)
+    head = canon.frame_head
+    S = xr.shape[1] // n
+    assert S == 8  # 2048 points, 256 per subset
+    with torch.no_grad():
+        first = head(candidate_clouds(xr, cands, n))
+        # every candidate's mean over the subsets, computed subset by subset
+        mean = torch.stack([head(candidate_clouds(xr[:, s::S], cands, n)) for s in range(S)]
+                           ).mean(0)
+        torch.testing.assert_close(rescored_logits(head, xr, cands, first, 24, n), mean)
+        top = rescored_logits(head, xr, cands, first, 4, n)
+        best = torch.zeros_like(first, dtype=torch.bool).scatter(1, first.topk(4, 1).indices, True)
+        assert torch.equal(top[~best], first[~best])
+        torch.testing.assert_close(top[best], mean[best])
+        assert not torch.equal(top, first)
+        assert torch.equal(rescored_logits(head, xr[:, :n], cands, first, 4, n), first)
+        assert torch.equal(rescored_logits(head, xr, cands, first, 0, n), first)
+        canon.rescore = 4
+        try:
+            f, fr = canon(x), canon(xr)
+        finally:
+            canon.rescore = 0  # the fixture is shared
+    torch.testing.assert_close(fr.rotation, R @ f.rotation, atol=1e-5, rtol=0)
+    torch.testing.assert_close(fr.logits, top)
+    training = copy.deepcopy(canon).train()  # a copy: a training forward moves BN statistics
+    training.rescore = 4
+    assert torch.equal(training.choose(xr, cands, None, False)[1],
+                       training.frame_head(candidate_clouds(xr, cands, n)))
 
 
 def test_fit_template_aligns_randomly_rotated_clouds(bathtub_records):

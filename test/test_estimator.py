@@ -153,3 +153,37 @@ def test_bfloat16_precision_stays_near_float32_on_real_clouds(bathtub_records):
     assert same_frame >= 6
     with pytest.raises(SettingsError, match="precision must be one of"):
         est.set_settings(EstimatorSettings(precision="float16"))
+
+
+def test_frame_rescore_picks_the_candidate_rated_best_over_every_point(bathtub_records):
+    """frame_rescore (the node's parameter): with all 24 candidates re-rated, the published
+    frame is the candidate with the best mean score over the interleaved subsets of the
+    network input; with 0, the one rated best on the first strided subset; out of range is a
+    SettingsError."""
+    import torch
+    from sc3k_core.canonical import candidate_clouds, candidate_frames
+    from sc3k_core.estimator import EstimatorSettings, SettingsError
+    est = KeypointEstimator(device="cpu")
+    assert est.settings.frame_rescore == 4  # the default
+    head = est.model.canonicalizer.frame_head
+    n = 2 * est.model.cfg.score_points
+    rng = np.random.default_rng(4)
+    for rec in bathtub_records[:4]:
+        R = random_rotations(1, "so3", rng)[0]
+        cloud = (rec.points @ R.T).astype(np.float32)
+        x = torch.from_numpy(est.model_input(cloud).points)[None]
+        x = x - x.mean(1, keepdim=True)  # as KeypointModel.forward normalises it
+        x = x / x.norm(dim=2).amax()
+        cands = candidate_frames(x)
+        S = x.shape[1] // n
+        with torch.no_grad():
+            mean = torch.stack([head(candidate_clouds(x[:, s::S], cands, n))
+                                for s in range(S)]).mean(0)[0]
+            first = head(candidate_clouds(x, cands, n))[0]
+        for top, scores in ((24, mean), (0, first)):
+            est.configure(frame_rescore=top)
+            frame = est(cloud).frame
+            np.testing.assert_allclose(frame, cands[0, int(scores.argmax())].numpy(), atol=1e-5)
+    for bad in (-1, 25):
+        with pytest.raises(SettingsError, match=r"frame_rescore must be in \[0, 24\]"):
+            est.set_settings(EstimatorSettings(frame_rescore=bad))

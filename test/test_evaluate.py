@@ -278,6 +278,7 @@ def test_eval_rejects_bad_arguments_in_one_line(tmp_path, capsys):
                       (["--protocol", "so3", "--up-prior"], "up prior"),
                       (["--conditions", "so3_whole", "--up-prior"], "--up-prior"),
                       (["--confidence-threshold", "1.5"], "--confidence-threshold"),
+                      (["--frame-rescore", "25"], "frame_rescore must be in [0, 24]"),
                       (["--data", str(tmp_path), "--category", "bathtub"], "annotation")):
         code = eval_main(["--data", str(KEYPOINTNET), "--limit", "2", "--out", str(tmp_path / "o"),
                           "--pictures", "0", "--quiet", *args])

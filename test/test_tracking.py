@@ -87,12 +87,16 @@ def _stream(est, cloud, partial, frames, tracked, inject=(), smoothing=0.0):
 
 
 def test_turntable_whole_clouds_hold_their_frame_when_tracked(est, bathtub_records):
-    """Real bathtubs, fresh noisy resampled views: the tracked stream has no flip after
-    lock-in and no jump a gripper could not follow, also when a block of raw frames flips."""
+    """Real bathtubs, fresh noisy resampled views: the tracked stream, with the node's default
+    smoothing (the issue's jump target is the node's), has no flip after lock-in and no jump
+    a gripper could not follow, also when a block of raw frames flips. (Unsmoothed, the jitter
+    of these fresh noisy views is 2.2-5.2 degrees p95.)"""
+    from sc3k_ros.node_params import SMOOTHING_DEFAULT
     flipped = set(range(25, 40)) | {44, 47, 50}
     for rec in bathtub_records[:2]:
         raw = _stream(est, rec.points, False, 60, tracked=False, inject=flipped)
-        tracked = _stream(est, rec.points, False, 60, tracked=True, inject=flipped)
+        tracked = _stream(est, rec.points, False, 60, tracked=True, inject=flipped,
+                          smoothing=SMOOTHING_DEFAULT)
         assert raw["flips"] > 0  # untracked, the injected flips do show
         assert tracked["flips"] == 0
         assert tracked["jump_p95_deg"] <= 5.0 and tracked["median_error_deg"] < 5.0
