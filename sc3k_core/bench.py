@@ -169,7 +169,7 @@ def bench_model_stages(model, n: int = 2048, repeats: int = 20) -> dict:
     frames and 24 candidates, the frame scorer (24 x score points), the re-rating of the best
     candidates over all n points (the estimator's default frame_rescore), the ICP refinement,
     the keypoint network, and the whole forward for reference (with the default
-    frame_rescore)."""
+    frame_rescore, which this sets on `model`)."""
     from .canonical import (LearnedCanonicalizer, candidate_clouds, candidate_frames,
                             icp_refine, rescored_logits)
     from .estimator import EstimatorSettings
@@ -217,10 +217,12 @@ def bench_estimator(estimator, clouds: dict, repeats: int = 20) -> dict:
     return out
 
 
-# Estimator settings the batch benchmark compares (the node's precision / num_points).
+# The README's many-objects settings (the node parameters of the same names).
+MANY_OBJECTS_SETTINGS = {"precision": "bfloat16", "num_points": 1024, "frame_rescore": 0}
+# Estimator settings the batch benchmark compares (the node's precision / num_points; the
+# last is the many-objects settings, frame_rescore 0 included).
 BATCH_SETTINGS = {"float32": {}, "bfloat16": {"precision": "bfloat16"},
-                  "bfloat16_1024": {"precision": "bfloat16", "num_points": 1024,
-                                    "frame_rescore": 0}}
+                  "bfloat16_1024": MANY_OBJECTS_SETTINGS}
 
 
 def bench_batch_settings(estimator, clouds: list, repeats: int = 20, blocks: int = 3) -> dict:

@@ -117,8 +117,11 @@ def rescored_logits(scorer: nn.Module, x: torch.Tensor, cands: torch.Tensor,
                     logits: torch.Tensor, top: int, n: int) -> torch.Tensor:
     """The scores (B, C) of the `top` best candidate frames (B, C, 3, 3) re-rated as the mean
     of the scorer's scores over S = N // n interleaved subsets of x (B, N, 3) (points s, s + S,
-    s + 2S, ...: together every point once); the other candidates keep their first scores,
-    `logits` (B, C), which rated one strided n-point subset.
+    s + 2S, ...: together every point once when S divides N; otherwise the last N mod S points
+    are left out); the other candidates keep their first scores, `logits` (B, C), which rated
+    one strided n-point subset. With N < 2n there is one subset and nothing is re-rated.
+    A candidate outside the best `top` keeps its first score and could in principle still win
+    (not seen on the 24 noisy fixture views checked; the measured figures include it).
 
     Why: the first score depends on which n points the one subset holds, so under noise and
     resampling the choice between close candidates (a front/back turn) varies; the mean over

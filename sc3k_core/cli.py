@@ -91,8 +91,8 @@ def _eval_parser() -> argparse.ArgumentParser:
     ap.add_argument("--decimation", default="random_fps", help="the node's decimation "
                     "parameter: fps, random_fps, voxel_fps or random")
     ap.add_argument("--frame-rescore", type=int, default=EstimatorSettings.frame_rescore,
-                    help="best candidate frames re-rated over all the points (the node's "
-                    "frame_rescore; 0: off)")
+                    help="best candidate frames re-rated over interleaved subsets of all the "
+                    "points (the node's frame_rescore; 0: off)")
     ap.add_argument("--out", default="out/eval", help="folder for results.json and pictures")
     ap.add_argument("--pictures", type=int, default=4, help="objects drawn in keypoints.png")
     ap.add_argument("--quiet", action="store_true")

@@ -46,8 +46,9 @@ class EstimatorSettings:
     # times faster on CPUs with AMX / AVX-512 BF16; geometry stays float32 / float64.
     # docs/PERFORMANCE.md and RESULTS.md give its speed and its quality cost.
     precision: str = "float32"
-    # pca_learned: the best this many of the 24 candidate frames are re-rated over all the
-    # points the network gets, not one strided subset (canonical.rescored_logits): fewer flips
+    # pca_learned: the best this many of the 24 candidate frames are re-rated by their mean
+    # score over interleaved 256-point subsets of all the points the network gets, not one
+    # strided subset (canonical.rescored_logits; needs >= 512 points): fewer flips
     # on noisy, partial and resampled clouds for a few ms per object (docs/RESULTS.md,
     # Re-rating the best candidates). 0 = off (the pipeline of sessions 1-5).
     frame_rescore: int = 4

@@ -33,8 +33,8 @@ MULTI_TARGET_P50_MS = 60.0  # issue 11: 10 objects in one message (reported, not
 # message"; their accuracy: docs/RESULTS.md, Precision and points per object): bfloat16
 # matmuls, 1024 points per object and no re-rating of the best candidate frames, then also a
 # uniform random decimation.
-MANY_OBJECTS = {"precision": "bfloat16", "num_points": 1024, "frame_rescore": 0}
-MULTI_FAST_SETTINGS = (MANY_OBJECTS, {**MANY_OBJECTS, "decimation": "random"})
+MULTI_FAST_SETTINGS = (core.MANY_OBJECTS_SETTINGS,
+                       {**core.MANY_OBJECTS_SETTINGS, "decimation": "random"})
 
 
 def sample_clouds() -> list[np.ndarray]:

@@ -47,12 +47,13 @@ PARAMETERS = {
     # clean whole clouds is lost (docs/RESULTS.md, Precision).
     "precision": ("float32", "network matmul precision: float32 or bfloat16 (faster on CPUs "
                   "with AMX / AVX-512 BF16; not exactly rotation-equivariant)", {}, False),
-    # The best candidate frames re-rated over all the points: fewer front/back flips on noisy,
+    # The best candidate frames re-rated by their mean score over interleaved 256-point subsets
+    # of all the points (at least 512 needed): fewer front/back flips on noisy,
     # partial and resampled clouds for a few ms per object (docs/RESULTS.md, Re-rating).
-    "frame_rescore": (4, "best candidate frames re-rated by the frame scorer over all the "
-                      "network's input points (fewer flips on noisy, partial and resampled "
-                      "clouds; a few ms per object); 0 = off", {"integer_range": _int_range(0, 24)},
-                      False),
+    "frame_rescore": (4, "best candidate frames re-rated by the frame scorer's mean score over "
+                      "interleaved subsets of all the network's input points (fewer flips on "
+                      "noisy, partial and resampled clouds; a few ms per object); 0 = off",
+                      {"integer_range": _int_range(0, 24)}, False),
     "min_points": (32, "clouds (instances) with fewer finite points are rejected (skipped)",
                    {"integer_range": _int_range(3, 1_000_000)}, False),
     "max_points": (2_000_000, "clouds with more points (width*height) are rejected before "

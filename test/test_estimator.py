@@ -158,8 +158,9 @@ def test_bfloat16_precision_stays_near_float32_on_real_clouds(bathtub_records):
 def test_frame_rescore_picks_the_candidate_rated_best_over_every_point(bathtub_records):
     """frame_rescore (the node's parameter): with all 24 candidates re-rated, the published
     frame is the candidate with the best mean score over the interleaved subsets of the
-    network input; with 0, the one rated best on the first strided subset; out of range is a
-    SettingsError."""
+    network input; with 0, the one rated best on the first strided subset. On noisy views the
+    two choices differ often (11 of 24 fixture views measured), so the setting must reach the
+    model for this to pass. Out of range is a SettingsError."""
     import torch
     from sc3k_core.canonical import candidate_clouds, candidate_frames
     from sc3k_core.estimator import EstimatorSettings, SettingsError
@@ -168,9 +169,11 @@ def test_frame_rescore_picks_the_candidate_rated_best_over_every_point(bathtub_r
     head = est.model.canonicalizer.frame_head
     n = 2 * est.model.cfg.score_points
     rng = np.random.default_rng(4)
-    for rec in bathtub_records[:4]:
+    differ = 0
+    for rec in bathtub_records[:8]:
         R = random_rotations(1, "so3", rng)[0]
-        cloud = (rec.points @ R.T).astype(np.float32)
+        sigma = 0.01 * np.abs(rec.points).max()  # noise of ~1 % of the object's size
+        cloud = (rec.points @ R.T + rng.normal(0, sigma, rec.points.shape)).astype(np.float32)
         x = torch.from_numpy(est.model_input(cloud).points)[None]
         x = x - x.mean(1, keepdim=True)  # as KeypointModel.forward normalises it
         x = x / x.norm(dim=2).amax()
@@ -180,10 +183,12 @@ def test_frame_rescore_picks_the_candidate_rated_best_over_every_point(bathtub_r
             mean = torch.stack([head(candidate_clouds(x[:, s::S], cands, n))
                                 for s in range(S)]).mean(0)[0]
             first = head(candidate_clouds(x, cands, n))[0]
+        differ += int(mean.argmax() != first.argmax())
         for top, scores in ((24, mean), (0, first)):
             est.configure(frame_rescore=top)
             frame = est(cloud).frame
             np.testing.assert_allclose(frame, cands[0, int(scores.argmax())].numpy(), atol=1e-5)
+    assert differ >= 1  # the two settings were told apart
     for bad in (-1, 25):
         with pytest.raises(SettingsError, match=r"frame_rescore must be in \[0, 24\]"):
             est.set_settings(EstimatorSettings(frame_rescore=bad))
