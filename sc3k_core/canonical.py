@@ -312,8 +312,9 @@ class LearnedCanonicalizer(_PrincipalCanonicalizer):
         super().__init__(cfg)
         self.frame_head = FrameScorer()
         # Inference setting (KeypointModel.set_frame_rescore; nothing saved): in eval mode the
-        # best `rescore` candidates are re-rated over all the points (rescored_logits). 0 =
-        # off, as in training, so a training run's validation is what it always was.
+        # best `rescore` candidates are re-rated by their mean score over interleaved subsets
+        # of all the points (rescored_logits). 0 = off, as in training, so a training run's
+        # validation is what it always was.
         self.rescore = 0
 
     def choose(self, x, cands, true_rotation, teacher_forcing):

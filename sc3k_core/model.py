@@ -64,8 +64,8 @@ class KeypointModel(nn.Module):
 
     def set_frame_rescore(self, top: int) -> None:
         """In eval mode, re-rate the best `top` candidate frames by their mean score over
-        interleaved subsets of all the input points (canonical.rescored_logits; 0 = off). An inference setting: nothing is saved; a model
-        without a frame scorer ignores it."""
+        interleaved subsets of all the input points (canonical.rescored_logits; 0 = off).
+        An inference setting: nothing is saved; a model without a frame scorer ignores it."""
         if hasattr(self.canonicalizer, "rescore"):
             self.canonicalizer.rescore = int(top)
 
