@@ -79,8 +79,9 @@ def _run_stream(live, views, frame_id) -> tuple[dict, int, list]:
 def test_turntable_stream_tracked_holds_the_frame_raw_flips(live, bathtub_records):
     """Two real bathtubs turning 1 degree per frame, whole noisy resampled views (as in
     test_tracking at core level: its _stream without injected flips measures the raw estimate
-    flipping on 20 and 19 of these frames after lock-in; fixture records 0 and 2: record 1, used before, stopped flipping when the
-    frame candidates were re-rated, and the tracker had nothing to hold).
+    flipping on 20 and 19 of these frames after lock-in; fixture records 0 and 2: record 1,
+    used before, stopped flipping when the frame candidates were re-rated, and the tracker had
+    nothing to hold).
     Tracked (default smoothing): no flip after lock-in, p95 frame-to-frame jump <= 5 degrees
     (the issue's target), one track through
     the whole stream that really turned frames back. Untracked: the flips are there."""
