@@ -220,20 +220,33 @@ def bench_estimator(estimator, clouds: dict, repeats: int = 20) -> dict:
 # The README's many-objects settings (the node parameters of the same names).
 MANY_OBJECTS_SETTINGS = {"precision": "bfloat16", "num_points": 1024, "frame_rescore": 0}
 # Estimator settings the batch benchmark compares (the node's precision / num_points; the
-# last is the many-objects settings, frame_rescore 0 included).
+# last two are the many-objects settings, frame_rescore 0 included, and the same in float32:
+# what they run as where bfloat16 is not native).
 BATCH_SETTINGS = {"float32": {}, "bfloat16": {"precision": "bfloat16"},
-                  "bfloat16_1024": MANY_OBJECTS_SETTINGS}
+                  "bfloat16_1024": MANY_OBJECTS_SETTINGS,
+                  "float32_1024": {**MANY_OBJECTS_SETTINGS, "precision": "float32"}}
+
+
+def not_supported(changes: dict, device) -> str | None:
+    """'not supported here: <reason>' when estimator setting changes ask for hardware this
+    machine lacks (bfloat16 without native support); None when they run as asked."""
+    from .precision import resolve_precision
+    choice = resolve_precision(changes.get("precision", "float32"), device)
+    return f"not supported here: {choice.reason}" if choice.fell_back else None
 
 
 def bench_batch_settings(estimator, clouds: list, repeats: int = 20, blocks: int = 3) -> dict:
     """estimate_many of 1 and of all `clouds` (each (N_i, 3), e.g. ten ~3,000-point objects)
     under each BATCH_SETTINGS entry, all conditions interleaved block by block
-    (measure_blocks) -> {setting: {"1": summary, "<len>": summary}}."""
+    (measure_blocks) -> {setting: {"1": summary, "<len>": summary}}; a setting this machine
+    cannot run natively (not_supported) -> {setting: {"not_supported": reason}}."""
     saved = estimator.settings
     prepared = [estimator.prepare(c) for c in clouds]
     batches = {"1": prepared[:1], str(len(prepared)): prepared}
+    skipped = {name: {"not_supported": why} for name, changes in BATCH_SETTINGS.items()
+               if (why := not_supported(changes, estimator.device))}
     settings = {name: dataclasses.replace(saved, **changes).validate()
-                for name, changes in BATCH_SETTINGS.items()}
+                for name, changes in BATCH_SETTINGS.items() if name not in skipped}
 
     def timed_call(name, batch):
         def fn():
@@ -248,7 +261,8 @@ def bench_batch_settings(estimator, clouds: list, repeats: int = 20, blocks: int
         res = measure_blocks(conditions, repeats, blocks, warmup=1)
     finally:
         estimator.set_settings(saved)
-    return {name: {b: res[(name, b)] for b in batches} for name in settings}
+    measured = {name: {b: res[(name, b)] for b in batches} for name in settings}
+    return {name: measured.get(name) or skipped[name] for name in BATCH_SETTINGS}
 
 
 def measure_blocks(conditions: dict, count: int, repeats: int, warmup: int) -> dict:

@@ -9,8 +9,14 @@ from pathlib import Path
 
 def machine_line(res: dict) -> str:
     m = res["machine"]
-    line = (f"Machine: {m['platform']}, {m['cpus']} CPUs, torch {m['torch']} "
-            f"({m['torch_threads']} threads), device {m['device']}")
+    cpu = m.get("cpu_model") or m.get("processor") or "unknown CPU"
+    isa = m.get("cpu_isa")
+    line = (f"Machine: {cpu}" + (f" ({isa})" if isa else "") + f", {m['cpus']} CPUs, "
+            f"{m['platform']}, torch {m['torch']} ({m['torch_threads']} threads), device "
+            f"{m['device']}")
+    if "bfloat16_native" in m:
+        line += ("; bfloat16 native" if m["bfloat16_native"] else
+                 f"; bfloat16 not native ({m['bfloat16_reason']})")
     if "matmul_peak_gflops" in res:
         line += f"; matmul peak {res['matmul_peak_gflops']:.1f} GFLOP/s"
     return line + "."
@@ -82,11 +88,15 @@ def _pipeline_lines(res: dict) -> list[str]:
 
 def _batch_lines(bs: dict) -> list[str]:
     """estimate_many of one and of many ~3,000-point objects per estimator setting."""
-    sizes = list(next(iter(bs.values())))
+    sizes = next((list(per) for per in bs.values() if "not_supported" not in per), [])
     L = ["", "| estimate_many, ~3,000-point objects | " +
          " | ".join(f"{n} object(s) p50 ms (per object)" for n in sizes) +
          " | block p50s (ms) |", "|---|" + "---|" * (len(sizes) + 1)]
     for name, per in bs.items():
+        if "not_supported" in per:
+            L.append(f"| {name} | " + " | ".join([per["not_supported"]] + ["-"] * len(sizes))
+                     + " |")
+            continue
         cells = [f"{per[n]['p50_ms']:.1f} ({per[n]['p50_ms'] / int(n):.1f})" for n in sizes]
         blocks = "; ".join(", ".join(f"{v:.1f}" for v in per[n]["repeats"]["p50_ms"])
                            for n in sizes)

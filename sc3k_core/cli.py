@@ -14,7 +14,7 @@ from pathlib import Path
 from .checkpoint import CheckpointError
 from .config import ConfigError
 from .data import DataError
-from .device import DeviceError
+from .device import DeviceError, cpu_description
 from .preprocess import InputError
 
 USER_ERRORS = (CheckpointError, ConfigError, DataError, DeviceError, InputError)
@@ -141,6 +141,8 @@ def _eval(argv) -> int:
     except SettingsError as exc:
         raise InputError(f"--num-points / --precision / --decimation / --frame-rescore: {exc}"
                          ) from None
+    if est.precision.fell_back:  # said once, before the run (and kept in results.json)
+        print(f"sc3k-eval: warning: {est.precision.message()}", file=sys.stderr)
     records = load_records(args.source, args.data, args.split, args.category, args.topic,
                            args.limit)
     up_axis = int(est.meta.get("config", {}).get("augment", {}).get("up_axis", 1))
@@ -157,7 +159,9 @@ def _eval(argv) -> int:
               "dataset": {"source": args.source, "root": args.data, "category": args.category,
                           "split": args.split, "objects": len(records)},
               "rotations_per_object": args.rotations, "seed": args.seed,
-              "estimator": dataclasses.asdict(est.settings), "up_axis": up_axis,
+              "estimator": dataclasses.asdict(est.settings),
+              "precision": est.precision._asdict(), "machine": cpu_description(),
+              "up_axis": up_axis,
               "confidence_threshold": args.confidence_threshold,
               "symmetries": symmetry_census(objects), "degenerate": bool(warnings),
               "warnings": warnings, "results": results}
@@ -165,6 +169,8 @@ def _eval(argv) -> int:
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(report, indent=2))
     table = markdown_table(results)
+    if est.precision.fell_back:
+        table = f"Precision: {est.precision.message()}.\n\n{table}"
     (out / "results.md").write_text(table + "\n")
     print(table)
     _eval_plots(est, records[:args.pictures], results, sweeps, out, up_axis)

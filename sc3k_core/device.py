@@ -1,6 +1,9 @@
 """Torch device and thread settings: one validation of device names (config, node,
-estimator, trainer), one place that sets the process-wide thread count."""
+estimator, trainer), one place that sets the process-wide thread count, and the description
+of this machine's CPU that every benchmark and evaluation report carries."""
 from __future__ import annotations
+
+import platform
 
 import torch
 
@@ -42,3 +45,31 @@ def set_torch_threads(threads: int) -> None:
     Called by process entry points (node, CLIs, benchmark), never by library objects."""
     if threads > 0:
         torch.set_num_threads(int(threads))
+
+
+# cpuinfo flags that decide which kernels run (precision.py; docs/PERFORMANCE.md).
+_ISA_FLAGS = (("avx2", "AVX2"), ("avx512f", "AVX-512"), ("avx512_bf16", "AVX-512 BF16"),
+              ("amx_bf16", "AMX"))
+
+
+def _cpuinfo() -> dict:
+    """The first processor's fields of /proc/cpuinfo ({} where there is none)."""
+    try:
+        text = open("/proc/cpuinfo", encoding="utf-8", errors="replace").read()
+    except OSError:
+        return {}
+    out = {}
+    for line in text.split("\n\n", 1)[0].splitlines():
+        key, sep, value = line.partition(":")
+        if sep:
+            out[key.strip()] = value.strip()
+    return out
+
+
+def cpu_description() -> dict:
+    """{'cpu_model': e.g. 'AMD EPYC', 'cpu_isa': e.g. 'AVX2' or 'AVX2, AVX-512, AVX-512 BF16,
+    AMX'}: what every figure names its machine by."""
+    info = _cpuinfo()
+    flags = set(info.get("flags", "").split())
+    return {"cpu_model": info.get("model name") or platform.processor() or platform.machine(),
+            "cpu_isa": ", ".join(name for flag, name in _ISA_FLAGS if flag in flags) or "unknown"}

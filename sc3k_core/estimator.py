@@ -19,12 +19,11 @@ from .device import resolve_device
 from .geometry import procrustes
 from .model_io import load_model
 from .symmetry import AXIS_TURNS, DEFAULT_RATIO, turn_ratios
+from .precision import PRECISIONS, PrecisionChoice, resolve_precision
 from .preprocess import (DECIMATION_METHODS, InputError, ModelInput, Normalization,
                          PreparedCloud, model_input, prepare_cloud)
 
 DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "sc3k_bathtub.safetensors"
-# Matmul precision of the keypoint network and the frame scorer (model.set_compute_dtype).
-PRECISIONS = {"float32": None, "bfloat16": torch.bfloat16}
 
 
 class SettingsError(ValueError):
@@ -43,8 +42,9 @@ class EstimatorSettings:
     # (unknown: the full SO(3) frame search). With it only the yaw is searched.
     up: tuple | None = None
     # "float32", or "bfloat16": the MLPs' matmuls in bfloat16 (float32 accumulation), several
-    # times faster on CPUs with AMX / AVX-512 BF16; geometry stays float32 / float64.
-    # docs/PERFORMANCE.md and RESULTS.md give its speed and its quality cost.
+    # times faster on CPUs with AMX / AVX-512 BF16; geometry stays float32 / float64. Where
+    # bfloat16 is not native (AVX2-only CPUs) float32 runs instead (KeypointEstimator.precision
+    # says so). docs/PERFORMANCE.md and RESULTS.md give its speed and its quality cost.
     precision: str = "float32"
     # pca_learned: the best this many of the 24 candidate frames are re-rated by their mean
     # score over interleaved 256-point subsets of all the points the network gets, not one
@@ -136,6 +136,12 @@ class KeypointEstimator:
         return self.set_settings(new)
 
     @property
+    def precision(self) -> PrecisionChoice:
+        """The precision the current settings ask for and the one that runs on this device
+        (bfloat16 only where it is native: precision.resolve_precision)."""
+        return resolve_precision(self.settings.precision, self.device)
+
+    @property
     def num_points(self) -> int:
         return int(self.settings.num_points or self.model.cfg.num_points)
 
@@ -187,7 +193,7 @@ class KeypointEstimator:
         points. settings: the caller's snapshot (precision, frame_rescore)."""
         # Set here, by the one thread that runs forwards, from the caller's settings snapshot
         # (a settings swap never changes them in the middle of a forward).
-        self.model.set_compute_dtype(PRECISIONS[settings.precision])
+        self.model.set_compute_dtype(resolve_precision(settings.precision, self.device).dtype)
         self.model.set_frame_rescore(settings.frame_rescore)
         clouds = np.asarray(clouds, np.float32)
         ups = None if up is None else \

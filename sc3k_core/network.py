@@ -12,36 +12,98 @@ on CPU, oneDNN's kernel-1 convolution is 3-4x slower than the same product as a 
 from __future__ import annotations
 
 import contextlib
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .precision import fused_bfloat16_available
 
-def _fold_bn(conv: nn.Conv1d, bn: nn.BatchNorm1d) -> tuple[torch.Tensor, torch.Tensor]:
-    """Weight (out, in) and bias (out,) of conv followed by bn with its running statistics.
 
-    Without autograd (inference) the pair is kept on the conv and reused until any of the
+class Folded(NamedTuple):
+    """An inference layer: weight (out, in), bias (out,), and weight_t, the same weight
+    transposed and contiguous (in, out): what torch.addmm(bias, x, weight_t) wants without a
+    transpose per call (measured faster than F.linear on AVX2 CPUs)."""
+    weight: torch.Tensor
+    bias: torch.Tensor
+    weight_t: torch.Tensor
+
+
+def folded(conv: nn.Conv1d, bn: nn.BatchNorm1d | None = None) -> Folded:
+    """conv (kernel 1) followed by bn with its running statistics (or conv alone) as one
+    affine layer.
+
+    Without autograd (inference) the result is kept on the conv and reused until any of the
     tensors it comes from changes (a load_state_dict, an optimiser step, a train-mode
     forward, a move to another device: their version counters and storage say so). Not
     seen: writes that bypass the version counters (`.data` edits, fused optimisers); after
     those, delete the convs' `_folded` attributes."""
     # num_batches_tracked: a train-mode forward updates the running statistics inside the
     # kernel without bumping their version counters, but it does bump this counter.
-    sources = [t for t in (conv.weight, conv.bias, bn.weight, bn.bias, bn.running_mean,
-                           bn.running_var, bn.num_batches_tracked) if t is not None]
+    parts = (conv.weight, conv.bias) + (() if bn is None else (
+        bn.weight, bn.bias, bn.running_mean, bn.running_var, bn.num_batches_tracked))
+    sources = [t for t in parts if t is not None]
     # Inference tensors (a model built under inference_mode) keep no version counter: no cache.
     cacheable = not torch.is_grad_enabled() and not any(t.is_inference() for t in sources)
-    key = tuple((t.data_ptr(), t._version) for t in sources) + (bn.eps,) if cacheable else None
+    key = tuple((t.data_ptr(), t._version) for t in sources) + (
+        None if bn is None else bn.eps,) if cacheable else None
     cached = getattr(conv, "_folded", None)
     if cacheable and cached is not None and cached[0] == key:
         return cached[1]
-    s = bn.weight / torch.sqrt(bn.running_var + bn.eps)
-    bias = conv.bias if conv.bias is not None else torch.zeros_like(bn.running_mean)
-    folded = conv.weight[:, :, 0] * s[:, None], (bias - bn.running_mean) * s + bn.bias
+    weight = conv.weight[:, :, 0]
+    bias = conv.bias if conv.bias is not None else torch.zeros(
+        conv.out_channels, dtype=weight.dtype, device=weight.device)
+    if bn is not None:
+        s = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+        weight, bias = weight * s[:, None], (bias - bn.running_mean) * s + bn.bias
+    out = Folded(weight, bias, weight.t().contiguous() if cacheable else weight.t())
     if cacheable:
-        conv._folded = (key, folded)
-    return folded
+        conv._folded = (key, out)
+    return out
+
+
+def _fold_bn(conv: nn.Conv1d, bn: nn.BatchNorm1d) -> tuple[torch.Tensor, torch.Tensor]:
+    """Weight (out, in) and bias (out,) of conv followed by bn (folded, cached)."""
+    return folded(conv, bn)[:2]
+
+
+# --- float32 CPU inference in blocks of rows ---------------------------------------------------
+# The per-point layers of one block of clouds run one after the other while the block's
+# activations stay in the core's cache, instead of each layer over every point of the batch
+# (whose activations, e.g. 24 candidate clouds x 256 points x 256 channels = 6 MB, leave it).
+# Measured on a 2-core AMD EPYC (AVX2), the frame scorer's 24 candidates: 15.1 -> 9.9 ms on
+# one thread, 7.3 -> 4.8 ms on two (sc3k-bench, model stages). The same sums per point, in
+# the same order within each GEMM row.
+BLOCK_ROWS = 1024
+
+
+def blocked_inference(x: torch.Tensor, *batchnorms) -> bool:
+    """Whether x's per-point layers take the blocked float32 path: CPU, no autograd, no
+    autocast, every BatchNorm in eval mode."""
+    return (x.device.type == "cpu" and not torch.is_grad_enabled()
+            and not torch.is_autocast_enabled("cpu") and x.dtype == torch.float32
+            and not any(bn.training for bn in batchnorms))
+
+
+def _relu_mlp(h: torch.Tensor, layers) -> torch.Tensor:
+    """rows (R, C_in) through Folded layers, each followed by ReLU -> (R, C_out)."""
+    for layer in layers:
+        h = torch.addmm(layer.bias, h, layer.weight_t).relu_()
+    return h
+
+
+def mlp_max_blocked(clouds: torch.Tensor, hidden: list, last: Folded) -> torch.Tensor:
+    """max over the points of relu(last(relu-MLP(hidden)(points))), in blocks of about
+    BLOCK_ROWS rows: clouds (M, n, C_in) -> (M, C_out). The last layer's bias and ReLU are
+    applied after the max (both monotone per channel: max_pool_block's rewrite)."""
+    M, n, _ = clouds.shape
+    per = max(1, BLOCK_ROWS // n)
+    pooled = clouds.new_empty(M, last.weight_t.shape[1])
+    for i in range(0, M, per):
+        h = _relu_mlp(clouds[i:i + per].reshape(-1, clouds.shape[2]), hidden)
+        pooled[i:i + per] = torch.mm(h, last.weight_t).view(-1, n, pooled.shape[1]).amax(1)
+    return torch.relu_(pooled + last.bias)
 
 
 def max_over_points(x: torch.Tensor, keepdim: bool = False) -> torch.Tensor:
@@ -57,15 +119,12 @@ def max_over_points(x: torch.Tensor, keepdim: bool = False) -> torch.Tensor:
 def _fused_dtype(x: torch.Tensor) -> torch.dtype | None:
     """The reduced dtype when x's linear layers may use oneDNN's fused linear + ReLU: CPU,
     inference, bfloat16 autocast (reduced_precision) on; else None."""
-    if (x.device.type != "cpu" or torch.is_grad_enabled() or not torch.is_autocast_enabled("cpu")
-            or not _HAS_FUSED_LINEAR):
+    if x.device.type != "cpu" or torch.is_grad_enabled() or not torch.is_autocast_enabled("cpu"):
         return None
     dtype = torch.get_autocast_dtype("cpu")
-    return dtype if dtype == torch.bfloat16 else None
-
-
-_HAS_FUSED_LINEAR = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn,
-                                                                      "_linear_pointwise")
+    # Capability, not existence: the op exists in every build, but oneDNN has no bfloat16
+    # primitive for it on a CPU without native bfloat16 (precision.bfloat16_support).
+    return dtype if dtype == torch.bfloat16 and fused_bfloat16_available() else None
 
 
 def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None,
@@ -229,6 +288,8 @@ class FastNet(nn.Module):
                                         nn.Conv1d(128, num_keypoints, 1))
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
+        if blocked_inference(points, self.c1[1], self.c2[1], self.c3[1], self.head[0][1]):
+            return self._forward_blocked(points)
         f1 = self.c1(points)  # (B,N,64)
         f2 = self.c2(f1)
         glob = max_pool_block(self.c3, f2)  # (B,256)
@@ -247,6 +308,33 @@ class FastNet(nn.Module):
                                            weight[:, :local].T.to(feat.dtype).expand(
                                                len(feat), -1, -1)))
         return pointwise(self.head[1], hidden).transpose(1, 2)
+
+    def _forward_blocked(self, points: torch.Tensor) -> torch.Tensor:
+        """forward's inference rewrite in blocks of BLOCK_ROWS points (float32, CPU): pass 1
+        keeps each block's f1, f2 and the running max of the global layer; pass 2 runs the
+        head per block, the global feature entering as the per-cloud bias and the local
+        columns as two GEMMs (no concatenated copy). (B, N, 3) -> (B, K, N)."""
+        c1, c2, c3 = (folded(b[0], b[1]) for b in (self.c1, self.c2, self.c3))
+        h0, out = folded(self.head[0][0], self.head[0][1]), folded(self.head[1])
+        n1 = c1.weight.shape[0]
+        local = n1 + c2.weight.shape[0]
+        w_f1, w_f2 = h0.weight_t[:n1], h0.weight_t[n1:local]
+        logits = points.new_empty(points.shape[0], points.shape[1], out.weight.shape[0])
+        for b, cloud in enumerate(points):
+            feats, top = [], None
+            for start in range(0, len(cloud), BLOCK_ROWS):
+                f1 = _relu_mlp(cloud[start:start + BLOCK_ROWS], [c1])
+                f2 = _relu_mlp(f1, [c2])
+                m = torch.mm(f2, c3.weight_t).amax(0)
+                top = m if top is None else torch.maximum(top, m)
+                feats.append((start, f1, f2))
+            glob = torch.relu_(top + c3.bias)  # (256,)
+            per_cloud = torch.addmm(h0.bias, glob[None], h0.weight_t[local:])  # (1, 128)
+            for start, f1, f2 in feats:
+                hidden = torch.addmm(per_cloud, f1, w_f1).addmm_(f2, w_f2).relu_()
+                torch.addmm(out.bias, hidden, out.weight_t,
+                            out=logits[b, start:start + len(f1)])
+        return logits.transpose(1, 2)
 
 
 class FrameScorer(nn.Module):
@@ -267,6 +355,11 @@ class FrameScorer(nn.Module):
 
     def forward(self, candidates: torch.Tensor) -> torch.Tensor:
         B, C, n, _ = candidates.shape
+        blocks = list(self.features)
+        if self.compute_dtype is None and blocked_inference(candidates, *(b[1] for b in blocks)):
+            layers = [folded(b[0], b[1]) for b in blocks]
+            pooled = mlp_max_blocked(candidates.reshape(B * C, n, 3), layers[:-1], layers[-1])
+            return self.head(pooled).view(B, C)
         with reduced_precision(candidates, self.compute_dtype):
             hidden = self.features[:-1](candidates.reshape(B * C, n, 3))
             logits = self.head(max_pool_block(self.features[-1], hidden))

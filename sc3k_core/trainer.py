@@ -252,10 +252,8 @@ def _resume(run: TrainingRun) -> None:
     # A best score under another selection metric is not comparable: start the best afresh.
     if loaded.meta.get("selection") == SELECTION:
         run.best_val = float(loaded.meta.get("best_val_loss", math.inf))
-    if run.rank == 0 and run.log_path.is_file():
-        kept = [line for line in run.log_path.read_text().splitlines()
-                if line.strip() and json.loads(line).get("epoch", 0) <= run.start_epoch]
-        run.log_path.write_text("".join(line + "\n" for line in kept))
+    if run.rank == 0:
+        _restore_log(run, loaded.meta.get("log_record"))
     if run.rank == 0:
         print(f"resuming from {run.last_path} after epoch {run.start_epoch}", flush=True)
 
@@ -393,6 +391,21 @@ def validate(run: TrainingRun) -> dict:
     return out
 
 
+def _restore_log(run: TrainingRun, record: dict | None) -> None:
+    """The log as of the checkpoint a resume continues from: lines of later epochs dropped,
+    and the checkpoint's own epoch line added back from its metadata when the run was killed
+    between writing the checkpoint and logging it (so the log has every epoch once)."""
+    lines = run.log_path.read_text().splitlines() if run.log_path.is_file() else []
+    kept = [line for line in lines
+            if line.strip() and json.loads(line).get("epoch", 0) <= run.start_epoch]
+    logged = {json.loads(line).get("epoch") for line in kept}
+    if record is not None and record.get("epoch") == run.start_epoch and \
+            run.start_epoch not in logged:
+        kept.append(json.dumps(record))
+    if kept or run.log_path.is_file():
+        run.log_path.write_text("".join(line + "\n" for line in kept))
+
+
 def save_epoch(run: TrainingRun, epoch: int, result: EpochResult, val_terms: dict,
                elapsed: float) -> bool:
     """Rank 0: best.safetensors when the validation score improved, last.safetensors (with the
@@ -414,6 +427,7 @@ def save_epoch(run: TrainingRun, epoch: int, result: EpochResult, val_terms: dic
     ref = _reference_keypoints(run.model, run.reference_clouds[:1], run.device)
     meta = {"epoch": epoch, "best_val_loss": run.best_val, "selection": SELECTION,
             "val": val_terms, "train": result.terms, "data": _data_meta(run),
+            "log_record": record,  # restores the log line if a kill comes before it
             "reference": "provisional: keypoints on the first reference cloud (training "
                          "did not finish this checkpoint; sc3k-train --resume does)"}
     if improved:

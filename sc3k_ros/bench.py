@@ -34,7 +34,8 @@ MULTI_TARGET_P50_MS = 60.0  # issue 11: 10 objects in one message (reported, not
 # matmuls, 1024 points per object and no re-rating of the best candidate frames, then also a
 # uniform random decimation.
 MULTI_FAST_SETTINGS = (core.MANY_OBJECTS_SETTINGS,
-                       {**core.MANY_OBJECTS_SETTINGS, "decimation": "random"})
+                       {**core.MANY_OBJECTS_SETTINGS, "decimation": "random"},
+                       {**core.MANY_OBJECTS_SETTINGS, "precision": "float32"})
 
 
 def sample_clouds() -> list[np.ndarray]:
@@ -204,6 +205,9 @@ def bench_multi(args, quick: bool, params: dict | None = None) -> dict:
     a note, when the node does not publish `poses` (a keypoint_node without multi-object
     support)."""
     params = dict(params or {})
+    why = core.not_supported(params, args.device)
+    if why:
+        return {"skipped": why, "node_params": params}
     counts = (1, 4, 10) if quick else MULTI_COUNTS
     rng = np.random.default_rng(0)
     scenes = {n: object_scene(n, 3000, rng) for n in counts}
@@ -295,9 +299,14 @@ def bench_turntable(args, quick: bool) -> dict:
 # --- the run, the report, the command ---------------------------------------------------------
 def machine(est) -> dict:
     import torch
+
+    from sc3k_core.device import cpu_description
+    from sc3k_core.precision import bfloat16_support
+    native, reason = bfloat16_support(est.device)
     return {"platform": platform.platform(), "processor": platform.processor(),
-            "cpus": os.cpu_count(), "torch": torch.__version__,
-            "torch_threads": torch.get_num_threads(), "device": str(est.device)}
+            **cpu_description(), "cpus": os.cpu_count(), "torch": torch.__version__,
+            "torch_threads": torch.get_num_threads(), "device": str(est.device),
+            "bfloat16_native": native, "bfloat16_reason": reason}
 
 
 def run_core(args, est, clouds: dict) -> dict:
@@ -430,7 +439,9 @@ def node_markdown(nd: dict) -> list[str]:
 
 def multi_markdown(mo: dict) -> list[str]:
     if "skipped" in mo:
-        return ["", f"Multi-object benchmark skipped: {mo['skipped']}."]
+        params = ", ".join(f"{k}={v}" for k, v in (mo.get("node_params") or {}).items())
+        return ["", f"Multi-object benchmark ({params or 'default parameters'}): "
+                f"{mo['skipped']}."]
     params = mo.get("node_params") or {}
     shown = ", ".join(f"{k}={v}" for k, v in params.items()) or "default parameters"
     L = ["", f"| multi-object over DDS ({mo['points_per_object']} points each; {shown}): "

@@ -163,10 +163,19 @@ class KeypointNode(Node):
         self._init_ros_interfaces()
         self._worker = threading.Thread(target=self._work, name="sc3k_inference", daemon=True)
         self._worker.start()
+        self._warn_precision()
         self.get_logger().info(
             f"keypoint_node ready: model {self.estimator.model_path} "
             f"({self.estimator.model.cfg.arch}, K={self.estimator.num_keypoints}, "
-            f"{self.estimator.num_points} points, device {self.estimator.device})")
+            f"{self.estimator.num_points} points, device {self.estimator.device}, "
+            f"precision {self.estimator.precision.effective})")
+
+    def _warn_precision(self) -> None:
+        """One WARN line when the precision asked for does not run natively here (bfloat16 on
+        a CPU without AMX / AVX-512 BF16): float32 runs instead, and /diagnostics says so."""
+        note = self.estimator.precision.message()
+        if note:
+            self.get_logger().warning(note)
 
     def _init_state(self) -> None:
         self.stats = dict.fromkeys(COUNTERS, 0)
@@ -227,6 +236,8 @@ class KeypointNode(Node):
         # Settings first, tracks second: a message that starts after the reset is estimated
         # with the new settings, one that started before it feeds the dropped tracker.
         self.estimator.set_settings(settings)  # one atomic swap; a running call keeps its own
+        if "precision" in changes and changes["precision"] != self.p["precision"]:
+            self._warn_precision()
         with self._lock:
             old, self.p = self.p, new
             if reset:
@@ -582,6 +593,8 @@ class KeypointNode(Node):
                   "latency_ms_p50": f"{np.percentile(lat, 50):.2f}",
                   "latency_ms_p95": f"{np.percentile(lat, 95):.2f}",
                   "num_points": self.estimator.num_points,
+                  "precision_requested": self.estimator.precision.requested,
+                  "precision_effective": self.estimator.precision.effective,
                   "seconds_since_input": f"{window.since_input_sec:.1f}",
                   "window_received": window.received,
                   "window_rejected": sum(window.rejected.values()),

@@ -43,7 +43,17 @@ def test_bench_quick_writes_json_and_markdown(tmp_path):
         assert len(rep["p50_ms"]) == 3 and min(rep["p50_ms"]) > 0
         assert rep["spread_ms"] == pytest.approx(max(rep["p50_ms"]) - min(rep["p50_ms"]))
         assert rep["min_p50_ms"] <= rt["p50_ms"] <= rep["max_p50_ms"] or rt["lost"] > 0
+    # every figure names its machine; rows that need hardware this CPU lacks say so
+    machine = res["machine"]
+    assert machine["cpu_model"] and machine["cpu_isa"]
+    for name, per in res["batch_settings"].items():
+        needs_bf16 = name.startswith("bfloat16")
+        if needs_bf16 and not machine["bfloat16_native"]:
+            assert per == {"not_supported": "not supported here: " + machine["bfloat16_reason"]}
+        else:
+            assert per["1"]["p50_ms"] > 0, name
     md = (tmp_path / "bench.md").read_text()
+    assert machine["cpu_model"] in md
     assert "| fast | 2048 |" in md and "node over DDS" in md and "p50 of each repeat" in md
     _check_multi_object(res["multi_object"], md)
     _check_turntable(res["turntable"], md)

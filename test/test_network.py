@@ -8,6 +8,7 @@ import pytest
 import torch
 from torch import nn
 
+from sc3k_core.precision import bfloat16_support
 from sc3k_core.network import (FrameScorer, PointwiseSequential, build_network, macs_per_cloud,
                                reduced_precision)
 
@@ -158,6 +159,8 @@ def test_folded_weights_follow_a_train_mode_forward(bundled_model_path):
     torch.testing.assert_close(cached, plain, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.skipif(not bfloat16_support("cpu")[0],
+                    reason=f"bfloat16 is not native here: {bfloat16_support('cpu')[1]}")
 def test_bfloat16_matmuls_stay_close_to_float32(bundled_model_path):
     """reduced_precision (model.set_compute_dtype): float32 out, within bfloat16's rounding
     of the float32 logits; the frame scorer ranks candidates nearly alike."""
@@ -175,3 +178,26 @@ def test_bfloat16_matmuls_stay_close_to_float32(bundled_model_path):
     scale = ref_logits.abs().max()
     assert (logits.float() - ref_logits).abs().max() < 0.03 * scale
     assert (scores - ref_scores).abs().max() < 0.03 * ref_scores.abs().max()
+
+
+def test_blocked_float32_inference_computes_what_the_layer_by_layer_path_does(
+        bundled_model_path, monkeypatch):
+    """The blocked CPU path (network.blocked_inference: each block of BLOCK_ROWS rows through
+    every layer while it is in the cache) gives the layer-by-layer path's values: FastNet on
+    clouds of more points than one block (so the global max and the head span blocks) and
+    fewer, the frame scorer on candidate batches that split unevenly into blocks."""
+    from sc3k_core import network
+    model, _, _ = _model_and_inputs(bundled_model_path, 1)
+    gen = torch.Generator().manual_seed(5)
+    clouds = {n: torch.randn(2, n, 3, generator=gen) / 2 for n in
+              (network.BLOCK_ROWS // 2, 2 * network.BLOCK_ROWS + 77)}
+    cands = torch.randn(3, 7, 256, 3, generator=gen) / 2  # 21 clouds: 4 per block, last 1
+    with torch.inference_mode():
+        blocked = {n: model.network(x) for n, x in clouds.items()}
+        scores = model.canonicalizer.frame_head(cands)
+        assert network.blocked_inference(cands)
+        monkeypatch.setattr(network, "blocked_inference", lambda *a, **k: False)
+        for n, x in clouds.items():
+            torch.testing.assert_close(blocked[n], model.network(x), rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(scores, model.canonicalizer.frame_head(cands), rtol=1e-5,
+                                   atol=1e-5)

@@ -301,14 +301,20 @@ def test_1000_malformed_messages_interleaved_with_valid_clouds(strict, cloud):
 def test_degenerate_clouds_never_publish_nan(strict, name, points):
     node, client = strict
     before = _baseline(client)
-    msg = xyz_to_cloud(points.astype(np.float32), client.header(f"degenerate_{name}"))
-    try:
-        kp, pose = client.exchange(msg, resend=False, timeout=5)
-    except AssertionError:
+    frame = f"degenerate_{name}"
+    msg = xyz_to_cloud(points.astype(np.float32), client.header(frame))
+    client.publish(msg)  # reliable input: it arrives; then it is either answered or rejected
+
+    def settled():
+        answered = frame in client.keypoints and frame in client.poses
+        rejected = int(client.latest_diagnostics().get("rejected", 0)) > before.get("rejected", 0)
+        return answered or rejected
+    assert client.wait_for(settled, 120.0), f"{name}: neither answered nor rejected"
+    if frame not in client.keypoints:
         after = _counts_after(client, before.get("received", 0) + 1)
-        assert after["rejected"] == before.get("rejected", 0) + 1, f"{name}: neither answered "\
-            "nor rejected"
+        assert after["rejected"] == before.get("rejected", 0) + 1
         return
+    kp, pose = client.keypoints[frame], client.poses[frame]
     assert np.isfinite(cloud_to_xyz(kp).xyz).all() and cloud_to_xyz(kp).xyz.shape == (10, 3)
     R, t = pose_matrix(pose)
     assert np.isfinite(R).all() and np.isfinite(t).all()

@@ -169,9 +169,11 @@ def _set(client, name: str, value: float):
 @pytest.fixture(scope="module")
 def diag_node():
     """The real node process (python -m, as sc3k-bench starts it) with short diagnostics
-    periods so each level shows within seconds."""
+    periods so each level shows within seconds. The latency budget is off (0) except in the
+    step that tests it with a budget no host can meet, so no step depends on the host's
+    speed."""
     params = {"input_depth": 100, "diagnostics_period": 0.2, "diag_stale_input_sec": 1.5,
-              "diag_window_sec": 2.0, "warn_throttle_sec": 60.0}
+              "diag_window_sec": 2.0, "warn_throttle_sec": 60.0, "diag_latency_budget_ms": 0.0}
     with LiveNode(params, name="diag_node", namespace="/diag", client_name="diag_client") as node:
         yield node
         rc, out, err = node.close()
@@ -207,7 +209,7 @@ def test_each_level_over_dds(diag_node, cloud):
     _set(client, "diag_latency_budget_ms", 0.001)
     status = _wait_level(client, b"\x01", "exceeds the 0.001 ms budget", feed=good)
     assert status.message.startswith("latency p95 ")
-    _set(client, "diag_latency_budget_ms", 250.0)
+    _set(client, "diag_latency_budget_ms", 0.0)
 
     # 5. a confidence floor this cloud does not reach (its frame confidence is 0.74)
     _set(client, "diag_confidence_warn", 0.9)

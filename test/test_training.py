@@ -63,6 +63,21 @@ def test_train_resume_and_load(tmp_path):
     assert "reference" in est.meta
 
 
+def test_resume_restores_the_log_line_a_kill_left_unwritten(tmp_path):
+    """A kill between writing an epoch's checkpoint and appending its log line: the resume
+    adds that line back from the checkpoint's metadata, so the log has every epoch once."""
+    out = tmp_path / "run"
+    train(load_config(None, TINY + ["train.epochs=2", f"train.out_dir={out}"]),
+          show_progress=False)
+    lines = (out / "log.jsonl").read_text().splitlines()
+    (out / "log.jsonl").write_text(lines[0] + "\n")  # epoch 2's line lost, its checkpoint kept
+    train(load_config(None, TINY + ["train.epochs=3", f"train.out_dir={out}"]), resume=True,
+          show_progress=False)
+    log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in log] == [1, 2, 3]
+    assert log[1] == json.loads(lines[1])  # the restored line is the one that was written
+
+
 def test_cli_progress_and_one_line_errors(tmp_path):
     out = _cli(["--quiet", "train.epochs=0", f"train.out_dir={tmp_path}"])
     assert out.returncode == 2 and "train.epochs must be >= 1" in out.stderr
@@ -99,23 +114,60 @@ def test_two_process_ddp_on_gloo(tmp_path):
     KeypointEstimator(out / "best.safetensors", device="cpu")
 
 
+def _checkpoint_version(path) -> tuple | None:
+    """Identity of the file now at path (a new inode at every atomic rename), None if absent."""
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        return None
+    return st.st_ino, st.st_mtime_ns
+
+
+def _wait(condition, what: str, timeout: float = 300.0, poll: float = 0.002) -> None:
+    """Poll condition() until true; the deadline only guards against a hung run."""
+    end = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > end:
+            pytest.fail(f"training made no progress within {timeout:.0f} s: {what}")
+        time.sleep(poll)
+
+
 def test_sigkill_at_random_moments_then_resume(tmp_path):
+    """Each attempt (a fresh process, resumed from the last one's checkpoint) is killed at a
+    moment defined by the run's own progress, never by a wall-clock guess: right after a
+    checkpoint was written, mid-epoch (a random share of the epoch time measured in that
+    attempt), or while a checkpoint's temporary file exists (mid-write). Whatever the
+    host's speed, what is at a checkpoint's path stays complete and loadable, and every resume
+    continues from the last complete epoch."""
     out = tmp_path / "crash"
+    last = out / "last.safetensors"
     rng = random.Random(1234)
     args = ["--quiet", "train.epochs=400", f"train.out_dir={out}", "train.max_val_samples=2",
             "train.max_train_samples=4"] + TINY[:3] + ["train.threads=1"]
-    completed_epochs = []
-    for attempt in range(6):
+    moments = ["after_write", "mid_epoch", "mid_write", "mid_epoch", "after_write", "mid_write"]
+    completed_epochs, killed_mid_write = [], 0
+    for attempt, moment in enumerate(moments):
         resume = ["--resume"] if attempt else []
+        before = _checkpoint_version(last)
         proc = subprocess.Popen([sys.executable, "-c",
                                  "import sys; from sc3k_core.cli import train_main; "
                                  "sys.exit(train_main(sys.argv[1:]))"] + resume + args,
                                 cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        # wait until the run is writing checkpoints, then kill at a random moment
-        end = time.monotonic() + 120
-        while not (out / "last.safetensors").exists() and time.monotonic() < end:
-            time.sleep(0.05)
-        time.sleep(rng.uniform(0.0, 1.5))
+        # progress first: this attempt writes its own checkpoint (start-up may take seconds)
+        _wait(lambda: _checkpoint_version(last) not in (None, before), "first checkpoint")
+        first_write = time.monotonic()
+        if moment == "mid_epoch":
+            seen = _checkpoint_version(last)
+            _wait(lambda: _checkpoint_version(last) != seen, "second checkpoint")
+            epoch_s = time.monotonic() - first_write  # this attempt's own epoch time
+            time.sleep(rng.uniform(0.1, 0.9) * epoch_s)
+        elif moment == "mid_write":
+            try:
+                _wait(lambda: any(out.glob(".*.tmp")), "a checkpoint being written", 60.0,
+                      poll=0.0005)
+                killed_mid_write += 1
+            except pytest.fail.Exception:
+                pass  # never caught in the act within a minute: killed after a write instead
         proc.send_signal(signal.SIGKILL)
         proc.wait()
         # what is where a checkpoint is expected is always complete and loadable
@@ -124,17 +176,21 @@ def test_sigkill_at_random_moments_then_resume(tmp_path):
                 try:
                     _, _, meta, _ = load_model(out / name)
                 except CheckpointError as exc:
-                    pytest.fail(f"attempt {attempt}: {name} unreadable after SIGKILL: {exc}")
-        _, _, meta, _ = load_model(out / "last.safetensors")
+                    pytest.fail(f"attempt {attempt} ({moment}): {name} unreadable after "
+                                f"SIGKILL: {exc}")
+        _, _, meta, _ = load_model(last)
         completed_epochs.append(meta["epoch"])
-    # every resume continued where the last complete checkpoint left off
-    assert completed_epochs == sorted(completed_epochs) and completed_epochs[-1] > 1
+    # every attempt wrote at least one epoch, and each resume continued where the last
+    # complete checkpoint left off
+    assert completed_epochs == sorted(set(completed_epochs)), completed_epochs
+    assert killed_mid_write >= 1, "no attempt was killed during a checkpoint write"
     final = _cli(["--resume"] + args[:1] + [f"train.epochs={completed_epochs[-1] + 1}"]
                  + args[2:])
     assert final.returncode == 0, final.stderr
     assert not list(out.glob(".*.tmp"))
     log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
     assert log[-1]["epoch"] == completed_epochs[-1] + 1
+    assert [r["epoch"] for r in log] == list(range(1, completed_epochs[-1] + 2))
 
 
 def test_non_finite_steps_are_skipped_and_a_run_that_keeps_them_stops(tmp_path):
