@@ -5,8 +5,6 @@ end-to-end numbers are in sc3k_ros.bench.
 """
 from __future__ import annotations
 
-import dataclasses
-
 import time
 
 import numpy as np
@@ -169,19 +167,21 @@ def bench_model_stages(model, n: int = 2048, repeats: int = 20) -> dict:
     frames and 24 candidates, the frame scorer (24 x score points), the re-rating of the best
     candidates over all n points (the estimator's default frame_rescore), the ICP refinement,
     the keypoint network, and the whole forward for reference (with the default
-    frame_rescore, which this sets on `model`)."""
+    frame_rescore)."""
     from .canonical import (LearnedCanonicalizer, candidate_clouds, candidate_frames,
                             icp_refine, rescored_logits)
-    from .estimator import EstimatorSettings
+    from .model import InferenceOptions
+    from .settings import EstimatorSettings
     canon = model.canonicalizer
     dev = canon.template.device
     x = torch.randn(1, n, 3, device=dev)
     x = x / x.norm(dim=2).amax()
     cfg = model.cfg
     out = {}
-    model.set_frame_rescore(EstimatorSettings.frame_rescore)
+    top = EstimatorSettings.frame_rescore
     with torch.inference_mode():
-        out["whole_forward"] = timed(lambda: model(x), repeats, device=dev)
+        out["whole_forward"] = timed(lambda: model(x, options=InferenceOptions(None, top)),
+                                     repeats, device=dev)
         if model.canonicalizes:
             cands = candidate_frames(x)
             out["candidate_frames"] = timed(lambda: candidate_frames(x), repeats, device=dev)
@@ -190,7 +190,6 @@ def bench_model_stages(model, n: int = 2048, repeats: int = 20) -> dict:
                 out["frame_scorer"] = timed(lambda: canon.frame_head(moved), repeats,
                                             device=dev)
                 logits = canon.frame_head(moved)
-                top = EstimatorSettings.frame_rescore
                 out["frame_rescore"] = timed(lambda: rescored_logits(
                     canon.frame_head, x, cands, logits, top, 2 * cfg.score_points), repeats,
                     device=dev)
@@ -245,7 +244,7 @@ def bench_batch_settings(estimator, clouds: list, repeats: int = 20, blocks: int
     batches = {"1": prepared[:1], str(len(prepared)): prepared}
     skipped = {name: {"not_supported": why} for name, changes in BATCH_SETTINGS.items()
                if (why := not_supported(changes, estimator.device))}
-    settings = {name: dataclasses.replace(saved, **changes).validate()
+    settings = {name: saved.replace(**changes)
                 for name, changes in BATCH_SETTINGS.items() if name not in skipped}
 
     def timed_call(name, batch):

@@ -9,13 +9,13 @@ and flip between instances of near-symmetric shapes. We resolve them without lab
 against the template. Every step is a function of the cloud's own geometry, so rotating the
 input rotates the frame with it, and all instances land in one consistent frame.
 
-The model talks to this through one interface: ``build_canonicalizer(cfg)`` gives a
-``Canonicalizer`` (none, pca_template or pca_learned) whose forward returns a CanonicalFrame
-and whose ``fit`` prepares it from the training clouds.
+The model talks to this through one interface: ``model.build_canonicalizer(cfg)`` gives a
+``Canonicalizer`` (none, pca_template, pca_learned, or frame_grid's grid_learned) whose
+forward returns a CanonicalFrame and whose ``fit`` prepares it from the training clouds.
 """
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import numpy as np
 import torch
@@ -24,6 +24,7 @@ from torch import nn
 from .config import Config, ModelConfig
 from .geometry import procrustes, signed_permutations
 from .network import FrameScorer
+from .preprocess import strided_indices
 
 _CANDIDATES = torch.from_numpy(signed_permutations()).float()  # (24, 3, 3)
 
@@ -51,8 +52,7 @@ def _subsample(x: torch.Tensor, n: int) -> torch.Tensor:
     """Evenly strided subset of the points, (B, N, 3) -> (B, min(n, N), 3)."""
     if x.shape[1] <= n:
         return x
-    idx = torch.linspace(0, x.shape[1] - 1, n, device=x.device).long()
-    return x[:, idx]
+    return x[:, torch.from_numpy(strided_indices(x.shape[1], n)).to(x.device)]
 
 
 def candidate_frames(x: torch.Tensor) -> torch.Tensor:
@@ -113,7 +113,8 @@ def nearest_candidate(cands: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
     return torch.diagonal(rel, dim1=-2, dim2=-1).sum(-1).argmax(1)  # max trace = min angle
 
 
-def rescored_logits(scorer: nn.Module, x: torch.Tensor, cands: torch.Tensor,
+def rescored_logits(scorer: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor,
+                    cands: torch.Tensor,
                     logits: torch.Tensor, top: int, n: int) -> torch.Tensor:
     """The scores (B, C) of the `top` best candidate frames (B, C, 3, 3) re-rated as the mean
     of the scorer's scores over S = N // n interleaved subsets of x (B, N, 3) (points s, s + S,
@@ -248,11 +249,13 @@ class Canonicalizer(nn.Module):
         self.register_buffer("template", torch.zeros(cfg.template_points, 3))
 
     def forward(self, x: torch.Tensor, true_rotation: torch.Tensor | None = None,
-                teacher_forcing: bool = False, up: torch.Tensor | None = None
-                ) -> CanonicalFrame:
+                teacher_forcing: bool = False, up: torch.Tensor | None = None,
+                compute_dtype: torch.dtype | None = None, rescore: int = 0) -> CanonicalFrame:
         """x: (B, N, 3) centred, unit scale. true_rotation: (B, 3, 3) R with x = canonical @
         R.T when known (training on aligned data). teacher_forcing: use it to choose.
-        up: (B, 3) the gravity direction in x's frame when known (only the yaw is searched)."""
+        up: (B, 3) the gravity direction in x's frame when known (only the yaw is searched).
+        compute_dtype, rescore: inference options of a learned choice (model.InferenceOptions);
+        the others ignore them."""
         raise NotImplementedError
 
     def fit(self, clouds: np.ndarray, cfg: Config) -> None:
@@ -263,7 +266,8 @@ class NoCanonicalizer(Canonicalizer):
     """The paper's plain path: the network sees the cloud as it comes (Q = I)."""
     name = "none"
 
-    def forward(self, x, true_rotation=None, teacher_forcing=False, up=None) -> CanonicalFrame:
+    def forward(self, x, true_rotation=None, teacher_forcing=False, up=None, compute_dtype=None,
+                rescore=0) -> CanonicalFrame:
         eye = torch.eye(3, device=x.device, dtype=x.dtype).expand(x.shape[0], 3, 3)
         return CanonicalFrame(eye, None, None, None)
 
@@ -272,16 +276,19 @@ class _PrincipalCanonicalizer(Canonicalizer):
     """Principal frame, one of its 24 signed axis permutations, then ICP to the template.
     Subclasses say how the candidate is chosen."""
 
-    def choose(self, x: torch.Tensor, cands: torch.Tensor, true_rotation, teacher_forcing):
+    def choose(self, x: torch.Tensor, cands: torch.Tensor, true_rotation, teacher_forcing,
+               compute_dtype=None, rescore: int = 0):
         """-> (choice (B,), logits (B, 24) or None, target (B,) or None)."""
         raise NotImplementedError
 
-    def forward(self, x, true_rotation=None, teacher_forcing=False, up=None) -> CanonicalFrame:
+    def forward(self, x, true_rotation=None, teacher_forcing=False, up=None, compute_dtype=None,
+                rescore=0) -> CanonicalFrame:
         if up is None:
             cands = candidate_frames(x)  # (B, 24, 3, 3)
         else:
             cands = upright_frames(x, up, self.cfg.up_axis)  # (B, 24, 3, 3), yaws only
-        choice, logits, target = self.choose(x, cands, true_rotation, teacher_forcing)
+        choice, logits, target = self.choose(x, cands, true_rotation, teacher_forcing,
+                                             compute_dtype, rescore)
         Q = icp_refine(x, cands[torch.arange(x.shape[0]), choice], self.template,
                        2 * self.cfg.score_points, self.cfg.icp_iters)
         if up is not None:
@@ -293,7 +300,7 @@ class TemplateCanonicalizer(_PrincipalCanonicalizer):
     """pca_template: the candidate closest (Chamfer) to a template fitted without labels."""
     name = "pca_template"
 
-    def choose(self, x, cands, true_rotation, teacher_forcing):
+    def choose(self, x, cands, true_rotation, teacher_forcing, compute_dtype=None, rescore=0):
         return template_choice(x, cands, self.template, self.cfg.score_points), None, None
 
     def fit(self, clouds: np.ndarray, cfg: Config) -> None:
@@ -311,17 +318,16 @@ class LearnedCanonicalizer(_PrincipalCanonicalizer):
     def __init__(self, cfg: ModelConfig):
         super().__init__(cfg)
         self.frame_head = FrameScorer()
-        # Inference setting (KeypointModel.set_frame_rescore; nothing saved): in eval mode the
-        # best `rescore` candidates are re-rated by their mean score over interleaved subsets
-        # of all the points (rescored_logits). 0 = off, as in training, so a training run's
-        # validation is what it always was.
-        self.rescore = 0
 
-    def choose(self, x, cands, true_rotation, teacher_forcing):
+    def choose(self, x, cands, true_rotation, teacher_forcing, compute_dtype=None, rescore=0):
+        """rescore: in eval mode the best `rescore` candidates are re-rated by their mean
+        score over interleaved subsets of all the points (rescored_logits); 0 = off, as in
+        training, so a training run's validation is what it always was."""
         n = 2 * self.cfg.score_points
-        logits = self.frame_head(candidate_clouds(x, cands, n))
-        if self.rescore and not self.training:
-            logits = rescored_logits(self.frame_head, x, cands, logits, self.rescore, n)
+        logits = self.frame_head(candidate_clouds(x, cands, n), compute_dtype)
+        if rescore and not self.training:
+            logits = rescored_logits(lambda c: self.frame_head(c, compute_dtype), x, cands,
+                                     logits, rescore, n)
         choice, target = logits.argmax(1), None
         if true_rotation is not None:
             target = nearest_candidate(cands, true_rotation)
@@ -336,15 +342,3 @@ class LearnedCanonicalizer(_PrincipalCanonicalizer):
         # The ICP target: the training set's mean shape, already in the canonical frame.
         self.template.copy_(torch.from_numpy(
             aligned_template(clouds, cfg.model.template_points, cfg.train.seed)))
-
-
-CANONICALIZER_TYPES = {c.name: c for c in (NoCanonicalizer, TemplateCanonicalizer,
-                                           LearnedCanonicalizer)}
-
-
-def build_canonicalizer(cfg: ModelConfig) -> Canonicalizer:
-    """The canonicaliser named by cfg.canonicalizer (config.CANONICALIZERS)."""
-    if cfg.canonicalizer not in CANONICALIZER_TYPES:
-        raise ValueError(f"unknown canonicalizer '{cfg.canonicalizer}' "
-                         f"(use one of {sorted(CANONICALIZER_TYPES)})")
-    return CANONICALIZER_TYPES[cfg.canonicalizer](cfg)

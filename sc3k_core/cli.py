@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import shlex
 import sys
 from pathlib import Path
 
@@ -44,14 +45,16 @@ def _train(argv) -> int:
     ap.add_argument("overrides", nargs="*", help="section.key=value")
     args = ap.parse_args(argv)
     cfg = load_config(args.config, args.overrides)
-    best = train(cfg, resume=args.resume, show_progress=not args.quiet)
+    command = " ".join(["sc3k-train"] + [shlex.quote(a) for a in (argv if argv is not None
+                                                                    else sys.argv[1:])])
+    best = train(cfg, resume=args.resume, show_progress=not args.quiet, command=command)
     print(f"best checkpoint: {best}")
     return 0
 
 
 def _eval_parser() -> argparse.ArgumentParser:
-    from .estimator import EstimatorSettings
     from .evaluate import CONFIDENCE_THRESHOLD
+    from .settings import EstimatorSettings
     ap = argparse.ArgumentParser(prog="sc3k-eval", description="Evaluate a checkpoint. Every "
                                  "condition runs the node's own pipeline (estimator defaults).")
     ap.add_argument("--model", default=None, help="checkpoint (default: bundled model)")
@@ -121,7 +124,8 @@ def _eval_conditions(args):
 
 def _eval(argv) -> int:
     from .data import load_records
-    from .estimator import KeypointEstimator, SettingsError
+    from .estimator import KeypointEstimator
+    from .settings import SettingsError
     from .evaluate import (SWEEPS, evaluate, markdown_table, prepare_objects, symmetry_census,
                            warn_degenerate)
     args = _eval_parser().parse_args(argv)
@@ -134,7 +138,7 @@ def _eval(argv) -> int:
     if unknown:
         raise InputError(f"unknown sweep(s): {', '.join(sorted(unknown))}")
     conditions = _eval_conditions(args)
-    est = KeypointEstimator(args.model, device=args.device)
+    est = KeypointEstimator.from_checkpoint(args.model, device=args.device)
     try:
         est.configure(num_points=args.num_points, precision=args.precision,
                       decimation=args.decimation, frame_rescore=args.frame_rescore)

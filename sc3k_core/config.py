@@ -18,8 +18,8 @@ class ConfigError(ValueError):
     """A configuration file or override that cannot be used (message names the key)."""
 
 
-# The canonicalisers (sc3k_core.canonical.build_canonicalizer builds them by these names).
-CANONICALIZERS = ("none", "pca_template", "pca_learned")
+# The canonicalisers (sc3k_core.model.build_canonicalizer builds them by these names).
+CANONICALIZERS = ("none", "pca_template", "pca_learned", "grid_learned")
 
 
 @dataclass
@@ -28,13 +28,21 @@ class ModelConfig:
     num_keypoints: int = 10
     num_points: int = 2048
     # "none": the paper's plain path; "pca_template": principal axes, 24-way choice by Chamfer
-    # to an unsupervised template; "pca_learned": the choice learned from aligned training data
-    canonicalizer: str = "pca_learned"
+    # to an unsupervised template; "pca_learned": the choice learned from aligned training
+    # data; "grid_learned": a learned distribution over a grid of frames in the principal
+    # frame, then the best frame's 180-degree turns verified (sc3k_core.frame_grid)
+    canonicalizer: str = "grid_learned"
     template_points: int = 256
     icp_iters: int = 3
     score_points: int = 128
     # The canonical frame's up axis (ShapeNet / KeypointNet: y), for a gravity prior.
     up_axis: int = 1
+    # grid_learned: the super-Fibonacci grid size its cells are cut from (1152 -> 24 x 50
+    # cells), points the proposal looks at, and the verifier's training frames: the true
+    # frame turned by up to this many degrees (about the proposal's error).
+    grid_points: int = 1152
+    proposal_points: int = 512
+    verify_jitter_deg: float = 15.0
 
 
 @dataclass
@@ -47,7 +55,10 @@ class LossConfig:
     w_pose: float = 0.05
     tau_overlap: float = 0.05
     min_separation: float = 0.01
-    w_frame: float = 1.0  # pca_learned: cross-entropy of the frame head
+    w_frame: float = 1.0  # pca_learned: cross-entropy of the frame head; grid_learned: of the
+    # proposal over the grid cells
+    w_frame_residual: float = 1.0  # grid_learned: L1 of the cells' residual rotations (rad)
+    w_turn: float = 1.0  # grid_learned: cross-entropy of the verifier over the 4 turns
 
 
 @dataclass
@@ -61,9 +72,9 @@ class AugmentConfig:
     # (docs/RESULTS.md: the recipe and its measurement).
     partial_prob: float = 0.5
     # Share of the views drawn by the `table` deployment protocol instead (upright object, a
-    # camera 15-75 degrees above the horizon, partial). Off in the shipped recipe: at 0.25 it
-    # cost partial table views precision on the val split (docs/RESULTS.md, tried).
-    table_prob: float = 0.0
+    # camera 15-75 degrees above the horizon, partial): with partial_prob 0.5 the views are
+    # 30 % table, 35 % partial from any direction, 35 % whole.
+    table_prob: float = 0.3
     decimate_prob: float = 0.2
     # Share of training batches whose canonicaliser is given the true up direction, so the
     # frame scorer also learns to rate the yaw-only candidates of the gravity prior.
@@ -129,7 +140,9 @@ class Config:
         checks = [
             (m.arch in ("paper", "fast"), "model.arch must be 'paper' or 'fast'"),
             (m.canonicalizer in CANONICALIZERS,
-             "model.canonicalizer must be 'none', 'pca_template' or 'pca_learned'"),
+             f"model.canonicalizer must be one of {', '.join(CANONICALIZERS)}"),
+            (m.grid_points >= 24 and 16 <= m.proposal_points <= m.num_points,
+             "model.grid_points must be >= 24 and model.proposal_points in [16, num_points]"),
             (1 <= m.num_keypoints <= 256, "model.num_keypoints must be in [1, 256]"),
             (16 <= m.num_points <= 65536, "model.num_points must be in [16, 65536]"),
             (a.rotation in ("so3", "upright", "none"),

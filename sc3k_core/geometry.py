@@ -175,3 +175,52 @@ def signed_permutations() -> np.ndarray:
             if np.linalg.det(M) > 0:
                 mats.append(M)
     return np.stack(mats)
+
+
+def super_fibonacci_rotations(n: int) -> np.ndarray:
+    """n rotations (n, 3, 3) spread evenly over SO(3) (Alexa, CVPR 2022, "Super-Fibonacci
+    spirals"): a deterministic grid whose points keep about equal distances at any n."""
+    phi, psi = np.sqrt(2.0), 1.533751168755204288118041
+    s = np.arange(n) + 0.5
+    r, R = np.sqrt(s / n), np.sqrt(1.0 - s / n)
+    a, b = 2.0 * np.pi * s / phi, 2.0 * np.pi * s / psi
+    return quaternion_to_matrix(np.stack([r * np.sin(a), r * np.cos(a), R * np.sin(b),
+                                          R * np.cos(b)], 1))
+
+
+def octahedral_grid(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """A grid on SO(3) built on the 24 signed axis permutations O (the octahedral group):
+    every cell is o @ l, o in O and l in L, the identity plus the rotations of an n-point
+    super-Fibonacci grid whose nearest element of O is the identity (O's cell around I, max
+    62.8 degrees). -> (O (24, 3, 3), L (|L|, 3, 3)); cell c = o * |L| + l.
+
+    Why this structure: turning the input by an element of O only permutes the cells' O
+    index (g = o l -> o' o l), so a distribution over the grid can be mapped exactly between
+    the sign variants of a principal frame; and O itself is in the grid (l = I), so the 24
+    frames a whole cloud's principal axes give are represented exactly."""
+    O = signed_permutations()
+    F = super_fibonacci_rotations(n)
+    nearest = np.einsum("cij,fij->fc", O, F).argmax(1)  # max trace = min angle
+    L = np.concatenate([np.eye(3)[None], F[nearest == 0]])
+    return O, L
+
+
+def rotation_log(R: torch.Tensor) -> torch.Tensor:
+    """Rotation vectors (..., 3) of rotations (..., 3, 3) (axis * angle, angle < pi)."""
+    cos = ((torch.diagonal(R, dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0).clamp(-1 + 1e-7, 1 - 1e-7)
+    angle = torch.arccos(cos)
+    w = torch.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
+                     R[..., 1, 0] - R[..., 0, 1]], -1)
+    return w * (angle / (2.0 * torch.sin(angle))).unsqueeze(-1)
+
+
+def rotation_exp(v: torch.Tensor) -> torch.Tensor:
+    """Rotations (..., 3, 3) of rotation vectors (..., 3) (Rodrigues; finite at 0)."""
+    angle = v.norm(dim=-1, keepdim=True)
+    k = v / angle.clamp_min(1e-12)
+    zero = torch.zeros_like(k[..., 0])
+    K = torch.stack([zero, -k[..., 2], k[..., 1], k[..., 2], zero, -k[..., 0],
+                     -k[..., 1], k[..., 0], zero], -1).reshape(v.shape[:-1] + (3, 3))
+    a = angle.unsqueeze(-1)
+    eye = torch.eye(3, dtype=v.dtype, device=v.device)
+    return eye + torch.sin(a) * K + (1.0 - torch.cos(a)) * (K @ K)

@@ -96,16 +96,67 @@ def sc3k_loss(net_kp_a, net_pc_a, net_kp_b, net_pc_b, kp_a, kp_b, R_a, R_b,
     return LossTerms(total, terms)
 
 
-def pair_loss(out_a, out_b, R_a: torch.Tensor, R_b: torch.Tensor, cfg) -> LossTerms:
-    """The training loss of a rotation pair: SC3K's (sc3k_loss) plus, for pca_learned, the frame
-    head's cross-entropy weighted by cfg.loss.w_frame (term "frame").
+def _any_of(log_probs: torch.Tensor, positive: torch.Tensor) -> torch.Tensor:
+    """Cross-entropy that counts any positive as right: -log sum_{positive} p, (B, C) log
+    probabilities and a (B, C) bool mask with at least one positive per row -> (B,)."""
+    return -torch.logsumexp(log_probs.masked_fill(~positive, -torch.inf), 1)
+
+
+def grid_frame_terms(out, R: torch.Tensor, sym: torch.Tensor, grid: torch.Tensor) -> dict:
+    """grid_learned's frame terms for one view (frame_grid.py): "frame", the proposal's
+    cross-entropy over the grid cells; "frame_res", the L1 of the positive cells' residual
+    rotations (radians); "turn", the verifier's cross-entropy over the 4 turns.
+
+    out: ModelOutput with frame_proposal (log_probs (B, G), residuals (B, G, 3), principal
+    (B, 3, 3)) and frame_logits (B, 4) over the turns of a near-true frame; R: (B, 3, 3) the
+    true rotations; sym: (B, 3) bool, the 180-degree turns about the canonical x, y, z that
+    are self-symmetries of the object (symmetry.self_symmetries): a frame they make
+    equivalent is never punished as wrong; grid: (G, 3, 3) the cells."""
+    from .geometry import rotation_log
+    from .symmetry import AXIS_TURNS
+    prop = out.frame_proposal
+    turns = torch.cat([torch.eye(3)[None], torch.from_numpy(AXIS_TURNS).float()]).to(R)
+    targets = R[:, None] @ turns[None]  # (B, 4, 3, 3): the truth and its turned equivalents
+    valid = torch.cat([torch.ones_like(sym[:, :1]), sym], 1)  # (B, 4)
+    cells = prop.principal[:, None] @ grid[None]  # (B, G, 3, 3)
+    nearest = torch.einsum("bgij,beij->beg", cells, targets).argmax(2)  # (B, 4)
+    positive = torch.zeros_like(prop.log_probs, dtype=torch.bool)
+    rows = torch.arange(len(R), device=R.device)
+    for e in range(valid.shape[1]):
+        positive[rows, nearest[:, e]] |= valid[:, e]
+    ar = rows[:, None]
+    delta = rotation_log(cells[ar, nearest].transpose(-1, -2) @ targets)  # (B, 4, 3)
+    res = (prop.residuals[ar, nearest] - delta).abs().sum(-1)  # (B, 4)
+    # The verifier's candidates are the 4 turns of a near-true frame: the first, and every
+    # turn that is a self-symmetry, are right.
+    return {"frame": _any_of(prop.log_probs, positive).mean(),
+            "frame_res": (res * valid).sum() / valid.sum(),
+            "turn": _any_of(out.frame_logits.log_softmax(1), valid).mean()}
+
+
+def pair_loss(out_a, out_b, R_a: torch.Tensor, R_b: torch.Tensor, cfg,
+              sym: torch.Tensor | None = None, grid: torch.Tensor | None = None) -> LossTerms:
+    """The training loss of a rotation pair: SC3K's (sc3k_loss) plus the frame terms: for
+    pca_learned the frame head's cross-entropy weighted by cfg.loss.w_frame (term "frame"); for
+    grid_learned grid_frame_terms, weighted by w_frame, w_frame_residual and w_turn.
 
     out_a, out_b: the model's ModelOutputs for the two views (keypoints (B, K, 3), net_points
-    (B, N, 3), net_keypoints (B, K, 3), frame_logits (B, 24) and frame_target (B,) or None).
+    (B, N, 3), net_keypoints (B, K, 3), frame_logits (B, C) and frame_target (B,) or None).
     R_a, R_b: (B, 3, 3) the views' true rotations. cfg: the whole Config (loss section used).
+    sym: (B, 3) bool self-symmetry turns of each object (grid_learned; None: none);
+    grid: (G, 3, 3) the grid_learned cells.
     """
     loss = sc3k_loss(out_a.net_keypoints, out_a.net_points, out_b.net_keypoints,
                      out_b.net_points, out_a.keypoints, out_b.keypoints, R_a, R_b, cfg.loss)
+    if out_a.frame_proposal is not None:
+        sym = torch.zeros(len(R_a), 3, dtype=torch.bool, device=R_a.device) if sym is None \
+            else sym.bool()
+        ta, tb = (grid_frame_terms(o, R, sym, grid) for o, R in ((out_a, R_a), (out_b, R_b)))
+        terms = {k: ta[k] + tb[k] for k in ta}
+        w = cfg.loss
+        extra = w.w_frame * terms["frame"] + w.w_frame_residual * terms["frame_res"] + \
+            w.w_turn * terms["turn"]
+        return LossTerms(loss.total + extra, dict(loss.terms, **terms))
     if out_a.frame_logits is None or out_a.frame_target is None:
         return loss
     ce = F.cross_entropy(out_a.frame_logits, out_a.frame_target) + \

@@ -10,14 +10,35 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
-from .canonical import build_canonicalizer
+from .canonical import (Canonicalizer, LearnedCanonicalizer, NoCanonicalizer,
+                        TemplateCanonicalizer)
 from .config import ModelConfig
-from .network import FrameScorer, build_network, reduced_precision
+from .frame_grid import GridCanonicalizer
+from .network import build_network, reduced_precision
 
 # The canonicaliser's state (its `template` buffer, pca_learned's `frame_head.*`) is saved
 # under these top-level names, as it was before the canonicaliser became its own module: the
 # bundled and all earlier checkpoints load unchanged.
 _CANON = "canonicalizer."
+
+
+CANONICALIZER_TYPES = {c.name: c for c in (NoCanonicalizer, TemplateCanonicalizer,
+                                           LearnedCanonicalizer, GridCanonicalizer)}
+
+
+def build_canonicalizer(cfg: ModelConfig) -> Canonicalizer:
+    """The canonicaliser named by cfg.canonicalizer (config.CANONICALIZERS)."""
+    if cfg.canonicalizer not in CANONICALIZER_TYPES:
+        raise ValueError(f"unknown canonicalizer '{cfg.canonicalizer}' "
+                         f"(use one of {sorted(CANONICALIZER_TYPES)})")
+    return CANONICALIZER_TYPES[cfg.canonicalizer](cfg)
+
+
+class InferenceOptions(NamedTuple):
+    """How an inference forward runs; never saved, never a model attribute (the estimator
+    passes its settings' snapshot with each call)."""
+    compute_dtype: torch.dtype | None = None  # the MLPs' matmuls (network.reduced_precision)
+    frame_rescore: int = 0  # pca_learned: candidates re-rated over every point (0 = off)
 
 
 class ModelOutput(NamedTuple):
@@ -28,6 +49,7 @@ class ModelOutput(NamedTuple):
     frame_logits: torch.Tensor | None  # (B, 24) pca_learned: scores of the candidate frames
     frame_target: torch.Tensor | None  # (B,) index of the true canonical candidate (training)
     frame_candidates: torch.Tensor | None = None  # (B, C, 3, 3) the frames the logits score
+    frame_proposal: object = None  # grid_learned: frame_grid.Proposal (the training losses')
 
 
 def _flatten_canonicalizer_keys(module, state_dict, prefix, local_metadata) -> None:
@@ -52,22 +74,6 @@ class KeypointModel(nn.Module):
         self.canonicalizer = build_canonicalizer(cfg)
         self.register_state_dict_post_hook(_flatten_canonicalizer_keys)
         self.register_load_state_dict_pre_hook(_nest_canonicalizer_keys)
-        self.compute_dtype: torch.dtype | None = None  # set_compute_dtype
-
-    def set_compute_dtype(self, dtype: torch.dtype | None) -> None:
-        """Run the keypoint network's and the frame scorer's matmuls in dtype (None: float32,
-        torch.bfloat16: network.reduced_precision). An inference setting: nothing is saved."""
-        self.compute_dtype = dtype
-        for module in self.modules():
-            if isinstance(module, FrameScorer):
-                module.compute_dtype = dtype
-
-    def set_frame_rescore(self, top: int) -> None:
-        """In eval mode, re-rate the best `top` candidate frames by their mean score over
-        interleaved subsets of all the input points (canonical.rescored_logits; 0 = off).
-        An inference setting: nothing is saved; a model without a frame scorer ignores it."""
-        if hasattr(self.canonicalizer, "rescore"):
-            self.canonicalizer.rescore = int(top)
 
     @property
     def canonicalizes(self) -> bool:
@@ -75,7 +81,8 @@ class KeypointModel(nn.Module):
 
     def forward(self, points: torch.Tensor, jitter: torch.Tensor | None = None,
                 true_rotation: torch.Tensor | None = None, teacher_forcing: bool = False,
-                up: torch.Tensor | None = None) -> ModelOutput:
+                up: torch.Tensor | None = None, options: InferenceOptions = InferenceOptions()
+                ) -> ModelOutput:
         """points: (B, N, 3) any frame.
         jitter: optional (B, 3, 3) rotations applied in the canonical frame (training
         augmentation against small frame errors).
@@ -84,6 +91,7 @@ class KeypointModel(nn.Module):
         is fed the true candidate frame instead of the predicted one.
         up: optional (B, 3) gravity direction ("up") in the input frame: the canonicaliser then
         searches the yaw only (canonical.upright_frames).
+        options: inference precision and frame re-rating (the estimator's settings).
 
         The model centres and scales each cloud itself (even when the caller already did) and
         maps the keypoints back: that keeps ``keypoints`` in the input frame, where the
@@ -92,16 +100,17 @@ class KeypointModel(nn.Module):
         x = points - centre
         scale = x.norm(dim=2).amax(1).clamp_min(1e-9)[:, None, None]
         x = x / scale
-        frame = self.canonicalizer(x, true_rotation, teacher_forcing, up)
+        frame = self.canonicalizer(x, true_rotation, teacher_forcing, up,
+                                   options.compute_dtype, options.frame_rescore)
         Q = frame.rotation
         if jitter is not None:
             Q = Q @ jitter
         Q = Q.detach()
         xc = x @ Q
-        with reduced_precision(xc, self.compute_dtype):
+        with reduced_precision(xc, options.compute_dtype):
             logits = self.network(xc)
         weights = torch.softmax(logits.float(), dim=2)  # (B,K,N)
         kc = weights @ xc
         keypoints = (kc @ Q.transpose(1, 2)) * scale + centre
         return ModelOutput(keypoints, weights, xc, kc, frame.logits, frame.target,
-                           frame.candidates)
+                           frame.candidates, getattr(frame, "proposal", None))

@@ -350,20 +350,55 @@ class FrameScorer(nn.Module):
         self.features = PointwiseSequential(conv_bn_relu(3, 64), conv_bn_relu(64, 128),
                                             conv_bn_relu(128, 256))
         self.head = nn.Sequential(nn.Linear(256, 128), nn.ReLU(inplace=True), nn.Linear(128, 1))
-        # None: float32; torch.bfloat16: reduced-precision matmuls (KeypointModel sets it).
-        self.compute_dtype: torch.dtype | None = None
 
-    def forward(self, candidates: torch.Tensor) -> torch.Tensor:
+    def forward(self, candidates: torch.Tensor, compute_dtype: torch.dtype | None = None
+                ) -> torch.Tensor:
+        """compute_dtype: None (float32) or torch.bfloat16 (reduced-precision matmuls)."""
         B, C, n, _ = candidates.shape
         blocks = list(self.features)
-        if self.compute_dtype is None and blocked_inference(candidates, *(b[1] for b in blocks)):
+        if compute_dtype is None and blocked_inference(candidates, *(b[1] for b in blocks)):
             layers = [folded(b[0], b[1]) for b in blocks]
             pooled = mlp_max_blocked(candidates.reshape(B * C, n, 3), layers[:-1], layers[-1])
             return self.head(pooled).view(B, C)
-        with reduced_precision(candidates, self.compute_dtype):
+        with reduced_precision(candidates, compute_dtype):
             hidden = self.features[:-1](candidates.reshape(B * C, n, 3))
             logits = self.head(max_pool_block(self.features[-1], hidden))
         return logits.float().view(B, C)
+
+
+class FrameProposal(nn.Module):
+    """A distribution over a grid of frames from one look at a cloud in its principal frame:
+    (B, n, 3) -> logits (B, G) and residual rotation vectors (B, G, 3).
+
+    One shared PointNet pass (3-64-128-256, max over the points) and a light head score every
+    cell of the grid (grid_learned canonicaliser): the features are computed once, however
+    many frames are rated. The residual of a cell is the small rotation (radians, in the
+    cell's own frame) from the cell to the frame it stands for."""
+
+    # The head's residual output is scaled so that its initial values are small rotations.
+    RESIDUAL_SCALE = 0.5
+
+    def __init__(self, cells: int):
+        super().__init__()
+        self.cells = cells
+        self.features = PointwiseSequential(conv_bn_relu(3, 64), conv_bn_relu(64, 128),
+                                            conv_bn_relu(128, 256))
+        self.head = nn.Sequential(nn.Linear(256, 256), nn.ReLU(inplace=True),
+                                  nn.Linear(256, 4 * cells))
+
+    def forward(self, clouds: torch.Tensor, compute_dtype: torch.dtype | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        blocks = list(self.features)
+        if compute_dtype is None and blocked_inference(clouds, *(b[1] for b in blocks)):
+            layers = [folded(b[0], b[1]) for b in blocks]
+            pooled = mlp_max_blocked(clouds, layers[:-1], layers[-1])
+            out = self.head(pooled)
+        else:
+            with reduced_precision(clouds, compute_dtype):
+                hidden = self.features[:-1](clouds)
+                out = self.head(max_pool_block(self.features[-1], hidden)).float()
+        out = out.view(len(clouds), self.cells, 4)
+        return out[..., 0], self.RESIDUAL_SCALE * out[..., 1:]
 
 
 ARCHITECTURES = {"paper": PaperNet, "fast": FastNet}

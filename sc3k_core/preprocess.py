@@ -8,6 +8,7 @@ normalisation is kept with the result so keypoints can be mapped back to the inp
 """
 from __future__ import annotations
 
+import time
 from typing import NamedTuple
 
 import fpsample
@@ -45,6 +46,15 @@ def finite_points(points: np.ndarray) -> np.ndarray:
     if finite.all():  # flat test first: 50x cheaper than the per-row reduction
         return pts
     return pts[finite.all(1)]
+
+
+def strided_indices(total: int, n: int) -> np.ndarray:
+    """Indices (min(n, total),) of an evenly strided subset of `total` points, first and last
+    included: a fixed, deterministic subset (the frame scorer's, ICP's, the symmetry
+    test's)."""
+    if total <= n:
+        return np.arange(total)
+    return np.linspace(0, total - 1, n).astype(np.int64)
 
 
 def farthest_point_sample(points: np.ndarray, n: int, rng: np.random.Generator | None = None
@@ -146,22 +156,28 @@ class ModelInput(NamedTuple):
 def prepare_cloud(points: np.ndarray, min_points: int = 3) -> PreparedCloud:
     """(N, >=3) raw points, any frame and units -> PreparedCloud. Raises InputError for a cloud
     that cannot be used (too few finite points, degenerate)."""
-    import time
     t0 = time.perf_counter()
-    pts = finite_points(points)
-    if len(pts) < min_points:
-        raise InputError(f"cloud has {len(pts)} finite points, fewer than min_points="
+    return prepare_finite(finite_points(points), min_points, t0)
+
+
+def prepare_finite(points: np.ndarray, min_points: int = 3, started: float | None = None
+                   ) -> PreparedCloud:
+    """prepare_cloud for points already known finite, (N, 3) float32 (a decoded PointCloud2:
+    msg_tools.cloud_decode drops the non-finite rows), without a second finite filter.
+    started: perf_counter when preparing began (for prepare_ms)."""
+    t0 = time.perf_counter() if started is None else started
+    if len(points) < min_points:
+        raise InputError(f"cloud has {len(points)} finite points, fewer than min_points="
                          f"{min_points}")
     # Normalise before sampling so huge coordinates (1e6) keep float32 precision.
-    local, norm = normalize(pts)
+    local, norm = normalize(points)
     return PreparedCloud(local, norm, 1e3 * (time.perf_counter() - t0))
 
 
-def model_input(cloud: np.ndarray | PreparedCloud, num_points: int, method: str = "random_fps",
-                rng: np.random.Generator | None = None, min_points: int = 3) -> ModelInput:
-    """A raw (N, 3) cloud or a PreparedCloud -> the model's (num_points, 3) input, normalised
-    then decimated with `method` (training data uses "fps", the node "random_fps")."""
-    prepared = cloud if isinstance(cloud, PreparedCloud) else prepare_cloud(cloud, min_points)
+def model_input(prepared: PreparedCloud, num_points: int, method: str = "random_fps",
+                rng: np.random.Generator | None = None) -> ModelInput:
+    """A PreparedCloud -> the model's (num_points, 3) input: its normalised points decimated
+    with `method` (training data uses "fps", the node "random_fps")."""
     sample = decimate(prepared.points, num_points, method, rng)
     return ModelInput(sample, prepared.normalization, len(prepared.points))
 

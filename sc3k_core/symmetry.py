@@ -71,6 +71,16 @@ def half_chamfer_ratio(points: np.ndarray, turn: np.ndarray, rng: np.random.Gene
     return float(turn_ratios(points, np.asarray(turn)[None], rng)[0])
 
 
+def self_symmetry_mask(points: np.ndarray, rng: np.random.Generator,
+                       ratio: float = DEFAULT_RATIO) -> np.ndarray:
+    """(3,) bool: which of AXIS_TURNS (180 degrees about x, y, z) are self-symmetries of the
+    clean canonical cloud points (N, 3); all False for a degenerate cloud."""
+    try:
+        return turn_ratios(points, AXIS_TURNS, rng) <= ratio
+    except ValueError:
+        return np.zeros(len(AXIS_TURNS), bool)
+
+
 def self_symmetries(points: np.ndarray, ratio: float = DEFAULT_RATIO,
                     rng: np.random.Generator | None = None,
                     turns: np.ndarray = AXIS_TURNS) -> np.ndarray:

@@ -16,6 +16,7 @@ layout turned on the object, which is what the network produces when it mistakes
 """
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -67,6 +68,8 @@ class PoseTracker:
     views at the price of a lag of smoothing / (1 - smoothing) frames behind a moving object.
     smoothing_gate: a change of the keypoints beyond this RMS (object radii) is taken as it
     comes (a real move, a relock): the average restarts there.
+    max_tracks: tracks kept; the least recently updated beyond it are forgotten, so a
+    publisher that gives every cloud its own frame_id cannot grow the tracker without bound.
     """
     max_gap_s: float = 1.0
     lock_in_frames: int = 15
@@ -76,14 +79,8 @@ class PoseTracker:
     max_jump: float = 0.5
     smoothing: float = 0.0
     smoothing_gate: float = 0.1
-    tracks: dict = field(default_factory=dict)
-
-    def reset(self) -> None:
-        self.tracks.clear()
-
-    def forget(self, key) -> None:
-        """Drop one stream's track (a caller bounding how many streams it keeps)."""
-        self.tracks.pop(key, None)
+    max_tracks: int = 256
+    tracks: OrderedDict = field(default_factory=OrderedDict)
 
     def update(self, key, stamp: float, R_raw: np.ndarray, position: np.ndarray | None = None,
                size: float = 1.0) -> TrackDecision:
@@ -94,8 +91,12 @@ class PoseTracker:
         jumped = (track is not None and pos is not None and track.position is not None
                   and np.linalg.norm(pos - track.position) > self.max_jump * size)
         if track is None or jumped or not 0.0 <= stamp - track.stamp <= self.max_gap_s:
+            self.tracks.pop(key, None)
             self.tracks[key] = _Track(R_raw.copy(), stamp, pos)
+            while len(self.tracks) > self.max_tracks:
+                self.tracks.popitem(last=False)
             return TrackDecision(0, R_raw, False, False, 0.0, True)
+        self.tracks.move_to_end(key)
         hyps = R_raw[None] @ TURNS  # (4, 3, 3)
         angles = rotation_angle_deg(hyps, track.R[None])
         best = int(np.argmin(angles))
@@ -125,25 +126,19 @@ class PoseTracker:
         return out
 
 
-def track_estimate(tracker: PoseTracker, estimator, key, stamp: float, estimate):
-    """Run one estimate (sc3k_core.estimator.Estimate) of stream `key` at time `stamp` (s)
-    through the tracker -> (the estimate to publish, TrackDecision). With smoothing the
-    published keypoints are the track's average and the pose is fitted to them."""
-    outs, decisions = track_estimates(tracker, estimator, [key], stamp, [estimate])
-    return outs[0], decisions[0]
-
-
-def track_estimates(tracker: PoseTracker, estimator, keys: list, stamp: float,
+def track_estimates(tracker: PoseTracker, poses, keys: list, stamp: float,
                     estimates: list) -> tuple[list, list]:
-    """track_estimate for the estimates of several streams (the objects of one message): the
-    smoothed ones' poses fitted in one batched call. -> (estimates, TrackDecisions)."""
+    """The estimates (sc3k_core.estimator.Estimate) of several streams (the objects of one
+    message, stream `keys`, at time `stamp` in seconds) through the tracker -> (the estimates
+    to publish, TrackDecisions). poses: the pose interface (pose.PoseFitter: object_pose,
+    turned, refit). With smoothing the published keypoints are the track's average and the
+    poses are refitted to them in one batched call."""
     outs, decisions, refit = [], [], []
     for key, estimate in zip(keys, estimates):
-        obj = estimator.object_pose(estimate)
+        obj = poses.object_pose(estimate)
         size = estimate.normalization.scale
         decision = tracker.update(key, stamp, obj.R, obj.t, size)
-        out = estimate if decision.turn == 0 else \
-            estimator.turned(estimate, TURNS[decision.turn])
+        out = estimate if decision.turn == 0 else poses.turned(estimate, TURNS[decision.turn])
         if tracker.smoothing > 0:
             keypoints = tracker.smooth(key, out.keypoints, size)
             if keypoints is not out.keypoints:
@@ -151,7 +146,6 @@ def track_estimates(tracker: PoseTracker, estimator, keys: list, stamp: float,
                 refit.append(len(outs))
         outs.append(out)
         decisions.append(decision)
-    if refit:
-        for i, pose in zip(refit, estimator.poses_for([outs[i] for i in refit])):
-            outs[i] = outs[i]._replace(pose=pose)
+    for i, moved in zip(refit, poses.refit([outs[i] for i in refit])):
+        outs[i] = moved
     return outs, decisions

@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from .augment import augment_view, table_training_view
 from .canonical import CanonicalizerError
-from .checkpoint import CheckpointError
+from .checkpoint import CheckpointError, load_checkpoint
 from .config import Config
 from .data import CloudRecord, load_records
 from .device import DeviceError, resolve_device, set_torch_threads
@@ -36,7 +36,8 @@ from .geometry import random_rotations, small_rotations
 from .losses import LossTerms, pair_loss
 from .model import KeypointModel
 from .model_io import load_model, save_model
-from .preprocess import model_input
+from .preprocess import model_input, prepare_cloud
+from .symmetry import self_symmetry_mask
 
 # The best checkpoint is the one with the lowest validation SC3K loss (the paper's terms). The
 # frame head's cross-entropy is left out: it overfits early (train 0.2 vs val 1.1 on the
@@ -53,18 +54,28 @@ def prepare_clouds(records: list[CloudRecord], num_points: int, seed: int) -> np
     """Records -> (R, num_points, 3) float32 clouds: the model-input path (finite points,
     centred in their unit sphere, then FPS-decimated)."""
     rng = np.random.default_rng(seed)
-    return np.stack([model_input(rec.points, num_points, "fps", rng).points for rec in records])
+    return np.stack([model_input(prepare_cloud(rec.points), num_points, "fps", rng).points for rec in records])
+
+
+def symmetry_masks(clouds: np.ndarray, seed: int) -> np.ndarray:
+    """(R, 3) bool: each canonical cloud's 180-degree self-symmetries about x, y, z
+    (symmetry.self_symmetry_mask; each cloud its own random stream)."""
+    return np.stack([self_symmetry_mask(c, np.random.default_rng([seed, i]))
+                     for i, c in enumerate(clouds)]) if len(clouds) else np.zeros((0, 3), bool)
 
 
 class RotationPairs(Dataset):
     """Item i of epoch e: two augmented views of cloud i, deterministic in (seed, e, i).
 
-    Returns view_a, view_b: (N, 3); R_a, R_b: (3, 3); J_a, J_b: (3, 3) canonical-frame jitter.
+    Returns view_a, view_b: (N, 3); R_a, R_b: (3, 3); J_a, J_b: (3, 3) canonical-frame jitter;
+    sym: (3,) the cloud's self-symmetry turns (1.0 = a self-symmetry; all 0 when not given).
     """
 
-    def __init__(self, clouds: np.ndarray, cfg: Config, seed: int, jitter: bool = True):
+    def __init__(self, clouds: np.ndarray, cfg: Config, seed: int, jitter: bool = True,
+                 sym: np.ndarray | None = None):
         self.clouds, self.cfg, self.seed, self.epoch = clouds, cfg, seed, 0
         self.jitter = jitter
+        self.sym = np.zeros((len(clouds), 3), bool) if sym is None else np.asarray(sym, bool)
 
     def __len__(self) -> int:
         return len(self.clouds)
@@ -95,7 +106,7 @@ class RotationPairs(Dataset):
             views.append(view)
         J = small_rotations(2, a.canon_jitter_deg if self.jitter else 0.0, rng)
         f = lambda x: torch.as_tensor(np.asarray(x, np.float32))  # noqa: E731
-        return f(views[0]), f(views[1]), f(R[0]), f(R[1]), f(J[0]), f(J[1])
+        return f(views[0]), f(views[1]), f(R[0]), f(R[1]), f(J[0]), f(J[1]), f(self.sym[i])
 
 
 @dataclass
@@ -111,6 +122,8 @@ class TrainingRun:
     val_recs: list = field(default_factory=list)
     train_clouds: np.ndarray | None = None  # (R, N, 3)
     val_clouds: np.ndarray | None = None  # (V, N, 3)
+    train_sym: np.ndarray | None = None  # (R, 3) bool self-symmetry turns (symmetry_masks)
+    val_sym: np.ndarray | None = None  # (V, 3)
     data_summary: str = ""
     reference_clouds: np.ndarray | None = None  # (C, N, 3) that define the pose reference
     reference_note: str = ""
@@ -127,6 +140,11 @@ class TrainingRun:
     loader: DataLoader | None = None
     val_loader: DataLoader | None = None
     bad_streak: int = 0  # consecutive skipped steps, across epochs
+    # provenance, kept in every checkpoint: the command lines of this run and the runs it
+    # resumed, and the wall time of the epochs before this one started
+    command: str = ""
+    commands: list = field(default_factory=list)
+    prior_seconds: float = 0.0
 
     @property
     def distributed(self) -> bool:
@@ -159,9 +177,12 @@ class EpochResult(NamedTuple):
     skipped: int  # steps skipped for non-finite inputs, losses or gradients
 
 
-def train(cfg: Config, resume: bool = False, show_progress: bool = True) -> Path:
-    """Run training; returns the path of the best checkpoint."""
+def train(cfg: Config, resume: bool = False, show_progress: bool = True,
+          command: str = "") -> Path:
+    """Run training; returns the path of the best checkpoint. command: the command line that
+    started it (kept in every checkpoint, with the training's wall time)."""
     run = setup_run(cfg, show_progress)
+    run.command = command
     try:
         load_data(run)
         init_or_resume(run, resume)
@@ -213,6 +234,8 @@ def load_data(run: TrainingRun) -> None:
                                                       t.max_val_samples)
     run.train_clouds = prepare_clouds(run.train_recs, cfg.model.num_points, t.seed)
     run.val_clouds = prepare_clouds(run.val_recs, cfg.model.num_points, t.seed + 1)
+    run.train_sym = symmetry_masks(run.train_clouds, t.seed)
+    run.val_sym = symmetry_masks(run.val_clouds, t.seed + 1)
     run.data_summary = (f"data: {len(run.train_recs)} train clouds, {len(run.val_recs)} val "
                         f"clouds ({how})")
     run.say(run.data_summary)
@@ -249,6 +272,8 @@ def _resume(run: TrainingRun) -> None:
     if loaded.optimizer_state is not None:
         run.optimizer.load_state_dict(loaded.optimizer_state)
     run.start_epoch = int(loaded.meta.get("epoch", 0))
+    run.commands = list(loaded.meta.get("commands", []))
+    run.prior_seconds = float(loaded.meta.get("train_seconds", 0.0))
     # A best score under another selection metric is not comparable: start the best afresh.
     if loaded.meta.get("selection") == SELECTION:
         run.best_val = float(loaded.meta.get("best_val_loss", math.inf))
@@ -264,8 +289,9 @@ def make_loaders(run: TrainingRun) -> None:
     cfg, t = run.cfg, run.cfg.train
     run.net = torch.nn.parallel.DistributedDataParallel(run.model) if run.distributed \
         else run.model
-    run.train_set = RotationPairs(run.train_clouds, cfg, t.seed)
-    run.val_set = RotationPairs(run.val_clouds, cfg, t.seed + 10_000, jitter=False)
+    run.train_set = RotationPairs(run.train_clouds, cfg, t.seed, sym=run.train_sym)
+    run.val_set = RotationPairs(run.val_clouds, cfg, t.seed + 10_000, jitter=False,
+                                sym=run.val_sym)
     if run.distributed:
         run.sampler = DistributedSampler(run.train_set, run.world, run.rank, shuffle=True,
                                          seed=t.seed)
@@ -315,7 +341,7 @@ def _train_step(run: TrainingRun, batch, with_up: bool = False) -> LossTerms | N
     """One optimiser step on a batch of pairs; None (and no step) when the inputs, the loss or
     a gradient is non-finite on any rank. Teacher forcing: the network learns on true frames.
     with_up: the canonicaliser is given each view's true up direction (gravity prior)."""
-    va, vb, Ra, Rb, Ja, Jb = (x.to(run.device) for x in batch)
+    va, vb, Ra, Rb, Ja, Jb, sym = (x.to(run.device) for x in batch)
     axis = run.cfg.model.up_axis
     # view = canonical @ R.T, so the canonical up axis lies along column `axis` of R.
     up_a, up_b = (Ra[:, :, axis], Rb[:, :, axis]) if with_up else (None, None)
@@ -324,7 +350,7 @@ def _train_step(run: TrainingRun, batch, with_up: bool = False) -> LossTerms | N
     if not _all_ranks(run, inputs_ok):
         return None
     oa, ob = run.net(va, Ja, Ra, True, up_a), run.net(vb, Jb, Rb, True, up_b)
-    loss = pair_loss(oa, ob, Ra, Rb, run.cfg)
+    loss = pair_loss(oa, ob, Ra, Rb, run.cfg, sym, _grid(run.model))
     run.optimizer.zero_grad(set_to_none=True)
     finite = bool(torch.isfinite(loss.total))
     if finite:
@@ -336,6 +362,11 @@ def _train_step(run: TrainingRun, batch, with_up: bool = False) -> LossTerms | N
         return None
     run.optimizer.step()
     return loss
+
+
+def _grid(model: KeypointModel) -> torch.Tensor | None:
+    """The grid_learned canonicaliser's cells (G, 3, 3), None for the others."""
+    return getattr(model.canonicalizer, "grid", None)
 
 
 def _all_ranks(run: TrainingRun, flag: bool) -> bool:
@@ -361,15 +392,15 @@ def validate(run: TrainingRun) -> dict:
     run.val_set.epoch = 0  # the same validation pairs every epoch
     sums, count = {}, 0
     for batch in run.val_loader:
-        va, vb, Ra, Rb, Ja, Jb = (x.to(run.device) for x in batch)
+        va, vb, Ra, Rb, Ja, Jb, sym = (x.to(run.device) for x in batch)
         keep = torch.isfinite(va).all(2).all(1) & torch.isfinite(vb).all(2).all(1)
         if not keep.all():  # non-finite views are skipped here as in training
-            va, vb, Ra, Rb = va[keep], vb[keep], Ra[keep], Rb[keep]
+            va, vb, Ra, Rb, sym = va[keep], vb[keep], Ra[keep], Rb[keep], sym[keep]
             if len(va) == 0:
                 continue
         # No teacher forcing: the validation loss scores the pipeline as it runs at inference.
         oa, ob = run.model(va, None, Ra), run.model(vb, None, Rb)
-        loss = pair_loss(oa, ob, Ra, Rb, run.cfg)
+        loss = pair_loss(oa, ob, Ra, Rb, run.cfg, sym, _grid(run.model))
         if oa.frame_logits is not None:
             acc = ((oa.frame_logits.argmax(1) == oa.frame_target).float().mean()
                    + (ob.frame_logits.argmax(1) == ob.frame_target).float().mean()) / 2
@@ -387,7 +418,9 @@ def validate(run: TrainingRun) -> dict:
         out = {k: float("nan") for k in keys}
     else:
         out = {k: float(vec[i] / vec[-1]) for i, k in enumerate(keys)}
-    out["sc3k"] = out["total"] - run.cfg.loss.w_frame * out.get("frame", 0.0)
+    w = run.cfg.loss  # the selection score: the total without the frame heads' terms
+    out["sc3k"] = out["total"] - sum(weight * out.get(term, 0.0) for term, weight in (
+        ("frame", w.w_frame), ("frame_res", w.w_frame_residual), ("turn", w.w_turn)))
     return out
 
 
@@ -428,6 +461,8 @@ def save_epoch(run: TrainingRun, epoch: int, result: EpochResult, val_terms: dic
     meta = {"epoch": epoch, "best_val_loss": run.best_val, "selection": SELECTION,
             "val": val_terms, "train": result.terms, "data": _data_meta(run),
             "log_record": record,  # restores the log line if a kill comes before it
+            "commands": run.commands + ([run.command] if run.command else []),
+            "train_seconds": round(run.prior_seconds + elapsed, 1),
             "reference": "provisional: keypoints on the first reference cloud (training "
                          "did not finish this checkpoint; sc3k-train --resume does)"}
     if improved:
@@ -459,6 +494,10 @@ def finalise(run: TrainingRun) -> Path:
     clouds = run.reference_clouds
     ref = _reference_keypoints(model, clouds, run.device, limit=len(clouds))
     meta["reference"] = run.reference_note
+    if run.last_path.is_file():  # the whole run's provenance, not only the best epoch's
+        last = load_checkpoint(run.last_path)[1]
+        meta["commands"], meta["run_train_seconds"] = last.get("commands", []), \
+            last.get("train_seconds")
     for key in ("format", "format_version", "tensor_sha256"):  # save_model writes them anew
         meta.pop(key, None)
     save_model(run.best_path, model, Config.from_dict(meta["config"]), ref, meta)
@@ -490,7 +529,8 @@ def _reference_clouds(cfg: Config, train_recs: list[CloudRecord], train_clouds: 
         clouds = train_clouds[matches[:1]]
     else:
         from .data import read_cloud_file
-        clouds = model_input(read_cloud_file(name), cfg.model.num_points, "fps").points[None]
+        clouds = model_input(prepare_cloud(read_cloud_file(name)), cfg.model.num_points,
+                             "fps").points[None]
     return clouds, f"keypoints on reference cloud {name}"
 
 

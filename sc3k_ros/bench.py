@@ -368,7 +368,7 @@ def run(args) -> dict:
     from sc3k_core.device import set_torch_threads
     from sc3k_core.estimator import KeypointEstimator
     set_torch_threads(args.threads)
-    est = KeypointEstimator(args.model or None, device=args.device)  # fails early on a bad model
+    est = KeypointEstimator.from_checkpoint(args.model or None, device=args.device)  # fails early on a bad model
     res = {"machine": machine(est), "quick": args.quick}
     clouds = {"2048": surface_cloud(2048), "50000": surface_cloud(50_000)}
     if not args.quick:

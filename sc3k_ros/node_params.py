@@ -6,6 +6,7 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterType
 
 from sc3k_core.device import DeviceError, check_device_name
 from sc3k_core.preprocess import DECIMATION_METHODS
+from sc3k_core.settings import LIMITS
 
 RELIABILITY = ("best_effort", "reliable")
 
@@ -16,6 +17,12 @@ class ParameterValueError(ValueError):
 
 def _int_range(lo: int, hi: int) -> list:
     return [IntegerRange(from_value=lo, to_value=hi, step=1)]
+
+
+def _limit(name: str) -> dict:
+    """The descriptor range of an estimator setting: the estimator's own limit
+    (sc3k_core.settings.LIMITS), so both accept the same values."""
+    return {"integer_range": _int_range(*LIMITS[name].descriptor_range)}
 
 
 def _float_range(lo: float, hi: float) -> list:
@@ -36,7 +43,7 @@ PARAMETERS = {
     "model_path": ("", "sc3k checkpoint (.safetensors); empty = the bundled bathtub model", {},
                    True),
     "num_points": (0, "points fed to the network after decimation; 0 = the model's own",
-                   {"integer_range": _int_range(0, 65536)}, False),
+                   _limit("num_points"), False),
     # random_fps: exact FPS up to 4 x num_points input points, FPS on a uniform 4n subset
     # above; same quality as exact FPS on dense clouds (sc3k-eval --sweeps dense), 3-10x
     # faster at 50k-200k points (sc3k-bench).
@@ -53,9 +60,9 @@ PARAMETERS = {
     "frame_rescore": (4, "best candidate frames re-rated by the frame scorer's mean score over "
                       "interleaved subsets of all the network's input points (fewer flips on "
                       "noisy, partial and resampled clouds; a few ms per object); 0 = off",
-                      {"integer_range": _int_range(0, 24)}, False),
+                      _limit("frame_rescore"), False),
     "min_points": (32, "clouds (instances) with fewer finite points are rejected (skipped)",
-                   {"integer_range": _int_range(3, 1_000_000)}, False),
+                   _limit("min_points"), False),
     "max_points": (2_000_000, "clouds with more points (width*height) are rejected before "
                    "conversion", {"integer_range": _int_range(1, 100_000_000)}, False),
     "instance_field": ("", "PointField holding each point's object id (e.g. 'label'); empty = "
@@ -136,7 +143,7 @@ def up_from_parameter(value) -> tuple | None:
     (with the reason) for what is not 3 numbers. None / [] mean unknown: rclpy delivers `[]`
     from a params file or the command line as NOT_SET, and the empty default as a byte array.
     Whether the 3 numbers are a usable direction (finite, not all zero) is
-    EstimatorSettings.validate's to say."""
+    EstimatorSettings' to say (sc3k_core.settings)."""
     if value is None:
         return None
     if isinstance(value, (str, bytes, bool, int, float)) or not hasattr(value, "__len__"):
@@ -155,9 +162,9 @@ def up_from_parameter(value) -> tuple | None:
 def validate_parameter(name: str, value) -> None:
     """Raise ParameterValueError with a reason for values the descriptors cannot express and
     the node's own parameters. The estimator's settings (num_points, decimation, precision,
-    min_points,
-    the values of up) are checked by EstimatorSettings.validate, whose SettingsError message
-    the node passes on as the reason."""
+    min_points, frame_rescore, the values of up) are checked by EstimatorSettings
+    (sc3k_core.settings) when the node's config is made; its SettingsError message is the
+    reason the node gives."""
     if name == "up_axis":
         up_from_parameter(value)
         return

@@ -5,23 +5,24 @@ import numpy as np
 import pytest
 import torch
 
-from sc3k_core.canonical import (CANONICALIZER_TYPES, CanonicalizerError, LearnedCanonicalizer,
-                                 NoCanonicalizer, TemplateCanonicalizer, _chamfer,
-                                 aligned_template, build_canonicalizer, canonical_rotation,
-                                 candidate_clouds, candidate_frames, fit_template, icp_refine,
-                                 nearest_candidate, rescored_logits, template_choice)
+from sc3k_core.canonical import (CanonicalizerError, LearnedCanonicalizer, NoCanonicalizer,
+                                 TemplateCanonicalizer, _chamfer, aligned_template,
+                                 canonical_rotation, candidate_clouds, candidate_frames,
+                                 fit_template, icp_refine, nearest_candidate, rescored_logits,
+                                 template_choice)
+from sc3k_core.model import CANONICALIZER_TYPES, build_canonicalizer
 from sc3k_core.checkpoint import load_checkpoint
 from sc3k_core.config import CANONICALIZERS, Config
 from sc3k_core.geometry import axis_angle_to_matrix, geodesic_angle, random_rotations
 from sc3k_core.model import KeypointModel
 from sc3k_core.model_io import load_model
-from sc3k_core.preprocess import model_input
+from sc3k_core.preprocess import model_input, prepare_cloud
 
 
 def _clouds(records, n: int, seed: int = 0) -> np.ndarray:
     """(R, n, 3) canonical-pose fixture clouds, centred in their unit sphere."""
     rng = np.random.default_rng(seed)
-    return np.stack([model_input(r.points, n, "fps", rng).points for r in records])
+    return np.stack([model_input(prepare_cloud(r.points), n, "fps", rng).points for r in records])
 
 
 def _rotations(n: int, seed: int) -> torch.Tensor:
@@ -162,16 +163,11 @@ def test_rescoring_rerates_the_best_candidates_over_every_point(clouds, models):
         assert not torch.equal(top, first)
         assert torch.equal(rescored_logits(head, xr[:, :n], cands, first, 4, n), first)
         assert torch.equal(rescored_logits(head, xr, cands, first, 0, n), first)
-        canon.rescore = 4
-        try:
-            f, fr = canon(x), canon(xr)
-        finally:
-            canon.rescore = 0  # the fixture is shared
+        f, fr = canon(x, rescore=4), canon(xr, rescore=4)
     torch.testing.assert_close(fr.rotation, R @ f.rotation, atol=1e-5, rtol=0)
     torch.testing.assert_close(fr.logits, top)
     training = copy.deepcopy(canon).train()  # a copy: a training forward moves BN statistics
-    training.rescore = 4
-    assert torch.equal(training.choose(xr, cands, None, False)[1],
+    assert torch.equal(training.choose(xr, cands, None, False, rescore=4)[1],
                        training.frame_head(candidate_clouds(xr, cands, n)))
 
 

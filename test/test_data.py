@@ -94,31 +94,57 @@ def test_bag_round_trip(tmp_path, storage):
         read_bag(path, "/missing")
 
 
-def test_preprocessing_shared_by_training_and_inference():
+def test_training_and_inference_feed_the_network_the_same_cloud(bathtub_records):
+    """One path from a raw cloud to the model's input (preprocess.model_input): the trainer's
+    prepared clouds are exactly what the estimator builds with the same decimation and rng
+    seed, in any frame and units the cloud comes in."""
+    from sc3k_core.estimator import KeypointEstimator
+    from sc3k_core.trainer import prepare_clouds
+    est = KeypointEstimator.from_checkpoint(device="cpu")
+    est.configure(decimation="fps", seed=3)
+    for rec in bathtub_records[:3]:
+        train = prepare_clouds([rec], est.num_points, seed=3)[0]
+        np.testing.assert_array_equal(train, est.model_input(est.prepare(rec.points)).points)
+    moved = (bathtub_records[0].points.astype(np.float64) * 1e3 + 5e5).astype(np.float32)
+    a = est.model_input(est.prepare(bathtub_records[0].points)).points
+    b = est.model_input(est.prepare(moved)).points  # mm and 500 m away: the same input
+    np.testing.assert_allclose(a, b, atol=1e-4)
+
+
+def test_farthest_point_sampling_spreads_points_more_than_a_random_subset():
     pts = _real_cloud()
     idx = farthest_point_sample(pts, 256)
     assert len(np.unique(idx)) == 256
-    # FPS spreads points: its minimum spacing beats a random subset's
     rand = pts[np.random.default_rng(0).choice(len(pts), 256, replace=False)]
+
     def spacing(p):
         d = np.linalg.norm(p[:, None] - p[None], axis=2) + np.eye(len(p)) * 9
         return d.min()
     assert spacing(pts[idx]) > spacing(rand)
+
+
+def test_decimation_gives_the_requested_size_padding_with_existing_points():
+    pts = _real_cloud()
     padded = decimate(pts[:100], 256)
     assert padded.shape == (256, 3)
     assert set(map(tuple, padded)) <= set(map(tuple, pts[:100]))
     big = np.random.default_rng(1).normal(size=(60000, 3)).astype(np.float32)
     for method in ("fps", "random_fps", "voxel_fps", "random"):
-        assert decimate(big, 2048, method).shape == (2048, 3)
+        out = decimate(big, 2048, method)
+        assert out.shape == (2048, 3) and len(np.unique(out, axis=0)) == 2048, method
+
+
+def test_normalisation_keeps_huge_coordinates_and_rejects_degenerate_clouds():
+    pts = _real_cloud()
     norm = normalization_of(pts * 1e6 + 5e6)
     local = norm.apply(pts * 1e6 + 5e6)
     assert abs(np.linalg.norm(local, axis=1).max() - 1.0) < 1e-5
     np.testing.assert_allclose(norm.invert(local), pts * 1e6 + 5e6, rtol=1e-6)
     with pytest.raises(InputError, match="degenerate"):
         normalization_of(np.ones((10, 3)))
-    assert finite_points(np.array([[1, 2, np.nan], [1, 2, 3]])).shape == (1, 3)
     with pytest.raises(InputError, match="empty"):
         normalization_of(np.zeros((0, 3), np.float32))
+    assert finite_points(np.array([[1, 2, np.nan], [1, 2, 3]])).shape == (1, 3)
 
 
 def test_float32_sensor_clouds_are_not_copied_and_normalize_matches_float64():

@@ -10,7 +10,7 @@ from sc3k_core.preprocess import InputError
 
 @pytest.fixture(scope="module")
 def est(bundled_model_path):
-    return KeypointEstimator(device="cpu")
+    return KeypointEstimator.from_checkpoint(device="cpu")
 
 
 def test_bundled_model_is_found_without_a_path(est, bundled_model_path):
@@ -56,7 +56,7 @@ def test_a_prepared_cloud_gives_the_same_estimate(est, bathtub_records):
     pts = bathtub_records[2].points
     prepared = est.prepare(pts)
     assert prepared.points.dtype == np.float32 and len(prepared.points) == len(pts)
-    a, b = est(pts), est(prepared)
+    a, b = est(pts), est.estimate_many([prepared])[0]
     np.testing.assert_array_equal(a.keypoints, b.keypoints)
     np.testing.assert_array_equal(a.pose.R, b.pose.R)
     with pytest.raises(InputError, match="min_points"):
@@ -85,22 +85,22 @@ def test_degenerate_clouds_give_a_result_or_a_clear_rejection(est, cloud, outcom
 
 
 def test_set_reference_makes_pose_identity(bathtub_records):
-    e = KeypointEstimator(device="cpu")
+    e = KeypointEstimator.from_checkpoint(device="cpu")
     pts = bathtub_records[2].points
     first = e(pts)
-    e.set_reference(first.keypoints)
-    for r in (e(pts), first._replace(pose=e.pose_for(first))):
+    e.poses.teach(first.keypoints)
+    for r in (e(pts), e.poses.refit([first])[0]):
         assert np.allclose(r.pose.R, np.eye(3), atol=1e-5)
         assert np.allclose(r.pose.t, 0, atol=1e-5) and abs(r.pose.scale - 1) < 1e-6
     with pytest.raises(InputError):
-        e.set_reference(np.zeros((3, 3)))
+        e.poses.teach(np.zeros((3, 3)))
 
 
 def test_symmetry_axes_are_the_object_axes_of_a_symmetric_cloud(bathtub_records):
     """A real bathtub made exactly symmetric about its up axis (one half plus that half
     turned): the up axis is reported, in the input frame; half a bathtub reports nothing."""
     from sc3k_core.symmetry import AXIS_TURNS
-    e = KeypointEstimator(device="cpu")
+    e = KeypointEstimator.from_checkpoint(device="cpu")
     pts = bathtub_records[0].points.astype(np.float64)
     pts = pts - pts.mean(0)
     half = pts[pts[:, 0] > 0]
@@ -108,35 +108,35 @@ def test_symmetry_axes_are_the_object_axes_of_a_symmetric_cloud(bathtub_records)
     R = random_rotations(1, "so3", np.random.default_rng(2))[0]
     moved = (sym @ R.T).astype(np.float32)
     prepared = e.prepare(moved)
-    est = e(prepared)
+    est = e.estimate_many([prepared])[0]
     axes = e.symmetry_axes(est, prepared)
     assert axes.shape[1] == 3 and np.allclose(np.linalg.norm(axes, axis=1), 1.0)
     # the true up axis of the object, in the input frame, is among them (sign free)
     assert np.abs(axes @ (R @ np.array([0.0, 1.0, 0.0]))).max() > 0.98
     part = (half[half[:, 2] > 0] @ R.T).astype(np.float32)  # a quarter: no symmetry
     p2 = e.prepare(part)
-    assert len(e.symmetry_axes(e(p2), p2)) == 0
+    assert len(e.symmetry_axes(e.estimate_many([p2])[0], p2)) == 0
 
 
 def test_batched_poses_equal_one_cloud_at_a_time(bathtub_records):
     """estimate_many fits every pose in one batched Procrustes: the same poses as a fit of
-    each cloud's keypoints on its own (pose_for), against the checkpoint's reference and
+    each cloud's keypoints on its own (PoseFitter.poses), against the checkpoint's reference and
     against a taught one (input frame)."""
-    est = KeypointEstimator(device="cpu")
+    est = KeypointEstimator.from_checkpoint(device="cpu")
     clouds = [r.points for r in bathtub_records[:4]]
     for taught in (False, True):
         if taught:
-            est.set_reference(est(clouds[1]).keypoints)
-        for many in est.estimate_many(clouds):
-            one = est.pose_for(many)
+            est.poses.teach(est(clouds[1]).keypoints)
+        for many in est.estimate_many([est.prepare(c) for c in clouds]):
+            one = est.poses.poses([many])[0]
             np.testing.assert_allclose(many.pose.R, one.R, atol=1e-9)
             np.testing.assert_allclose(many.pose.t, one.t, atol=1e-9)
             assert abs(many.pose.scale - one.scale) < 1e-9
 
 
 def test_a_precision_name_it_does_not_know_is_a_settings_error():
-    from sc3k_core.estimator import EstimatorSettings, SettingsError
-    est = KeypointEstimator(device="cpu")
+    from sc3k_core.settings import EstimatorSettings, SettingsError
+    est = KeypointEstimator.from_checkpoint(device="cpu")
     with pytest.raises(SettingsError, match="precision must be one of"):
         est.set_settings(EstimatorSettings(precision="float16"))
 
@@ -149,8 +149,8 @@ def test_frame_rescore_picks_the_candidate_rated_best_over_every_point(bathtub_r
     model for this to pass. Out of range is a SettingsError."""
     import torch
     from sc3k_core.canonical import candidate_clouds, candidate_frames
-    from sc3k_core.estimator import EstimatorSettings, SettingsError
-    est = KeypointEstimator(device="cpu")
+    from sc3k_core.settings import EstimatorSettings, SettingsError
+    est = KeypointEstimator.from_checkpoint(device="cpu")
     assert est.settings.frame_rescore == 4  # the default
     head = est.model.canonicalizer.frame_head
     n = 2 * est.model.cfg.score_points
@@ -160,7 +160,7 @@ def test_frame_rescore_picks_the_candidate_rated_best_over_every_point(bathtub_r
         R = random_rotations(1, "so3", rng)[0]
         sigma = 0.01 * np.abs(rec.points).max()  # noise of ~1 % of the object's size
         cloud = (rec.points @ R.T + rng.normal(0, sigma, rec.points.shape)).astype(np.float32)
-        x = torch.from_numpy(est.model_input(cloud).points)[None]
+        x = torch.from_numpy(est.model_input(est.prepare(cloud)).points)[None]
         x = x - x.mean(1, keepdim=True)  # as KeypointModel.forward normalises it
         x = x / x.norm(dim=2).amax()
         cands = candidate_frames(x)

@@ -25,7 +25,7 @@ def _sc3k_eval(*args, timeout=300):
 
 @pytest.fixture(scope="module")
 def est(bundled_model_path):
-    return KeypointEstimator(bundled_model_path, device="cpu")
+    return KeypointEstimator.from_checkpoint(bundled_model_path, device="cpu")
 
 
 @pytest.fixture(scope="module")
@@ -136,10 +136,10 @@ def test_up_prior_row_sees_the_same_views_and_follows_the_given_up(est, objects)
     kp, kp_up = ev.view_keypoints(est, views), ev.view_keypoints(est, views, ups=ups)
     assert np.abs(kp_up - kp).max() > 0.05  # partial views: the prior changes the answer
     # the true up: the estimated canonical up lands on it (measured: at most 6.5 deg)
-    assert _angles_deg(est.estimate_many(views, up=ups), ups, up_axis).max() < 8.0
+    assert _angles_deg(est.estimate_many([est.prepare(v) for v in views], up=ups), ups, up_axis).max() < 8.0
     # a wrong up (the view's canonical x) is followed too: the prior is used, not ignored
     sideways = R[:, :, (up_axis + 1) % 3]
-    fooled = est.estimate_many(views, up=sideways)
+    fooled = est.estimate_many([est.prepare(v) for v in views], up=sideways)
     assert _angles_deg(fooled, ups, up_axis).min() > 60.0
     assert _angles_deg(fooled, sideways, up_axis).max() < 30.0
     r_plain = ev.run_condition(est, objects, plain, 3, seed=0)

@@ -53,13 +53,13 @@ def test_fallback_with_the_check_off(no_native_bf16):
 def test_estimator_falls_back_to_exactly_float32(no_native_bf16, bathtub_records):
     """precision=bfloat16 on a machine without it: the estimator runs float32 (the same
     keypoints to the bit) and reports what runs and why."""
-    est = KeypointEstimator(device="cpu")
+    est = KeypointEstimator.from_checkpoint(device="cpu")
     clouds = [r.points for r in bathtub_records[:3]]
-    ref = est.estimate_many(clouds)
+    ref = est.estimate_many([est.prepare(c) for c in clouds])
     est.configure(precision="bfloat16")
     assert est.settings.precision == "bfloat16"  # the request is kept
     assert est.precision.effective == "float32" and est.precision.fell_back
-    for a, b in zip(ref, est.estimate_many(clouds)):
+    for a, b in zip(ref, est.estimate_many([est.prepare(c) for c in clouds])):
         np.testing.assert_array_equal(a.keypoints, b.keypoints)
 
 
@@ -68,12 +68,12 @@ def test_native_bfloat16_stays_near_float32_on_real_clouds(bathtub_records):
     """precision=bfloat16 where it is native: it really runs (not the fallback), and the
     keypoints stay within 1 % of the object size of the float32 ones wherever both pick the
     same frame, on most real clouds."""
-    est = KeypointEstimator(device="cpu")
+    est = KeypointEstimator.from_checkpoint(device="cpu")
     clouds = [r.points for r in bathtub_records[:8]]
-    ref = est.estimate_many(clouds)
+    ref = est.estimate_many([est.prepare(c) for c in clouds])
     est.configure(precision="bfloat16")
     assert est.precision.effective == "bfloat16"
-    low = est.estimate_many(clouds)
+    low = est.estimate_many([est.prepare(c) for c in clouds])
     same_frame = 0
     for a, b, cloud in zip(ref, low, clouds):
         if np.trace(a.frame.T @ b.frame) > 2.9:  # same frame to within ~18 deg

@@ -7,7 +7,7 @@ import pytest
 from sc3k_core.estimator import KeypointEstimator
 from sc3k_core.geometry import axis_rotation, random_rotations, rotation_angle_deg
 from sc3k_core.streams import stream_pose_errors, turntable_views
-from sc3k_core.tracking import TURNS, PoseTracker, track_estimate
+from sc3k_core.tracking import TURNS, PoseTracker, track_estimates
 
 
 def test_a_flipped_raw_estimate_is_turned_back_to_the_track():
@@ -46,8 +46,16 @@ def test_a_gap_or_another_key_starts_a_new_track():
     d = tracker.update("a", 1.0, TURNS[1])  # gap 0.9 s > 0.5 s
     assert d.turn == 0 and d.new_track
     assert tracker.update("b", 1.0, TURNS[3]).turn == 0
-    tracker.forget("b")
-    assert set(tracker.tracks) == {"a"}
+    assert set(tracker.tracks) == {"a", "b"}
+
+
+def test_the_tracker_keeps_at_most_max_tracks_the_least_recently_updated_go():
+    tracker = PoseTracker(max_tracks=3)
+    for k in range(5):
+        tracker.update(f"s{k}", 0.01 * k, np.eye(3))
+    tracker.update("s2", 0.1, np.eye(3))  # s2 updated last: the newest
+    tracker.update("s5", 0.11, np.eye(3))
+    assert list(tracker.tracks) == ["s4", "s2", "s5"]
 
 
 def test_an_object_elsewhere_on_the_same_frame_id_starts_its_own_track():
@@ -59,13 +67,11 @@ def test_an_object_elsewhere_on_the_same_frame_id_starts_its_own_track():
     assert d.new_track and d.turn == 0  # b's pose is not turned towards a's
     d = tracker.update("cam", 0.06, R_b @ TURNS[2], np.array([1.02, 0.0, 0.0]), 0.3)
     assert not d.new_track and d.turn == 2  # b itself moved 2 cm: tracked
-    tracker.reset()
-    assert tracker.tracks == {}
 
 
 @pytest.fixture(scope="module")
 def est():
-    return KeypointEstimator(device="cpu")
+    return KeypointEstimator.from_checkpoint(device="cpu")
 
 
 def _stream(est, cloud, partial, frames, tracked, inject=(), smoothing=0.0):
@@ -78,9 +84,9 @@ def _stream(est, cloud, partial, frames, tracked, inject=(), smoothing=0.0):
     for k, (view, truth) in enumerate(views):
         e = est(view)
         if k in inject:
-            e = est.turned(e, TURNS[2])
+            e = est.poses.turned(e, TURNS[2])
         if tracked:
-            e, _ = track_estimate(tracker, est, "obj", k / 15.0, e)
+            (e,), _ = track_estimates(tracker, est.poses, ["obj"], k / 15.0, [e])
         rotations.append(e.pose.R)
         truths.append(truth)
     return stream_pose_errors(rotations, truths, list(range(frames)), lock_in=16)
@@ -151,7 +157,7 @@ def test_turned_estimate_is_the_exact_turn_about_the_object_origin(est, bathtub_
     e = est(view)
     R, t = e.pose.R, e.pose.t
     for turn in TURNS[1:]:
-        tu = est.turned(e, turn)
+        tu = est.poses.turned(e, turn)
         M = R @ turn @ R.T
         np.testing.assert_allclose(tu.keypoints, (e.keypoints - t) @ M.T + t, atol=1e-9)
         assert rotation_angle_deg(tu.pose.R, R @ turn) < 1e-3

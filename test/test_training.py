@@ -55,7 +55,7 @@ def test_train_resume_and_load(tmp_path):
     step = lambda o: int(next(iter(o["state"].values()))["step"])  # noqa: E731
     assert step(optim3) == step(optim) + 2  # 8 samples / batch 4: two more steps
     # the best checkpoint carries the pose reference and loads in the estimator
-    est = KeypointEstimator(best, device="cpu")
+    est = KeypointEstimator.from_checkpoint(best, device="cpu")
     cloud = next(iter((KEYPOINTNET / "pcds" / "02808440").glob("*.pcd")))
     from sc3k_core.data import read_cloud_file
     r = est(read_cloud_file(cloud))
@@ -111,7 +111,7 @@ def test_two_process_ddp_on_gloo(tmp_path):
     assert [r["epoch"] for r in log] == [1, 2]  # rank 0 alone writes
     model, ref, meta, _ = load_model(out / "best.safetensors")
     assert ref.shape == (10, 3)
-    KeypointEstimator(out / "best.safetensors", device="cpu")
+    KeypointEstimator.from_checkpoint(out / "best.safetensors", device="cpu")
 
 
 def _checkpoint_version(path) -> tuple | None:

@@ -1,0 +1,100 @@
+"""grid_learned (sc3k_core.frame_grid): the cells' structure, exact rotation equivariance of
+the whole front-end for any eigenvector signs, the gravity prior, and the training terms that
+never punish a frame the object's own symmetry makes equivalent."""
+import numpy as np
+import pytest
+import torch
+
+from sc3k_core.config import Config
+from sc3k_core.frame_grid import _SIGNS, _variant_cells
+from sc3k_core.geometry import octahedral_grid, random_rotations, rotation_angle_deg
+from sc3k_core.losses import grid_frame_terms
+from sc3k_core.model import KeypointModel, ModelOutput
+from sc3k_core.preprocess import model_input, prepare_cloud
+
+
+@pytest.fixture(scope="module")
+def model():
+    cfg = Config()
+    cfg.model.canonicalizer = "grid_learned"
+    torch.manual_seed(0)
+    m = KeypointModel(cfg.model)
+    m.canonicalizer.template.normal_(0, 0.4)
+    return m.eval()
+
+
+def _unit(points: np.ndarray, n: int = 2048) -> torch.Tensor:
+    x = torch.from_numpy(model_input(prepare_cloud(points), n, "fps",
+                                     np.random.default_rng(0)).points)
+    x = x - x.mean(0)
+    return x / x.norm(dim=1).amax()
+
+
+def test_the_grid_holds_the_24_axis_permutations_and_sign_flips_permute_its_cells():
+    O, L = octahedral_grid(1152)
+    assert len(O) == 24 and np.allclose(L[0], np.eye(3)) and 40 <= len(L) <= 60
+    grid = (O[:, None] @ L[None]).reshape(-1, 3, 3)
+    assert np.allclose(grid[::len(L)], O)  # every signed axis permutation is a cell
+    cells = _variant_cells(O, len(L))
+    for k, D in enumerate(_SIGNS.numpy()):
+        assert sorted(cells[k]) == list(range(len(grid)))  # a permutation of the cells
+        # variant k's cell c' is the frame D @ grid[c'], which is the base cell cells[k][c']
+        np.testing.assert_allclose(D @ grid, grid[cells[k]], atol=1e-12)
+
+
+def test_the_frame_turns_with_the_cloud_exactly(model, bathtub_records):
+    """Whatever signs the eigensolver gives a rotated copy's principal axes, the 4 sign looks
+    are averaged cell by cell, so the chosen frame of the rotated copy is the rotation of the
+    chosen frame (an untrained network: this is structure, not learning), to float32
+    rounding (measured <= 0.02 degrees, from ICP's nearest neighbours; a wrong sign map gives
+    tens of degrees)."""
+    rng = np.random.default_rng(3)
+    for rec in bathtub_records[:3]:
+        x = _unit(rec.points)
+        R = torch.from_numpy(random_rotations(4, "so3", rng)).float()
+        with torch.inference_mode():
+            base = model.canonicalizer(x[None]).rotation[0]
+            turned = model.canonicalizer(x[None] @ R.transpose(1, 2)).rotation
+        for Rk, Qk in zip(R, turned):
+            assert rotation_angle_deg(Qk.double().numpy(), (Rk @ base).double().numpy()) < 0.05
+
+
+def test_a_gravity_prior_keeps_the_frame_upright(model, bathtub_records):
+    x = _unit(bathtub_records[0].points)[None]
+    for up in ([0.0, 1.0, 0.0], [0.3, -0.2, 0.9]):
+        u = torch.tensor([up])
+        with torch.inference_mode():
+            frame = model.canonicalizer(x, up=u)
+        axis = frame.rotation[0, :, model.cfg.up_axis]
+        np.testing.assert_allclose(axis.numpy(), (u[0] / u.norm()).numpy(), atol=1e-5)
+        # only the identity and the turn about up are allowed
+        assert torch.isinf(frame.logits[0, [1, 3]]).all()
+        assert torch.isfinite(frame.logits[0, [0, 2]]).all()
+
+
+def test_training_terms_count_every_symmetric_equivalent_as_right(model, bathtub_records):
+    """A frame its own 180-degree turn about y makes equivalent: with sym[y] the proposal's
+    cross-entropy is lower when the turned frame's cell holds the probability, and the
+    verifier is not punished for choosing the turn."""
+    x = _unit(bathtub_records[0].points)[None]
+    R = torch.eye(3)[None]
+    model.train()
+    try:
+        out = model(x, None, R, True)
+    finally:
+        model.eval()
+    grid = model.canonicalizer.grid
+    prop = out.frame_proposal
+    cells = prop.principal[:, None] @ grid[None]
+    turned = R @ torch.diag(torch.tensor([-1.0, 1.0, -1.0]))  # 180 degrees about y
+    t_cell = int(torch.einsum("bgij,bij->bg", cells, turned).argmax())
+    peaked = torch.full_like(prop.log_probs, -30.0)
+    peaked[0, t_cell] = 0.0  # all the probability on the turned frame's cell
+    fake = out._replace(frame_proposal=prop._replace(log_probs=peaked.log_softmax(1)),
+                        frame_logits=torch.tensor([[-9.0, -9.0, 9.0, -9.0]]))
+    none = torch.zeros(1, 3, dtype=torch.bool)
+    sym_y = torch.tensor([[False, True, False]])
+    strict, free = grid_frame_terms(fake, R, none, grid), grid_frame_terms(fake, R, sym_y, grid)
+    assert strict["frame"] > 20.0 and free["frame"] < 1e-3
+    assert strict["turn"] > 10.0 and free["turn"] < 1e-3
+    assert isinstance(out, ModelOutput) and torch.isfinite(strict["frame_res"])
