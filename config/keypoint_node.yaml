@@ -20,10 +20,11 @@
     marker_diameter: 0.02
     up_axis: []               # gravity UP in the cloud's frame, e.g. [0.0, -1.0, 0.0] for a
                               # horizontal camera's optical frame; []: unknown (full 3D search)
-    tracking: true            # keep each stream's (frame_id + instance) front/back consistent
+    tracking: true            # keep each object's front/back consistent where the cloud leaves
+                              # it open (objects matched per frame_id by position and size)
     tracking_max_gap_sec: 1.0       # a longer gap between two clouds starts a new track
-    tracking_lock_in_frames: 15     # a new track follows the raw majority this long
-    tracking_relock_frames: 240     # then this many net disagreeing frames to give in
+    tracking_rate_deg_s: 180.0      # how fast an object may turn: at most rate x dt between
+    tracking_noise_deg: 10.0        # two clouds, give or take this jitter
     tracking_smoothing: 0.5         # weight of the previous keypoints (damps jitter, lags a
                                     # moving object by w / (1 - w) frames); 0: off
     report_symmetries: true   # near-symmetry axes: pose_with_covariance + /diagnostics

@@ -8,12 +8,16 @@ frame, as geometry_msgs/PoseWithCovariance defines it:
   alignment error plus the frame scorer's doubt: confidence 0.5 reads as about 45 degrees),
   plus pi^2 * a a^T for each near-symmetry axis a: the object looks the same turned 180 degrees
   about a, so a grasp planner should read the rotation about a as free.
+A pose the trust gate withheld (keypoint_node's min_pose_confidence / max_pose_residual) keeps
+its estimate but reads as unusable: withheld_covariance adds pi^2 to every rotation variance
+(no orientation information) and multiplies the position variances by WITHHELD_POSITION_GAIN.
 """
 from __future__ import annotations
 
 import numpy as np
 
 RESIDUAL_FLOOR = 1e-3  # a perfect alignment still has sensor noise: never a zero variance
+WITHHELD_POSITION_GAIN = 100.0  # a withheld pose's position sigma: 10 x the estimate's
 
 
 def pose_covariance(residual: float, length_scale: float, confidence: float,
@@ -38,4 +42,14 @@ def pose_covariance(residual: float, length_scale: float, confidence: float,
             a = a / n
             rot += np.pi ** 2 * np.outer(a, a)
     cov[3:, 3:] = rot
+    return cov
+
+
+def withheld_covariance(covariance: np.ndarray) -> np.ndarray:
+    """The covariance (6, 6) of a pose the trust gate withheld: no orientation information
+    (pi^2 added to the rotation block's diagonal), position variances times
+    WITHHELD_POSITION_GAIN."""
+    cov = np.array(covariance, np.float64, copy=True)
+    cov[:3, :3] *= WITHHELD_POSITION_GAIN
+    cov[3:, 3:] += np.eye(3) * np.pi ** 2
     return cov

@@ -72,7 +72,9 @@ def _eval_parser() -> argparse.ArgumentParser:
                     "canonical/upright/so3 rows: names <none|upright|so3|table>_<whole|partial>"
                     "[_n<sigma>][_p<points>][_r<points>][_up] (e.g. table_partial_n0.005; _up: "
                     "the estimator gets each view's true up, none/upright/table only) or "
-                    "'deployment' (the issue-10 target rows)")
+                    "'deployment' (what a robot's camera delivers: whole clean and noisy, "
+                    "partial table views with and without the up prior, partial views from "
+                    "any direction)")
     ap.add_argument("--confidence-threshold", type=float, default=CONFIDENCE_THRESHOLD,
                     help="a view whose frame confidence is below this counts as marked "
                     "ambiguous (flips marked %%; default chosen on the val split)")
@@ -96,6 +98,19 @@ def _eval_parser() -> argparse.ArgumentParser:
     ap.add_argument("--frame-rescore", type=int, default=EstimatorSettings.frame_rescore,
                     help="best candidate frames re-rated over interleaved subsets of all the "
                     "points (the node's frame_rescore; 0: off)")
+    ap.add_argument("--ceiling", action="store_true", help="measure the frame hypothesis "
+                    "families' ceilings instead (sc3k_core.ceiling; default conditions: partial "
+                    "any viewpoint, partial table, noisy whole) and write ceiling.json")
+    ap.add_argument("--streams", action="store_true", help="add the stream conditions "
+                    "(sc3k_core.stream_eval: re-oriented objects at 1, 5, 15 Hz, many objects "
+                    "with shuffled ids, turntables), tracked and untracked")
+    ap.add_argument("--fit-trust", default="", metavar="OUT.safetensors",
+                    help="fit the trust gate (calibrated pose confidence and the "
+                    "min_pose_confidence meeting --max-risk on every condition; default "
+                    "conditions: deployment) on these views and write the checkpoint with it "
+                    "to OUT (use --split val)")
+    ap.add_argument("--max-risk", type=float, default=1.0, help="--fit-trust: the most "
+                    "published poses more than 10 degrees off, modulo symmetry, in %%")
     ap.add_argument("--out", default="out/eval", help="folder for results.json and pictures")
     ap.add_argument("--pictures", type=int, default=4, help="objects drawn in keypoints.png")
     ap.add_argument("--quiet", action="store_true")
@@ -126,8 +141,8 @@ def _eval(argv) -> int:
     from .data import load_records
     from .estimator import KeypointEstimator
     from .settings import SettingsError
-    from .evaluate import (SWEEPS, evaluate, markdown_table, prepare_objects, symmetry_census,
-                           warn_degenerate)
+    from .evaluate import (SWEEPS, evaluate, markdown_table, prepare_objects, streams_table,
+                           symmetry_census, warn_degenerate)
     args = _eval_parser().parse_args(argv)
     if args.rotations < 2:
         raise InputError("--rotations must be >= 2 (matching and pose errors need pairs)")
@@ -151,6 +166,10 @@ def _eval(argv) -> int:
                            args.limit)
     up_axis = int(est.meta.get("config", {}).get("augment", {}).get("up_axis", 1))
     objects = prepare_objects(records, args.seed)
+    if args.fit_trust:
+        return _fit_trust(args, est, objects, conditions, up_axis)
+    if args.ceiling:
+        return _ceiling(args, est, objects, conditions, up_axis)
     try:
         results = evaluate(est, objects, args.rotations, sweeps, args.seed, up_axis,
                            progress=not args.quiet, conditions=conditions,
@@ -158,6 +177,12 @@ def _eval(argv) -> int:
     except ValueError as exc:  # a condition listed twice
         raise InputError(str(exc)) from None
     warnings = warn_degenerate(results)
+    streams = None
+    if args.streams:
+        from .stream_eval import stream_conditions
+        streams = stream_conditions(est, objects, args.seed, progress=lambda name: None if
+                                    args.quiet else print(f"stream condition {name}",
+                                                          file=sys.stderr))
     meta_keys = ("config", "epoch", "data", "reference")
     report = {"model": str(est.model_path), "model_meta": {k: est.meta.get(k) for k in meta_keys},
               "dataset": {"source": args.source, "root": args.data, "category": args.category,
@@ -168,17 +193,79 @@ def _eval(argv) -> int:
               "up_axis": up_axis,
               "confidence_threshold": args.confidence_threshold,
               "symmetries": symmetry_census(objects), "degenerate": bool(warnings),
-              "warnings": warnings, "results": results}
+              "warnings": warnings, "results": results, "model_sha256": _sha256(est.model_path)}
+    if streams is not None:
+        report["streams"] = streams
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(report, indent=2))
     table = markdown_table(results)
+    if streams is not None:
+        table += "\n\n" + streams_table(streams)
     if est.precision.fell_back:
         table = f"Precision: {est.precision.message()}.\n\n{table}"
     (out / "results.md").write_text(table + "\n")
     print(table)
     _eval_plots(est, records[:args.pictures], results, sweeps, out, up_axis)
     print(f"wrote {out / 'results.json'}, {out / 'results.md'} and pictures in {out}")
+    return 0
+
+
+def _ceiling(args, est, objects, conditions, up_axis: int) -> int:
+    """--ceiling: the frame families' oracle (sc3k_core.ceiling) -> OUT/ceiling.json + .md."""
+    from .ceiling import ceiling_table, family_ceilings
+    from .evaluate import parse_condition
+    conds = conditions or [parse_condition(n) for n in ("so3_partial_n0.005",
+                                                        "table_partial_n0.005",
+                                                        "so3_whole_n0.01_p1024")]
+    ceilings = family_ceilings(est.model.canonicalizer.template, objects, conds,
+                               args.rotations, args.seed, up_axis=up_axis)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    report = {"model": str(est.model_path), "model_sha256": _sha256(est.model_path),
+              "dataset": {"category": args.category, "split": args.split,
+                          "objects": len(objects)}, "rotations_per_object": args.rotations,
+              "seed": args.seed, "machine": cpu_description(), "ceilings": ceilings}
+    (out / "ceiling.json").write_text(json.dumps(report, indent=2))
+    table = ceiling_table(ceilings)
+    (out / "ceiling.md").write_text(table + "\n")
+    print(table)
+    return 0
+
+
+def _sha256(path) -> str:
+    """The checkpoint file's SHA-256: every committed figure names the model bytes it came
+    from."""
+    import hashlib
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def _fit_trust(args, est, objects, conditions, up_axis: int) -> int:
+    """--fit-trust: the calibration and threshold (trust_fit), written into a copy of the
+    checkpoint (its weights unchanged) and printed per condition."""
+    from .config import Config
+    from .evaluate import DEPLOYMENT, parse_condition
+    from .model_io import load_model, save_model
+    from .trust_fit import collect, fit
+    conds = conditions or [parse_condition(n) for n in DEPLOYMENT]
+    samples = collect(est, objects, conds, args.rotations, args.seed, up_axis)
+    how = (f"{args.split} split of {args.category}, {len(objects)} objects x {args.rotations} "
+           f"views, conditions {', '.join(c.name for c in conds)}, seed {args.seed}")
+    result = fit(samples, args.max_risk, how)
+    loaded = load_model(est.model_path)
+    meta = {k: v for k, v in loaded.meta.items() if k not in ("format", "format_version",
+                                                              "tensor_sha256")}
+    meta["trust"] = dict(result.model.to_meta(), min_pose_confidence=result.min_pose_confidence,
+                         max_risk_pct=args.max_risk)
+    save_model(args.fit_trust, loaded.model, Config.from_dict(meta["config"]), loaded.reference,
+               meta)
+    print(f"min_pose_confidence {result.min_pose_confidence:g} (at most {args.max_risk:g} % "
+          "of the published poses more than 10 deg off on every condition)")
+    for cond, rows in result.table.items():
+        cells = "; ".join(f"threshold {t}: published {r['coverage']:.1f} %, risk "
+                          f"{r['risk']:.2f} %" for t, r in rows.items())
+        print(f"  {cond}: {cells}")
+    print(f"wrote {args.fit_trust}")
     return 0
 
 

@@ -27,6 +27,7 @@ from .preprocess import InputError, ModelInput, Normalization, PreparedCloud, mo
     prepare_cloud, strided_indices
 from .settings import EstimatorSettings
 from .symmetry import AXIS_TURNS, DEFAULT_RATIO, turn_ratios
+from .trust import TrustModel, features as trust_features
 
 DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "sc3k_bathtub.safetensors"
 
@@ -43,6 +44,15 @@ class Estimate(NamedTuple):
     frame: np.ndarray | None = None  # (3, 3) the canonical frame the pose stands on
     frame_probs: np.ndarray | None = None  # (C,) the scorer's probabilities of its candidates
     frame_candidates: np.ndarray | None = None  # (C, 3, 3) those candidate frames
+    # grid_learned: the proposal's probability near the chosen frame (1.0 for the others)
+    proposal_mass: float = 1.0
+    # The canonical frame Q the pose's rotation stands on (pose.py, "frame" poses); None for
+    # keypoint-based poses
+    rotation: np.ndarray | None = None
+    # Calibrated probability that the pose is within 10 degrees of the truth, modulo the
+    # object's symmetry (trust.TrustModel, from the checkpoint); without a calibration in the
+    # checkpoint, the frame confidence. The node's min_pose_confidence gate reads it.
+    pose_confidence: float = 1.0
 
 
 class _Forward(NamedTuple):
@@ -51,6 +61,16 @@ class _Forward(NamedTuple):
     keypoints: np.ndarray  # (B, K, 3) float64
     probs: np.ndarray | None  # (B, C)
     candidates: np.ndarray | None  # (B, C, 3, 3)
+    mass: np.ndarray | None = None  # (B,) grid_learned proposal mass
+    rotations: np.ndarray | None = None  # (B, 3, 3) the canonical frames Q
+
+
+def _orthonormal(R: np.ndarray) -> np.ndarray:
+    """The nearest rotations (B, 3, 3) to R (float32 frames are orthonormal only to ~1e-7,
+    which a pose composed of two of them would carry)."""
+    U, _, Vt = np.linalg.svd(R)
+    d = np.sign(np.linalg.det(U @ Vt))
+    return U @ (Vt * np.stack([np.ones_like(d), np.ones_like(d), d], -1)[:, :, None])
 
 
 class KeypointEstimator:
@@ -66,8 +86,16 @@ class KeypointEstimator:
         reference keypoints (normalised object frame)."""
         self.model, self.meta, self.model_path = model, dict(meta or {}), model_path
         self.device = next(model.parameters()).device
-        self.poses = PoseFitter(reference)
+        self.trust = TrustModel.from_meta(self.meta.get("trust"))
+        self.poses = PoseFitter(reference, self.pose_confidence)
         self.settings = settings or EstimatorSettings()
+
+    def pose_confidence(self, estimate: Estimate) -> float:
+        """The estimate's calibrated pose confidence (Estimate.pose_confidence)."""
+        if self.trust is None:
+            return float(estimate.confidence)
+        x = trust_features(estimate.confidence, estimate.proposal_mass, estimate.pose.residual)
+        return float(self.trust.probability(x))
 
     @classmethod
     def from_checkpoint(cls, path: str | Path | None = None, device: str = "auto",
@@ -136,12 +164,21 @@ class KeypointEstimator:
         out = self._forward(np.stack([m.points for m in inputs]), up, s)
         t3 = time.perf_counter()
         keypoints = np.stack([c.normalization.invert(kp) for c, kp in zip(clouds, out.keypoints)])
+        frames = out.rotations if s.pose_rotation == "frame" and self.model.canonicalizes \
+            else None
         # One batched pose fit, none on non-finite keypoints (the SVD raises instead).
-        finite = [i for i, kp in enumerate(keypoints) if np.isfinite(kp).all()]
+        finite = [i for i, kp in enumerate(keypoints) if np.isfinite(kp).all()
+                  and (frames is None or np.isfinite(frames[i]).all())]
         poses = dict(zip(finite, fit_poses(keypoints[finite], [
-            clouds[i].normalization.scale for i in finite], reference))) if finite else {}
+            clouds[i].normalization.scale for i in finite], reference,
+            None if frames is None else frames[finite]))) if finite else {}
         estimates = [self._estimate(i, c, keypoints[i], poses.get(i), out, skip_nonfinite)
                      for i, c in enumerate(clouds)]
+        if frames is not None:
+            estimates = [None if e is None else e._replace(rotation=frames[i].copy())
+                         for i, e in enumerate(estimates)]
+        estimates = [None if e is None else e._replace(pose_confidence=self.pose_confidence(e))
+                     for e in estimates]
         t4 = time.perf_counter()
         timings = {"decimate": 1e3 * (t2 - t1), "network": 1e3 * (t3 - t2),
                    "pose": 1e3 * (t4 - t3)}
@@ -164,7 +201,8 @@ class KeypointEstimator:
         frame = out.candidates[i, int(out.probs[i].argmax())]
         return est._replace(confidence=frame_confidence(out.probs[i], out.candidates[i], frame),
                             frame=frame, frame_probs=out.probs[i],
-                            frame_candidates=out.candidates[i])
+                            frame_candidates=out.candidates[i],
+                            proposal_mass=1.0 if out.mass is None else float(out.mass[i]))
 
     def _forward(self, clouds: np.ndarray, up: np.ndarray | None,
                  settings: EstimatorSettings) -> _Forward:
@@ -181,10 +219,12 @@ class KeypointEstimator:
                                      None if ups is None else ups[i:i + step], options)
                  for i in range(0, len(clouds), step)]
         kp = np.concatenate([p.keypoints for p in parts])
+        rotations = np.concatenate([p.rotations for p in parts])
         if parts[0].probs is None:
-            return _Forward(kp, None, None)
+            return _Forward(kp, None, None, None, rotations)
+        mass = None if parts[0].mass is None else np.concatenate([p.mass for p in parts])
         return _Forward(kp, np.concatenate([p.probs for p in parts]),
-                        np.concatenate([p.candidates for p in parts]))
+                        np.concatenate([p.candidates for p in parts]), mass, rotations)
 
     def _forward_chunk(self, clouds: np.ndarray, up: np.ndarray | None,
                        options: InferenceOptions) -> _Forward:
@@ -195,10 +235,13 @@ class KeypointEstimator:
                                                            device=self.device)
             out = self.model(x, up=up_t, options=options)
             kp = out.keypoints.double().cpu().numpy()
+            Q = _orthonormal(out.rotation.double().cpu().numpy())
             if out.frame_logits is None:
-                return _Forward(kp, None, None)
+                return _Forward(kp, None, None, None, Q)
             prob = torch.softmax(out.frame_logits.double(), 1).cpu().numpy()  # (b, C)
-            return _Forward(kp, prob, out.frame_candidates.double().cpu().numpy())
+            mass = None if out.proposal_mass is None else \
+                out.proposal_mass.double().cpu().numpy()
+            return _Forward(kp, prob, out.frame_candidates.double().cpu().numpy(), mass, Q)
 
     # --- what the observed cloud says about the pose -----------------------------------------
     def symmetry_axes(self, estimate: Estimate, cloud: PreparedCloud,

@@ -30,7 +30,7 @@ from . import metrics
 from .augment import add_noise, any_view, dense_resample, random_subset, table_view
 from .data import CloudRecord
 from .estimator import KeypointEstimator
-from .geometry import random_rotations
+from .geometry import random_rotations, rotation_angle_deg
 from .preprocess import DECIMATION_METHODS, decimate, prepare_cloud
 from .symmetry import AXIS_TURNS, self_symmetries
 
@@ -53,6 +53,9 @@ CONFIDENCE_THRESHOLD = 0.7
 # Also reported per condition ("marking_sweep"): how many flips each confidence threshold
 # would mark, and at what share of the pairs; a pick task chooses its threshold from it.
 MARKING_SWEEP = (0.5, 0.6, 0.7, 0.8, 0.9)
+# Pose-confidence thresholds whose risk (published poses > 10 degrees off, modulo symmetry) and
+# coverage (share published) every condition reports: the trust gate's risk-coverage curve.
+TRUST_SWEEP = (0.0, 0.5, 0.7, 0.8, 0.85, 0.9, 0.93, 0.95, 0.97, 0.98, 0.99, 0.995)
 BATCH = 32  # views per batched forward
 # A model whose keypoints collapsed must never read as a perfect one (ME 0, pose error 0):
 # below these the condition is flagged. Object radius is 1; a bathtub's keypoints sit ~1 apart.
@@ -125,8 +128,8 @@ def parse_condition(name: str) -> Condition:
     return Condition(parts[0], parts[1] == "partial", up_prior=up_prior, **values)
 
 
-# The issue-10 target rows: what a robot's camera delivers; the `_up` row is the table row's
-# views with the gravity direction a robot knows given to the estimator.
+# The deployment rows: what a robot's camera delivers; the `_up` row is the table row's views
+# with the gravity direction a robot knows given to the estimator.
 DEPLOYMENT = ("so3_whole", "so3_whole_n0.01_p1024", "table_partial_n0.005",
               "table_partial_n0.005_up", "so3_partial_n0.005")
 
@@ -207,6 +210,9 @@ class ViewAnswers(NamedTuple):
     keypoints: np.ndarray  # (V, K, 3) float64, each in its view's frame
     confidence: np.ndarray  # (V,) Estimate.confidence
     symmetry_axes: np.ndarray  # (V,) int, len(est.symmetry_axes(...)) (0 when not asked)
+    rotations: np.ndarray | None = None  # (V, 3, 3) the poses' R (against the checkpoint's)
+    pose_confidence: np.ndarray | None = None  # (V,) Estimate.pose_confidence
+    trust_features: np.ndarray | None = None  # (V, 3) trust.features of each estimate
 
 
 def view_estimates(est: KeypointEstimator, views: list[np.ndarray], decimation: str = "",
@@ -215,8 +221,9 @@ def view_estimates(est: KeypointEstimator, views: list[np.ndarray], decimation: 
     normalisation and model), BATCH views per forward. decimation: the estimator's decimation
     for these views ("" = its current setting); ups: None or (V, 3) gravity up of each view in
     its frame; axes: also run est.symmetry_axes on each view."""
+    from .trust import features
     saved = est.settings
-    kp, conf, n_axes = [], [], []
+    found = []
     try:
         if decimation:
             est.configure(decimation=decimation)
@@ -225,12 +232,17 @@ def view_estimates(est: KeypointEstimator, views: list[np.ndarray], decimation: 
             prepared = [est.prepare(v) for v in views[k:k + BATCH]]
             up = None if ups is None else np.asarray(ups)[k:k + BATCH]
             for p, e in zip(prepared, est.estimate_many(prepared, up=up)):
-                kp.append(e.keypoints)
-                conf.append(e.confidence)
-                n_axes.append(len(est.symmetry_axes(e, p)) if axes else 0)
+                found.append((e, len(est.symmetry_axes(e, p)) if axes else 0))
     finally:
         est.set_settings(saved)  # immutable settings: swapping the object back restores them
-    return ViewAnswers(np.stack(kp), np.asarray(conf, np.float64), np.asarray(n_axes))
+    es = [e for e, _ in found]
+    conf = np.array([e.confidence for e in es], np.float64)
+    return ViewAnswers(np.stack([e.keypoints for e in es]), conf,
+                       np.array([n for _, n in found]),
+                       np.stack([est.poses.object_pose(e).R for e in es]),
+                       np.array([e.pose_confidence for e in es], np.float64),
+                       features(conf, [e.proposal_mass for e in es],
+                                [e.pose.residual for e in es]))
 
 
 def view_keypoints(est: KeypointEstimator, views: list[np.ndarray], decimation: str = "",
@@ -280,8 +292,35 @@ def run_condition(est: KeypointEstimator, objects: list[EvalObject], cond: Condi
     if n_views > 1:
         sweep = {th: ambiguous_views(answers, th).reshape(n_obj, n_views)
                  for th in MARKING_SWEEP}
-        out.update(pair_metrics(kp, R, objects, marked.reshape(n_obj, n_views), sweep))
+        out.update(pair_metrics(kp, R, objects, marked.reshape(n_obj, n_views), sweep,
+                                answers.rotations.reshape(n_obj, n_views, 3, 3)))
+    out.update(view_pose_metrics(answers, R, objects))
     out.update(degeneracy(back, out))
+    return out
+
+
+def view_errors_sym(answers: ViewAnswers, R: np.ndarray, objects: list[EvalObject]
+                    ) -> np.ndarray:
+    """(V,) each view's absolute pose error (degrees) modulo its object's self-symmetry: the
+    pose (against the checkpoint's reference, in the canonical object frame) against the
+    view's true rotation R (O, V', 3, 3) -- what a robot acting on the pose risks."""
+    n_views = R.shape[1]
+    turns = metrics.with_identity([o.turns for o in objects for _ in range(n_views)])
+    truth = R.reshape(-1, 3, 3)
+    return np.array([min(float(rotation_angle_deg(p, t @ S)) for S in ts)
+                     for p, t, ts in zip(answers.rotations, truth, turns)])
+
+
+def view_pose_metrics(answers: ViewAnswers, R: np.ndarray, objects: list[EvalObject]) -> dict:
+    """Per-view pose errors modulo symmetry and the trust gate's risk and coverage
+    (metrics.risk_coverage) over TRUST_SWEEP thresholds of the pose confidence."""
+    errors = view_errors_sym(answers, R, objects)
+    out = {"view_error_median_deg_sym": float(np.median(errors)),
+           "view_within_10_sym": 100.0 * float(np.mean(errors <= 10.0)),
+           "view_flip_rate_sym": 100.0 * float(np.mean(errors > 90.0)),
+           "pose_confidence_median": float(np.median(answers.pose_confidence))}
+    out["trust_sweep"] = {f"{th:g}": metrics.risk_coverage(errors, answers.pose_confidence, th)
+                          for th in TRUST_SWEEP}
     return out
 
 
@@ -321,11 +360,15 @@ def surface_metrics(back: np.ndarray, objects: list[EvalObject]) -> dict:
 
 
 def pair_metrics(kp: np.ndarray, R: np.ndarray, objects: list[EvalObject],
-                 marked: np.ndarray | None = None, sweep: dict | None = None) -> dict:
+                 marked: np.ndarray | None = None, sweep: dict | None = None,
+                 poses: np.ndarray | None = None) -> dict:
     """ME and pose error over all view pairs of each object, strict and modulo the object's
     self-symmetries; with marked (O, V) bool (ambiguous_views) also how many strict flips fall
     on a marked pair, and with sweep (threshold -> (O, V) bool) the same per confidence
-    threshold ("marking_sweep"). kp: (O, V, K, 3) in the view frames; R: (O, V, 3, 3)."""
+    threshold ("marking_sweep"). kp: (O, V, K, 3) in the view frames; R: (O, V, 3, 3).
+    poses: (O, V, 3, 3) the published poses' rotations: the pose errors are then theirs
+    (P_b P_a^T, what a robot acts on) and the keypoint Procrustes errors (SC3K's, the
+    paper's metric) are kept with a "kp_" prefix; None: the keypoints' only."""
     pairs = list(itertools.combinations(range(kp.shape[1]), 2))
     a_idx, b_idx = (list(t) for t in zip(*pairs))
     K = kp.shape[2]
@@ -336,7 +379,17 @@ def pair_metrics(kp: np.ndarray, R: np.ndarray, objects: list[EvalObject],
     me_sym = metrics.sym_matching_errors(ka, kb, Ra, Rb, turns)
     out = {"me_mean": float(me.mean()), "me_std": float(me.std()),
            "me_mean_sym": float(me_sym.mean()), "me_std_sym": float(me_sym.std())}
-    strict = metrics.pose_errors_deg(ka, kb, Ra, Rb)
+    kp_strict = metrics.pose_errors_deg(ka, kb, Ra, Rb)
+    kp_sym = metrics.sym_pose_errors_deg(ka, kb, Ra, Rb, turns)
+    strict, sym = kp_strict, kp_sym
+    if poses is not None:
+        Pa, Pb = poses[:, a_idx].reshape(-1, 3, 3), poses[:, b_idx].reshape(-1, 3, 3)
+        rel = Pb @ np.swapaxes(Pa, 1, 2)
+        strict = metrics.rotation_angles_deg(rel, Rb @ np.swapaxes(Ra, 1, 2))
+        sym = metrics.sym_relative_errors_deg(rel, Ra, Rb, turns)
+        out.update({f"kp_{k}": v for k, v in metrics.pose_error_summary(kp_strict).items()})
+        out.update({f"kp_{k}": v for k, v in
+                    metrics.pose_error_summary(kp_sym, "_sym").items()})
     out.update(metrics.pose_error_summary(strict))
     def marking(m: np.ndarray) -> dict:  # per-view marks (O, V) -> flip_marking of the pairs
         return metrics.flip_marking(strict, m[:, a_idx].reshape(-1), m[:, b_idx].reshape(-1))
@@ -345,8 +398,7 @@ def pair_metrics(kp: np.ndarray, R: np.ndarray, objects: list[EvalObject],
         out.update(marking(marked))
     if sweep:
         out["marking_sweep"] = {f"{th:g}": marking(m) for th, m in sweep.items()}
-    out.update(metrics.pose_error_summary(metrics.sym_pose_errors_deg(ka, kb, Ra, Rb, turns),
-                                          "_sym"))
+    out.update(metrics.pose_error_summary(sym, "_sym"))
     out["pairs"] = len(ka)
     out["objects_with_symmetry"] = int(sum(len(o.turns) > 0 for o in objects))
     return out
@@ -427,4 +479,26 @@ def markdown_table(results: dict) -> str:
             cells.append("-" if v is None else (f"{v:.3f}" if key.startswith("me") else f"{v:.2f}"))
         flag = " **DEGENERATE**" if r.get("degenerate") else ""
         lines.append(f"| {name}{flag} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def streams_table(streams: dict) -> str:
+    """stream_eval's conditions, tracked beside untracked (errors modulo symmetry; the
+    turntable rows: strict relative errors after lock-in and frame-to-frame jumps)."""
+    lines = ["| stream condition | tracked: flips % / within 10 % / median deg | untracked: "
+             "flips % / within 10 % / median deg | tracked jump p95 deg |", "|---|---|---|---|"]
+    for name, r in streams.items():
+        cells = []
+        for key in ("tracked", "untracked"):
+            t = r[key]
+            if "flips_sym" in t:
+                cells.append(f"{t['flips_sym']:.1f} / {t['within_10_sym']:.1f} / "
+                             f"{t['median_deg_sym']:.2f}")
+            else:
+                flips = 100.0 * t["flips"] / max(t["frames_evaluated"], 1)
+                cells.append(f"{flips:.1f} / {t.get('within_10_pct', float('nan')):.1f} / "
+                             f"{t.get('median_error_deg', float('nan')):.2f} (strict)")
+        jump = r["tracked"].get("jump_p95_deg")
+        lines.append(f"| {name} | {cells[0]} | {cells[1]} | "
+                     f"{'-' if jump is None else f'{jump:.2f}'} |")
     return "\n".join(lines)

@@ -57,12 +57,16 @@ class Proposal(NamedTuple):
 
 
 class GridFrame(NamedTuple):
-    """CanonicalFrame plus the proposal (what the training losses read)."""
+    """CanonicalFrame plus the proposal (what the training losses read) and its mass near the
+    chosen frame (how sure the proposal was: a trust feature)."""
     rotation: torch.Tensor
     logits: torch.Tensor | None
     target: torch.Tensor | None
     candidates: torch.Tensor | None
     proposal: Proposal | None = None
+    proposal_mass: torch.Tensor | None = None  # (B,) probability within MASS_DEG of F
+
+MASS_DEG = 15.0  # the proposal's probability within this angle of its best frame
 
 
 def _variant_cells(O: np.ndarray, n_local: int) -> np.ndarray:
@@ -152,7 +156,15 @@ class GridCanonicalizer(Canonicalizer):
             Q = icp_refine(x, Q, self.template, 2 * self.cfg.score_points, self.cfg.icp_iters)
         if up is not None:
             Q = keep_upright(Q, up, self.cfg.up_axis)
-        return GridFrame(Q, logits, target, cands, prop)
+        return GridFrame(Q, logits, target, cands, prop, self._mass(prop, F))
+
+    def _mass(self, prop: Proposal, F: torch.Tensor) -> torch.Tensor:
+        """(B,) the proposal's probability on cells within MASS_DEG of the frame F (B, 3, 3)
+        it led to: near 1 when the proposal is sure, low when it spread over far frames."""
+        cells = prop.principal[:, None] @ self.grid[None]  # (B, G, 3, 3)
+        cos = (torch.einsum("bgij,bij->bg", cells, F) - 1.0) / 2.0
+        near = cos >= float(np.cos(np.radians(MASS_DEG)))
+        return (prop.log_probs.exp() * near).sum(1)
 
     def _jitter(self, B: int, like: torch.Tensor) -> torch.Tensor:
         """(B, 3, 3) random rotations about uniform axes by angles up to verify_jitter_deg."""

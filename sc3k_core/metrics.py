@@ -103,7 +103,13 @@ def sym_pose_errors_deg(kp_a: np.ndarray, kp_b: np.ndarray, R_a: np.ndarray, R_b
     turns: (P, T, 3, 3) from with_identity, in the object's canonical frame. If view b is taken
     for the object turned by S (S X = X, so the two views look the same), the keypoints give
     R_est = R_b S R_a^T; the error is the smallest angle to any of those."""
-    R_est = relative_rotations(kp_a, kp_b)
+    return sym_relative_errors_deg(relative_rotations(kp_a, kp_b), R_a, R_b, turns)
+
+
+def sym_relative_errors_deg(R_est: np.ndarray, R_a: np.ndarray, R_b: np.ndarray,
+                            turns: np.ndarray) -> np.ndarray:
+    """sym_pose_errors_deg of given relative rotations R_est (P, 3, 3) (e.g. of two published
+    poses, P_b P_a^T) -> (P,) degrees."""
     candidates = np.einsum("pij,ptjk,plk->ptil", R_b, turns, R_a)  # R_b S R_a^T
     return rotation_angles_deg(R_est[:, None], candidates).min(1)
 
@@ -161,3 +167,15 @@ def keypoint_spread(kp: np.ndarray) -> np.ndarray:
         return np.zeros(len(kp))
     i, j = np.triu_indices(kp.shape[1], 1)
     return np.median(np.linalg.norm(kp[:, i] - kp[:, j], axis=-1), axis=1)
+
+
+def risk_coverage(errors_deg: np.ndarray, confidence: np.ndarray, threshold: float,
+                  limit_deg: float = 10.0) -> dict:
+    """The trust gate at one threshold: views (errors (V,) degrees, confidence (V,)) with
+    confidence >= threshold are published -> {"coverage": % published, "risk": % of the
+    published more than limit_deg off (0 when none is published), "published": count}."""
+    errors, conf = np.asarray(errors_deg, np.float64), np.asarray(confidence, np.float64)
+    published = conf >= threshold
+    n = int(published.sum())
+    risk = 100.0 * float(np.mean(errors[published] > limit_deg)) if n else 0.0
+    return {"coverage": 100.0 * n / max(len(errors), 1), "risk": risk, "published": n}

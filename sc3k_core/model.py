@@ -50,6 +50,8 @@ class ModelOutput(NamedTuple):
     frame_target: torch.Tensor | None  # (B,) index of the true canonical candidate (training)
     frame_candidates: torch.Tensor | None = None  # (B, C, 3, 3) the frames the logits score
     frame_proposal: object = None  # grid_learned: frame_grid.Proposal (the training losses')
+    proposal_mass: torch.Tensor | None = None  # (B,) grid_learned: the proposal's sureness
+    rotation: torch.Tensor | None = None  # (B, 3, 3) Q: net_points = normalised input @ Q
 
 
 def _flatten_canonicalizer_keys(module, state_dict, prefix, local_metadata) -> None:
@@ -113,4 +115,5 @@ class KeypointModel(nn.Module):
         kc = weights @ xc
         keypoints = (kc @ Q.transpose(1, 2)) * scale + centre
         return ModelOutput(keypoints, weights, xc, kc, frame.logits, frame.target,
-                           frame.candidates, getattr(frame, "proposal", None))
+                           frame.candidates, getattr(frame, "proposal", None),
+                           getattr(frame, "proposal_mass", None), Q)

@@ -33,7 +33,8 @@ class Job(NamedTuple):
 
 @dataclass(frozen=True)
 class PipelineConfig:
-    max_pose_residual: float = 0.0  # pose gate on the alignment residual; 0 = off
+    max_pose_residual: float = 0.0  # trust gate on the raw alignment residual; 0 = off
+    min_pose_confidence: float = 0.0  # trust gate on the published pose's confidence; 0 = off
     report_symmetries: bool = True  # find the observed clouds' near-symmetry axes
 
 
@@ -42,9 +43,16 @@ class ObjectResult(NamedTuple):
     instance: int | None
     cloud: PreparedCloud
     estimate: object  # estimator.Estimate, after tracking and teaching
-    gated: bool  # the pose gate withholds this pose (keypoints still published)
-    decision: TrackDecision | None  # None: not tracked (tracking off, or gated)
+    # why the trust gate withholds this pose ("" = published): "residual" (the raw estimate's
+    # alignment) or "confidence" (the published pose's calibrated confidence); a withheld
+    # pose's keypoints are still published
+    withheld: str
+    decision: TrackDecision | None  # None: not tracked (tracking off, or withheld by residual)
     axes: np.ndarray | None = None  # symmetry axes (M, 3); None: not computed
+
+    @property
+    def gated(self) -> bool:
+        return bool(self.withheld)
 
     @property
     def turn(self) -> int:
@@ -84,31 +92,35 @@ class FramePipeline:
             keep = []
         instances = job.instances or [None] * len(job.clouds)
         objects = [ObjectResult(instances[k], job.clouds[k], raw[k],
-                                self._gated(raw[k], config), None) for k in keep]
+                                "residual" if self._misaligned(raw[k], config) else "", None)
+                   for k in keep]
         tracker = self.tracker
         t0 = time.perf_counter()
         if tracker is not None:
             objects = self._track(tracker, job, objects)
         track_ms = 1e3 * (time.perf_counter() - t0) if tracker is not None else None
+        objects = [o._replace(withheld="confidence") if not o.withheld and
+                   o.estimate.pose_confidence < config.min_pose_confidence else o
+                   for o in objects]
         taught = teach and bool(objects)
         if taught:
             objects = self._teach(objects)
         return FrameResult(job, objects, nonfinite, taught, track_ms)
 
     @staticmethod
-    def _gated(estimate, config: PipelineConfig) -> bool:
-        """The pose gate, decided once on the raw estimate: tracking's smoothing and a taught
-        reference refit the pose (another residual) and must not flip the decision."""
+    def _misaligned(estimate, config: PipelineConfig) -> bool:
+        """The residual half of the trust gate, decided once on the raw estimate: tracking's
+        smoothing and a taught reference refit the pose (another residual) and must not flip
+        it. (The confidence half reads the published hypothesis, after tracking.)"""
         gate = config.max_pose_residual
         return gate > 0 and estimate.pose.residual > gate
 
     def _track(self, tracker: PoseTracker, job: Job, objects: list) -> list:
-        """Each ungated object through its stream's track (key: stream + instance). Gated
-        estimates stay out: a poor alignment is no evidence about the frame, and they publish
-        no pose anyway."""
-        tracked = [k for k, o in enumerate(objects) if not o.gated]
-        keys = [(job.stream, objects[k].instance) for k in tracked]
-        outs, decisions = track_estimates(tracker, self.estimator.poses, keys, job.stamp_s,
+        """The ungated objects through their stream's tracks (matched by position and size,
+        not instance id). Gated estimates stay out: a poor alignment is no evidence about the
+        frame, and they publish no pose anyway."""
+        tracked = [k for k, o in enumerate(objects) if not o.withheld]
+        outs, decisions = track_estimates(tracker, self.estimator.poses, job.stream, job.stamp_s,
                                           [objects[k].estimate for k in tracked])
         objects = list(objects)
         for k, out, d in zip(tracked, outs, decisions):
@@ -120,21 +132,20 @@ class FramePipeline:
         (multi-object: the lowest instance id teaches the reference shared by all), so the
         taught cloud's pose is the identity; every object's pose is refitted against it."""
         poses = self.estimator.poses
-        poses.teach(objects[0].estimate.keypoints)
+        poses.teach(objects[0].estimate.keypoints, objects[0].estimate.rotation)
         refit = poses.refit([o.estimate for o in objects])
         return [o._replace(estimate=e) for o, e in zip(objects, refit)]
 
     def symmetry_axes(self, result: FrameResult, config: PipelineConfig,
                       stop: Callable[[], bool] = lambda: False) -> tuple[FrameResult, int]:
-        """The result with each published pose's symmetry axes (gated ones: None). stop(),
-        asked before each object, ends the test early (a newer message waits): the objects
-        left are counted as preempted. -> (result, preempted)."""
+        """The result with each object's symmetry axes (withheld poses too: their covariance
+        carries them). stop(), asked before each object, ends the test early (a newer message
+        waits): the objects left are counted as preempted. -> (result, preempted)."""
         if not config.report_symmetries:
             return result, 0
         objects = list(result.objects)
         for k, o in enumerate(objects):
             if stop():
-                return result._replace(objects=objects), sum(not p.gated for p in objects[k:])
-            if not o.gated:
-                objects[k] = o._replace(axes=self.estimator.symmetry_axes(o.estimate, o.cloud))
+                return result._replace(objects=objects), len(objects) - k
+            objects[k] = o._replace(axes=self.estimator.symmetry_axes(o.estimate, o.cloud))
         return result._replace(objects=objects), 0

@@ -1,9 +1,16 @@
-"""The pose of an object from its ordered keypoints, and the hypotheses tracking weighs.
+"""The pose of an object from its ordered keypoints and canonical frame, and the hypotheses
+tracking weighs.
 
 An estimate's keypoints stay in the input frame from the moment the estimator makes them
-until they are published; every pose here is fitted there, in float64 (a similarity
-Procrustes of the reference keypoints onto them), so nothing shuttles between the cloud's
-normalised frame and the input frame on a refit.
+until they are published; every pose here is fitted there, in float64, so nothing shuttles
+between the cloud's normalised frame and the input frame on a refit. The rotation comes from
+one of two sources (EstimatorSettings.pose_rotation):
+- "frame": the canonical frame Q the model put the cloud in (Estimate.rotation: the reference
+  keypoints are the model's keypoints in that frame, so R = Q, or Q Q_t^T against keypoints
+  taught from a cloud whose frame was Q_t), scale and translation fitted to the keypoints with
+  R fixed. A partial view's keypoints shift towards its visible side, its frame does not:
+  measured, the frame's rotation is the better pose (docs/RESULTS.md, The pose's rotation);
+- "keypoints": SC3K's similarity Procrustes of the reference keypoints onto the estimate's.
 
 `PoseFitter` holds the references: the checkpoint's (in the normalised object frame) and,
 after teaching, keypoints taught from a cloud (in the input frame). It is the small interface
@@ -33,23 +40,47 @@ class PoseReference(NamedTuple):
     """The keypoints whose pose is the identity.
 
     frame "object": the checkpoint's reference, in the normalised object frame (unit sphere);
-    frame "input": keypoints taught from a cloud (PoseFitter.teach), in the sensor frame."""
+    frame "input": keypoints taught from a cloud (PoseFitter.teach), in the sensor frame.
+    rotation: the canonical frame of the cloud they came from (the identity for the
+    checkpoint's); a frame-based pose is R = Q @ rotation.T."""
     keypoints: np.ndarray  # (K, 3) float64
     frame: str
+    rotation: np.ndarray = np.eye(3)
 
 
-def fit_poses(keypoints: np.ndarray, radii, reference: PoseReference) -> list[Pose]:
-    """Similarity Procrustes of the reference onto each set of keypoints, in one batched fit.
+def fit_poses(keypoints: np.ndarray, radii, reference: PoseReference,
+              frames: np.ndarray | None = None) -> list[Pose]:
+    """The poses of the reference onto each set of keypoints, in one batched fit.
 
     keypoints: (B, K, 3) in the input frame; radii: (B,) each cloud's radius (its
-    Normalization.scale), which turns the residual into unit-sphere units."""
+    Normalization.scale), which turns the residual into unit-sphere units; frames: (B, 3, 3)
+    the clouds' canonical frames for frame-based rotations (None: similarity Procrustes)."""
     kp = np.ascontiguousarray(keypoints, np.float64)
-    ref = np.repeat(np.asarray(reference.keypoints, np.float64)[None], len(kp), 0)
-    fit = procrustes(torch.from_numpy(ref), torch.from_numpy(kp), with_scale=True)
-    R, t, s, residual = (v.numpy() for v in fit)
+    ref = np.asarray(reference.keypoints, np.float64)
     radii = np.asarray(radii, np.float64)
+    if frames is None:
+        fit = procrustes(torch.from_numpy(np.repeat(ref[None], len(kp), 0)),
+                         torch.from_numpy(kp), with_scale=True)
+        R, t, s, residual = (v.numpy() for v in fit)
+    else:
+        R = np.asarray(frames, np.float64) @ np.asarray(reference.rotation).T
+        t, s, residual = _fixed_rotation_fit(ref, kp, R)
     return [Pose(R[i].copy(), t[i].copy(), float(s[i]), float(residual[i] / radii[i]))
             for i in range(len(kp))]
+
+
+def _fixed_rotation_fit(ref: np.ndarray, kp: np.ndarray, R: np.ndarray):
+    """Least-squares scale and translation of s * ref @ R.T + t onto kp, R (B, 3, 3) given.
+    ref (K, 3), kp (B, K, 3) -> (t (B, 3), s (B,), RMS residual (B,))."""
+    rc = ref - ref.mean(0)
+    turned = np.einsum("kj,bij->bki", rc, R)  # (B, K, 3): rc @ R.T
+    kc = kp - kp.mean(1, keepdims=True)
+    s = np.einsum("bki,bki->b", kc, turned) / max(float((rc ** 2).sum()), 1e-18)
+    s = np.where(s > 0, s, 1.0)  # a layout opposite to the reference: no negative scale
+    t = kp.mean(1) - s[:, None] * np.einsum("j,bij->bi", ref.mean(0), R)
+    aligned = s[:, None, None] * np.einsum("kj,bij->bki", ref, R) + t[:, None]
+    residual = np.sqrt(((aligned - kp) ** 2).sum(-1).mean(-1))
+    return t, s, residual
 
 
 def frame_confidence(probs: np.ndarray, candidates: np.ndarray, frame: np.ndarray) -> float:
@@ -62,21 +93,26 @@ def frame_confidence(probs: np.ndarray, candidates: np.ndarray, frame: np.ndarra
 class PoseFitter:
     """Poses of estimates (sc3k_core.estimator.Estimate) against the current reference."""
 
-    def __init__(self, checkpoint_keypoints: np.ndarray):
+    def __init__(self, checkpoint_keypoints: np.ndarray, pose_confidence=None):
+        """pose_confidence: estimate -> its calibrated pose confidence (the estimator's), so a
+        turned hypothesis carries its own; None: the frame confidence."""
         self.checkpoint = PoseReference(np.asarray(checkpoint_keypoints, np.float64), "object")
         self.reference = self.checkpoint  # one assignment swaps it (read by one worker)
+        self._pose_confidence = pose_confidence or (lambda e: float(e.confidence))
 
     @property
     def num_keypoints(self) -> int:
         return len(self.checkpoint.keypoints)
 
-    def teach(self, keypoints: np.ndarray) -> None:
-        """Make these keypoints (K, 3), in the input frame, the reference (their pose = I).
+    def teach(self, keypoints: np.ndarray, rotation: np.ndarray | None = None) -> None:
+        """Make these keypoints (K, 3), in the input frame, the reference (their pose = I);
+        rotation: the canonical frame (3, 3) of the cloud they came from (frame-based poses).
         InputError unless they are (K, 3) and finite."""
         kp = np.asarray(keypoints, np.float64)
         if kp.shape != (self.num_keypoints, 3) or not np.isfinite(kp).all():
             raise InputError(f"reference must be ({self.num_keypoints}, 3) finite")
-        self.reference = PoseReference(kp.copy(), "input")
+        frame = np.eye(3) if rotation is None else np.asarray(rotation, np.float64).copy()
+        self.reference = PoseReference(kp.copy(), "input", frame)
 
     def reset(self) -> None:
         """Back to the checkpoint's reference (undoes teach)."""
@@ -87,8 +123,10 @@ class PoseFitter:
         one), one batched fit."""
         if not estimates:
             return []
+        frames = [e.rotation for e in estimates]
         return fit_poses(np.stack([e.keypoints for e in estimates]),
-                         [e.normalization.scale for e in estimates], reference or self.reference)
+                         [e.normalization.scale for e in estimates], reference or self.reference,
+                         None if any(f is None for f in frames) else np.stack(frames))
 
     def refit(self, estimates: list) -> list:
         """The estimates with their poses fitted again to their (changed) keypoints."""
@@ -109,9 +147,12 @@ class PoseFitter:
         obj = self.object_pose(estimate)
         M = obj.R @ turn @ obj.R.T
         moved = estimate._replace(keypoints=(estimate.keypoints - obj.t) @ M.T + obj.t)
+        if estimate.rotation is not None:
+            moved = moved._replace(rotation=estimate.rotation @ turn)
         moved = self.refit([moved])[0]
         if estimate.frame is None:
             return moved
         frame = estimate.frame @ turn
-        return moved._replace(frame=frame, confidence=frame_confidence(
+        moved = moved._replace(frame=frame, confidence=frame_confidence(
             estimate.frame_probs, estimate.frame_candidates, frame))
+        return moved._replace(pose_confidence=self._pose_confidence(moved))

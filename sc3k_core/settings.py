@@ -38,6 +38,7 @@ class Limit(NamedTuple):
             raise SettingsError(f"{name} must be {zero}in [{self.lo}, {self.hi}]")
 
 
+POSE_ROTATIONS = ("frame", "keypoints")
 LIMITS = {
     "num_points": Limit(16, 65536, "model default"),
     "frame_rescore": Limit(0, 24),
@@ -66,6 +67,10 @@ class EstimatorSettings:
     # strided subset (canonical.rescored_logits; needs >= 512 points): fewer flips on noisy,
     # partial and resampled clouds for a few ms per object. 0 = off.
     frame_rescore: int = 4
+    # Where the pose's rotation comes from (pose.py): "frame", the model's canonical frame
+    # (scale and translation from the keypoints), or "keypoints", SC3K's Procrustes of the
+    # reference keypoints; a model without a canonicaliser always uses "keypoints".
+    pose_rotation: str = "frame"
 
     def __post_init__(self):
         for f in fields(self):
@@ -80,6 +85,8 @@ class EstimatorSettings:
             raise SettingsError(f"precision must be one of {', '.join(PRECISIONS)}")
         if self.decimation not in DECIMATION_METHODS:
             raise SettingsError(f"decimation must be one of {', '.join(DECIMATION_METHODS)}")
+        if self.pose_rotation not in POSE_ROTATIONS:
+            raise SettingsError(f"pose_rotation must be one of {', '.join(POSE_ROTATIONS)}")
 
     def replace(self, **changes) -> "EstimatorSettings":
         """A new, checked settings object with these fields changed (SettingsError for an

@@ -1,18 +1,35 @@
-"""Keeping a frame choice along a stream of clouds of one object.
+"""Keeping each object's frame choice along a stream of clouds: a filter over the discrete
+hypotheses a frame estimate can be wrong by, weighed by the cloud and by time.
 
-Why: a near-symmetric object (85 % of the KeypointNet bathtubs look the same after a 180-degree
-turn about their up axis) has no single-frame function that picks front or back consistently
-under resampling and noise (a discrete frame choice is necessarily discontinuous, Dym et al.,
-ICML 2024). A robot gets a stream, though, and an object does not turn 180 degrees between two
-frames at 10-30 Hz. So for each new estimate we consider the estimate itself and the estimate
-turned by 180 degrees about each axis of the object's frame (the discrete errors a frame choice
-makes), and keep the hypothesis nearest the previous pose. The raw estimate wins back when it
-has disagreed with the track for long enough (the track was locked on a wrong choice, or the
-object was put down differently between two frames).
+Why: a discrete frame choice is necessarily discontinuous (Dym et al., ICML 2024), so a
+near-symmetric object gets front and back swapped on some views whatever the network. A robot
+gets a stream, though. For each new estimate the hypotheses are the estimate and its
+180-degree turns about the object's own axes (TURNS; the Klein four-group: turning by T_a then
+T_b is T_(a xor b)).
 
-A turn S about object axis a, through the object's origin, maps a pose (R, t, s) of the
-checkpoint's reference to (R S, t, s) and every keypoint p to t + R S R^T (p - t): the keypoint
-layout turned on the object, which is what the network produces when it mistakes the frame.
+What the filter assumes (docs/ARCHITECTURE.md, "The frame decision along a stream"):
+- Evidence: the cloud's own say on each hypothesis is the frame scorer's probability of that
+  hypothesis' frame (Observation.evidence; pose.frame_confidence of the turned frame). A
+  hypothesis the cloud gives less than `rule_out` of the best one's evidence is never applied.
+- Memory: each track keeps an average of its hypotheses' log-evidence, the past weighted by
+  exp(-dt / memory_s), so at camera rate one view does not decide alone, and after a pause
+  the current cloud does.
+- Motion: between two clouds dt apart an object turns by at most reach = rate_deg_s * dt,
+  give or take noise_deg of estimate jitter: a hypothesis at angle d from the track's last
+  pose gets the log-prior -max(0, d - reach)^2 / (2 noise_deg^2). At camera rate that makes a
+  180-degree turn between two clouds all but impossible (the track holds); once the reach
+  covers a half turn (1 s at 180 deg/s) every hypothesis is as likely (the cloud decides: an
+  object re-oriented in a pick cell is not turned towards its last pose). An estimate farther
+  than reach + 3 noise_deg from the track in every hypothesis is an object moved or
+  re-placed: a new track starts from the cloud alone.
+- Choice: the best evidence-plus-prior among the hypotheses the cloud does not rule out.
+So a pose the cloud determines stays the raw estimate (its turns are ruled out), and only a
+choice the cloud leaves open follows the track.
+
+Objects are matched to a stream's tracks by position and size, not by instance id (ids from a
+segmentation may swap between messages). A turn S about object axis a, through the object's
+origin, maps a pose (R, t, s) of the checkpoint's reference to (R S, t, s) and every keypoint p
+to t + R S R^T (p - t) (pose.PoseFitter.turned).
 """
 from __future__ import annotations
 
@@ -27,125 +44,195 @@ from .symmetry import AXIS_TURNS
 
 # The identity, then the 180-degree turns about the object frame's axes x, y, z.
 TURNS = np.concatenate([np.eye(3)[None], AXIS_TURNS])
+_TINY = 1e-12
+
+
+@dataclass(frozen=True)
+class TrackerSettings:
+    rate_deg_s: float = 180.0  # how fast an object may turn (a robot turning a part in hand)
+    noise_deg: float = 10.0  # estimate-to-estimate jitter on top of the motion
+    rule_out: float = 0.01  # a hypothesis below this share of the best evidence: never applied
+    memory_s: float = 0.2  # time constant of a track's evidence average
+    max_gap_s: float = 1.0  # a longer gap between two clouds of a track ends it
+    max_jump: float = 0.5  # object radii: farther from a track's position is another object
+    size_tolerance: float = 0.25  # relative radius change still the same object
+    smoothing: float = 0.0  # weight of the previous published keypoints (0 = off)
+    smoothing_gate: float = 0.1  # object radii: a keypoint change beyond it restarts the average
+    max_tracks: int = 256  # streams kept; the least recently seen beyond it are forgotten
+
+
+class Observation(NamedTuple):
+    """One object's raw estimate as the tracker sees it."""
+    R: np.ndarray  # (3, 3) object rotation (pose against the checkpoint's reference)
+    position: np.ndarray  # (3,) the object's origin in the input frame
+    size: float  # its radius, same units
+    evidence: np.ndarray  # (4,) the cloud's probability of R @ TURNS[j], j = 0..3
 
 
 class TrackDecision(NamedTuple):
     turn: int  # index into TURNS applied to the raw estimate (0 = the raw estimate)
     R: np.ndarray  # (3, 3) object rotation after the turn
-    raw_disagrees: bool  # the raw estimate was not the hypothesis nearest the track
-    relocked: bool  # the track was given up for the raw estimate on this frame
-    jump_deg: float  # angle between the kept pose and the previous one
-    new_track: bool = False  # this frame started a track (first frame of a key, or after a gap)
+    new_track: bool  # this frame started a track
+    replaced: bool  # ... because the object moved beyond reach of its track (or no evidence)
+    belief: float  # the published hypothesis' share of the allowed averaged evidence
+    jump_deg: float  # angle between the published pose and the track's previous one
 
 
 @dataclass
 class _Track:
     R: np.ndarray
+    position: np.ndarray
+    size: float
     stamp: float
-    position: np.ndarray | None = None  # the object's origin in the input frame
+    evidence: np.ndarray  # (4,) averaged log-evidence of R @ TURNS[k]; published: index 0
+    keypoints: np.ndarray | None = None  # the last published (smoothed) keypoints
+    rotation: np.ndarray | None = None  # ... and frame (frame-based poses), smoothed too
     frames: int = 1
-    keypoints: np.ndarray | None = None  # (K, 3) the last published (smoothed) keypoints
-    # Net count of frames where the raw estimate disagreed with the track (+1) or agreed
-    # (-1), floored at -evidence_floor so a long good run does not make the track deaf.
-    evidence: float = 0.0
+
+
+def _log_evidence(obs: Observation) -> np.ndarray:
+    """log of the evidence (4,), relative to the best hypothesis (max 0)."""
+    log_e = np.log(np.maximum(np.asarray(obs.evidence, np.float64), _TINY))
+    return log_e - log_e.max()
 
 
 @dataclass
 class PoseTracker:
-    """One track per stream key (e.g. the cloud's frame_id and instance id).
+    """Tracks per stream (e.g. the camera's frame_id): a list of objects each."""
+    settings: TrackerSettings = field(default_factory=TrackerSettings)
+    tracks: OrderedDict = field(default_factory=OrderedDict)  # stream -> [_Track], newest last
 
-    Lock-in: during a track's first `lock_in_frames` the track follows the majority of the
-    raw estimates (relock at `lock_in_evidence` net disagreements). After it, relocking takes
-    `relock_evidence` net disagreements: a near-symmetric object seen from some directions
-    gets a flipped raw estimate for many frames in a row, and a gripper must not follow that.
-    max_gap_s: a longer gap between two clouds of one key starts a new track.
-    max_jump: so does an object origin that moved more than max_jump object radii since the
-    key's previous cloud: with one message per object, several objects of one camera share a
-    frame_id (and segmentation instance ids are not always stable), and one object's track
-    must not turn another object's pose.
-    smoothing: 0 = off; else the weight of the previous published keypoints in an exponential
-    average with the new ones (smooth), which damps the frame-to-frame jitter of fresh noisy
-    views at the price of a lag of smoothing / (1 - smoothing) frames behind a moving object.
-    smoothing_gate: a change of the keypoints beyond this RMS (object radii) is taken as it
-    comes (a real move, a relock): the average restarts there.
-    max_tracks: tracks kept; the least recently updated beyond it are forgotten, so a
-    publisher that gives every cloud its own frame_id cannot grow the tracker without bound.
-    """
-    max_gap_s: float = 1.0
-    lock_in_frames: int = 15
-    lock_in_evidence: float = 2.0
-    relock_evidence: float = 240.0
-    evidence_floor: float = 10.0
-    max_jump: float = 0.5
-    smoothing: float = 0.0
-    smoothing_gate: float = 0.1
-    max_tracks: int = 256
-    tracks: OrderedDict = field(default_factory=OrderedDict)
-
-    def update(self, key, stamp: float, R_raw: np.ndarray, position: np.ndarray | None = None,
-               size: float = 1.0) -> TrackDecision:
-        """Decide which hypothesis of the raw object rotation R_raw (3, 3) to keep. position
-        (3,): the object's origin in the input frame, size: its radius (same units)."""
-        track = self.tracks.get(key)
-        pos = None if position is None else np.asarray(position, np.float64)
-        jumped = (track is not None and pos is not None and track.position is not None
-                  and np.linalg.norm(pos - track.position) > self.max_jump * size)
-        if track is None or jumped or not 0.0 <= stamp - track.stamp <= self.max_gap_s:
-            self.tracks.pop(key, None)
-            self.tracks[key] = _Track(R_raw.copy(), stamp, pos)
-            while len(self.tracks) > self.max_tracks:
-                self.tracks.popitem(last=False)
-            return TrackDecision(0, R_raw, False, False, 0.0, True)
-        self.tracks.move_to_end(key)
-        hyps = R_raw[None] @ TURNS  # (4, 3, 3)
-        angles = rotation_angle_deg(hyps, track.R[None])
-        best = int(np.argmin(angles))
-        disagrees = best != 0
-        track.evidence = max(-self.evidence_floor, track.evidence + (1.0 if disagrees else -1.0))
-        limit = self.lock_in_evidence if track.frames < self.lock_in_frames \
-            else self.relock_evidence
-        relocked = disagrees and track.evidence >= limit
-        if relocked:  # the raw estimate's frame from here: the smoothing restarts too
-            best, track.evidence, track.keypoints = 0, 0.0, None
-        jump = float(angles[best])
-        track.R, track.stamp, track.frames = hyps[best].copy(), stamp, track.frames + 1
-        track.position = pos
-        return TrackDecision(best, hyps[best], disagrees, relocked, jump)
-
-    def smooth(self, key, keypoints: np.ndarray, size: float = 1.0) -> np.ndarray:
-        """The keypoints (K, 3) to publish for stream `key` after update(): the exponential
-        average with the track's previous ones (see the class docstring), or keypoints itself
-        when smoothing is off, on a track's first frame, or beyond the gate."""
-        track = self.tracks[key]
-        prev, out = track.keypoints, keypoints
-        if self.smoothing > 0 and prev is not None and prev.shape == keypoints.shape:
-            rms = float(np.sqrt(((keypoints - prev) ** 2).sum(1).mean()))
-            if rms <= self.smoothing_gate * size:
-                out = self.smoothing * prev + (1.0 - self.smoothing) * keypoints
-        track.keypoints = np.array(out, np.float64)
+    def update(self, stream, stamp: float, observations: list) -> list[tuple]:
+        """One message's objects (Observations) of `stream` at `stamp` (s) -> a
+        (TrackDecision, track) per observation, in order."""
+        s = self.settings
+        alive = [t for t in self.tracks.pop(stream, []) if 0.0 <= stamp - t.stamp <= s.max_gap_s]
+        matched = self._match(alive, observations)  # observation index -> track index
+        out = [self._step(alive[matched[i]] if i in matched else None, obs, stamp)
+               for i, obs in enumerate(observations)]
+        taken = set(matched.values())
+        self.tracks[stream] = [t for _, t in out] + [t for j, t in enumerate(alive)
+                                                     if j not in taken]
+        while len(self.tracks) > s.max_tracks:
+            self.tracks.popitem(last=False)
         return out
 
+    def _match(self, tracks: list, observations: list) -> dict:
+        """Greedy nearest-first assignment of observations to tracks within max_jump object
+        radii and size_tolerance of the track's size -> {observation index: track index}."""
+        s = self.settings
+        pairs = []
+        for i, obs in enumerate(observations):
+            for j, t in enumerate(tracks):
+                dist = float(np.linalg.norm(np.asarray(obs.position) - t.position))
+                same_size = abs(obs.size / max(t.size, _TINY) - 1.0) <= s.size_tolerance
+                if same_size and dist <= s.max_jump * max(obs.size, t.size):
+                    pairs.append((dist / max(obs.size, _TINY), i, j))
+        out: dict = {}
+        for _, i, j in sorted(pairs):
+            if i not in out and j not in out.values():
+                out[i] = j
+        return out
 
-def track_estimates(tracker: PoseTracker, poses, keys: list, stamp: float,
-                    estimates: list) -> tuple[list, list]:
-    """The estimates (sc3k_core.estimator.Estimate) of several streams (the objects of one
-    message, stream `keys`, at time `stamp` in seconds) through the tracker -> (the estimates
-    to publish, TrackDecisions). poses: the pose interface (pose.PoseFitter: object_pose,
-    turned, refit). With smoothing the published keypoints are the track's average and the
-    poses are refitted to them in one batched call."""
-    outs, decisions, refit = [], [], []
-    for key, estimate in zip(keys, estimates):
-        obj = poses.object_pose(estimate)
-        size = estimate.normalization.scale
-        decision = tracker.update(key, stamp, obj.R, obj.t, size)
-        out = estimate if decision.turn == 0 else poses.turned(estimate, TURNS[decision.turn])
-        if tracker.smoothing > 0:
-            keypoints = tracker.smooth(key, out.keypoints, size)
+    def _step(self, track: _Track | None, obs: Observation, stamp: float):
+        s = self.settings
+        log_e = _log_evidence(obs)
+        hyps = np.asarray(obs.R)[None] @ TURNS  # (4, 3, 3)
+        allowed = log_e >= np.log(max(s.rule_out, _TINY))
+        if track is not None:
+            dt = stamp - track.stamp
+            reach = s.rate_deg_s * dt
+            to_track = rotation_angle_deg(hyps, track.R[None])  # (4,) to the last pose
+            if to_track.min() <= reach + 3.0 * s.noise_deg:
+                to_hyps = rotation_angle_deg(hyps[:, None], (track.R[None] @ TURNS)[None])
+                past = track.evidence[to_hyps.argmin(1)]  # the track's nearest hypothesis
+                weight = float(np.exp(-dt / max(s.memory_s, _TINY)))
+                avg = weight * past + (1.0 - weight) * log_e
+                avg -= avg.max()
+                beyond = np.maximum(0.0, to_track - reach)
+                score = avg - beyond ** 2 / (2.0 * max(s.noise_deg, _TINY) ** 2)
+                turn = int(np.argmax(np.where(allowed, score, -np.inf)))
+                return self._decided(track, obs, hyps, avg, allowed, turn, stamp, False)
+        turn = int(np.argmax(log_e))
+        fresh = _Track(hyps[turn].copy(), np.asarray(obs.position, np.float64), float(obs.size),
+                       stamp, log_e)
+        return self._decided(fresh, obs, hyps, log_e, allowed, turn, stamp, True,
+                             track is not None)
+
+    def _decided(self, track: _Track, obs: Observation, hyps, evidence: np.ndarray,
+                 allowed: np.ndarray, turn: int, stamp: float, new: bool,
+                 replaced: bool = False):
+        """Record the published hypothesis `turn` on the track -> (TrackDecision, track)."""
+        p = np.where(allowed, np.exp(evidence - evidence.max()), 0.0)
+        jump = 0.0 if new else float(rotation_angle_deg(hyps[turn], track.R))
+        track.R, track.stamp = hyps[turn].copy(), stamp
+        track.position, track.size = np.asarray(obs.position, np.float64), float(obs.size)
+        # re-indexed to the published pose: its turn m is obs.R @ TURNS[turn ^ m]
+        track.evidence = evidence[[turn ^ m for m in range(4)]]
+        track.frames = 1 if new else track.frames + 1
+        if new:
+            track.keypoints = track.rotation = None
+        return TrackDecision(turn, hyps[turn], new, replaced, float(p[turn] / p.sum()),
+                             jump), track
+
+    def smooth(self, track: _Track, keypoints: np.ndarray, size: float,
+               rotation: np.ndarray | None = None):
+        """The keypoints (K, 3) (and frame rotation (3, 3), for frame-based poses) to publish
+        on `track` after a decision: the exponential average with its previous ones
+        (smoothing w: w x previous + (1 - w) x new; rotations averaged and brought back onto
+        SO(3)), or the new ones as they are when smoothing is off, on a track's first frame,
+        or beyond the gate (a real move: the average restarts there). -> (keypoints, rotation)."""
+        prev, out, rot = track.keypoints, keypoints, rotation
+        w = self.settings.smoothing
+        if w > 0 and prev is not None and prev.shape == keypoints.shape:
+            rms = float(np.sqrt(((keypoints - prev) ** 2).sum(1).mean()))
+            if rms <= self.settings.smoothing_gate * size:
+                out = w * prev + (1.0 - w) * keypoints
+                if rotation is not None and track.rotation is not None:
+                    rot = _nearest_rotation(w * track.rotation + (1.0 - w) * rotation)
+        track.keypoints = np.array(out, np.float64)
+        track.rotation = None if rot is None else np.array(rot, np.float64)
+        return out, rot
+
+
+def _nearest_rotation(M: np.ndarray) -> np.ndarray:
+    """The rotation nearest a 3 x 3 matrix (the chordal mean of averaged rotations)."""
+    U, _, Vt = np.linalg.svd(M)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt
+
+
+def observation(estimate, poses) -> Observation:
+    """The tracker's view of an estimator.Estimate: its object pose (poses: the pose
+    interface, pose.PoseFitter), position, radius and the cloud's evidence for each turn (the
+    frame scorer's probability of each turned frame; no scorer: no evidence, all equal)."""
+    from .pose import frame_confidence
+    obj = poses.object_pose(estimate)
+    if estimate.frame is None:
+        evidence = np.full(4, 0.25)
+    else:
+        evidence = np.array([frame_confidence(estimate.frame_probs, estimate.frame_candidates,
+                                              estimate.frame @ T) for T in TURNS])
+    return Observation(obj.R, obj.t, float(estimate.normalization.scale), evidence)
+
+
+def track_estimates(tracker: PoseTracker, poses, stream, stamp: float, estimates: list
+                    ) -> tuple[list, list]:
+    """The estimates (estimator.Estimate) of one message's objects on `stream` at `stamp` (s)
+    through the tracker -> (the estimates to publish, TrackDecisions). poses: the pose
+    interface (pose.PoseFitter: object_pose, turned, refit). With smoothing the published
+    keypoints are each track's average and the poses are refitted to them in one call."""
+    steps = tracker.update(stream, stamp, [observation(e, poses) for e in estimates])
+    outs, refit = [], []
+    for k, (estimate, (d, track)) in enumerate(zip(estimates, steps)):
+        out = estimate if d.turn == 0 else poses.turned(estimate, TURNS[d.turn])
+        if tracker.settings.smoothing > 0:
+            keypoints, rotation = tracker.smooth(track, out.keypoints,
+                                                 estimate.normalization.scale, out.rotation)
             if keypoints is not out.keypoints:
-                out = out._replace(keypoints=keypoints)
-                refit.append(len(outs))
+                out = out._replace(keypoints=keypoints, rotation=rotation)
+                refit.append(k)
         outs.append(out)
-        decisions.append(decision)
-    for i, moved in zip(refit, poses.refit([outs[i] for i in refit])):
-        outs[i] = moved
-    return outs, decisions
+    for k, moved in zip(refit, poses.refit([outs[k] for k in refit])):
+        outs[k] = moved
+    return outs, [d for d, _ in steps]

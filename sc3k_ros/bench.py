@@ -28,7 +28,7 @@ from sc3k_ros.harness import (LiveNode, StampedInbox, pose_matrix, shutdown_ros,
                               stream_stamped)
 
 MULTI_COUNTS = (1, 4, 10, 20)
-MULTI_TARGET_P50_MS = 60.0  # issue 11: 10 objects in one message (reported, not asserted)
+MULTI_TARGET_P50_MS = 60.0  # 10 objects in one message: the latency target, reported
 # The many-objects settings the multi-object bench also runs (README, "Many objects per
 # message"; their accuracy: docs/RESULTS.md, Precision and points per object): bfloat16
 # matmuls, 1024 points per object and no re-rating of the best candidate frames, then also a
@@ -71,7 +71,7 @@ def protocol(args, count: int) -> dict:
 
 # --- the live node: round trips, 30 Hz, RSS, soak ---------------------------------------------
 def bench_node(args, clouds: dict, quick: bool) -> dict:
-    count = 3 if quick else args.repeats
+    count = 2 if quick else args.repeats
     # depth 1: a reliable keep-last-1 writer, as the node's own input queue (newest wins)
     with LiveNode(node_params(args), client_name="sc3k_bench_client", depth=1) as live:
         c = live.client
@@ -81,7 +81,7 @@ def bench_node(args, clouds: dict, quick: bool) -> dict:
             {name: (lambda m=m, tag=f"rt_{name}": latency(c.round_trip(m, tag)))
              for name, m in msgs.items()}, count, args.node_repeats, args.warmup)
         size = "2048" if quick else "50000"
-        seconds = 2.0 if quick else args.stream_seconds
+        seconds = 1.0 if quick else args.stream_seconds
         out["stream_30hz"] = dict(stream_at(live, clouds[size], 30.0, seconds, "s30"), cloud=size)
         out["diagnostics"] = c.diagnostics_after_all_received()
         out["rss_mb_peak"] = max(out["stream_30hz"]["rss_mb"] + [live.process.rss_mb()])
@@ -211,7 +211,7 @@ def bench_multi(args, quick: bool, params: dict | None = None) -> dict:
     counts = (1, 4, 10) if quick else MULTI_COUNTS
     rng = np.random.default_rng(0)
     scenes = {n: object_scene(n, 3000, rng) for n in counts}
-    count = 3 if quick else args.repeats
+    count = 2 if quick else args.repeats
     wrong = {str(n): 0 for n in counts}
     with LiveNode(node_params(args, **params), namespace="/single",
                   client_name="sc3k_bench_single", depth=1) as single, \
@@ -273,9 +273,9 @@ def turntable_run(args, views: list, tag: str, rate_hz: float, params: dict) -> 
 
 
 def bench_turntable(args, quick: bool) -> dict:
-    """issue 10: each bundled (test-split) bathtub on a turntable at 15 Hz, whole and partial
+    """Each bundled (test-split) bathtub on a turntable at 15 Hz, whole and partial
     views, the node's tracking on and off, over DDS; rows pool the objects' streams."""
-    frames = 30 if quick else args.stream_frames
+    frames = 20 if quick else args.stream_frames
     clouds = sample_clouds()[:1 if quick else args.stream_objects]
     out = {"frames": frames, "rate_hz": 15.0, "deg_per_frame": 1.0, "elevation_deg": 40.0,
            "points": 1500, "noise_sigma": 0.005, "lock_in_frame": args.lock_in,
@@ -540,6 +540,8 @@ def parse_args(argv=None):
     ap.add_argument("--out", default="out/bench")
     args = ap.parse_args(argv)
     args.stream_params = dict(args.stream_params)
+    if args.quick:  # the smallest run that still fills every table (the tests' run)
+        args.node_repeats, args.warmup = 2, 1
     return args
 
 

@@ -13,7 +13,7 @@ from typing import Mapping
 
 from sc3k_core.pipeline import PipelineConfig
 from sc3k_core.settings import EstimatorSettings, SettingsError
-from sc3k_core.tracking import PoseTracker
+from sc3k_core.tracking import PoseTracker, TrackerSettings
 from sc3k_ros.node_diagnostics import Thresholds
 from sc3k_ros.node_params import (PARAMETERS, TRACK_RESET_PARAMETERS, ParameterValueError,
                                   up_from_parameter, validate_parameter)
@@ -22,14 +22,10 @@ from sc3k_ros.node_params import (PARAMETERS, TRACK_RESET_PARAMETERS, ParameterV
 @dataclass(frozen=True)
 class TrackingConfig:
     """tracking_* parameters: how a new PoseTracker is made."""
-    max_gap_s: float
-    lock_in_frames: int
-    relock_evidence: float
-    smoothing: float
+    settings: TrackerSettings
 
     def new_tracker(self) -> PoseTracker:
-        return PoseTracker(max_gap_s=self.max_gap_s, lock_in_frames=self.lock_in_frames,
-                           relock_evidence=self.relock_evidence, smoothing=self.smoothing)
+        return PoseTracker(self.settings)
 
 
 @dataclass(frozen=True)
@@ -60,10 +56,10 @@ class NodeConfig:
             num_points=int(v["num_points"]), decimation=v["decimation"],
             precision=v["precision"], min_points=int(v["min_points"]),
             frame_rescore=int(v["frame_rescore"]), up=up_from_parameter(v["up_axis"]))
-        tracking = TrackingConfig(float(v["tracking_max_gap_sec"]),
-                                  int(v["tracking_lock_in_frames"]),
-                                  float(v["tracking_relock_frames"]),
-                                  float(v["tracking_smoothing"])) if v["tracking"] else None
+        tracking = TrackingConfig(TrackerSettings(
+            rate_deg_s=float(v["tracking_rate_deg_s"]), noise_deg=float(v["tracking_noise_deg"]),
+            max_gap_s=float(v["tracking_max_gap_sec"]),
+            smoothing=float(v["tracking_smoothing"]))) if v["tracking"] else None
         health = Thresholds(
             stale_input_sec=v["diag_stale_input_sec"], window_sec=v["diag_window_sec"],
             reject_warn_ratio=v["diag_reject_warn_ratio"],
@@ -72,6 +68,7 @@ class NodeConfig:
             confidence_warn=v["diag_confidence_warn"])
         return cls(MappingProxyType(v), settings,
                    PipelineConfig(max_pose_residual=float(v["max_pose_residual"]),
+                                  min_pose_confidence=float(v["min_pose_confidence"]),
                                   report_symmetries=bool(v["report_symmetries"])),
                    tracking, health, str(v["instance_field"]), int(v["max_points"]),
                    int(v["max_instances"]), bool(v["publish_markers"]),

@@ -7,6 +7,7 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterType
 from sc3k_core.device import DeviceError, check_device_name
 from sc3k_core.preprocess import DECIMATION_METHODS
 from sc3k_core.settings import LIMITS
+from sc3k_core.tracking import TrackerSettings
 
 RELIABILITY = ("best_effort", "reliable")
 
@@ -37,6 +38,11 @@ _UP_DESCRIPTOR = {"type": ParameterType.PARAMETER_DOUBLE_ARRAY, "dynamic_typing"
 
 
 SMOOTHING_DEFAULT = 0.5  # tracking_smoothing: a lag of one frame (docs/RESULTS.md, Streams)
+RATE_DEFAULT = TrackerSettings.rate_deg_s  # tracking_rate_deg_s (sc3k_core.tracking)
+# min_pose_confidence: chosen on the val split so that at most 1 % of the published poses are
+# more than 10 degrees off on every deployment condition (docs/RESULTS.md, The trust gate)
+MIN_POSE_CONFIDENCE_DEFAULT = 0.0
+NOISE_DEFAULT = TrackerSettings.noise_deg
 
 # name -> (default, description, extra descriptor fields, read_only)
 PARAMETERS = {
@@ -85,17 +91,22 @@ PARAMETERS = {
                 "[0.0, -1.0, 0.0] for a horizontal camera's optical frame; empty = unknown "
                 "(full 3D rotation search). Changing it restarts every track",
                 _UP_DESCRIPTOR, False),
-    "tracking": (True, "keep each stream's frame choice (front/back) consistent from cloud to "
-                 "cloud; stream = frame_id (+ instance id)", {}, False),
+    "tracking": (True, "keep each object's frame choice (front/back) consistent from cloud to "
+                 "cloud where the cloud leaves it open: a filter over the 180-degree turns "
+                 "weighing the frame scorer's evidence and a motion bound; objects are matched "
+                 "per frame_id by position and size", {}, False),
     "tracking_max_gap_sec": (1.0, "a longer gap between two clouds of one stream (header "
                              "stamps; arrival time when the stamp is zero) starts a new track",
                              {"floating_point_range": _float_range(0.0, 3600.0)}, False),
-    "tracking_lock_in_frames": (15, "a new track follows the majority of the raw estimates "
-                                "for this many frames", {"integer_range": _int_range(0, 10000)},
-                                False),
-    "tracking_relock_frames": (240, "after lock-in, this many net frames of disagreement make "
-                               "the track give in to the raw estimate",
-                               {"integer_range": _int_range(1, 100000)}, False),
+    "tracking_rate_deg_s": (RATE_DEFAULT, "how fast an object may turn (deg/s): between two "
+                            "clouds dt apart it turns at most rate x dt, give or take "
+                            "tracking_noise_deg (at camera rate a 180-degree turn is all but "
+                            "impossible; once rate x dt covers a half turn the cloud decides); "
+                            "an estimate beyond that reach + 3 x noise starts a new track",
+                            {"floating_point_range": _float_range(0.0, 36000.0)}, False),
+    "tracking_noise_deg": (NOISE_DEFAULT, "estimate-to-estimate jitter the motion bound allows "
+                           "on top of the rate (deg)",
+                           {"floating_point_range": _float_range(0.0, 90.0)}, False),
     "tracking_smoothing": (SMOOTHING_DEFAULT, "weight of the previous keypoints in each "
                            "stream's exponential average (damps frame-to-frame jitter; lags a "
                            "moving object by w / (1 - w) frames); 0 = off",
@@ -103,8 +114,15 @@ PARAMETERS = {
     "report_symmetries": (True, "find the observed cloud's 180-degree near-symmetries of each "
                           "published pose (~2 ms per object, on the inference worker): in the "
                           "covariance and /diagnostics", {}, False),
-    "max_pose_residual": (0.0, "pose gate: the pose is not published when the keypoint "
-                          "alignment residual (unit-sphere units) exceeds it; 0 = off",
+    "min_pose_confidence": (MIN_POSE_CONFIDENCE_DEFAULT, "trust gate: a pose whose calibrated "
+                            "confidence (the estimated probability that it is within 10 degrees "
+                            "of the truth, modulo the object's symmetry) is below it is "
+                            "withheld from pose / poses (its keypoints and an inflated "
+                            "pose_with_covariance are still published); 0 = publish every pose",
+                            {"floating_point_range": _float_range(0.0, 1.0)}, False),
+    "max_pose_residual": (0.0, "trust gate: a pose whose keypoint alignment residual "
+                          "(unit-sphere units) exceeds it is withheld like one below "
+                          "min_pose_confidence; 0 = off",
                           {"floating_point_range": _float_range(0.0, 10.0)}, False),
     "warn_throttle_sec": (5.0, "minimum seconds between repeated rejection warnings",
                           {"floating_point_range": _float_range(0.0, 3600.0)}, False),
@@ -134,8 +152,7 @@ PARAMETERS = {
 # value describe another decision and are dropped (model_path is read-only; set_reference does
 # not count: tracking works against the checkpoint's own reference).
 TRACK_RESET_PARAMETERS = ("up_axis", "tracking", "tracking_max_gap_sec",
-                          "tracking_lock_in_frames", "tracking_relock_frames",
-                          "tracking_smoothing")
+                          "tracking_rate_deg_s", "tracking_noise_deg", "tracking_smoothing")
 
 
 def up_from_parameter(value) -> tuple | None:

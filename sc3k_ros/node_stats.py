@@ -11,11 +11,12 @@ from typing import NamedTuple
 
 import numpy as np
 
-COUNTERS = ("received", "processed", "dropped", "rejected", "pose_gated", "errors",
+COUNTERS = ("received", "processed", "dropped", "rejected", "errors", "poses_published",
+            "poses_withheld", "poses_withheld_residual", "poses_withheld_confidence",
             "instances_processed", "instances_skipped_small", "instances_skipped_cap",
             "instances_degenerate", "instances_nonfinite", "label_dropped_nonfinite",
             "label_dropped_fractional", "label_dropped_out_of_range", "tracks_started",
-            "tracking_turned", "tracking_relocks", "tracking_resets",
+            "tracking_turned", "tracking_replaced", "tracking_resets",
             "symmetry_tests_preempted")
 # Streams whose counters are kept: the least recently seen beyond this are dropped, so a
 # publisher that gives every cloud its own frame_id cannot grow the node without bound.
@@ -30,18 +31,21 @@ class ObjectReport(NamedTuple):
     instance: int | None
     points: int
     residual: float
-    confidence: float
+    confidence: float  # the frame confidence
+    pose_confidence: float  # calibrated: what the trust gate reads
+    withheld: str  # "" = published; else why the trust gate withheld the pose
     turn: int  # the tracker's turn applied (0 = raw; -1 = not tracked)
     axes: np.ndarray | None  # symmetry axes (M, 3); None = not computed (off, or gated)
 
 
 class StreamCounts:
     """Per stream (frame_id, instance): tracks started, frames of the current track, frames
-    published turned away from the raw estimate, relocks onto the raw estimate."""
-    __slots__ = ("tracks", "frames", "turned", "relocks")
+    published turned away from the raw estimate, tracks restarted because the object moved
+    beyond reach of its track (re-placed, or turned faster than the rate bound)."""
+    __slots__ = ("tracks", "frames", "turned", "replaced")
 
     def __init__(self):
-        self.tracks = self.frames = self.turned = self.relocks = 0
+        self.tracks = self.frames = self.turned = self.replaced = 0
 
 
 class Snapshot(NamedTuple):
@@ -85,12 +89,12 @@ class NodeStats:
                 counts.frames = 0
             counts.frames += 1
             counts.turned += decision.turn != 0
-            counts.relocks += decision.relocked
+            counts.replaced += decision.replaced
             while len(self._streams) > MAX_STREAMS:
                 self._streams.popitem(last=False)
             self._counters["tracks_started"] += decision.new_track
             self._counters["tracking_turned"] += decision.turn != 0
-            self._counters["tracking_relocks"] += decision.relocked
+            self._counters["tracking_replaced"] += decision.replaced
 
     def tracking_reset(self) -> None:
         with self._lock:
@@ -119,7 +123,7 @@ class NodeStats:
 
 def _copy(c: StreamCounts) -> StreamCounts:
     out = StreamCounts()
-    out.tracks, out.frames, out.turned, out.relocks = c.tracks, c.frames, c.turned, c.relocks
+    out.tracks, out.frames, out.turned, out.replaced = c.tracks, c.frames, c.turned, c.replaced
     return out
 
 
@@ -172,7 +176,7 @@ def diagnostic_values(snap: Snapshot, window, node_values: dict, tracking: dict)
             label = frame if instance is None else f"{frame}#{instance}"
             values.update({f"track_{label}_tracks": c.tracks, f"track_{label}_frames": c.frames,
                            f"track_{label}_turned": c.turned,
-                           f"track_{label}_relocks": c.relocks})
+                           f"track_{label}_replaced": c.replaced})
     if snap.header is not None:  # lets a client match the per-object values to its message
         values["last_frame_id"] = snap.header.frame_id
         values["last_stamp"] = f"{snap.header.stamp.sec}.{snap.header.stamp.nanosec:09d}"
@@ -182,8 +186,9 @@ def diagnostic_values(snap: Snapshot, window, node_values: dict, tracking: dict)
 
 def object_values(objects: list) -> dict:
     """Per-object quality of the last processed message: instance_<id>_residual (pose
-    alignment RMS, unit-sphere units), _confidence (frame choice), _points, _turn (the
-    tracker's 180-degree turn: none, x, y or z about the object's own axes; untracked),
+    alignment RMS, unit-sphere units), _confidence (frame choice), _pose_confidence
+    (calibrated: the trust gate's), _withheld (none, residual or confidence), _points, _turn
+    (the tracker's 180-degree turn: none, x, y or z about the object's own axes; untracked),
     _symmetry_axes (unit axes in the input frame, ';'-separated; none); 'last_' keys in
     single-object mode."""
     out = {}
@@ -194,6 +199,8 @@ def object_values(objects: list) -> dict:
         out[f"{prefix}_points"] = o.points
         out[f"{prefix}_residual"] = f"{o.residual:.4f}"
         out[f"{prefix}_confidence"] = f"{o.confidence:.3f}"
+        out[f"{prefix}_pose_confidence"] = f"{o.pose_confidence:.3f}"
+        out[f"{prefix}_withheld"] = o.withheld or "none"
         out[f"{prefix}_turn"] = TURN_NAMES.get(o.turn, "untracked")
         if o.axes is not None:
             out[f"{prefix}_symmetry_axes"] = "; ".join(vector_text(a) for a in o.axes) \

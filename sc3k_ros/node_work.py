@@ -25,7 +25,12 @@ def process_job(node, job) -> None:
     if not _report_nonfinite(node, result):
         return
     markers = config.marker_diameter if config.publish_markers else None
-    node.stats.count(pose_gated=node.outputs.publish(result, markers))
+    node.outputs.publish(result, markers)
+    reasons = [o.withheld for o in result.objects]
+    node.stats.count(poses_published=reasons.count(""),
+                     poses_withheld=len(reasons) - reasons.count(""),
+                     poses_withheld_residual=reasons.count("residual"),
+                     poses_withheld_confidence=reasons.count("confidence"))
     published = time.perf_counter()
     result, preempted, symmetry_ms = _symmetry(node, result, config)
     node.outputs.publish_covariance(result)
@@ -75,4 +80,5 @@ def _symmetry(node, result, config):
 
 def _reports(result) -> list:
     return [ObjectReport(o.instance, o.estimate.num_input_points, o.estimate.pose.residual,
-                         o.estimate.confidence, o.turn, o.axes) for o in result.objects]
+                         o.estimate.confidence, o.estimate.pose_confidence, o.withheld,
+                         o.turn, o.axes) for o in result.objects]

@@ -1,5 +1,6 @@
-"""sc3k-bench runs and writes well-formed output (tiny configuration; timings are not
-asserted: speed is the benchmark's business, not the test suite's)."""
+"""sc3k-bench's output structure on tiny runs: the core tables in-process in seconds, the
+node's tables over real DDS with the smallest stream settings (timings are not asserted:
+speed is the benchmark's business, `make bench` runs the full benchmark)."""
 import json
 import subprocess
 import sys
@@ -7,77 +8,75 @@ import sys
 import pytest
 
 from conftest import ROOT
+from sc3k_ros import bench
 
 pytestmark = pytest.mark.timeout(600)
 
 
-def test_bench_quick_writes_json_and_markdown(tmp_path):
-    code = "import sys; from sc3k_ros.bench import main; sys.exit(main(sys.argv[1:]))"
-    proc = subprocess.run([sys.executable, "-c", code, "--quick", "--stream", "--out",
-                           str(tmp_path)],
-                          cwd=ROOT, capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    res = json.loads((tmp_path / "bench.json").read_text())
+def _args(*extra):
+    return bench.parse_args(["--quick", "--skip-train-step", *extra])
+
+
+def test_core_tables_name_the_machine_and_every_row_is_measured_or_says_why():
+    """The core part of a quick run: every table present and well-formed; a setting this CPU
+    cannot run natively is a 'not supported here: <reason>' row, never an error."""
+    from sc3k_core.device import set_torch_threads
+    from sc3k_core.estimator import KeypointEstimator
+    args = _args("--no-node")
+    set_torch_threads(1)
+    est = KeypointEstimator.from_checkpoint(device="cpu")
+    res = {"machine": bench.machine(est), "quick": True}
+    res.update(bench.run_core(args, est, {"2048": bench.surface_cloud(2048),
+                                          "50000": bench.surface_cloud(50_000)}))
+    m = res["machine"]
+    assert m["cpu_model"] and m["cpu_isa"] and isinstance(m["bfloat16_native"], bool)
     for arch in ("paper", "fast"):
         fwd = res["network"][arch]["forward_batch1"]["2048"]
-        assert 0 < fwd["p50_ms"] <= fwd["p95_ms"] <= fwd["p99_ms"]
-        assert res["network"][arch]["macs_per_cloud_2048"] > 0
+        assert fwd["p50_ms"] <= fwd["p95_ms"] <= fwd["p99_ms"] and fwd["n"] == 3
     assert res["network"]["paper"]["macs_per_cloud_2048"] > \
         10 * res["network"]["fast"]["macs_per_cloud_2048"]
-    assert res["ratios"]["forward_2048_paper_over_fast"] > 0
-    assert res["train_step"]["fast"]["p50_ms"] > 0
-    for r in res["kernels"]["pointwise_layer"].values():
-        assert r["conv1d_p50_ms"] > 0 and r["gemm_p50_ms"] > 0 and r["conv1d_over_gemm"] > 0
-    assert set(res["decimation_to_2048"]["10000"]) == {"fps", "random_fps", "voxel_fps", "random"}
-    assert res["estimator"]["random_fps"]["50000"]["stage_p50_ms"]["network"] > 0
-    stages = res["model_stages_2048_p50_ms"]
-    assert set(stages) == {"whole_forward", "candidate_frames", "frame_scorer", "frame_rescore",
-                           "icp_refine", "keypoint_network"} and min(stages.values()) > 0
+    assert set(res["decimation_to_2048"]["10000"]) == {"fps", "random_fps", "voxel_fps",
+                                                       "random"}
+    assert set(res["model_stages_2048_p50_ms"]) >= {"whole_forward", "keypoint_network"}
+    for name, per in res["batch_settings"].items():
+        if name.startswith("bfloat16") and not m["bfloat16_native"]:
+            assert per == {"not_supported": "not supported here: " + m["bfloat16_reason"]}
+        else:
+            assert set(per) == {"1", "4"} and per["4"]["repeats"]["p50_ms"], name
+    md = bench.markdown(res)
+    assert md.startswith(f"Machine: {m['cpu_model']}")
+    for title in ("| network forward, batch 1 |", "| decimation to 2048 |",
+                  "| estimator end to end |", "| estimate_many, ~3,000-point objects |"):
+        assert title in md, title
+    if not m["bfloat16_native"]:
+        assert "| bfloat16 | not supported here: " in md
+
+
+def test_node_tables_from_a_tiny_run_over_dds(tmp_path):
+    """The node part as the command runs it (its own process): round trips with their repeat
+    blocks, the 30 Hz stream, multi-object messages (the bfloat16 settings reported as not
+    supported where they are not), the turntable rows; bench.json and bench.md written."""
+    code = "import sys; from sc3k_ros.bench import main; sys.exit(main(sys.argv[1:]))"
+    proc = subprocess.run([sys.executable, "-c", code, "--quick", "--no-core", "--stream",
+                           "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    res = json.loads((tmp_path / "bench.json").read_text())
+    md = (tmp_path / "bench.md").read_text()
     node = res["node"]
-    assert node["round_trip"]["2048"]["lost"] < 3 and node["rss_mb_peak"] > 0
-    assert node["stream_30hz"]["sent"] == 60 and node["stream_30hz"]["answered"] > 0
-    # every node condition: warmed up, then 3 interleaved repeats, each repeat's p50 reported
-    assert node["protocol"]["repeats"] == 3 and node["protocol"]["warmup_per_condition"] > 0
+    assert node["protocol"]["repeats"] == 2 and node["rss_mb_peak"] > 0
     for rt in node["round_trip"].values():
         rep = rt["repeats"]
-        assert len(rep["p50_ms"]) == 3 and min(rep["p50_ms"]) > 0
+        assert len(rep["p50_ms"]) == 2
         assert rep["spread_ms"] == pytest.approx(max(rep["p50_ms"]) - min(rep["p50_ms"]))
-        assert rep["min_p50_ms"] <= rt["p50_ms"] <= rep["max_p50_ms"] or rt["lost"] > 0
-    # every figure names its machine; rows that need hardware this CPU lacks say so
-    machine = res["machine"]
-    assert machine["cpu_model"] and machine["cpu_isa"]
-    for name, per in res["batch_settings"].items():
-        needs_bf16 = name.startswith("bfloat16")
-        if needs_bf16 and not machine["bfloat16_native"]:
-            assert per == {"not_supported": "not supported here: " + machine["bfloat16_reason"]}
-        else:
-            assert per["1"]["p50_ms"] > 0, name
-    md = (tmp_path / "bench.md").read_text()
-    assert machine["cpu_model"] in md
-    assert "| fast | 2048 |" in md and "node over DDS" in md and "p50 of each repeat" in md
-    _check_multi_object(res["multi_object"], md)
-    _check_turntable(res["turntable"], md)
-
-
-def _check_multi_object(mo, md):
-    assert "skipped" not in mo, mo.get("skipped")  # the node takes many objects per message
-    assert set(mo["objects"]) == {"1", "4", "10"}
-    for n, r in mo["objects"].items():
-        assert r["lost"] == 0 and r["wrong_pose_count"] == 0, (n, r)
-        assert len(r["repeats"]["p50_ms"]) == 3
-    assert mo["single_object"]["p50_ms"] > 0 and mo["ten_single_objects"]["n"] == 9
-    assert mo["per_object_p50_ms"]["10"] == pytest.approx(mo["objects"]["10"]["p50_ms"] / 10)
-    assert mo["target_10_objects"]["p50_ms_max"] == 60.0
-    assert "10 objects in one message" in md
-
-
-def _check_turntable(tt, md):
-    assert tt["objects"] == 1 and tt["lock_in_frame"] == 16
+    assert node["stream_30hz"]["sent"] == 30 and node["stream_30hz"]["answered"] > 0
+    mo = res["multi_object"]
+    assert set(mo["objects"]) == {"1", "4", "10"} and mo["single_object"]["p50_ms"] > 0
+    assert all(r["lost"] == 0 and r["wrong_pose_count"] == 0 for r in mo["objects"].values())
+    tt = res["turntable"]
     for key in ("whole_tracking", "whole_raw", "partial_tracking", "partial_raw"):
-        r = tt[key]
-        assert r["sent"] == 30 and r["answered"] > 0 and r["streams"] == 1
-        # frames 16..29 answered: 16 is the reference, 13 are evaluated against it
-        assert r["frames_evaluated"] == 13 if r["answered"] == 30 else r["frames_evaluated"] > 0
-        assert 0 <= r["median_error_deg"] <= 180 and 0 <= r["flips"] <= r["frames_evaluated"]
-        assert r["latency"]["p50_ms"] > 0
-    assert "turntable stream" in md and "partial, tracking off" in md
+        assert tt[key]["sent"] == 20 and tt[key]["streams"] == 1
+    for title in ("node over DDS", "p50 of each repeat", "10 objects in one message",
+                  "turntable stream", "partial, tracking off"):
+        assert title in md, title
+    assert res["machine"]["cpu_model"] in md

@@ -225,9 +225,10 @@ def test_checkpoint_layout_is_the_bundled_models(name, bundled_model_path):
     model = KeypointModel(cfg)
     keys = set(model.state_dict())
     assert "template" in keys and not [k for k in keys if k.startswith("canonicalizer.")]
-    assert any(k.startswith("frame_head.") for k in keys) == (name == "pca_learned")
-    if name == "pca_learned":  # exactly the tensor names of the shipped checkpoint
-        tensors, _ = load_checkpoint(bundled_model_path)
+    assert any(k.startswith("frame_head.") for k in keys) == (name in ("pca_learned",
+                                                                        "grid_learned"))
+    tensors, meta = load_checkpoint(bundled_model_path)
+    if name == meta["config"]["model"]["canonicalizer"]:  # the shipped checkpoint's names
         assert {f"model/{k}" for k in keys} == set(tensors) - {"reference_keypoints"}
     # and a state dict in that layout loads back into the canonicaliser's own tensors
     state = {k: torch.full_like(v, 0.5) if v.is_floating_point() else v

@@ -11,7 +11,7 @@ from sc3k_core.preprocess import (InputError, decimate, farthest_point_sample, f
 
 
 def test_keypointnet_reader_matches_annotations(bathtub_records):
-    assert len(bathtub_records) == 8
+    assert len(bathtub_records) == 9
     for rec in bathtub_records:
         assert rec.points.shape == (2048, 3) and rec.points.dtype == np.float32
         assert len(rec.keypoints) == len(rec.semantic_ids) >= 8

@@ -88,7 +88,7 @@ def test_set_reference_makes_pose_identity(bathtub_records):
     e = KeypointEstimator.from_checkpoint(device="cpu")
     pts = bathtub_records[2].points
     first = e(pts)
-    e.poses.teach(first.keypoints)
+    e.poses.teach(first.keypoints, first.rotation)
     for r in (e(pts), e.poses.refit([first])[0]):
         assert np.allclose(r.pose.R, np.eye(3), atol=1e-5)
         assert np.allclose(r.pose.t, 0, atol=1e-5) and abs(r.pose.scale - 1) < 1e-6
@@ -126,7 +126,8 @@ def test_batched_poses_equal_one_cloud_at_a_time(bathtub_records):
     clouds = [r.points for r in bathtub_records[:4]]
     for taught in (False, True):
         if taught:
-            est.poses.teach(est(clouds[1]).keypoints)
+            taught = est(clouds[1])
+            est.poses.teach(taught.keypoints, taught.rotation)
         for many in est.estimate_many([est.prepare(c) for c in clouds]):
             one = est.poses.poses([many])[0]
             np.testing.assert_allclose(many.pose.R, one.R, atol=1e-9)

@@ -204,8 +204,9 @@ def test_eval_command_writes_numbers_tables_and_pictures(tmp_path):
     assert "| so3 |" in proc.stdout and "| upright |" in proc.stdout and "flip %" in proc.stdout
     report = json.loads((out / "results.json").read_text())
     res = report["results"]
-    assert report["dataset"]["objects"] == 8 and report["degenerate"] is False
-    assert report["symmetries"]["objects"] == 8 and report["symmetries"]["turn_y"] >= 6
+    assert report["dataset"]["objects"] == 9 and report["degenerate"] is False
+    assert report["symmetries"]["objects"] == 9 and report["symmetries"]["turn_y"] >= 6
+    assert report["model_sha256"] and report["machine"]["cpu_model"]
     assert report["estimator"]["decimation"] == "random_fps"
     assert {"canonical", "upright", "so3", "so3_noise_0.06", "so3_partial"} <= set(res)
     # dense sweep: every sampler on 50k-point resamplings still puts keypoints on the object

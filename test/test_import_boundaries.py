@@ -13,10 +13,11 @@ from conftest import ROOT
 # test_every_module_has_a_declared_layer: a new module is placed in a layer on purpose.
 LAYERS = {
     "core": {"sc3k_core." + m for m in (
-        "augment", "bench", "bench_report", "canonical", "checkpoint", "cli", "config",
-        "data", "device", "estimator", "evaluate", "geometry", "losses", "metrics", "model",
-        "model_io", "network", "pipeline", "plots", "pose", "precision", "preprocess",
-        "settings", "streams", "symmetry", "tracking", "trainer")},
+        "augment", "bench", "bench_report", "canonical", "ceiling", "checkpoint", "cli",
+        "config", "data", "device", "estimator", "evaluate", "frame_grid", "geometry",
+        "losses", "metrics", "model", "model_io", "network", "pipeline", "plots", "pose",
+        "precision", "preprocess", "report", "settings", "stream_eval", "streams", "symmetry",
+        "tracking", "trainer", "trust", "trust_fit")},
     "messages": {"msg_tools." + m for m in (
         "builders", "cloud_decode", "colors", "covariance", "instances", "rotation")},
     "node_helpers": {"sc3k_ros." + m for m in (

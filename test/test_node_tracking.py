@@ -28,8 +28,10 @@ pytestmark = pytest.mark.timeout(300)
 NS, NAME = "/trk", "trk_node"
 NODE = f"{NS}/{NAME}"
 LOCK_IN = 16  # first frame the stream metrics judge (the tracker's lock-in is 15 frames)
+# The trust gate is not what these tests test: every pose is published (min_pose_confidence
+# 0); the gated case sets its own.
 TRACK_PARAMS = {"diagnostics_period": 0.2, "input_depth": 10, "publish_markers": False,
-                "tracking_max_gap_sec": 60.0}
+                "tracking_max_gap_sec": 60.0, "min_pose_confidence": 0.0}
 
 
 @pytest.fixture(scope="module")
@@ -83,7 +85,7 @@ def test_turntable_stream_tracked_holds_the_frame_raw_flips(live, bathtub_record
     used before, stopped flipping when the frame candidates were re-rated, and the tracker had
     nothing to hold).
     Tracked (default smoothing): no flip after lock-in, p95 frame-to-frame jump <= 5 degrees
-    (the issue's target), one track through
+    (what a gripper can follow), one track through
     the whole stream that really turned frames back. Untracked: the flips are there."""
     node, inbox = live
     frames, raw_flips = 60, 0
@@ -333,3 +335,65 @@ def test_no_symmetry_term_when_off_and_gated_poses_publish_nothing(live, bathtub
         assert inbox.get("pose", h) is None and inbox.get("pose_with_covariance", h) is None
     finally:
         _set(c, report_symmetries=True, max_pose_residual=0.0)
+
+
+def _asymmetric(bathtub_records):
+    """The fixture's test bathtub without any 180-degree self-symmetry (evaluation's test)."""
+    from sc3k_core.evaluate import prepare_objects
+    objects = prepare_objects(bathtub_records, 0)
+    return next(r for r, o in zip(bathtub_records, objects) if len(o.turns) == 0)
+
+
+def test_a_reoriented_object_keeps_its_exact_pose_over_dds(live, bathtub_records):
+    """One real test bathtub without self-symmetry, whole and clean, re-placed on the same
+    spot in a random orientation before every cloud, at camera rate, tracking on (the node's
+    default): every published pose is the untracked estimate's (the cloud determines it; no
+    turn towards the previous orientation)."""
+    from sc3k_core.estimator import KeypointEstimator
+    node, inbox = live
+    est = KeypointEstimator.from_checkpoint(device="cpu")
+    rec = _asymmetric(bathtub_records)
+    clouds = [(rec.points.astype(np.float64) @ R.T + 1.0).astype(np.float32)
+              for R in random_rotations(12, "so3", np.random.default_rng(11))]
+    headers = stream_stamped(node.client, clouds, "reorient_cam", 15.0, inbox,
+                             need=("pose",), lockstep=True, drain_timeout=10.0)
+    errors = [rotation_angle_deg(pose_matrix(inbox.get("pose", h))[0], est(c).pose.R)
+              for h, c in zip(headers, clouds) if inbox.get("pose", h) is not None]
+    assert len(errors) == len(clouds) and max(errors) < 0.01, errors
+
+
+def test_labelled_objects_with_shuffled_ids_keep_their_poses_over_dds(bathtub_records):
+    """Four copies of a real bathtub in one labelled message, each re-oriented before every
+    message and the instance ids shuffled every message (instance_field): the relative poses
+    between the instances are the untracked ones (tracks follow positions, not labels)."""
+    from msg_tools.builders import xyz_to_cloud
+    from sc3k_core.estimator import KeypointEstimator
+    est = KeypointEstimator.from_checkpoint(device="cpu")
+    cloud = _asymmetric(bathtub_records).points.astype(np.float64)
+    rng = np.random.default_rng(12)
+    offsets = [np.array([1.5 * i, 0.0, 3.0]) for i in range(4)]
+    params = dict(TRACK_PARAMS, instance_field="label")
+    with LiveNode(params, name="multi_trk", namespace="/multi_trk",
+                  client_name="multi_trk_client") as node:
+        c = node.client
+        worst = 0.0
+        for m in range(5):
+            Rs = random_rotations(4, "so3", rng)
+            ids = rng.permutation([3, 7, 11, 42])
+            objects = [(cloud @ R.T + o).astype(np.float32) for R, o in zip(Rs, offsets)]
+            labels = np.concatenate([np.full(len(cloud), i, np.float32) for i in ids])
+            msg = xyz_to_cloud(np.concatenate(objects), c.header(f"scene{m}"),
+                               fields={"label": labels})
+            answer = c.exchange(msg, ("poses",), 30.0, resend_every=2.0)
+            assert answer is not None and len(answer.messages["poses"].poses) == 4
+            published = {i: pose_matrix(p)[0] for i, p in
+                         zip(sorted(ids), answer.messages["poses"].poses)}
+            untracked = {i: est(o).pose.R for i, o in zip(ids, objects)}
+            for a in ids:
+                for b in ids:
+                    rel = published[b] @ published[a].T
+                    want = untracked[b] @ untracked[a].T
+                    worst = max(worst, float(rotation_angle_deg(rel, want)))
+        rc, out, err = node.close()
+    assert worst < 0.01, worst
+    assert "Traceback" not in err

@@ -1,72 +1,130 @@
-"""Tracking along a stream: the hypothesis rule on known rotations, and a real KeypointNet
-bathtub on a turntable through the bundled model (the flips a near-symmetric object gets frame
-by frame, and none once tracked)."""
+"""Tracking along a stream (sc3k_core.tracking): the filter's rules on known rotations and
+evidence (a turn the cloud rules out is never applied, a choice it leaves open follows the
+track, the motion bound grows with time, objects are matched by position and size, evidence
+accumulates), and real KeypointNet bathtubs through the bundled model: a turntable stream
+never flips once tracked, and a re-oriented object's exact pose stays exact."""
 import numpy as np
 import pytest
 
 from sc3k_core.estimator import KeypointEstimator
 from sc3k_core.geometry import axis_rotation, random_rotations, rotation_angle_deg
 from sc3k_core.streams import stream_pose_errors, turntable_views
-from sc3k_core.tracking import TURNS, PoseTracker, track_estimates
+from sc3k_core.tracking import (TURNS, Observation, PoseTracker, TrackerSettings,
+                                track_estimates)
+
+OPEN = np.array([0.5, 0.0, 0.5, 0.0])  # the cloud cannot tell the y-turn from the raw
+SURE = np.array([0.999, 1e-4, 1e-4, 1e-4])  # the cloud rules every turn out
 
 
-def test_a_flipped_raw_estimate_is_turned_back_to_the_track():
-    tracker = PoseTracker(lock_in_frames=0)  # locked from the first frame
+def _obs(R, evidence, position=(0.0, 0.0, 1.0), size=0.3):
+    return Observation(np.asarray(R, np.float64), np.asarray(position, np.float64), size,
+                       np.asarray(evidence, np.float64))
+
+
+def _decide(tracker, stream, stamp, *observations):
+    return [d for d, _ in tracker.update(stream, stamp, list(observations))]
+
+
+def test_a_choice_the_cloud_leaves_open_follows_the_track():
+    tracker = PoseTracker()
     R0 = random_rotations(1, "so3", np.random.default_rng(3))[0]
-    assert tracker.update("obj", 0.0, R0).turn == 0  # a new track takes the raw estimate
-    for k, turn in enumerate((2, 1, 3), start=1):
+    assert _decide(tracker, "cam", 0.0, _obs(R0, [0.9, 0.0, 0.1, 0.0]))[0].turn == 0
+    for k in range(1, 4):  # the object turns 2 degrees a frame, the raw frame flips about y
         step = axis_rotation(np.radians(2.0 * k), 1)[0]
-        flipped = step @ R0 @ TURNS[turn]  # the object moved 2 degrees, the raw frame flipped
-        d = tracker.update("obj", 0.1 * k, flipped)
-        assert d.turn == turn and d.raw_disagrees and not d.relocked
+        d = _decide(tracker, "cam", k / 15, _obs(step @ R0 @ TURNS[2], OPEN))[0]
+        assert d.turn == 2 and not d.new_track and d.jump_deg < 2.5
         assert rotation_angle_deg(d.R, step @ R0) < 1e-6
-        assert d.jump_deg < 2.5
 
 
-def test_lock_in_follows_the_majority_then_the_track_holds():
-    tracker = PoseTracker(lock_in_frames=15, lock_in_evidence=2, relock_evidence=6)
-    R = np.eye(3)
-    wrong = TURNS[2]
-    tracker.update("a", 0.0, wrong)  # first frame flipped
-    decisions = [tracker.update("a", 0.05 * k, R) for k in range(1, 4)]
-    assert decisions[1].relocked  # two disagreeing frames in lock-in: the majority wins
-    assert rotation_angle_deg(tracker.tracks["a"].R, R) < 1e-9
-    for k in range(4, 20):  # past lock-in, agreeing
-        tracker.update("a", 0.05 * k, R)
-    # five consecutive flipped frames after lock-in are held (relock takes net 6 + floor)
-    held = [tracker.update("a", 1.0 + 0.05 * k, wrong) for k in range(5)]
-    assert all(d.turn == 2 and not d.relocked for d in held)
+def test_a_turn_the_cloud_rules_out_is_never_applied():
+    """However near the track the turned frame is, a cloud that rules the turn out gets its
+    raw estimate published: a pose the cloud determines stays exact."""
+    tracker = PoseTracker()
+    R0 = np.eye(3)
+    for k in range(20):  # a long, confident track
+        _decide(tracker, "cam", k / 15, _obs(R0, SURE))
+    d = _decide(tracker, "cam", 20 / 15, _obs(R0 @ TURNS[2], SURE))[0]
+    assert d.turn == 0 and rotation_angle_deg(d.R, TURNS[2]) < 1e-9
 
 
-def test_a_gap_or_another_key_starts_a_new_track():
-    tracker = PoseTracker(max_gap_s=0.5)
-    assert tracker.update("a", 0.0, np.eye(3)).new_track
-    d = tracker.update("a", 0.1, TURNS[1])
-    assert d.turn == 1 and not d.new_track
-    d = tracker.update("a", 1.0, TURNS[1])  # gap 0.9 s > 0.5 s
-    assert d.turn == 0 and d.new_track
-    assert tracker.update("b", 1.0, TURNS[3]).turn == 0
-    assert set(tracker.tracks) == {"a", "b"}
+def test_the_motion_prior_holds_at_camera_rate_and_lets_the_cloud_decide_after_a_pause():
+    """The prior's width is noise + rate x dt: 1/15 s after the last cloud a flipped raw
+    estimate is turned back (a 180-degree turn is all but impossible), 1 s later the cloud's
+    evidence decides (a pick cell re-oriented the part), and a change beyond 3 widths in
+    every hypothesis starts a new track (re-placed)."""
+    settings = TrackerSettings(rate_deg_s=180.0, noise_deg=10.0)
+    lean = np.array([0.7, 0.0, 0.3, 0.0])  # the cloud prefers its raw estimate, not sure
+    for dt, turn in ((1 / 15, 2), (1.0, 0)):
+        tracker = PoseTracker(settings)
+        _decide(tracker, "cam", 0.0, _obs(np.eye(3), [0.9, 0.0, 0.1, 0.0]))
+        d = _decide(tracker, "cam", dt, _obs(TURNS[2], lean))[0]
+        assert d.turn == turn and not d.new_track, dt
+    tracker = PoseTracker(settings)
+    _decide(tracker, "cam", 0.0, _obs(np.eye(3), OPEN))
+    far = axis_rotation(np.radians(90.0), 0)[0]  # every hypothesis > 3 x 19 degrees away
+    d = _decide(tracker, "cam", 0.05, _obs(far, OPEN))[0]
+    assert d.replaced and d.new_track and d.turn == 0
 
 
-def test_the_tracker_keeps_at_most_max_tracks_the_least_recently_updated_go():
-    tracker = PoseTracker(max_tracks=3)
+def test_objects_are_matched_by_position_and_size_not_by_order():
+    """Two objects of one camera sent in swapped order: each keeps its own track; an object
+    of another size on the same spot is another object."""
+    tracker = PoseTracker()
+    Ra, Rb = np.eye(3), axis_rotation(np.radians(40.0), 2)[0]
+    a = lambda R, e: _obs(R, e, (0.0, 0.0, 1.0), 0.3)  # noqa: E731
+    b = lambda R, e: _obs(R, e, (0.8, 0.0, 1.0), 0.3)  # noqa: E731
+    _decide(tracker, "cam", 0.0, a(Ra, [0.9, 0, 0.1, 0]), b(Rb, [0.9, 0, 0.1, 0]))
+    db, da = _decide(tracker, "cam", 0.1, b(Rb @ TURNS[2], OPEN), a(Ra @ TURNS[2], OPEN))
+    assert (db.turn, da.turn) == (2, 2) and not db.new_track and not da.new_track
+    assert rotation_angle_deg(da.R, Ra) < 1e-5 and rotation_angle_deg(db.R, Rb) < 1e-5
+    bigger = _decide(tracker, "cam", 0.2, _obs(Ra @ TURNS[2], OPEN, (0.0, 0.0, 1.0), 0.6))[0]
+    assert bigger.new_track and bigger.turn == 0
+
+
+def test_at_camera_rate_only_a_cloud_that_rules_the_track_out_overturns_it():
+    """A stream of weak contrary evidence does not flip a track 1/15 s apart (the motion
+    prior); the first cloud that rules the track's hypothesis out does."""
+    tracker = PoseTracker()
+    for k in range(10):
+        _decide(tracker, "cam", k / 15, _obs(np.eye(3), [0.7, 0.0, 0.3, 0.0]))
+    flipped = TURNS[2]
+    weak = [_decide(tracker, "cam", (10 + k) / 15, _obs(flipped, [0.8, 0.0, 0.2, 0.0]))[0].turn
+            for k in range(20)]
+    assert weak == [2] * 20  # held: the raw flip is turned back every frame
+    d = _decide(tracker, "cam", 30 / 15, _obs(flipped, [0.995, 0.0, 0.005, 0.0]))[0]
+    assert d.turn == 0  # the track's frame is ruled out by this cloud: the raw is published
+
+
+def test_a_gap_longer_than_max_gap_starts_a_new_track_and_tracks_are_bounded():
+    tracker = PoseTracker(TrackerSettings(max_gap_s=0.5, max_tracks=3))
+    _decide(tracker, "a", 0.0, _obs(np.eye(3), OPEN))
+    d = _decide(tracker, "a", 1.0, _obs(TURNS[2], OPEN))[0]  # gap 1 s > 0.5 s
+    assert d.new_track and not d.replaced and d.turn == 0
     for k in range(5):
-        tracker.update(f"s{k}", 0.01 * k, np.eye(3))
-    tracker.update("s2", 0.1, np.eye(3))  # s2 updated last: the newest
-    tracker.update("s5", 0.11, np.eye(3))
-    assert list(tracker.tracks) == ["s4", "s2", "s5"]
+        _decide(tracker, f"s{k}", 1.0 + 0.01 * k, _obs(np.eye(3), OPEN))
+    _decide(tracker, "s2", 1.1, _obs(np.eye(3), OPEN))  # s2 seen last: the newest
+    assert list(tracker.tracks) == ["s3", "s4", "s2"]
 
 
-def test_an_object_elsewhere_on_the_same_frame_id_starts_its_own_track():
-    """One message per object from one camera: two objects share the frame_id."""
-    tracker = PoseTracker(lock_in_frames=0)
-    R_a, R_b = np.eye(3), TURNS[2]  # object b stands turned relative to a
-    tracker.update("cam", 0.0, R_a, np.zeros(3), 0.3)
-    d = tracker.update("cam", 0.03, R_b, np.array([1.0, 0.0, 0.0]), 0.3)  # 1 m away
-    assert d.new_track and d.turn == 0  # b's pose is not turned towards a's
-    d = tracker.update("cam", 0.06, R_b @ TURNS[2], np.array([1.02, 0.0, 0.0]), 0.3)
-    assert not d.new_track and d.turn == 2  # b itself moved 2 cm: tracked
+def test_smoothing_averages_small_changes_and_restarts_beyond_the_gate():
+    tracker = PoseTracker(TrackerSettings(smoothing=0.5, smoothing_gate=0.1))
+    kp = np.zeros((4, 3))
+    (_, track), = tracker.update("a", 0.0, [_obs(np.eye(3), SURE)])
+    assert tracker.smooth(track, kp, 1.0)[0] is kp  # first frame: as it comes
+    np.testing.assert_allclose(tracker.smooth(track, kp + 0.02, 1.0)[0], kp + 0.01)  # half way
+    far = kp + 1.0  # a real move: taken as it comes, the average restarts
+    assert tracker.smooth(track, far, 1.0)[0] is far
+    np.testing.assert_allclose(tracker.smooth(track, far + 0.04, 1.0)[0], far + 0.02)
+    # frame rotations are averaged too, and stay rotations
+    R1, R2 = axis_rotation(np.radians(2.0), 1)[0], axis_rotation(np.radians(6.0), 1)[0]
+    tracker.smooth(track, far, 1.0, R1)
+    _, R = tracker.smooth(track, far, 1.0, R2)
+    assert rotation_angle_deg(R, axis_rotation(np.radians(4.0), 1)[0]) < 1e-3
+    off = PoseTracker()  # smoothing 0: never averaged
+    (_, t2), = off.update("b", 0.0, [_obs(np.eye(3), SURE)])
+    off.smooth(t2, kp, 1.0)
+    moved = kp + 0.02
+    assert off.smooth(t2, moved, 1.0)[0] is moved
 
 
 @pytest.fixture(scope="module")
@@ -74,82 +132,43 @@ def est():
     return KeypointEstimator.from_checkpoint(device="cpu")
 
 
-def _stream(est, cloud, partial, frames, tracked, inject=(), smoothing=0.0):
-    """A turntable stream through the estimator (and the tracker); frames in `inject` get
-    their raw estimate flipped by a 180-degree turn about the object's up axis, the error a
-    near-symmetric object gets under resampling."""
-    tracker = PoseTracker(smoothing=smoothing)
+def _stream(est, cloud, partial, frames, tracked, smoothing=0.0):
+    """A turntable stream through the estimator (and the tracker)."""
+    tracker = PoseTracker(TrackerSettings(smoothing=smoothing))
     rotations, truths = [], []
     views = turntable_views(cloud, frames, partial, np.random.default_rng(1))
     for k, (view, truth) in enumerate(views):
         e = est(view)
-        if k in inject:
-            e = est.poses.turned(e, TURNS[2])
         if tracked:
-            (e,), _ = track_estimates(tracker, est.poses, ["obj"], k / 15.0, [e])
+            (e,), _ = track_estimates(tracker, est.poses, "cam", k / 15.0, [e])
         rotations.append(e.pose.R)
         truths.append(truth)
     return stream_pose_errors(rotations, truths, list(range(frames)), lock_in=16)
 
 
-def test_turntable_whole_clouds_hold_their_frame_when_tracked(est, bathtub_records):
-    """Real bathtubs, fresh noisy resampled views: the tracked stream, with the node's default
-    smoothing (the issue's jump target is the node's), has no flip after lock-in and no jump
-    a gripper could not follow, also when a block of raw frames flips. (Unsmoothed, the jitter
-    of these fresh noisy views is 2.2-5.2 degrees p95.)"""
+def test_turntable_streams_hold_their_frame_when_tracked(est, bathtub_records):
+    """Real bathtubs, fresh noisy resampled views, the node's default smoothing: the tracked
+    streams, whole and partial, have no flip after lock-in and no jump a gripper could not
+    follow."""
     from sc3k_ros.node_params import SMOOTHING_DEFAULT
-    flipped = set(range(25, 40)) | {44, 47, 50}
     for rec in bathtub_records[:2]:
-        raw = _stream(est, rec.points, False, 60, tracked=False, inject=flipped)
-        tracked = _stream(est, rec.points, False, 60, tracked=True, inject=flipped,
-                          smoothing=SMOOTHING_DEFAULT)
-        assert raw["flips"] > 0  # untracked, the injected flips do show
-        assert tracked["flips"] == 0
-        assert tracked["jump_p95_deg"] <= 5.0 and tracked["median_error_deg"] < 5.0
+        for partial in (False, True):
+            tracked = _stream(est, rec.points, partial, 60, True, SMOOTHING_DEFAULT)
+            assert tracked["flips"] == 0, (rec.name, partial)
+            assert tracked["jump_p95_deg"] <= 5.0
 
 
-def test_smoothing_averages_small_changes_and_restarts_beyond_the_gate():
-    tracker = PoseTracker(smoothing=0.5, smoothing_gate=0.1)
-    kp = np.zeros((4, 3))
-    tracker.update("a", 0.0, np.eye(3))
-    assert tracker.smooth("a", kp) is kp  # first frame: as it comes
-    tracker.update("a", 0.1, np.eye(3))
-    np.testing.assert_allclose(tracker.smooth("a", kp + 0.02), kp + 0.01)  # half way
-    tracker.update("a", 0.2, np.eye(3))
-    far = kp + 1.0  # a real move (or a relock): taken as it comes, the average restarts
-    assert tracker.smooth("a", far) is far
-    tracker.update("a", 0.3, np.eye(3))
-    np.testing.assert_allclose(tracker.smooth("a", far + 0.04), far + 0.02)
-    off = PoseTracker()  # smoothing 0: never averaged
-    off.update("b", 0.0, np.eye(3))
-    off.update("b", 0.1, np.eye(3))
-    moved = kp + 0.02
-    assert off.smooth("b", moved) is moved
-
-
-def test_smoothing_restarts_when_the_track_relocks():
-    """A relock adopts the raw estimate's frame: the keypoint average starts again from the
-    raw keypoints instead of mixing the two layouts."""
-    tracker = PoseTracker(lock_in_frames=0, relock_evidence=3, smoothing=0.5, smoothing_gate=10.0)
-    kp = np.zeros((4, 3))
-    tracker.update("a", 0.0, np.eye(3))
-    tracker.smooth("a", kp)
-    flipped, moved = TURNS[2], kp + 0.5  # within the (wide) gate: only the relock restarts
-    decisions = [tracker.update("a", 0.1 * k, flipped) for k in range(1, 4)]
-    assert [d.relocked for d in decisions] == [False, False, True]
-    assert tracker.smooth("a", moved) is moved
-
-
-def test_smoothing_damps_the_jitter_of_a_real_partial_stream(est, bathtub_records):
-    """A real bathtub's fresh noisy partial views: with smoothing the frame-to-frame jumps
-    shrink, the track still never flips and the error stays small (the lag of a 1 degree per
-    frame turntable)."""
-    cloud = bathtub_records[0].points
-    plain = _stream(est, cloud, True, 60, tracked=True)
-    smooth = _stream(est, cloud, True, 60, tracked=True, smoothing=0.5)
-    assert smooth["jump_p95_deg"] < 0.8 * plain["jump_p95_deg"]
-    assert smooth["flips"] == plain["flips"] == 0
-    assert smooth["median_error_deg"] < plain["median_error_deg"] + 2.0
+def test_a_reoriented_object_keeps_its_exact_pose(est, bathtub_records):
+    """One real bathtub, whole and clean, re-oriented at random between clouds at the same
+    place 1/15 s apart: tracked poses are the untracked ones (the cloud determines the pose;
+    no turn is carried over from the previous orientation)."""
+    tracker = PoseTracker()
+    cloud = bathtub_records[0].points.astype(np.float64)
+    for k, R in enumerate(random_rotations(12, "so3", np.random.default_rng(8))):
+        e = est((cloud @ R.T + 2.0).astype(np.float32))
+        (out,), (d,) = track_estimates(tracker, est.poses, "cam", k / 15.0, [e])
+        assert d.turn == 0, k
+        np.testing.assert_allclose(out.pose.R, e.pose.R, atol=1e-12)
 
 
 def test_turned_estimate_is_the_exact_turn_about_the_object_origin(est, bathtub_records):

@@ -232,7 +232,10 @@ def test_training_steps_one_by_one(tmp_path, capsys):
     assert result.skipped == 0 and set(LOSS_KEYS) | {"frame"} <= set(result.terms)
     val = validate(run)
     assert validate(run) == val  # the same validation pairs every time
-    assert val["sc3k"] == val["total"] - cfg.loss.w_frame * val["frame"]
+    w = cfg.loss  # the selection score leaves out every frame term
+    assert val["sc3k"] == pytest.approx(val["total"] - w.w_frame * val["frame"] -
+                                        w.w_frame_residual * val["frame_res"] -
+                                        w.w_turn * val["turn"])
     assert save_epoch(run, 1, result, val, elapsed=1.0)  # the first epoch always improves
     model, ref, meta, _ = load_model(run.best_path)
     assert meta["best_epoch"] == 1 and meta["data"]["summary"] == run.data_summary
@@ -266,17 +269,21 @@ def test_data_summary_says_how_folder_data_was_split(tmp_path, bathtub_records, 
     assert {r.name for r in run.train_recs}.isdisjoint(r.name for r in run.val_recs)
 
 
-def test_rotation_pairs_with_table_views_and_the_default_stream(bathtub_records):
+def test_rotation_pairs_with_table_views_and_symmetry_masks(bathtub_records):
     """augment.table_prob: a view drawn by the table protocol carries its own rotation (view ~
-    cloud @ R.T, the object upright under a camera 15-75 degrees above the horizon); at the
-    default 0 the pairs are those of the recipe without the option (no extra random draw)."""
+    cloud @ R.T, the object upright under a camera 15-75 degrees above the horizon); with
+    table_prob 0 no view is a table view and none draws a random number for it (the pairs are
+    those of the recipe without the option). Each item carries its cloud's self-symmetry
+    mask (grid_learned's training terms read it)."""
     from scipy.spatial import cKDTree
     from sc3k_core.config import Config
-    from sc3k_core.trainer import RotationPairs, prepare_clouds
+    from sc3k_core.trainer import RotationPairs, prepare_clouds, symmetry_masks
     clouds = prepare_clouds(bathtub_records[:2], 2048, 0)
+    sym = symmetry_masks(clouds, 0)
     cfg = Config()
     cfg.augment.table_prob, cfg.augment.noise_prob = 1.0, 0.0
-    va, vb, Ra, Rb, _, _ = RotationPairs(clouds, cfg, 0)[1]
+    va, vb, Ra, Rb, _, _, s = RotationPairs(clouds, cfg, 0, sym=sym)[1]
+    assert torch.equal(s, torch.as_tensor(sym[1], dtype=torch.float32))
     for view, R in ((va, Ra), (vb, Rb)):
         R = R.double().numpy()
         assert np.allclose(R @ R.T, np.eye(3), atol=1e-6)
@@ -284,10 +291,9 @@ def test_rotation_pairs_with_table_views_and_the_default_stream(bathtub_records)
         up = R[:, cfg.model.up_axis]  # the canonical up in the view frame, as _train_step reads it
         assert np.sin(np.radians(15)) - 1e-6 <= -up[2] <= np.sin(np.radians(75)) + 1e-6
     assert not np.allclose(Ra.numpy(), Rb.numpy())  # each view its own camera and yaw
-    # table_prob 0 (the default) draws nothing: a tiny non-zero share, never a table view,
-    # still draws and so shifts every later random number; 0 keeps the recipe's stream
+    # table_prob 0 draws nothing: a tiny non-zero share, never a table view, still draws and
+    # so shifts every later random number; 0 keeps the stream of the recipe without it
     off, tiny = Config(), Config()
-    tiny.augment.table_prob = 1e-12
-    assert off.augment.table_prob == 0.0
+    off.augment.table_prob, tiny.augment.table_prob = 0.0, 1e-12
     views_off, views_tiny = RotationPairs(clouds, off, 0)[0], RotationPairs(clouds, tiny, 0)[0]
     assert not torch.equal(views_off[0], views_tiny[0])

@@ -1,0 +1,133 @@
+"""Stream conditions of the evaluation (sc3k-eval --streams): what tracking does to poses a
+robot acts on, through the node's own message pipeline (pipeline.FramePipeline, the tracker
+with the node's defaults), tracked and untracked side by side on the same clouds.
+
+- reorient_<whole|partial>_<rate>hz: one object re-placed on the same spot in a random
+  orientation before every cloud (a pick cell where the next part lands where the last one
+  was, or a robot turning the part in its hand), at 1, 5 and 15 clouds per second;
+- multi<n>_reorient: n objects of one camera in one message, each re-oriented between
+  messages, instance ids shuffled every message (segmentation ids are not stable);
+- turntable_<whole|partial>: each object turning 1 degree per frame in front of a fixed camera
+  (streams.turntable_views), errors relative to the first frame after lock-in.
+
+Errors: each published pose against the truth modulo the object's self-symmetry (degrees), as
+in evaluate.view_errors_sym; flips are errors over 90 degrees. The turntable rows also give
+the strict relative errors, flips and frame-to-frame jumps (streams.stream_pose_errors).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .augment import add_noise, any_view
+from .evaluate import EvalObject, condition_seed
+from .geometry import random_rotations, rotation_angle_deg
+from .metrics import with_identity
+from .pipeline import FramePipeline, Job, PipelineConfig
+from .streams import pool_streams, stream_pose_errors, turntable_views
+from .tracking import PoseTracker, TrackerSettings
+
+RATES_HZ = (1.0, 5.0, 15.0)
+FRAMES = 12  # clouds per reoriented stream
+NOISE = 0.005  # object radii, the deployment rows' partial-view noise
+
+
+def _errors_sym(R_est: np.ndarray, R_true: np.ndarray, turns: np.ndarray) -> float:
+    return min(float(rotation_angle_deg(R_est, R_true @ S)) for S in turns)
+
+
+def _summary(errors: list) -> dict:
+    e = np.asarray(errors, np.float64)
+    return {"frames": int(len(e)), "median_deg_sym": float(np.median(e)),
+            "within_10_sym": 100.0 * float(np.mean(e <= 10.0)),
+            "flips_sym": 100.0 * float(np.mean(e > 90.0))}
+
+
+def _pipeline(est, tracked: bool, smoothing: float) -> FramePipeline:
+    tracker = PoseTracker(TrackerSettings(smoothing=smoothing)) if tracked else None
+    return FramePipeline(est, tracker)
+
+
+def _published(pipe: FramePipeline, clouds: list, stamp: float, instances=None) -> list:
+    """One message through the pipeline -> the objects' object-frame rotations, in order."""
+    job = Job(None, "cam", [pipe.estimator.prepare(c) for c in clouds], instances, 0.0, stamp)
+    result = pipe.process(job, PipelineConfig(report_symmetries=False))
+    return {o.instance: pipe.estimator.poses.object_pose(o.estimate).R for o in result.objects}
+
+
+def reorient(est, objects: list[EvalObject], partial: bool, rate_hz: float, seed: int,
+             smoothing: float = 0.5) -> dict:
+    """reorient_<whole|partial>_<rate>hz, tracked and untracked."""
+    out = {}
+    for tracked in (True, False):
+        errors = []
+        rng = condition_seed(seed, f"reorient_{partial}_{rate_hz:g}")
+        for obj in objects:
+            pipe = _pipeline(est, tracked, smoothing)
+            turns = with_identity([obj.turns])[0]
+            for k, R in enumerate(random_rotations(FRAMES, "so3", rng)):
+                view = add_noise(any_view(obj.cloud, R, rng, partial), NOISE if partial else 0.0,
+                                 rng) + np.float32(2.0)
+                R_est = _published(pipe, [view], k / rate_hz)[None]
+                errors.append(_errors_sym(R_est, R, turns))
+        out["tracked" if tracked else "untracked"] = _summary(errors)
+    return out
+
+
+def multi_reorient(est, objects: list[EvalObject], n: int, seed: int, messages: int = 6,
+                   smoothing: float = 0.5) -> dict:
+    """multi<n>_reorient: n objects (taken in turn) 1.5 radii apart in one message at 1 Hz,
+    each re-oriented before every message, instance ids shuffled every message."""
+    out = {}
+    for tracked in (True, False):
+        rng = condition_seed(seed, f"multi{n}")
+        pipe = _pipeline(est, tracked, smoothing)
+        errors = []
+        for m in range(messages):
+            picked = [objects[i % len(objects)] for i in range(n)]
+            Rs = random_rotations(n, "so3", rng)
+            ids = rng.permutation(np.arange(100, 100 + n))
+            clouds = [any_view(o.cloud, R, rng, False) + np.array([1.5 * i, 0.0, 3.0],
+                                                                  np.float32)
+                      for i, (o, R) in enumerate(zip(picked, Rs))]
+            poses = _published(pipe, clouds, float(m), [int(i) for i in ids])
+            for i, (o, R) in enumerate(zip(picked, Rs)):
+                errors.append(_errors_sym(poses[int(ids[i])], R, with_identity([o.turns])[0]))
+        out["tracked" if tracked else "untracked"] = _summary(errors)
+    return out
+
+
+def turntable(est, objects: list[EvalObject], partial: bool, seed: int, frames: int = 120,
+              lock_in: int = 16, smoothing: float = 0.5) -> dict:
+    """turntable_<whole|partial>: each object its own stream at 15 Hz (strict relative errors
+    after lock-in, pooled over the objects), tracked and untracked."""
+    out = {}
+    for tracked in (True, False):
+        runs = []
+        for i, obj in enumerate(objects):
+            pipe = _pipeline(est, tracked, smoothing)
+            views = turntable_views(obj.cloud, frames, partial,
+                                    condition_seed(seed, f"turntable_{partial}_{i}"))
+            rotations = [_published(pipe, [v], k / 15.0)[None] for k, (v, _) in enumerate(views)]
+            runs.append(stream_pose_errors(rotations, [t for _, t in views],
+                                           list(range(frames)), lock_in))
+        out["tracked" if tracked else "untracked"] = pool_streams(runs)
+    return out
+
+
+def stream_conditions(est, objects: list[EvalObject], seed: int = 0, turntable_objects: int = 12,
+                      progress=lambda name: None) -> dict:
+    """Every stream condition -> {"tracked": ..., "untracked": ...}."""
+    results = {}
+    for partial in (False, True):
+        for rate in RATES_HZ:
+            name = f"reorient_{'partial' if partial else 'whole'}_{rate:g}hz"
+            progress(name)
+            results[name] = reorient(est, objects, partial, rate, seed)
+    for n in (4, 10):
+        progress(f"multi{n}_reorient")
+        results[f"multi{n}_reorient"] = multi_reorient(est, objects, n, seed)
+    for partial in (False, True):
+        name = f"turntable_{'partial' if partial else 'whole'}"
+        progress(name)
+        results[name] = turntable(est, objects[:turntable_objects], partial, seed)
+    return results
