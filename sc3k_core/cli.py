@@ -1,4 +1,5 @@
-"""Command-line entry points: sc3k-train, sc3k-eval (sc3k-bench lives in bench.py).
+"""Command-line entry points: sc3k-train, sc3k-eval (its steps: eval_cli.py; sc3k-bench
+lives in sc3k_ros/bench.py).
 
 User mistakes (bad config, missing data, bad checkpoint) end with one clear error line and a
 non-zero exit, never a traceback.
@@ -6,16 +7,13 @@ non-zero exit, never a traceback.
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import json
 import shlex
 import sys
-from pathlib import Path
 
 from .checkpoint import CheckpointError
 from .config import ConfigError
 from .data import DataError
-from .device import DeviceError, cpu_description
+from .device import DeviceError
 from .preprocess import InputError
 
 USER_ERRORS = (CheckpointError, ConfigError, DataError, DeviceError, InputError)
@@ -52,275 +50,13 @@ def _train(argv) -> int:
     return 0
 
 
-def _eval_parser() -> argparse.ArgumentParser:
-    from .evaluate import CONFIDENCE_THRESHOLD
-    from .settings import EstimatorSettings
-    ap = argparse.ArgumentParser(prog="sc3k-eval", description="Evaluate a checkpoint. Every "
-                                 "condition runs the node's own pipeline (estimator defaults).")
-    ap.add_argument("--model", default=None, help="checkpoint (default: bundled model)")
-    ap.add_argument("--data", default="../shared/data/keypointnet", help="dataset root, folder "
-                    "of clouds or bag")
-    ap.add_argument("--source", default="keypointnet", choices=["keypointnet", "folder", "bag"])
-    ap.add_argument("--category", default="bathtub")
-    ap.add_argument("--split", default="test", help="train, val, test or all")
-    ap.add_argument("--topic", default="", help="bag topic")
-    ap.add_argument("--limit", type=int, default=0, help="evaluate the first N clouds only")
-    ap.add_argument("--rotations", type=int, default=4, help="views per object and condition")
-    ap.add_argument("--sweeps", default="",
-                    help="comma list: noise,decimation,partial,dense (or all)")
-    ap.add_argument("--conditions", default="", help="comma list instead of the standard "
-                    "canonical/upright/so3 rows: names <none|upright|so3|table>_<whole|partial>"
-                    "[_n<sigma>][_p<points>][_r<points>][_up] (e.g. table_partial_n0.005; _up: "
-                    "the estimator gets each view's true up, none/upright/table only) or "
-                    "'deployment' (what a robot's camera delivers: whole clean and noisy, "
-                    "partial table views with and without the up prior, partial views from "
-                    "any direction)")
-    ap.add_argument("--confidence-threshold", type=float, default=CONFIDENCE_THRESHOLD,
-                    help="a view whose frame confidence is below this counts as marked "
-                    "ambiguous (flips marked %%; default chosen on the val split)")
-    cond = ap.add_argument_group("one condition by flags (added to --conditions)")
-    cond.add_argument("--protocol", choices=["none", "upright", "so3", "table"])
-    cond.add_argument("--partial", action="store_true", help="single view, hidden points removed")
-    cond.add_argument("--noise", type=float, default=0.0, help="Gaussian sigma, object radii")
-    cond.add_argument("--subset", type=int, default=0, help="random subset of this many points")
-    cond.add_argument("--resample", type=int, nargs="?", const=50_000, default=0,
-                      help="fresh resampling per view to this many points (default 50000)")
-    cond.add_argument("--up-prior", action="store_true", help="give the estimator each view's "
-                      "true up direction (protocols none, upright, table)")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--device", default="cpu")
-    ap.add_argument("--num-points", type=int, default=0, help="points fed to the network per "
-                    "cloud (the node's num_points; 0: the model's own)")
-    ap.add_argument("--precision", default="float32", help="float32 or bfloat16 (the node's "
-                    "precision parameter)")
-    ap.add_argument("--decimation", default="random_fps", help="the node's decimation "
-                    "parameter: fps, random_fps, voxel_fps or random")
-    ap.add_argument("--frame-rescore", type=int, default=EstimatorSettings.frame_rescore,
-                    help="best candidate frames re-rated over interleaved subsets of all the "
-                    "points (the node's frame_rescore; 0: off)")
-    ap.add_argument("--ceiling", action="store_true", help="measure the frame hypothesis "
-                    "families' ceilings instead (sc3k_core.ceiling; default conditions: partial "
-                    "any viewpoint, partial table, noisy whole) and write ceiling.json")
-    ap.add_argument("--streams", action="store_true", help="add the stream conditions "
-                    "(sc3k_core.stream_eval: re-oriented objects at 1, 5, 15 Hz, many objects "
-                    "with shuffled ids, turntables), tracked and untracked")
-    ap.add_argument("--fit-trust", default="", metavar="OUT.safetensors",
-                    help="fit the trust gate (calibrated pose confidence and the "
-                    "min_pose_confidence meeting --max-risk on every condition; default "
-                    "conditions: deployment) on these views and write the checkpoint with it "
-                    "to OUT (use --split val)")
-    ap.add_argument("--max-risk", type=float, default=1.0, help="--fit-trust: the most "
-                    "published poses more than 10 degrees off, modulo symmetry, in %%")
-    ap.add_argument("--out", default="out/eval", help="folder for results.json and pictures")
-    ap.add_argument("--pictures", type=int, default=4, help="objects drawn in keypoints.png")
-    ap.add_argument("--quiet", action="store_true")
-    return ap
-
-
-def _eval_conditions(args):
-    """The conditions asked for (None: the standard rows); InputError on a bad name."""
-    from .evaluate import DEPLOYMENT, Condition, parse_condition
-    names = [n for n in args.conditions.split(",") if n]
-    names = [m for n in names for m in (DEPLOYMENT if n == "deployment" else (n,))]
-    try:
-        conds = [parse_condition(n) for n in names]
-        if args.protocol:
-            conds.append(Condition(args.protocol, args.partial, args.noise, args.subset,
-                                   args.resample, up_prior=args.up_prior))
-        elif args.up_prior:
-            raise ValueError("--up-prior belongs to the --protocol condition; name other "
-                             "conditions with an _up suffix")
-    except ValueError as exc:
-        raise InputError(str(exc)) from None
-    if any(c.noise < 0 or c.subset < 0 or c.resample < 0 for c in conds):
-        raise InputError("--noise, --subset and --resample must be >= 0")
-    return conds or None
-
-
-def _eval(argv) -> int:
-    from .data import load_records
-    from .estimator import KeypointEstimator
-    from .settings import SettingsError
-    from .evaluate import (SWEEPS, evaluate, markdown_table, prepare_objects, streams_table,
-                           symmetry_census, warn_degenerate)
-    args = _eval_parser().parse_args(argv)
-    if args.rotations < 2:
-        raise InputError("--rotations must be >= 2 (matching and pose errors need pairs)")
-    if not 0.0 <= args.confidence_threshold <= 1.0:
-        raise InputError("--confidence-threshold must be in [0, 1]")
-    sweeps = SWEEPS if args.sweeps == "all" else tuple(s for s in args.sweeps.split(",") if s)
-    unknown = set(sweeps) - set(SWEEPS)
-    if unknown:
-        raise InputError(f"unknown sweep(s): {', '.join(sorted(unknown))}")
-    conditions = _eval_conditions(args)
-    est = KeypointEstimator.from_checkpoint(args.model, device=args.device)
-    try:
-        est.configure(num_points=args.num_points, precision=args.precision,
-                      decimation=args.decimation, frame_rescore=args.frame_rescore)
-    except SettingsError as exc:
-        raise InputError(f"--num-points / --precision / --decimation / --frame-rescore: {exc}"
-                         ) from None
-    if est.precision.fell_back:  # said once, before the run (and kept in results.json)
-        print(f"sc3k-eval: warning: {est.precision.message()}", file=sys.stderr)
-    records = load_records(args.source, args.data, args.split, args.category, args.topic,
-                           args.limit)
-    up_axis = int(est.meta.get("config", {}).get("augment", {}).get("up_axis", 1))
-    objects = prepare_objects(records, args.seed)
-    if args.fit_trust:
-        return _fit_trust(args, est, objects, conditions, up_axis)
-    if args.ceiling:
-        return _ceiling(args, est, objects, conditions, up_axis)
-    try:
-        results = evaluate(est, objects, args.rotations, sweeps, args.seed, up_axis,
-                           progress=not args.quiet, conditions=conditions,
-                           confidence_threshold=args.confidence_threshold)
-    except ValueError as exc:  # a condition listed twice
-        raise InputError(str(exc)) from None
-    warnings = warn_degenerate(results)
-    streams = None
-    if args.streams:
-        from .stream_eval import stream_conditions
-        streams = stream_conditions(est, objects, args.seed, progress=lambda name: None if
-                                    args.quiet else print(f"stream condition {name}",
-                                                          file=sys.stderr))
-    meta_keys = ("config", "epoch", "data", "reference")
-    report = {"model": str(est.model_path), "model_meta": {k: est.meta.get(k) for k in meta_keys},
-              "dataset": {"source": args.source, "root": args.data, "category": args.category,
-                          "split": args.split, "objects": len(records)},
-              "rotations_per_object": args.rotations, "seed": args.seed,
-              "estimator": dataclasses.asdict(est.settings),
-              "precision": est.precision._asdict(), "machine": cpu_description(),
-              "up_axis": up_axis,
-              "confidence_threshold": args.confidence_threshold,
-              "symmetries": symmetry_census(objects), "degenerate": bool(warnings),
-              "warnings": warnings, "results": results, "model_sha256": _sha256(est.model_path)}
-    if streams is not None:
-        report["streams"] = streams
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "results.json").write_text(json.dumps(report, indent=2))
-    table = markdown_table(results)
-    if streams is not None:
-        table += "\n\n" + streams_table(streams)
-    if est.precision.fell_back:
-        table = f"Precision: {est.precision.message()}.\n\n{table}"
-    (out / "results.md").write_text(table + "\n")
-    print(table)
-    _eval_plots(est, records[:args.pictures], results, sweeps, out, up_axis)
-    print(f"wrote {out / 'results.json'}, {out / 'results.md'} and pictures in {out}")
-    return 0
-
-
-def _ceiling(args, est, objects, conditions, up_axis: int) -> int:
-    """--ceiling: the frame families' oracle (sc3k_core.ceiling) -> OUT/ceiling.json + .md."""
-    from .ceiling import ceiling_table, family_ceilings
-    from .evaluate import parse_condition
-    conds = conditions or [parse_condition(n) for n in ("so3_partial_n0.005",
-                                                        "table_partial_n0.005",
-                                                        "so3_whole_n0.01_p1024")]
-    ceilings = family_ceilings(est.model.canonicalizer.template, objects, conds,
-                               args.rotations, args.seed, up_axis=up_axis)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    report = {"model": str(est.model_path), "model_sha256": _sha256(est.model_path),
-              "dataset": {"category": args.category, "split": args.split,
-                          "objects": len(objects)}, "rotations_per_object": args.rotations,
-              "seed": args.seed, "machine": cpu_description(), "ceilings": ceilings}
-    (out / "ceiling.json").write_text(json.dumps(report, indent=2))
-    table = ceiling_table(ceilings)
-    (out / "ceiling.md").write_text(table + "\n")
-    print(table)
-    return 0
-
-
-def _sha256(path) -> str:
-    """The checkpoint file's SHA-256: every committed figure names the model bytes it came
-    from."""
-    import hashlib
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
-def _fit_trust(args, est, objects, conditions, up_axis: int) -> int:
-    """--fit-trust: the calibration and threshold (trust_fit), written into a copy of the
-    checkpoint (its weights unchanged) and printed per condition."""
-    from .config import Config
-    from .evaluate import DEPLOYMENT, parse_condition
-    from .model_io import load_model, save_model
-    from .trust_fit import collect, fit
-    conds = conditions or [parse_condition(n) for n in DEPLOYMENT]
-    samples = collect(est, objects, conds, args.rotations, args.seed, up_axis)
-    how = (f"{args.split} split of {args.category}, {len(objects)} objects x {args.rotations} "
-           f"views, conditions {', '.join(c.name for c in conds)}, seed {args.seed}")
-    result = fit(samples, args.max_risk, how)
-    loaded = load_model(est.model_path)
-    meta = {k: v for k, v in loaded.meta.items() if k not in ("format", "format_version",
-                                                              "tensor_sha256")}
-    meta["trust"] = dict(result.model.to_meta(), min_pose_confidence=result.min_pose_confidence,
-                         max_risk_pct=args.max_risk)
-    save_model(args.fit_trust, loaded.model, Config.from_dict(meta["config"]), loaded.reference,
-               meta)
-    print(f"min_pose_confidence {result.min_pose_confidence:g} (at most {args.max_risk:g} % "
-          "of the published poses more than 10 deg off on every condition)")
-    for cond, rows in result.table.items():
-        cells = "; ".join(f"threshold {t}: published {r['coverage']:.1f} %, risk "
-                          f"{r['risk']:.2f} %" for t, r in rows.items())
-        print(f"  {cond}: {cells}")
-    print(f"wrote {args.fit_trust}")
-    return 0
-
-
-def _eval_plots(est, records, results: dict, sweeps: tuple, out: Path, up_axis: int) -> None:
-    from .evaluate import DECIMATION_LEVELS, NOISE_LEVELS
-    from .plots import plot_condition_bars, plot_curves, plot_keypoints
-    _eval_pictures(est, records, out, plot_keypoints, up_axis)
-    if "noise" in sweeps:
-        plot_curves(list(NOISE_LEVELS), _series(results, "so3_noise_", NOISE_LEVELS, "{:g}"),
-                    "noise sigma", out / "robustness_noise.png", "so3 rotations + Gaussian noise")
-    if "decimation" in sweeps:
-        plot_curves(list(DECIMATION_LEVELS), _series(results, "so3_points_", DECIMATION_LEVELS,
-                                                     "{}"), "points", out / "robustness_points.png",
-                    "so3 rotations + FPS decimation", logx=True)
-    paired = {name: r for name, r in results.items() if "flip_rate" in r}
-    if paired:
-        plot_condition_bars(paired, [("within_10", "<=10 deg"), ("within_10_sym", "<=10 deg sym"),
-                                     ("flip_rate", "flip"), ("flip_rate_sym", "flip sym")],
-                            out / "pose_conditions.png", "pose error per condition (% of pairs)")
-
-
-def _series(results: dict, prefix: str, levels, fmt: str) -> dict:
-    keys = [("inclusivity_0.1", "Inc@0.1"), ("coverage", "Cov"), ("das_das", "DAS"),
-            ("me_mean", "ME"), ("pose_err_median_deg", "pose median (deg)"),
-            ("flip_rate", "flip %"), ("within_10", "<=10 deg %"),
-            ("within_10_sym", "<=10 deg % sym")]
-    out = {}
-    for key, label in keys:
-        ys = [results.get(prefix + fmt.format(v), {}).get(key) for v in levels]
-        if all(y is not None for y in ys):
-            out[label] = ys
-    return out
-
-
-def _eval_pictures(est, records, out: Path, plot_keypoints, up_axis: int = 1) -> None:
-    import numpy as np
-    from .preprocess import normalization_of
-    clouds, kps, titles = [], [], []
-    for rec in records:
-        norm = normalization_of(rec.points)
-        result = est(rec.points)
-        clouds.append(norm.apply(rec.points))
-        kps.append(norm.apply(result.keypoints))
-        titles.append(rec.name[:12])
-    if clouds:
-        plot_keypoints(clouds, [np.asarray(k) for k in kps], titles, out / "keypoints.png",
-                       up_axis)
-
-
 def train_main(argv=None) -> int:
     return run_cli("sc3k-train", _train, argv)
 
 
 def eval_main(argv=None) -> int:
-    return run_cli("sc3k-eval", _eval, argv)
+    from .eval_cli import run_eval
+    return run_cli("sc3k-eval", run_eval, argv)
 
 
 if __name__ == "__main__":

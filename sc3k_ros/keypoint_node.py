@@ -13,13 +13,11 @@ import threading
 import time
 
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterValueException,
                               ParameterException)
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.qos import QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy, qos_profile_sensor_data
 from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
@@ -34,11 +32,11 @@ from sc3k_core.settings import SettingsError
 from sc3k_ros.latest_worker import LatestWorker
 from sc3k_ros.message_jobs import LabelError, decode_job, stream_time
 from sc3k_ros.node_config import NodeConfig
-from sc3k_ros.node_diagnostics import HealthWindow, assess
-from sc3k_ros.node_outputs import OutputPublishers
+from sc3k_ros.node_diagnostics import HealthWindow
+from sc3k_ros.node_outputs import OutputPublishers, input_qos
 from sc3k_ros.node_params import (PARAMETERS, TRACK_RESET_PARAMETERS, ParameterValueError,
                                   describe_changes)
-from sc3k_ros.node_stats import NodeStats, Throttle, diagnostic_values, vector_text
+from sc3k_ros.node_stats import NodeStats, Throttle, diagnostics_message, vector_text
 from sc3k_ros.node_work import process_job
 
 STARTUP_ERRORS = (CheckpointError, DeviceError, ParameterValueError, SettingsError, ValueError,
@@ -69,16 +67,13 @@ class KeypointNode(Node):
         set_torch_threads(v["threads"])  # the node is the process: it owns torch's threads
         self.estimator = KeypointEstimator.from_checkpoint(v["model_path"] or None, v["device"],
                                                            self.config.estimator)
-        self.pipeline = FramePipeline(self.estimator, self._new_tracker(self.config))
+        self.pipeline = FramePipeline(self.estimator, self.config.new_tracker())
         self.stats, self.health, self.warn_throttle = NodeStats(), HealthWindow(), Throttle()
         self._lock = threading.Lock()  # guards the config swap and the teach request only
         self._teach = False
         self.outputs = OutputPublishers(self)
-        reliability = QoSReliabilityPolicy.BEST_EFFORT if v["input_reliability"] == \
-            "best_effort" else QoSReliabilityPolicy.RELIABLE
-        self.create_subscription(PointCloud2, "cloud_in", self._on_cloud, QoSProfile(
-            history=QoSHistoryPolicy.KEEP_LAST, depth=v["input_depth"], reliability=reliability,
-            durability=qos_profile_sensor_data.durability))
+        self.create_subscription(PointCloud2, "cloud_in", self._on_cloud,
+                                 input_qos(v["input_reliability"], v["input_depth"]))
         self.create_service(Trigger, "~/set_reference", self._on_set_reference)
         self.create_service(Trigger, "~/reset_reference", self._on_reset_reference)
         self.create_service(Trigger, "~/reset_tracking", self._on_reset_tracking)
@@ -92,10 +87,6 @@ class KeypointNode(Node):
             f"keypoint_node ready: model {est.model_path} ({est.model.cfg.arch}, "
             f"K={est.num_keypoints}, {est.num_points} points, device {est.device}, "
             f"precision {est.precision.effective})")
-
-    @staticmethod
-    def _new_tracker(config: NodeConfig):
-        return config.tracking.new_tracker() if config.tracking is not None else None
 
     def _warn_precision(self) -> None:
         """One WARN line when the precision asked for does not run natively here (bfloat16 on
@@ -133,20 +124,14 @@ class KeypointNode(Node):
         """A new, empty tracker (or none when tracking is off), swapped whole: a message in
         flight finishes on the old one. -> the number of tracks dropped."""
         old = self.pipeline.tracker
-        self.pipeline.tracker = self._new_tracker(config)
+        self.pipeline.tracker = config.new_tracker()
         self.stats.tracking_reset()
-        return len(old.tracks) if old is not None else 0
+        return sum(map(len, old.tracks.values())) if old is not None else 0
 
     def request_teach(self) -> None:
         """The next valid cloud's keypoints become the pose reference."""
         with self._lock:
             self._teach = True
-
-    def _on_set_reference(self, request, response):
-        self.request_teach()
-        response.success = True
-        response.message = "the next valid cloud's keypoints become the pose reference"
-        return response
 
     def take_teach_request(self) -> bool:
         """Test-and-clear in one step (the worker, per message): a request arriving while a
@@ -155,23 +140,27 @@ class KeypointNode(Node):
             teach, self._teach = self._teach, False
             return teach
 
-    def _on_reset_reference(self, request, response):
-        self.estimator.poses.reset()
-        response.success = True
-        response.message = "pose reference reset to the checkpoint's"
-        self.get_logger().info(f"reset_reference: {response.message}")
+    def _answer(self, service: str, response, text: str):
+        response.success, response.message = True, text
+        self.get_logger().info(f"{service}: {text}")
         return response
 
+    def _on_set_reference(self, request, response):
+        self.request_teach()
+        return self._answer("set_reference", response, "the next valid cloud's keypoints "
+                            "become the pose reference")
+
+    def _on_reset_reference(self, request, response):
+        self.estimator.poses.reset()
+        return self._answer("reset_reference", response,
+                            "pose reference reset to the checkpoint's")
+
     def _on_reset_tracking(self, request, response):
-        """Forget every track: the next cloud of each stream starts a new one (e.g. after the
-        object was picked up and put down again)."""
-        tracking = self.config.tracking is not None
+        """Forget every track: the next cloud of each stream starts a new one."""
         dropped = self._reset_tracking(self.config)
-        response.success = True
-        response.message = (f"{dropped} track(s) dropped; the next cloud of each stream starts "
-                            "a new track" if tracking else "tracking is off: nothing to reset")
-        self.get_logger().info(f"reset_tracking: {response.message}")
-        return response
+        return self._answer("reset_tracking", response, f"{dropped} track(s) dropped; the next "
+                            "cloud of each stream starts a new track" if self.config.tracking
+                            else "tracking is off: nothing to reset")
 
     # --- input ----------------------------------------------------------------------------
     def _on_cloud(self, msg: PointCloud2) -> None:
@@ -214,22 +203,17 @@ class KeypointNode(Node):
 
     # --- diagnostics ----------------------------------------------------------------------
     def _publish_diagnostics(self) -> None:
-        config, snap = self.config, self.stats.snapshot()
-        window = self.health.summary(config.health.window_sec)
-        level, message = assess(window, config.health)
-        tracker = self.pipeline.tracker
-        tracking = {"tracking": "off"} if tracker is None else \
-            {"tracking": "on", "tracks_active": len(tracker.tracks)}
+        config, precision, tracker = self.config, self.estimator.precision, self.pipeline.tracker
         up = config.estimator.up
-        precision = self.estimator.precision
-        values = diagnostic_values(snap, window, {
-            "num_points": self.estimator.num_points, "precision_requested": precision.requested,
-            "precision_effective": precision.effective,
-            "up_axis": "none" if up is None else vector_text(up)}, tracking)
-        status = DiagnosticStatus(name=f"{self.get_name()}: keypoints", hardware_id="sc3k_ros",
-                                  level=bytes([level]), message=message,
-                                  values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
-        msg = DiagnosticArray(status=[status])
+        msg = diagnostics_message(
+            f"{self.get_name()}: keypoints", self.stats.snapshot(),
+            self.health.summary(config.health.window_sec), config.health, {
+                "num_points": self.estimator.num_points,
+                "precision_requested": precision.requested,
+                "precision_effective": precision.effective,
+                "up_axis": "none" if up is None else vector_text(up)},
+            {"tracking": "off"} if tracker is None else
+            {"tracking": "on", "tracks_active": sum(map(len, tracker.tracks.values()))})
         msg.header.stamp = self.get_clock().now().to_msg()
         self.outputs.diagnostics.publish(msg)
 

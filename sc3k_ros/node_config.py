@@ -80,6 +80,10 @@ class NodeConfig:
         return NodeConfig.from_parameters({**self.values, **{
             k: val for k, val in changes.items() if k in PARAMETERS}})
 
+    def new_tracker(self) -> PoseTracker | None:
+        """A new, empty tracker for this config (None: tracking off)."""
+        return None if self.tracking is None else self.tracking.new_tracker()
+
     def frame_decision(self) -> tuple:
         """What the tracks depend on (node_params.TRACK_RESET_PARAMETERS): when it changes
         the tracks describe another decision and are dropped. up_axis compared as the prior

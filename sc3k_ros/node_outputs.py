@@ -14,7 +14,8 @@ from __future__ import annotations
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray, PoseStamped, PoseWithCovarianceStamped
-from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
+from rclpy.qos import (QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy,
+                       qos_profile_sensor_data)
 from sensor_msgs.msg import PointCloud2
 from visualization_msgs.msg import MarkerArray
 
@@ -26,6 +27,14 @@ from msg_tools.covariance import pose_covariance, withheld_covariance
 OUTPUT_QOS = QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=10,
                         reliability=QoSReliabilityPolicy.RELIABLE,
                         durability=QoSDurabilityPolicy.VOLATILE)
+
+
+def input_qos(reliability: str, depth: int) -> QoSProfile:
+    """cloud_in's QoS: sensor data's durability, keep last `depth`, best effort or reliable."""
+    return QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=depth,
+                      reliability=QoSReliabilityPolicy.BEST_EFFORT if reliability ==
+                      "best_effort" else QoSReliabilityPolicy.RELIABLE,
+                      durability=qos_profile_sensor_data.durability)
 
 
 class OutputPublishers:

@@ -206,3 +206,18 @@ def object_values(objects: list) -> dict:
             out[f"{prefix}_symmetry_axes"] = "; ".join(vector_text(a) for a in o.axes) \
                 or "none"
     return out
+
+
+def diagnostics_message(name: str, snap: Snapshot, window, thresholds, node_values: dict,
+                        tracking: dict):
+    """The /diagnostics DiagnosticArray (stamp left to the caller): the level and message of
+    node_diagnostics.assess and diagnostic_values' key/values."""
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+    from sc3k_ros.node_diagnostics import assess
+    level, message = assess(window, thresholds)
+    values = diagnostic_values(snap, window, node_values, tracking)
+    status = DiagnosticStatus(name=name, hardware_id="sc3k_ros", level=bytes([level]),
+                              message=message,
+                              values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
+    return DiagnosticArray(status=[status])

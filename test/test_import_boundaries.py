@@ -14,7 +14,7 @@ from conftest import ROOT
 LAYERS = {
     "core": {"sc3k_core." + m for m in (
         "augment", "bench", "bench_report", "canonical", "ceiling", "checkpoint", "cli",
-        "config", "data", "device", "estimator", "evaluate", "frame_grid", "geometry",
+        "config", "data", "device", "estimator", "eval_cli", "evaluate", "frame_grid", "geometry",
         "losses", "metrics", "model", "model_io", "network", "pipeline", "plots", "pose",
         "precision", "preprocess", "report", "settings", "stream_eval", "streams", "symmetry",
         "tracking", "trainer", "trust", "trust_fit")},

@@ -1,0 +1,322 @@
+"""sc3k-eval's steps: arguments, the estimator with the node's settings, the conditions, and
+the three jobs (the evaluation proper; --ceiling; --fit-trust). User mistakes raise
+InputError (one line, cli.run_cli)."""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import sys
+from pathlib import Path
+
+from .device import cpu_description
+from .preprocess import InputError
+
+DEFAULT_CEILING_CONDITIONS = ("so3_partial_n0.005", "table_partial_n0.005",
+                              "so3_whole_n0.01_p1024")
+
+
+def parser() -> argparse.ArgumentParser:
+    from .evaluate import CONFIDENCE_THRESHOLD
+    ap = argparse.ArgumentParser(prog="sc3k-eval", description="Evaluate a checkpoint. Every "
+                                 "condition runs the node's own pipeline (estimator defaults).")
+    ap.add_argument("--model", default=None, help="checkpoint (default: bundled model)")
+    ap.add_argument("--data", default="../shared/data/keypointnet", help="dataset root, folder "
+                    "of clouds or bag")
+    ap.add_argument("--source", default="keypointnet", choices=["keypointnet", "folder", "bag"])
+    ap.add_argument("--category", default="bathtub")
+    ap.add_argument("--split", default="test", help="train, val, test or all")
+    ap.add_argument("--topic", default="", help="bag topic")
+    ap.add_argument("--limit", type=int, default=0, help="evaluate the first N clouds only")
+    ap.add_argument("--rotations", type=int, default=4, help="views per object and condition")
+    ap.add_argument("--sweeps", default="",
+                    help="comma list: noise,decimation,partial,dense (or all)")
+    ap.add_argument("--conditions", default="", help="comma list instead of the standard "
+                    "canonical/upright/so3 rows: names <none|upright|so3|table>_<whole|partial>"
+                    "[_n<sigma>][_p<points>][_r<points>][_up] (e.g. table_partial_n0.005; _up: "
+                    "the estimator gets each view's true up, none/upright/table only) or "
+                    "'deployment' (what a robot's camera delivers: whole clean and noisy, "
+                    "partial table views with and without the up prior, partial views from "
+                    "any direction)")
+    ap.add_argument("--confidence-threshold", type=float, default=CONFIDENCE_THRESHOLD,
+                    help="a view whose frame confidence is below this counts as marked "
+                    "ambiguous (flips marked %%; default chosen on the val split)")
+    _condition_flags(ap)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--device", default="cpu")
+    _estimator_flags(ap)
+    _job_flags(ap)
+    ap.add_argument("--out", default="out/eval", help="folder for results.json and pictures")
+    ap.add_argument("--pictures", type=int, default=4, help="objects drawn in keypoints.png")
+    ap.add_argument("--quiet", action="store_true")
+    return ap
+
+
+def _condition_flags(ap) -> None:
+    cond = ap.add_argument_group("one condition by flags (added to --conditions)")
+    cond.add_argument("--protocol", choices=["none", "upright", "so3", "table"])
+    cond.add_argument("--partial", action="store_true", help="single view, hidden points removed")
+    cond.add_argument("--noise", type=float, default=0.0, help="Gaussian sigma, object radii")
+    cond.add_argument("--subset", type=int, default=0, help="random subset of this many points")
+    cond.add_argument("--resample", type=int, nargs="?", const=50_000, default=0,
+                      help="fresh resampling per view to this many points (default 50000)")
+    cond.add_argument("--up-prior", action="store_true", help="give the estimator each view's "
+                      "true up direction (protocols none, upright, table)")
+
+
+def _estimator_flags(ap) -> None:
+    from .settings import POSE_ROTATIONS, EstimatorSettings
+    est = ap.add_argument_group("the node's estimator settings")
+    est.add_argument("--num-points", type=int, default=0, help="points fed to the network per "
+                     "cloud (the node's num_points; 0: the model's own)")
+    est.add_argument("--precision", default="float32", help="float32 or bfloat16 (the node's "
+                     "precision parameter)")
+    est.add_argument("--decimation", default="random_fps", help="the node's decimation "
+                     "parameter: fps, random_fps, voxel_fps or random")
+    est.add_argument("--frame-rescore", type=int, default=EstimatorSettings.frame_rescore,
+                     help="best candidate frames re-rated over interleaved subsets of all the "
+                     "points (the node's frame_rescore; 0: off)")
+    est.add_argument("--pose-rotation", default=EstimatorSettings.pose_rotation,
+                     help=f"the node's pose_rotation: {', '.join(POSE_ROTATIONS)}")
+
+
+def _job_flags(ap) -> None:
+    job = ap.add_argument_group("other jobs and conditions")
+    job.add_argument("--ceiling", action="store_true", help="measure the frame hypothesis "
+                     "families' ceilings instead (sc3k_core.ceiling; default conditions: partial "
+                     "any viewpoint, partial table, noisy whole) and write ceiling.json")
+    job.add_argument("--streams", action="store_true", help="add the stream conditions "
+                     "(sc3k_core.stream_eval: re-oriented objects at 1, 5, 15 Hz, many objects "
+                     "with shuffled ids, turntables), tracked and untracked")
+    job.add_argument("--fit-trust", default="", metavar="OUT.safetensors",
+                     help="fit the trust gate (calibrated pose confidence and the "
+                     "min_pose_confidence meeting --max-risk on every condition; default "
+                     "conditions: deployment) on these views and write the checkpoint with it "
+                     "to OUT (use --split val)")
+    job.add_argument("--max-risk", type=float, default=1.0, help="--fit-trust: the most "
+                     "published poses more than 10 degrees off, modulo symmetry, in %%")
+
+
+def conditions_of(args) -> list | None:
+    """The conditions asked for (None: the standard rows); InputError on a bad name."""
+    from .evaluate import DEPLOYMENT, Condition, parse_condition
+    names = [n for n in args.conditions.split(",") if n]
+    names = [m for n in names for m in (DEPLOYMENT if n == "deployment" else (n,))]
+    try:
+        conds = [parse_condition(n) for n in names]
+        if args.protocol:
+            conds.append(Condition(args.protocol, args.partial, args.noise, args.subset,
+                                   args.resample, up_prior=args.up_prior))
+        elif args.up_prior:
+            raise ValueError("--up-prior belongs to the --protocol condition; name other "
+                             "conditions with an _up suffix")
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
+    if any(c.noise < 0 or c.subset < 0 or c.resample < 0 for c in conds):
+        raise InputError("--noise, --subset and --resample must be >= 0")
+    return conds or None
+
+
+def _checked_args(argv):
+    from .evaluate import SWEEPS
+    args = parser().parse_args(argv)
+    if args.rotations < 2:
+        raise InputError("--rotations must be >= 2 (matching and pose errors need pairs)")
+    if not 0.0 <= args.confidence_threshold <= 1.0:
+        raise InputError("--confidence-threshold must be in [0, 1]")
+    args.sweep_list = SWEEPS if args.sweeps == "all" else tuple(
+        s for s in args.sweeps.split(",") if s)
+    unknown = set(args.sweep_list) - set(SWEEPS)
+    if unknown:
+        raise InputError(f"unknown sweep(s): {', '.join(sorted(unknown))}")
+    args.condition_list = conditions_of(args)
+    return args
+
+
+def _estimator(args):
+    """The checkpoint's estimator with the node settings given on the command line."""
+    from .estimator import KeypointEstimator
+    from .settings import SettingsError
+    est = KeypointEstimator.from_checkpoint(args.model, device=args.device)
+    try:
+        est.configure(num_points=args.num_points, precision=args.precision,
+                      decimation=args.decimation, frame_rescore=args.frame_rescore,
+                      pose_rotation=args.pose_rotation)
+    except SettingsError as exc:
+        raise InputError(f"--num-points / --precision / --decimation / --frame-rescore / "
+                         f"--pose-rotation: {exc}") from None
+    if est.precision.fell_back:  # said once, before the run (and kept in results.json)
+        print(f"sc3k-eval: warning: {est.precision.message()}", file=sys.stderr)
+    return est
+
+
+def run_eval(argv) -> int:
+    from .data import load_records
+    from .evaluate import prepare_objects
+    args = _checked_args(argv)
+    est = _estimator(args)
+    records = load_records(args.source, args.data, args.split, args.category, args.topic,
+                           args.limit)
+    up_axis = int(est.meta.get("config", {}).get("augment", {}).get("up_axis", 1))
+    objects = prepare_objects(records, args.seed)
+    if args.fit_trust:
+        return fit_trust_job(args, est, objects, up_axis)
+    if args.ceiling:
+        return ceiling_job(args, est, objects, up_axis)
+    return evaluation_job(args, est, records, objects, up_axis)
+
+
+def evaluation_job(args, est, records, objects, up_axis: int) -> int:
+    from .evaluate import evaluate, warn_degenerate
+    try:
+        results = evaluate(est, objects, args.rotations, args.sweep_list, args.seed, up_axis,
+                           progress=not args.quiet, conditions=args.condition_list,
+                           confidence_threshold=args.confidence_threshold)
+    except ValueError as exc:  # a condition listed twice
+        raise InputError(str(exc)) from None
+    warnings = warn_degenerate(results)
+    streams = None
+    if args.streams:
+        from .stream_eval import stream_conditions
+        streams = stream_conditions(est, objects, args.seed, progress=lambda name: None if
+                                    args.quiet else print(f"stream condition {name}",
+                                                          file=sys.stderr))
+    report = _report(args, est, records, objects, up_axis, results, warnings, streams)
+    _write(args, est, records, report, up_axis)
+    return 0
+
+
+def _report(args, est, records, objects, up_axis, results, warnings, streams) -> dict:
+    from .evaluate import symmetry_census
+    meta_keys = ("config", "epoch", "data", "reference", "commands", "run_train_seconds")
+    report = {"model": str(est.model_path), "model_sha256": sha256(est.model_path),
+              "model_meta": {k: est.meta.get(k) for k in meta_keys},
+              "dataset": {"source": args.source, "root": args.data, "category": args.category,
+                          "split": args.split, "objects": len(records)},
+              "rotations_per_object": args.rotations, "seed": args.seed,
+              "estimator": dataclasses.asdict(est.settings),
+              "precision": est.precision._asdict(), "machine": cpu_description(),
+              "up_axis": up_axis, "confidence_threshold": args.confidence_threshold,
+              "symmetries": symmetry_census(objects), "degenerate": bool(warnings),
+              "warnings": warnings, "results": results}
+    if streams is not None:
+        report["streams"] = streams
+    return report
+
+
+def _write(args, est, records, report: dict, up_axis: int) -> None:
+    from .evaluate import markdown_table, streams_table
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps(report, indent=2))
+    table = markdown_table(report["results"])
+    if "streams" in report:
+        table += "\n\n" + streams_table(report["streams"])
+    if est.precision.fell_back:
+        table = f"Precision: {est.precision.message()}.\n\n{table}"
+    (out / "results.md").write_text(table + "\n")
+    print(table)
+    _plots(est, records[:args.pictures], report["results"], args.sweep_list, out, up_axis)
+    print(f"wrote {out / 'results.json'}, {out / 'results.md'} and pictures in {out}")
+
+
+def ceiling_job(args, est, objects, up_axis: int) -> int:
+    """--ceiling: the frame families' oracle (sc3k_core.ceiling) -> OUT/ceiling.json + .md."""
+    from .ceiling import ceiling_table, family_ceilings
+    from .evaluate import parse_condition
+    conds = args.condition_list or [parse_condition(n) for n in DEFAULT_CEILING_CONDITIONS]
+    ceilings = family_ceilings(est.model.canonicalizer.template, objects, conds,
+                               args.rotations, args.seed, up_axis=up_axis)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    report = {"model": str(est.model_path), "model_sha256": sha256(est.model_path),
+              "dataset": {"category": args.category, "split": args.split,
+                          "objects": len(objects)}, "rotations_per_object": args.rotations,
+              "seed": args.seed, "machine": cpu_description(), "ceilings": ceilings}
+    (out / "ceiling.json").write_text(json.dumps(report, indent=2))
+    table = ceiling_table(ceilings)
+    (out / "ceiling.md").write_text(table + "\n")
+    print(table)
+    return 0
+
+
+def fit_trust_job(args, est, objects, up_axis: int) -> int:
+    """--fit-trust: the calibration and threshold (trust_fit), written into a copy of the
+    checkpoint (its weights unchanged) and printed per condition."""
+    from .config import Config
+    from .evaluate import DEPLOYMENT, parse_condition
+    from .model_io import load_model, save_model
+    from .trust_fit import collect, fit
+    conds = args.condition_list or [parse_condition(n) for n in DEPLOYMENT]
+    samples = collect(est, objects, conds, args.rotations, args.seed, up_axis)
+    how = (f"{args.split} split of {args.category}, {len(objects)} objects x {args.rotations} "
+           f"views, conditions {', '.join(c.name for c in conds)}, seed {args.seed}")
+    result = fit(samples, args.max_risk, how)
+    loaded = load_model(est.model_path)
+    meta = {k: v for k, v in loaded.meta.items() if k not in ("format", "format_version",
+                                                              "tensor_sha256")}
+    meta["trust"] = dict(result.model.to_meta(), min_pose_confidence=result.min_pose_confidence,
+                         max_risk_pct=args.max_risk)
+    save_model(args.fit_trust, loaded.model, Config.from_dict(meta["config"]), loaded.reference,
+               meta)
+    print(f"min_pose_confidence {result.min_pose_confidence:g} (at most {args.max_risk:g} % "
+          "of the published poses more than 10 deg off on every condition)")
+    for cond, rows in result.table.items():
+        cells = "; ".join(f"threshold {t}: published {r['coverage']:.1f} %, risk "
+                          f"{r['risk']:.2f} %" for t, r in rows.items())
+        print(f"  {cond}: {cells}")
+    print(f"wrote {args.fit_trust}")
+    return 0
+
+
+def sha256(path) -> str:
+    """The checkpoint file's SHA-256: every committed figure names the model bytes it came
+    from."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def _plots(est, records, results: dict, sweeps: tuple, out: Path, up_axis: int) -> None:
+    from .evaluate import DECIMATION_LEVELS, NOISE_LEVELS
+    from .plots import plot_condition_bars, plot_curves, plot_keypoints
+    _pictures(est, records, out, plot_keypoints, up_axis)
+    if "noise" in sweeps:
+        plot_curves(list(NOISE_LEVELS), _series(results, "so3_noise_", NOISE_LEVELS, "{:g}"),
+                    "noise sigma", out / "robustness_noise.png", "so3 rotations + Gaussian noise")
+    if "decimation" in sweeps:
+        plot_curves(list(DECIMATION_LEVELS), _series(results, "so3_points_", DECIMATION_LEVELS,
+                                                     "{}"), "points", out / "robustness_points.png",
+                    "so3 rotations + FPS decimation", logx=True)
+    paired = {name: r for name, r in results.items() if "flip_rate" in r}
+    if paired:
+        plot_condition_bars(paired, [("within_10", "<=10 deg"), ("within_10_sym", "<=10 deg sym"),
+                                     ("flip_rate", "flip"), ("flip_rate_sym", "flip sym")],
+                            out / "pose_conditions.png", "pose error per condition (% of pairs)")
+
+
+def _series(results: dict, prefix: str, levels, fmt: str) -> dict:
+    keys = [("inclusivity_0.1", "Inc@0.1"), ("coverage", "Cov"), ("das_das", "DAS"),
+            ("me_mean", "ME"), ("pose_err_median_deg", "pose median (deg)"),
+            ("flip_rate", "flip %"), ("within_10", "<=10 deg %"),
+            ("within_10_sym", "<=10 deg % sym")]
+    out = {}
+    for key, label in keys:
+        ys = [results.get(prefix + fmt.format(v), {}).get(key) for v in levels]
+        if all(y is not None for y in ys):
+            out[label] = ys
+    return out
+
+
+def _pictures(est, records, out: Path, plot_keypoints, up_axis: int = 1) -> None:
+    import numpy as np
+    from .preprocess import normalization_of
+    clouds, kps, titles = [], [], []
+    for rec in records:
+        norm = normalization_of(rec.points)
+        result = est(rec.points)
+        clouds.append(norm.apply(rec.points))
+        kps.append(norm.apply(result.keypoints))
+        titles.append(rec.name[:12])
+    if clouds:
+        plot_keypoints(clouds, [np.asarray(k) for k in kps], titles, out / "keypoints.png",
+                       up_axis)
