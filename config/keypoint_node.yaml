@@ -8,6 +8,8 @@
     decimation: random_fps    # random_fps | fps | voxel_fps | random
     precision: float32        # float32 | bfloat16 (faster on CPUs with AMX / AVX-512 BF16:
                               # many objects per message; not exactly rotation-equivariant)
+    frame_rescore: 4          # best candidate frames re-rated over every point; 0: off
+    pose_rotation: frame      # frame (the model's canonical frame) | keypoints (SC3K Procrustes)
     min_points: 32            # fewer finite points: cloud rejected / instance skipped
     max_points: 2000000
     instance_field: ""        # e.g. label: many objects per message; "": one object
@@ -28,7 +30,8 @@
     tracking_smoothing: 0.5         # weight of the previous keypoints (damps jitter, lags a
                                     # moving object by w / (1 - w) frames); 0: off
     report_symmetries: true   # near-symmetry axes: pose_with_covariance + /diagnostics
-    max_pose_residual: 0.0    # 0: publish every pose
+    min_pose_confidence: 0.0  # trust gate on the calibrated pose confidence; 0: every pose
+    max_pose_residual: 0.0    # trust gate on the keypoint alignment residual; 0: off
     warn_throttle_sec: 5.0
     diagnostics_period: 1.0
     diag_stale_input_sec: 5.0       # WARN: no input for this long (0: off)

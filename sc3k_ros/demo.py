@@ -48,25 +48,31 @@ def _axes_of(text: str) -> np.ndarray:
 
 
 def ask(live, pts: np.ndarray, frame: str, timeout: float) -> dict:
-    """One cloud to the node -> keypoints (K, 3), pose rotation R (3, 3), round trip ms, and
-    the frame confidence and symmetry axes (M, 3) the node's /diagnostics report for that very
-    message (matched by frame_id and stamp). Re-sent every 0.5 s: the demo uses the node's
-    default best-effort input."""
+    """One cloud to the node -> keypoints (K, 3), the pose rotation R (3, 3) (from
+    pose_with_covariance, which carries a withheld pose too), whether `pose` published it,
+    round trip ms, and the frame confidence, pose confidence, withheld reason and symmetry
+    axes (M, 3) the node's /diagnostics report for that very message (matched by frame_id
+    and stamp). Re-sent every 0.5 s: the demo uses the node's default best-effort input."""
     from msg_tools.builders import xyz_to_cloud
     from msg_tools.cloud_decode import cloud_to_xyz
     from sc3k_ros.harness import pose_matrix
     c = live.client
     msg = xyz_to_cloud(pts.astype(np.float32), c.header(frame))
-    answer = c.exchange(msg, ("keypoints", "pose"), timeout, resend_every=0.5)
+    answer = c.exchange(msg, ("keypoints", "pose_with_covariance"), timeout, resend_every=0.5)
     if answer is None:
         raise RuntimeError(f"no answer from keypoint_node for {frame}")
-    c.forget(frame)
     stamp = f"{msg.header.stamp.sec}.{msg.header.stamp.nanosec:09d}"
     diag = c.diagnostics_when(lambda d: d.get("last_frame_id") == frame
                               and d.get("last_stamp") == stamp, timeout)
+    published = c.wait_for(lambda: frame in c.poses, 0.5) if diag.get("last_withheld") == \
+        "none" else False
+    c.forget(frame)
     return {"keypoints": cloud_to_xyz(answer.messages["keypoints"]).xyz,
-            "R": pose_matrix(answer.messages["pose"])[0], "ms": 1e3 * answer.latency_s,
+            "R": pose_matrix(answer.messages["pose_with_covariance"].pose)[0],
+            "published": published, "ms": 1e3 * answer.latency_s,
             "confidence": float(diag.get("last_confidence", "nan")),
+            "pose_confidence": float(diag.get("last_pose_confidence", "nan")),
+            "withheld": diag.get("last_withheld", "?"),
             "axes": _axes_of(diag.get("last_symmetry_axes", ""))}
 
 
@@ -85,34 +91,39 @@ def pose_errors(R_got: np.ndarray, R_expected: np.ndarray, axes: np.ndarray) -> 
     return strict, best, axis
 
 
-def _views(rec, args, rng) -> tuple[np.ndarray, dict]:
-    """The sample moved (rotated, translated, noisy, decimated), whole and as one camera's
-    partial view of it (hidden point removal from a random direction, 2.5 radii away).
-    -> (applied rotation, {view name: points})."""
-    from sc3k_core.augment import hidden_point_removal
+def _views(rec, args, rng) -> dict:
+    """The sample as a depth camera sees it: whole (rotated at random), a partial view of it
+    standing on a table (the object upright, the camera 15-75 degrees above the horizon) and a
+    partial view from any direction (hidden point removal), each translated, noisy and
+    decimated. -> {view name: (points, the rotation applied to the canonical cloud)}."""
+    from sc3k_core.augment import any_view, table_view
     from sc3k_core.geometry import random_rotations
-    from sc3k_core.preprocess import decimate
-    R = random_rotations(1, "so3", rng)[0]
-    t = rng.uniform(-1.0, 1.0, 3)
-    moved = decimate(rec.points, min(args.points, len(rec.points)), "random", rng)
-    moved = moved @ R.T + t + rng.normal(0, args.noise, moved.shape)
-    direction = rng.normal(size=3)
-    radius = np.linalg.norm(moved - moved.mean(0), axis=1).max()
-    camera = moved.mean(0) + 2.5 * radius * direction / np.linalg.norm(direction)
-    return R, {"whole": moved, "partial": moved[hidden_point_removal(moved, camera)]}
+    from sc3k_core.preprocess import decimate, normalization_of
+    norm = normalization_of(rec.points)
+    unit = norm.apply(rec.points)
+    R_any = random_rotations(2, "so3", rng)
+    table, R_table = table_view(unit, rng, 1, partial=True)
+    views = {"whole": (any_view(unit, R_any[0], rng, False), R_any[0]),
+             "partial, table": (table, R_table),
+             "partial, any viewpoint": (any_view(unit, R_any[1], rng, True), R_any[1])}
+    out = {}
+    for name, (pts, R) in views.items():
+        pts = decimate(pts, min(args.points, len(pts)), "random", rng) * norm.scale
+        t = rng.uniform(-1.0, 1.0, 3)
+        out[name] = (pts + t + rng.normal(0, args.noise * norm.scale, pts.shape), R)
+    return out
 
 
 def play(live, records, args) -> list[dict]:
-    """Each sample's untouched canonical cloud gives the baseline pose; each moved view's
-    pose must differ from it by the applied rotation. -> one row per (sample, view)."""
+    """Each sample's untouched canonical cloud gives the baseline pose; each view's pose must
+    differ from it by the rotation applied. -> one row per (sample, view)."""
     from sc3k_core.preprocess import normalization_of
     rng = np.random.default_rng(args.seed)
     rows = []
     for i, rec in enumerate(records):
         R_canon = ask(live, rec.points, f"sample{i}_canonical", args.timeout)["R"]
-        R, views = _views(rec, args, rng)
-        for view, pts in views.items():
-            got = ask(live, pts, f"sample{i}_{view}", args.timeout)
+        for k, (view, (pts, R)) in enumerate(_views(rec, args, rng).items()):
+            got = ask(live, pts, f"sample{i}_view{k}", args.timeout)
             strict, modulo, axis = pose_errors(got["R"], R @ R_canon, got["axes"])
             norm = normalization_of(pts)
             rows.append(dict(got, name=rec.name, view=view, points=len(pts), strict=strict,
@@ -127,9 +138,12 @@ def _print_row(r: dict, noise: float) -> None:
     flip = (f"; {r['modulo']:.1f} deg modulo the 180-degree turn about symmetry axis "
             f"({' '.join(f'{v:.2f}' for v in r['axis'])}): a symmetric flip, same shape"
             if r["axis"] is not None and r["strict"] > 90 else "")
-    print(f"\n{r['name']} ({r['view']}): {r['points']} points, rotated + translated + noise "
-          f"{noise}; pose error vs applied rotation {r['strict']:.1f} deg{flip}; frame "
-          f"confidence {r['confidence']:.2f}; symmetry axes {axes}; round trip {r['ms']:.0f} ms")
+    fate = "PUBLISHED on pose" if r["published"] else \
+        f"WITHHELD ({r['withheld']}: on pose_with_covariance only, covariance inflated)"
+    print(f"\n{r['name']} ({r['view']}): {r['points']} points, noise {noise} radii; {fate}, "
+          f"pose confidence {r['pose_confidence']:.2f}; pose error vs applied rotation "
+          f"{r['strict']:.1f} deg{flip}; frame confidence {r['confidence']:.2f}; symmetry axes "
+          f"{axes}; round trip {r['ms']:.0f} ms")
     print("  keypoints (id: x y z, sensor frame):")
     for k, p in enumerate(r["keypoints"]):
         print(f"    {k}: {p[0]: .4f} {p[1]: .4f} {p[2]: .4f}")
@@ -138,45 +152,63 @@ def _print_row(r: dict, noise: float) -> None:
 def turntable(live, rec, frames: int) -> dict:
     """A real object turning 1 degree per frame in front of a fixed camera, partial views at
     15 Hz, once with tracking off and once on (one frame_id each: a track is a camera's
-    stream). -> {mode: stream metrics (flips after lock-in, jump p95, ...), answered}."""
+    stream). -> {mode: stream metrics of the published poses (flips after lock-in, jump
+    p95, ...), of every estimate (withheld ones included), answered, published}."""
     from sc3k_core.streams import stream_pose_errors, turntable_views
     from sc3k_ros.harness import StampedInbox, pose_matrix, set_parameters, stream_stamped
     c = live.client
     views = turntable_views(rec.points, frames, True, np.random.default_rng(1))
-    inbox = StampedInbox(c, ("pose",))
+    inbox = StampedInbox(c, ("pose", "pose_with_covariance"))
     out = {}
     for mode in ("off", "on"):
         if not all(r.successful for r in set_parameters(c, NODE, {"tracking": mode == "on"})):
             raise RuntimeError("keypoint_node refused the tracking parameter")
         headers = stream_stamped(c, [v for v, _ in views], f"turntable_{mode}", 15.0, inbox,
-                                 lockstep=True, drain_timeout=2.0)
-        done = [k for k, h in enumerate(headers) if inbox.get("pose", h) is not None]
-        rotations = [pose_matrix(inbox.get("pose", headers[k]))[0] for k in done]
-        out[mode] = dict(stream_pose_errors(rotations, [views[k][1] for k in done], done,
-                                            LOCK_IN), answered=len(done), sent=len(headers))
+                                 need=("pose_with_covariance",), lockstep=True,
+                                 drain_timeout=2.0)
+        c.spin(0.3)  # a published pose may arrive just after its covariance
+        done = [k for k, h in enumerate(headers)
+                if inbox.get("pose_with_covariance", h) is not None]
+        pub = [k for k in done if inbox.get("pose", headers[k]) is not None]
+
+        def metrics(frames_, topic):
+            rotations = [pose_matrix(_pose_of(inbox.get(topic, headers[k])))[0]
+                         for k in frames_]
+            return stream_pose_errors(rotations, [views[k][1] for k in frames_], frames_,
+                                      LOCK_IN)
+        out[mode] = dict(metrics(pub, "pose"), every=metrics(done, "pose_with_covariance"),
+                         answered=len(done), published=len(pub), sent=len(headers))
     return out
 
 
+def _pose_of(msg):
+    """The PoseStamped-like part of a PoseStamped or PoseWithCovarianceStamped."""
+    return msg.pose if hasattr(msg.pose, "covariance") else msg
+
+
 def _print_summary(rows: list, stream: dict | None, rec_name: str, picture: Path) -> None:
-    print("\n| sample | view | points | pose error (deg) | modulo symmetry (deg) | confidence "
-          "| symmetry axes | round trip (ms) |\n|---|---|---|---|---|---|---|---|")
+    print("\n| sample | view | points | published | pose confidence | pose error (deg) | "
+          "modulo symmetry (deg) | round trip (ms) |\n|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['name']} | {r['view']} | {r['points']} | {r['strict']:.1f} | "
-              f"{r['modulo']:.1f} | {r['confidence']:.2f} | {len(r['axes'])} | {r['ms']:.0f} |")
-    for view in ("whole", "partial"):
-        strict = [r["strict"] for r in rows if r["view"] == view]
-        modulo = [r["modulo"] for r in rows if r["view"] == view]
-        print(f"{view}: median pose error {np.median(strict):.1f} deg strict, "
-              f"{np.median(modulo):.1f} deg modulo symmetry")
+        print(f"| {r['name']} | {r['view']} | {r['points']} | "
+              f"{'yes' if r['published'] else 'withheld'} | {r['pose_confidence']:.2f} | "
+              f"{r['strict']:.1f} | {r['modulo']:.1f} | {r['ms']:.0f} |")
+    for view in sorted({r["view"] for r in rows}):
+        of = [r for r in rows if r["view"] == view]
+        pub = [r["modulo"] for r in of if r["published"]]
+        print(f"{view}: {len(pub)} of {len(of)} published; modulo symmetry, median "
+              f"{np.median([r['modulo'] for r in of]):.1f} deg over all, worst published "
+              f"{max(pub) if pub else float('nan'):.1f} deg")
     if stream:
         print(f"\nturntable, {rec_name}: {stream['on']['sent']} partial views at 15 Hz, 1 "
               f"degree per frame; judged from frame {LOCK_IN} on")
         for mode in ("off", "on"):
-            s = stream[mode]
-            print(f"  tracking {mode:3}: answered {s['answered']}/{s['sent']}, front/back flips "
-                  f"{s.get('flips', 'n/a')}, frame-to-frame jump p95 "
-                  f"{s.get('jump_p95_deg', float('nan')):.1f} deg, median error "
-                  f"{s.get('median_error_deg', float('nan')):.1f} deg")
+            s, e = stream[mode], stream[mode]["every"]
+            print(f"  tracking {mode:3}: answered {s['answered']}/{s['sent']}, published "
+                  f"{s['published']}; published poses: front/back flips "
+                  f"{s.get('flips', 'n/a')}, jump p95 {s.get('jump_p95_deg', float('nan')):.1f}"
+                  f" deg, median error {s.get('median_error_deg', float('nan')):.1f} deg; "
+                  f"every estimate: flips {e.get('flips', 'n/a')}")
     print(f"\npicture: {picture}")
 
 
@@ -207,7 +239,8 @@ def main(argv=None) -> int:
     finally:
         shutdown_ros()
     out = plot_keypoints([r["cloud"] for r in rows], [r["kp_norm"] for r in rows],
-                         [f"{r['name']} {r['view']} ({r['strict']:.1f} deg)" for r in rows],
+                         [f"{r['name'][:8]} {r['view']} ({r['strict']:.1f} deg"
+                          f"{'' if r['published'] else ', withheld'})" for r in rows],
                          Path(args.out) / "demo.png", up_axis=-1)
     _print_summary(rows, stream, records[0].name, out)
     return 0

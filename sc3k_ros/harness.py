@@ -216,7 +216,9 @@ class Client:
         self.keypoints: dict = {}
         self.poses: dict = {}          # PoseStamped on `pose`
         self.pose_arrays: dict = {}    # PoseArray on `poses`
-        self.inbox = {"keypoints": self.keypoints, "pose": self.poses, "poses": self.pose_arrays}
+        self.covariances: dict = {}    # PoseWithCovarianceStamped on `pose_with_covariance`
+        self.inbox = {"keypoints": self.keypoints, "pose": self.poses, "poses": self.pose_arrays,
+                      "pose_with_covariance": self.covariances}
         # topic -> frame_id -> perf_counter at arrival
         self.arrivals: dict[str, dict[str, float]] = {t: {} for t in self.inbox}
         # /diagnostics is one topic for every node: only those with this node's status are
@@ -227,7 +229,7 @@ class Client:
         self.process: NodeProcess | None = None  # watched while waiting, see watch()
         self._frames = count()
         types = output_types()
-        for topic in ("keypoints", "pose", "poses"):
+        for topic in self.inbox:
             self.node.create_subscription(types[topic], topic, collector(
                 lambda header: header.frame_id, self.inbox[topic], self.arrivals[topic]), 100)
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 50)
@@ -440,7 +442,6 @@ def pose_matrix(pose_msg) -> tuple[np.ndarray, np.ndarray]:
     pose = getattr(pose_msg, "pose", pose_msg)
     o, p = pose.orientation, pose.position
     return quaternion_to_matrix([o.w, o.x, o.y, o.z]), np.array([p.x, p.y, p.z])
-
 
 
 # --- streams that keep one frame_id (tracking), services, parameters ---------------------------

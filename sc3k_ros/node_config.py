@@ -55,7 +55,8 @@ class NodeConfig:
         settings = EstimatorSettings(
             num_points=int(v["num_points"]), decimation=v["decimation"],
             precision=v["precision"], min_points=int(v["min_points"]),
-            frame_rescore=int(v["frame_rescore"]), up=up_from_parameter(v["up_axis"]))
+            frame_rescore=int(v["frame_rescore"]), up=up_from_parameter(v["up_axis"]),
+            pose_rotation=str(v["pose_rotation"]))
         tracking = TrackingConfig(TrackerSettings(
             rate_deg_s=float(v["tracking_rate_deg_s"]), noise_deg=float(v["tracking_noise_deg"]),
             max_gap_s=float(v["tracking_max_gap_sec"]),

@@ -67,6 +67,9 @@ PARAMETERS = {
                       "interleaved subsets of all the network's input points (fewer flips on "
                       "noisy, partial and resampled clouds; a few ms per object); 0 = off",
                       _limit("frame_rescore"), False),
+    "pose_rotation": ("frame", "where the pose's rotation comes from: 'frame', the model's "
+                      "canonical frame (scale and translation from the keypoints), or "
+                      "'keypoints', SC3K's Procrustes of the reference keypoints", {}, False),
     "min_points": (32, "clouds (instances) with fewer finite points are rejected (skipped)",
                    _limit("min_points"), False),
     "max_points": (2_000_000, "clouds with more points (width*height) are rejected before "

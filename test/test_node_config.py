@@ -1,0 +1,54 @@
+"""keypoint_node's configuration without a node: one table of limits for the parameter
+descriptors and the estimator, a frozen config checked once per change, and the shipped
+params file in step with the parameter table."""
+import pytest
+import yaml
+
+from conftest import ROOT
+from sc3k_core.settings import LIMITS, EstimatorSettings, SettingsError
+from sc3k_ros.node_config import NodeConfig
+from sc3k_ros.node_params import PARAMETERS, ParameterValueError, validate_parameter
+
+
+def _defaults() -> dict:
+    return {name: spec[0] for name, spec in PARAMETERS.items()}
+
+
+def test_descriptor_ranges_are_the_estimators_limits():
+    """num_points, frame_rescore, min_points: the descriptor's integer range is exactly the
+    estimator's limit (0 included where it means something), and a value the descriptor lets
+    through but the limit refuses gets the estimator's reason."""
+    for name, limit in LIMITS.items():
+        rng = PARAMETERS[name][2]["integer_range"][0]
+        assert (rng.from_value, rng.to_value) == limit.descriptor_range, name
+    validate_parameter("num_points", 5)  # inside the descriptor's 0..65536
+    with pytest.raises(SettingsError, match=r"num_points must be 0 \(model default\) or in "
+                       r"\[16, 65536\]"):
+        NodeConfig.from_parameters({**_defaults(), "num_points": 5})
+    with pytest.raises(SettingsError, match="num_points"):
+        EstimatorSettings(num_points=5)
+
+
+def test_a_config_is_frozen_and_a_change_is_a_new_checked_config():
+    config = NodeConfig.from_parameters(_defaults())
+    with pytest.raises(AttributeError):
+        config.instance_field = "label"
+    with pytest.raises(TypeError):
+        config.values["num_points"] = 1024  # read-only mapping
+    changed = config.changed({"num_points": 1024, "tracking": False, "not_ours": 3})
+    assert changed.estimator.num_points == 1024 and changed.tracking is None
+    assert config.estimator.num_points == 0 and config.tracking is not None  # untouched
+    assert changed.frame_decision() != config.frame_decision()  # tracking is part of it
+    with pytest.raises(ParameterValueError, match="input_reliability"):
+        config.changed({"input_reliability": "sometimes"})
+    with pytest.raises(SettingsError, match="pose_rotation"):
+        config.changed({"pose_rotation": "guess"})
+
+
+def test_the_shipped_params_file_lists_every_parameter_with_its_default():
+    shipped = yaml.safe_load((ROOT / "config" / "keypoint_node.yaml").read_text())
+    values = shipped["/**"]["ros__parameters"]
+    assert set(values) == set(PARAMETERS)
+    for name, value in values.items():
+        default = PARAMETERS[name][0]
+        assert value == default or (value == [] and default == []), (name, value, default)
