@@ -8,7 +8,7 @@
     decimation: random_fps    # random_fps | fps | voxel_fps | random
     precision: float32        # float32 | bfloat16 (faster on CPUs with AMX / AVX-512 BF16:
                               # many objects per message; not exactly rotation-equivariant)
-    frame_rescore: 4          # best candidate frames re-rated over every point; 0: off
+    frame_rescore: 0          # candidate frames re-rated over every point; 0: off
     pose_rotation: frame      # frame (the model's canonical frame) | keypoints (SC3K Procrustes)
     min_points: 32            # fewer finite points: cloud rejected / instance skipped
     max_points: 2000000

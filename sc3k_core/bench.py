@@ -163,13 +163,16 @@ def bench_decimation(sizes=(10_000, 50_000, 200_000), target: int = 2048, repeat
 
 
 def bench_model_stages(model, n: int = 2048, repeats: int = 20) -> dict:
-    """Where the model's forward time goes at batch 1 (eval, inference mode): the principal
-    frames and 24 candidates, the frame scorer (24 x score points), the re-rating of the best
-    candidates over all n points (the estimator's default frame_rescore), the ICP refinement,
-    the keypoint network, and the whole forward for reference (with the default
-    frame_rescore)."""
+    """Where the model's forward time goes at batch 1 (eval, inference mode), p50 ms per stage:
+    the whole forward with the estimator's default settings (for reference), then the frame
+    family's stages: grid_learned the frame proposal (one PointNet pass over the 1,200 cells)
+    and the verifier over the 4 turns of its frame; pca_learned the principal frames' 24
+    candidates and the frame scorer over them; for both the re-rating of frame_rescore 4
+    (its cost when turned on), the ICP refinement (when the checkpoint runs it) and the
+    keypoint network."""
     from .canonical import (LearnedCanonicalizer, candidate_clouds, candidate_frames,
                             icp_refine, rescored_logits)
+    from .frame_grid import _TURNS, GridCanonicalizer
     from .model import InferenceOptions
     from .settings import EstimatorSettings
     canon = model.canonicalizer
@@ -177,25 +180,30 @@ def bench_model_stages(model, n: int = 2048, repeats: int = 20) -> dict:
     x = torch.randn(1, n, 3, device=dev)
     x = x / x.norm(dim=2).amax()
     cfg = model.cfg
+    m = 2 * cfg.score_points
     out = {}
-    top = EstimatorSettings.frame_rescore
     with torch.inference_mode():
-        out["whole_forward"] = timed(lambda: model(x, options=InferenceOptions(None, top)),
-                                     repeats, device=dev)
-        if model.canonicalizes:
+        default = InferenceOptions(None, EstimatorSettings.frame_rescore)
+        out["whole_forward"] = timed(lambda: model(x, options=default), repeats, device=dev)
+        cands = None
+        if isinstance(canon, GridCanonicalizer):
+            out["frame_proposal"] = timed(lambda: canon.propose(x), repeats, device=dev)
+            prop = canon.propose(x)
+            F = canon.cell_frames(prop, canon._best_cells(prop, None))
+            cands = F[:, None] @ _TURNS.to(x)[None]
+        elif isinstance(canon, LearnedCanonicalizer):
             cands = candidate_frames(x)
             out["candidate_frames"] = timed(lambda: candidate_frames(x), repeats, device=dev)
-            if isinstance(canon, LearnedCanonicalizer):
-                moved = candidate_clouds(x, cands, 2 * cfg.score_points)
-                out["frame_scorer"] = timed(lambda: canon.frame_head(moved), repeats,
-                                            device=dev)
-                logits = canon.frame_head(moved)
-                out["frame_rescore"] = timed(lambda: rescored_logits(
-                    canon.frame_head, x, cands, logits, top, 2 * cfg.score_points), repeats,
-                    device=dev)
-            out["icp_refine"] = timed(lambda: icp_refine(x, cands[:, 0], canon.template,
-                                                         2 * cfg.score_points, cfg.icp_iters),
-                                      repeats, device=dev)
+        if cands is not None:
+            moved = candidate_clouds(x, cands, m)
+            out["frame_verifier"] = timed(lambda: canon.frame_head(moved), repeats, device=dev)
+            logits = canon.frame_head(moved)
+            out["frame_rescore_4"] = timed(lambda: rescored_logits(
+                canon.frame_head, x, cands, logits, 4, m), repeats, device=dev)
+        if model.canonicalizes and cfg.icp_iters:
+            start = cands[:, 0] if cands is not None else torch.eye(3, device=dev)[None]
+            out["icp_refine"] = timed(lambda: icp_refine(x, start, canon.template, m,
+                                                         cfg.icp_iters), repeats, device=dev)
         out["keypoint_network"] = timed(lambda: model.network(x), repeats, device=dev)
     return {k: v["p50_ms"] for k, v in out.items()}
 

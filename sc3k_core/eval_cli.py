@@ -79,6 +79,9 @@ def _estimator_flags(ap) -> None:
                      "points (the node's frame_rescore; 0: off)")
     est.add_argument("--pose-rotation", default=EstimatorSettings.pose_rotation,
                      help=f"the node's pose_rotation: {', '.join(POSE_ROTATIONS)}")
+    est.add_argument("--icp-iters", type=int, default=-1, help="ICP refinement steps of the "
+                     "canonical frame (a checkpoint's inference choice, kept in the "
+                     "checkpoint --fit-trust writes; -1: the checkpoint's own)")
 
 
 def _job_flags(ap) -> None:
@@ -146,6 +149,10 @@ def _estimator(args):
     except SettingsError as exc:
         raise InputError(f"--num-points / --precision / --decimation / --frame-rescore / "
                          f"--pose-rotation: {exc}") from None
+    if args.icp_iters >= 0:  # the model config's field, read on every forward
+        if args.icp_iters > 50:
+            raise InputError("--icp-iters must be in [0, 50]")
+        est.model.cfg.icp_iters = args.icp_iters
     if est.precision.fell_back:  # said once, before the run (and kept in results.json)
         print(f"sc3k-eval: warning: {est.precision.message()}", file=sys.stderr)
     return est
@@ -195,7 +202,8 @@ def _report(args, est, records, objects, up_axis, results, warnings, streams) ->
               "dataset": {"source": args.source, "root": args.data, "category": args.category,
                           "split": args.split, "objects": len(records)},
               "rotations_per_object": args.rotations, "seed": args.seed,
-              "estimator": dataclasses.asdict(est.settings),
+              "estimator": dict(dataclasses.asdict(est.settings),
+                                icp_iters=est.model.cfg.icp_iters),
               "precision": est.precision._asdict(), "machine": cpu_description(),
               "up_axis": up_axis, "confidence_threshold": args.confidence_threshold,
               "symmetries": symmetry_census(objects), "degenerate": bool(warnings),
@@ -256,6 +264,7 @@ def fit_trust_job(args, est, objects, up_axis: int) -> int:
     loaded = load_model(est.model_path)
     meta = {k: v for k, v in loaded.meta.items() if k not in ("format", "format_version",
                                                               "tensor_sha256")}
+    meta["config"]["model"]["icp_iters"] = est.model.cfg.icp_iters  # as fitted
     meta["trust"] = dict(result.model.to_meta(), min_pose_confidence=result.min_pose_confidence,
                          max_risk_pct=args.max_risk)
     save_model(args.fit_trust, loaded.model, Config.from_dict(meta["config"]), loaded.reference,

@@ -133,12 +133,12 @@ def bench_targets(data: dict, path: str) -> str:
 
 BLOCKS = {
     "deployment": ("results_deployment/results.json", deployment),
-    "deployment-12": ("results_deployment_12/results.json", deployment),
+    "deployment-pca-learned": ("results_deployment_pca_learned/results.json", deployment),
     "deployment-seed1": ("results_deployment_seed1/results.json", deployment),
     "trust": ("results_deployment/results.json", trust),
     "trust-val": ("results_trust_val/results.json", trust),
     "ceiling": ("results_ceiling/ceiling.json", ceiling),
-    "streams": ("results_streams/results.json", streams),
+    "streams": ("results_deployment/results.json", streams),
     "sweeps": ("results/results.json", sweeps),
     "airplane": ("results_airplane/results.json", deployment),
     "bench": ("bench/bench.json", bench_targets),

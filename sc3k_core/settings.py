@@ -66,7 +66,7 @@ class EstimatorSettings:
     # score over interleaved 256-point subsets of all the points the network gets, not one
     # strided subset (canonical.rescored_logits; needs >= 512 points): fewer flips on noisy,
     # partial and resampled clouds for a few ms per object. 0 = off.
-    frame_rescore: int = 4
+    frame_rescore: int = 0
     # Where the pose's rotation comes from (pose.py): "frame", the model's canonical frame
     # (scale and translation from the keypoints), or "keypoints", SC3K's Procrustes of the
     # reference keypoints; a model without a canonicaliser always uses "keypoints".

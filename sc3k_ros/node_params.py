@@ -60,12 +60,14 @@ PARAMETERS = {
     # clean whole clouds is lost (docs/RESULTS.md, Precision).
     "precision": ("float32", "network matmul precision: float32 or bfloat16 (faster on CPUs "
                   "with AMX / AVX-512 BF16; not exactly rotation-equivariant)", {}, False),
-    # The best candidate frames re-rated by their mean score over interleaved 256-point subsets
-    # of all the points (at least 512 needed): fewer front/back flips on noisy,
-    # partial and resampled clouds for a few ms per object (docs/RESULTS.md, Re-rating).
-    "frame_rescore": (4, "best candidate frames re-rated by the frame scorer's mean score over "
-                      "interleaved subsets of all the network's input points (fewer flips on "
-                      "noisy, partial and resampled clouds; a few ms per object); 0 = off",
+    # The candidate frames re-rated by their mean score over interleaved 256-point subsets of
+    # all the points (at least 512 needed). Off by default: with the bundled grid_learned model
+    # it changed no deployment row beyond one view in 98 on the val split, for ~12 ms per
+    # object on an AVX2-only CPU (docs/RESULTS.md, Choices made on the val split).
+    "frame_rescore": (0, "candidate frames re-rated by the frame verifier's mean score over "
+                      "interleaved subsets of all the network's input points (grid_learned: "
+                      "its 4 turns; pca_learned: the best this many of 24; ~12 ms per object "
+                      "on an AVX2-only CPU); 0 = off",
                       _limit("frame_rescore"), False),
     "pose_rotation": ("frame", "where the pose's rotation comes from: 'frame', the model's "
                       "canonical frame (scale and translation from the keypoints), or "

@@ -32,3 +32,13 @@ def bundled_model_path():
     from sc3k_core.estimator import DEFAULT_MODEL
     assert DEFAULT_MODEL.is_file(), f"bundled model missing: {DEFAULT_MODEL}"
     return DEFAULT_MODEL
+
+
+PCA_LEARNED_MODEL = FIXTURES / "models" / "sc3k_bathtub_pca_learned.safetensors"
+
+
+@pytest.fixture(scope="session")
+def pca_learned_model_path():
+    """A real trained checkpoint of the pca_learned frame family (test/fixtures/models)."""
+    assert PCA_LEARNED_MODEL.is_file(), f"test checkpoint missing: {PCA_LEARNED_MODEL}"
+    return PCA_LEARNED_MODEL

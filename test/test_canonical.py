@@ -39,10 +39,11 @@ def clouds(bathtub_records):
 
 
 @pytest.fixture(scope="module")
-def models(clouds, bundled_model_path):
-    """Canonicaliser name -> a KeypointModel using it: the bundled model for pca_learned, a
+def models(clouds, pca_learned_model_path):
+    """Canonicaliser name -> a KeypointModel using it: a trained pca_learned checkpoint
+    (test/fixtures/models), a
     seeded network with a template fitted on the fixture clouds for pca_template."""
-    out = {"pca_learned": load_model(bundled_model_path).model}
+    out = {"pca_learned": load_model(pca_learned_model_path).model}
     for name in ("pca_template", "none"):
         cfg = Config()
         cfg.model.canonicalizer = name
@@ -118,7 +119,7 @@ def test_nearest_candidate_is_the_one_at_the_smallest_angle(clouds):
     assert torch.equal(nearest_candidate(cands, R), angles.argmin(1))
 
 
-def test_learned_choice_teacher_forcing_and_the_bundled_head(clouds, models):
+def test_learned_choice_teacher_forcing_and_the_trained_head(clouds, models):
     canon = models["pca_learned"].canonicalizer
     assert isinstance(canon, LearnedCanonicalizer)
     x = torch.from_numpy(clouds)

@@ -142,8 +142,11 @@ def test_a_precision_name_it_does_not_know_is_a_settings_error():
         est.set_settings(EstimatorSettings(precision="float16"))
 
 
-def test_frame_rescore_picks_the_candidate_rated_best_over_every_point(bathtub_records):
-    """frame_rescore (the node's parameter): with all 24 candidates re-rated, the published
+def test_frame_rescore_picks_the_candidate_rated_best_over_every_point(bathtub_records,
+                                                                      pca_learned_model_path):
+    """frame_rescore (the node's parameter) on a pca_learned checkpoint (24 candidate frames;
+    the bundled grid_learned family re-rates its 4 turns: test_frame_grid): with all 24
+    candidates re-rated, the published
     frame is the candidate with the best mean score over the interleaved subsets of the
     network input; with 0, the one rated best on the first strided subset. On noisy views the
     two choices differ often (11 of 24 fixture views measured), so the setting must reach the
@@ -151,8 +154,8 @@ def test_frame_rescore_picks_the_candidate_rated_best_over_every_point(bathtub_r
     import torch
     from sc3k_core.canonical import candidate_clouds, candidate_frames
     from sc3k_core.settings import EstimatorSettings, SettingsError
-    est = KeypointEstimator.from_checkpoint(device="cpu")
-    assert est.settings.frame_rescore == 4  # the default
+    est = KeypointEstimator.from_checkpoint(pca_learned_model_path, device="cpu")
+    assert est.settings.frame_rescore == 0  # the default
     head = est.model.canonicalizer.frame_head
     n = 2 * est.model.cfg.score_points
     rng = np.random.default_rng(4)

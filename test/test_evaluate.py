@@ -280,8 +280,39 @@ def test_eval_rejects_bad_arguments_in_one_line(tmp_path, capsys):
                       (["--conditions", "so3_whole", "--up-prior"], "--up-prior"),
                       (["--confidence-threshold", "1.5"], "--confidence-threshold"),
                       (["--frame-rescore", "25"], "frame_rescore must be in [0, 24]"),
+                      (["--icp-iters", "51"], "--icp-iters must be in [0, 50]"),
                       (["--data", str(tmp_path), "--category", "bathtub"], "annotation")):
         code = eval_main(["--data", str(KEYPOINTNET), "--limit", "2", "--out", str(tmp_path / "o"),
                           "--pictures", "0", "--quiet", *args])
         err = capsys.readouterr().err
         assert code == 2 and msg in err and err.count("\n") == 1 and "Traceback" not in err
+
+
+def test_fit_trust_writes_a_calibrated_checkpoint_with_its_inference_choices(tmp_path,
+                                                                             bathtub_records):
+    """--fit-trust on real test clouds: the written checkpoint holds the bundled weights, the
+    calibration and the min_pose_confidence printed, the ICP choice it was fitted with, and
+    its estimator's pose confidence is the calibration's probability (in [0, 1], not the raw
+    frame confidence)."""
+    from sc3k_core.checkpoint import load_checkpoint
+    from sc3k_core.trust import TrustModel, features
+    out = tmp_path / "trusted.safetensors"
+    proc = _sc3k_eval("--split", "test", "--rotations", "2", "--conditions",
+                      "table_partial_n0.005,so3_partial_n0.005", "--icp-iters", "2",
+                      "--fit-trust", out, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    tensors, meta = load_checkpoint(out)
+    bundled, bundled_meta = load_checkpoint(KeypointEstimator.from_checkpoint().model_path)
+    assert set(tensors) == set(bundled)
+    assert all(torch.equal(tensors[k], bundled[k]) for k in tensors)  # weights unchanged
+    trust = meta["trust"]
+    assert 0.0 <= trust["min_pose_confidence"] <= 1.0 and trust["max_risk_pct"] == 1.0
+    assert f"min_pose_confidence {trust['min_pose_confidence']:g}" in proc.stdout
+    assert meta["config"]["model"]["icp_iters"] == 2
+    calibration = TrustModel.from_meta(trust)
+    est = KeypointEstimator.from_checkpoint(out, device="cpu")
+    assert est.model.cfg.icp_iters == 2
+    r = est(bathtub_records[0].points)
+    x = features(r.confidence, r.proposal_mass, r.pose.residual)
+    assert r.pose_confidence == pytest.approx(float(calibration.probability(x)))
+    assert 0.0 <= r.pose_confidence <= 1.0

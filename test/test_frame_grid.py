@@ -72,6 +72,31 @@ def test_a_gravity_prior_keeps_the_frame_upright(model, bathtub_records):
         assert torch.isfinite(frame.logits[0, [0, 2]]).all()
 
 
+def test_rescore_rates_the_four_turns_over_every_point(bundled_model_path, bathtub_records):
+    """The bundled grid_learned model: rescore re-rates the 4 turned frames by their mean score
+    over the interleaved 256-point subsets of the network input (every point once), 0 keeps
+    the first strided subset's scores, and the choice still turns with the cloud."""
+    from sc3k_core.canonical import candidate_clouds
+    from sc3k_core.model_io import load_model
+    canon = load_model(bundled_model_path).model.canonicalizer
+    n = 2 * canon.cfg.score_points
+    rng = np.random.default_rng(5)
+    for rec in bathtub_records[:2]:
+        x = _unit(rec.points)[None]
+        S = x.shape[1] // n
+        with torch.inference_mode():
+            first, rated = canon(x), canon(x, rescore=4)
+            mean = torch.stack([canon.frame_head(candidate_clouds(x[:, s::S], rated.candidates,
+                                                                  n)) for s in range(S)]).mean(0)
+            R = torch.from_numpy(random_rotations(1, "so3", rng)).float()
+            turned = canon(x @ R.transpose(1, 2), rescore=4)
+        torch.testing.assert_close(first.logits, canon.frame_head(
+            candidate_clouds(x, first.candidates, n)))
+        torch.testing.assert_close(rated.logits, mean)
+        assert rotation_angle_deg(turned.rotation[0].double().numpy(),
+                                  (R[0] @ rated.rotation[0]).double().numpy()) < 0.05
+
+
 def test_training_terms_count_every_symmetric_equivalent_as_right(model, bathtub_records):
     """A frame its own 180-degree turn about y makes equivalent: with sym[y] the proposal's
     cross-entropy is lower when the turned frame's cell holds the probability, and the

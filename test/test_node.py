@@ -340,8 +340,8 @@ def test_parameters_are_validated_at_runtime(live):
     assert set_param("precision", "bfloat16").successful
     assert set_param("precision", "float32").successful
     assert not set_param("frame_rescore", 25).successful  # the descriptor's range: 0..24
-    assert set_param("frame_rescore", 0).successful
-    assert set_param("frame_rescore", 4).successful  # back to the default
+    assert set_param("frame_rescore", 4).successful
+    assert set_param("frame_rescore", 0).successful  # back to the default
     assert set_param("decimation", "voxel_fps").successful
     assert set_param("decimation", "random_fps").successful  # back: the module's node is shared
     ro = set_param("model_path", "/x")

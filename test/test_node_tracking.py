@@ -4,12 +4,13 @@ DDS against the real node process, fed real KeypointNet bathtubs:
 - a turntable stream (sc3k_core.streams, the same views the core tracking test uses) with
   tracking on holds the frame (no flip after lock-in, small jumps) where the same stream with
   tracking off flips front/back;
-- ~/set_reference on an established track: the taught cloud's pose is the identity and the
-  poses after it follow the turntable (no 180-degree turn);
+- ~/set_reference on a frame the tracker turns (a near-symmetric view turned by 180 degrees
+  between two clouds): the taught cloud's pose is the identity and the poses after it follow
+  the turntable (no 180-degree turn);
 - ~/reset_tracking and the per-stream counters in /diagnostics;
 - up_axis from the command line, a params file and at run time, and refused values;
 - pose_with_covariance: the pose of `pose`, a PSD covariance that is wide about the object's
-  near-symmetry axis, and the pose gate.
+  near-symmetry axis, and a withheld pose.
 """
 import numpy as np
 import pytest
@@ -114,54 +115,53 @@ def test_turntable_stream_tracked_holds_the_frame_raw_flips(live, bathtub_record
     assert raw_flips > 0  # the problem tracking solves is real on these clouds
 
 
-def _first_turned_frame(client, inbox, views, cam: str) -> int | None:
-    """Stream views on frame_id `cam` one at a time from LOCK_IN on, each checked in
-    /diagnostics, until the tracker publishes one turned away from the raw estimate."""
-    stream_stamped(client, [v for v, _ in views[:LOCK_IN]], cam, 15.0, inbox,
-                   lockstep=True, drain_timeout=10.0)
-    for k in range(LOCK_IN, len(views)):
-        h = stream_stamped(client, [views[k][0]], cam, 15.0, inbox, lockstep=True,
-                           drain_timeout=10.0)[0]
-        if _diagnostics_for(client, h)["last_turn"] != "none":
-            return k
-    return None
+def _turned_about_up(cloud: np.ndarray, R: np.ndarray, t: np.ndarray) -> tuple:
+    """cloud (N, 3) turned by 180 degrees about the object's own up axis (column 1 of its
+    published rotation R) through its origin t -> (turned cloud, the world turn S (3, 3))."""
+    S = R @ np.diag([-1.0, 1.0, -1.0]) @ R.T
+    return ((cloud.astype(np.float64) - t) @ S.T + t).astype(np.float32), S
 
 
-def test_set_reference_on_an_established_track_teaches_the_published_pose(bathtub_records):
-    """~/set_reference on a frame the tracker turns (its raw estimate is the other front/back
-    hypothesis): the published, turned keypoints are taught, so that cloud's pose is the
-    identity, and the poses after it are the turntable's turn since then, none 180 degrees
-    off. Its own node: a taught reference cannot be untaught, and the other tests pose
-    against the checkpoint's."""
+def test_set_reference_on_a_turned_frame_teaches_the_published_pose(bathtub_records):
+    """A real bathtub that is near-symmetric about its up axis, on the turntable; one frame
+    (1/15 s after the last) is that view turned by 180 degrees about the object's up axis, a
+    turn no object makes between two clouds, which the cloud itself cannot tell apart (the
+    estimate's own hypothesis, turned back, is the best-rated frame of the original view): the
+    tracker publishes the turned-back pose, so this is a frame the tracker turns by
+    construction, not by a model's chance flip. ~/set_reference there teaches the published
+    keypoints: that cloud's pose is the identity, and the poses after it (the same turn
+    applied to the following views) follow the turntable, none 180 degrees off. Its own node:
+    a taught reference cannot be untaught, and the other tests pose against the checkpoint's."""
     with LiveNode(TRACK_PARAMS, name="teach_node", namespace="/teach",
                   client_name="teach_client") as node:
         c, inbox = node.client, StampedInbox(node.client)
-        # Whichever real bathtub's stream first gets a raw estimate the tracker turns (how
-        # often a model flips varies with the model; each object is its own camera stream).
-        for i, rec in enumerate(bathtub_records[1:6]):
-            views = turntable_views(rec.points, 60, False, np.random.default_rng(1))
-            cam = f"teach_cam{i}"
-            k = _first_turned_frame(c, inbox, views, cam)
-            if k is not None:
-                break
-        assert k is not None, "the tracker turned no frame after lock-in on 5 streams"
+        views = turntable_views(bathtub_records[1].points, LOCK_IN + 12, False,
+                                np.random.default_rng(1))
+        k, cam = LOCK_IN, "teach_cam"
+        headers = stream_stamped(c, [v for v, _ in views[:k + 1]], cam, 15.0, inbox,
+                                 need=("pose",), lockstep=True, drain_timeout=10.0)
+        R_k, t_k = pose_matrix(inbox.get("pose", headers[-1]))
+        turned, S = _turned_about_up(views[k][0], R_k, t_k)
+        h = stream_stamped(c, [turned], cam, 15.0, inbox, need=("pose",), lockstep=True)[0]
+        assert _diagnostics_for(c, h)["last_turn"] == "y"  # the case under test: about up
+        assert rotation_angle_deg(pose_matrix(inbox.get("pose", h))[0], R_k) < 15.0  # held
         answer = call_service(c, Trigger, "/teach/teach_node/set_reference", Trigger.Request())
         assert answer.success
-        # The same view again: the same raw estimate, so the same turn (far from relocking).
-        h = stream_stamped(c, [views[k][0]], cam, 15.0, inbox, lockstep=True,
+        # The same cloud again: the same raw estimate, so the same turn.
+        h = stream_stamped(c, [turned], cam, 15.0, inbox, lockstep=True,
                            drain_timeout=10.0)[0]
-        assert _diagnostics_for(c, h)["last_turn"] != "none"  # the case under test
+        assert _diagnostics_for(c, h)["last_turn"] == "y"
         R, t = pose_matrix(inbox.get("pose", h))
         assert rotation_angle_deg(R, np.eye(3)) < 1.0
         np.testing.assert_allclose(t, 0.0, atol=1e-3)
-        after = stream_stamped(c, [v for v, _ in views[k + 1:k + 11]], cam, 15.0,
-                               inbox, lockstep=True, drain_timeout=10.0)
+        after = [_turned_about_up(v, R_k, t_k)[0] for v, _ in views[k + 1:]]
+        sent = stream_stamped(c, after, cam, 15.0, inbox, lockstep=True, drain_timeout=10.0)
         errors = [rotation_angle_deg(pose_matrix(inbox.get("pose", hj))[0],
-                                     views[j][1] @ views[k][1].T)
-                  for j, hj in zip(range(k + 1, k + 11), after)
+                                     S @ views[j][1] @ views[k][1].T @ S.T)
+                  for j, hj in zip(range(k + 1, len(views)), sent)
                   if inbox.get("pose", hj) is not None]
         rc, out, err = node.close()
-    assert len(errors) >= 9 and max(errors) < 15.0, errors  # a 180-degree turn: ~180
+    assert len(errors) >= 10 and max(errors) < 15.0, errors  # a 180-degree turn: ~180
     assert "Traceback" not in err, err
 
 
@@ -312,7 +312,11 @@ def test_pose_with_covariance_matches_pose_and_is_wide_about_symmetry_axes(live,
     assert np.all(np.diag(cov)[:3] > 0)
 
 
-def test_no_symmetry_term_when_off_and_gated_poses_publish_nothing(live, bathtub_records):
+def test_no_symmetry_term_when_off_and_a_withheld_pose_is_counted_and_inflated(live,
+                                                                             bathtub_records):
+    """report_symmetries off: an isotropic rotation covariance. max_pose_residual beyond any
+    real alignment: the pose is withheld (counted by reason, no `pose`), the keypoints still
+    go out, and pose_with_covariance carries the same pose with no orientation information."""
     node, inbox = live
     c = node.client
     cloud = bathtub_records[1].points
@@ -320,19 +324,23 @@ def test_no_symmetry_term_when_off_and_gated_poses_publish_nothing(live, bathtub
         _set(c, report_symmetries=False)
         h = stream_stamped(c, [cloud], "nosym_cam", 15.0, inbox,
                            need=("pose", "pose_with_covariance"), lockstep=True)[0]
-        rot = _rotation_block(inbox.get("pose_with_covariance", h))[3:, 3:]
+        published = _rotation_block(inbox.get("pose_with_covariance", h))
+        rot = published[3:, 3:]
         np.testing.assert_allclose(rot, np.eye(3) * rot[0, 0], atol=1e-12)  # isotropic
         assert rot[0, 0] < np.pi ** 2 / 4
         d = _diagnostics_for(c, h)
-        assert "last_symmetry_axes" not in d
-        before = int(d["pose_gated"])
+        assert "last_symmetry_axes" not in d and d["last_withheld"] == "none"
+        before = {k: int(d[k]) for k in ("poses_withheld", "poses_withheld_residual")}
         _set(c, max_pose_residual=1e-6)  # no real alignment is this good
-        h = stream_stamped(c, [cloud], "gated_cam", 15.0, inbox, need=("keypoints",),
-                           lockstep=True)[0]
+        h = stream_stamped(c, [cloud], "gated_cam", 15.0, inbox,
+                           need=("keypoints", "pose_with_covariance"), lockstep=True)[0]
         d = _diagnostics_for(c, h)  # processed: every output of the message is out by now
-        assert int(d["pose_gated"]) == before + 1 and d["last_turn"] == "untracked"
-        assert inbox.get("keypoints", h) is not None
-        assert inbox.get("pose", h) is None and inbox.get("pose_with_covariance", h) is None
+        assert d["last_withheld"] == "residual"
+        assert {k: int(d[k]) for k in before} == {k: v + 1 for k, v in before.items()}
+        assert inbox.get("keypoints", h) is not None and inbox.get("pose", h) is None
+        withheld = _rotation_block(inbox.get("pose_with_covariance", h))
+        np.testing.assert_allclose(np.diag(withheld[3:, 3:]) - np.diag(rot), np.pi ** 2,
+                                   rtol=1e-2)  # no orientation information
     finally:
         _set(c, report_symmetries=True, max_pose_residual=0.0)
 
