@@ -30,7 +30,7 @@
     tracking_smoothing: 0.5         # weight of the previous keypoints (damps jitter, lags a
                                     # moving object by w / (1 - w) frames); 0: off
     report_symmetries: true   # near-symmetry axes: pose_with_covariance + /diagnostics
-    min_pose_confidence: 0.0  # trust gate on the calibrated pose confidence; 0: every pose
+    min_pose_confidence: -1.0  # trust gate on the calibrated pose confidence; -1: the checkpoint's; 0: every pose
     max_pose_residual: 0.0    # trust gate on the keypoint alignment residual; 0: off
     warn_throttle_sec: 5.0
     diagnostics_period: 1.0

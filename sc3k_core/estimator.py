@@ -90,6 +90,14 @@ class KeypointEstimator:
         self.poses = PoseFitter(reference, self.pose_confidence)
         self.settings = settings or EstimatorSettings()
 
+    @property
+    def calibrated_threshold(self) -> float:
+        """The checkpoint's min_pose_confidence (chosen with its calibration: sc3k-eval
+        --fit-trust); 0.0 (publish every pose) for a checkpoint without a calibration."""
+        if self.trust is None:
+            return 0.0
+        return float((self.meta.get("trust") or {}).get("min_pose_confidence", 0.0))
+
     def pose_confidence(self, estimate: Estimate) -> float:
         """The estimate's calibrated pose confidence (Estimate.pose_confidence)."""
         if self.trust is None:

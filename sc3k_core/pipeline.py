@@ -34,7 +34,9 @@ class Job(NamedTuple):
 @dataclass(frozen=True)
 class PipelineConfig:
     max_pose_residual: float = 0.0  # trust gate on the raw alignment residual; 0 = off
-    min_pose_confidence: float = 0.0  # trust gate on the published pose's confidence; 0 = off
+    # trust gate on the published pose's calibrated confidence; 0 = off; negative = the
+    # checkpoint's own threshold (KeypointEstimator.calibrated_threshold)
+    min_pose_confidence: float = 0.0
     report_symmetries: bool = True  # find the observed clouds' near-symmetry axes
 
 
@@ -99,13 +101,20 @@ class FramePipeline:
         if tracker is not None:
             objects = self._track(tracker, job, objects)
         track_ms = 1e3 * (time.perf_counter() - t0) if tracker is not None else None
+        cut = self.confidence_threshold(config)
         objects = [o._replace(withheld="confidence") if not o.withheld and
-                   o.estimate.pose_confidence < config.min_pose_confidence else o
-                   for o in objects]
+                   o.estimate.pose_confidence < cut else o for o in objects]
         taught = teach and bool(objects)
         if taught:
             objects = self._teach(objects)
         return FrameResult(job, objects, nonfinite, taught, track_ms)
+
+    def confidence_threshold(self, config: PipelineConfig) -> float:
+        """The min_pose_confidence in effect: the config's, or for a negative one the
+        checkpoint's calibrated threshold (0 when the checkpoint has no calibration)."""
+        if config.min_pose_confidence >= 0:
+            return config.min_pose_confidence
+        return self.estimator.calibrated_threshold
 
     @staticmethod
     def _misaligned(estimate, config: PipelineConfig) -> bool:

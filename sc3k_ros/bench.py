@@ -56,7 +56,11 @@ def latency(answer) -> float | None:
 
 
 def node_params(args, **extra) -> dict:
-    params = {"device": args.device, "publish_markers": False, "diagnostics_period": 0.5}
+    """The benchmark's node parameters: the defaults, except markers off and every pose
+    published (min_pose_confidence 0: the benchmark times the path to `pose`, whose gate
+    costs the same either way; the gate's effect is docs/RESULTS.md's)."""
+    params = {"device": args.device, "publish_markers": False, "diagnostics_period": 0.5,
+              "min_pose_confidence": 0.0}
     if args.threads:
         params["threads"] = args.threads
     if args.model:
@@ -369,7 +373,9 @@ def run(args) -> dict:
     from sc3k_core.estimator import KeypointEstimator
     set_torch_threads(args.threads)
     est = KeypointEstimator.from_checkpoint(args.model or None, device=args.device)  # fails early on a bad model
-    res = {"machine": machine(est), "quick": args.quick}
+    from sc3k_core.eval_cli import sha256
+    res = {"machine": machine(est), "quick": args.quick, "model": str(est.model_path),
+           "model_sha256": sha256(est.model_path)}
     clouds = {"2048": surface_cloud(2048), "50000": surface_cloud(50_000)}
     if not args.quick:
         clouds["200000"] = surface_cloud(200_000)
@@ -484,8 +490,8 @@ def turntable_markdown(tt: dict) -> list[str]:
                  f"{r.get('jumps_over_30_pct', nan):.1f} | {_ms(r['latency'], 'p50_ms'):.1f} | "
                  f"{_ms(r['latency'], 'p95_ms'):.1f} |")
     L += ["", f"Pose error: relative rotation of each answered frame against the first answered "
-          f"frame at or after frame {tt['lock_in_frame']} (lock-in); other node parameters "
-          f"{tt['node_params'] or '{}'}."]
+          f"frame at or after frame {tt['lock_in_frame']} (the first frame judged); other node "
+          f"parameters {tt['node_params'] or '{}'}."]
     return L
 
 

@@ -1,12 +1,14 @@
 """The README's main job: run keypoint_node on the bundled model and sample clouds.
 
 Starts the real node as its own process (own ROS_DOMAIN_ID, localhost discovery), publishes
-each bundled sample cloud rotated, translated, noisy and decimated, whole and as a single-view
-partial cloud (what one depth camera sees), prints the keypoints, poses, frame confidence and
-near-symmetry axes that come back, compares each pose with the transform that was applied
-(strictly, and modulo a 180-degree turn about a reported symmetry axis), then plays a short
-turntable stream of partial views with tracking off and on, and saves a picture (keypoints
-coloured by id over the cloud).
+each bundled sample cloud rotated, translated, noisy and decimated, three ways: whole, as a
+single-view partial cloud of the object on a table, and as a partial view from any direction
+(what one depth camera sees); prints the keypoints, whether the pose was published or
+withheld by the trust gate with its pose confidence, the frame confidence and near-symmetry
+axes, compares each pose with the transform that was applied (strictly, and modulo a
+180-degree turn about a reported symmetry axis), then plays a short turntable stream of
+partial views with tracking off and on (published and withheld poses), and saves a picture
+(keypoints coloured by id over the cloud).
 """
 from __future__ import annotations
 
@@ -18,7 +20,7 @@ import numpy as np
 
 SAMPLES = Path(__file__).resolve().parent / "samples"
 NODE = "/sc3k_demo/keypoint_node"
-LOCK_IN = 16  # first turntable frame judged (the tracker's lock-in is 15 frames)
+LOCK_IN = 16  # first turntable frame judged (the stream metrics' convention)
 
 
 def _angle_deg(R1: np.ndarray, R2: np.ndarray) -> float:
@@ -196,9 +198,9 @@ def _print_summary(rows: list, stream: dict | None, rec_name: str, picture: Path
     for view in sorted({r["view"] for r in rows}):
         of = [r for r in rows if r["view"] == view]
         pub = [r["modulo"] for r in of if r["published"]]
+        worst = f"worst published {max(pub):.1f} deg" if pub else "none published"
         print(f"{view}: {len(pub)} of {len(of)} published; modulo symmetry, median "
-              f"{np.median([r['modulo'] for r in of]):.1f} deg over all, worst published "
-              f"{max(pub) if pub else float('nan'):.1f} deg")
+              f"{np.median([r['modulo'] for r in of]):.1f} deg over all, {worst}")
     if stream:
         print(f"\nturntable, {rec_name}: {stream['on']['sent']} partial views at 15 Hz, 1 "
               f"degree per frame; judged from frame {LOCK_IN} on")

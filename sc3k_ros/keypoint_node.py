@@ -211,6 +211,8 @@ class KeypointNode(Node):
                 "num_points": self.estimator.num_points,
                 "precision_requested": precision.requested,
                 "precision_effective": precision.effective,
+                "min_pose_confidence_effective":
+                    f"{self.pipeline.confidence_threshold(config.pipeline):g}",
                 "up_axis": "none" if up is None else vector_text(up)},
             {"tracking": "off"} if tracker is None else
             {"tracking": "on", "tracks_active": sum(map(len, tracker.tracks.values()))})

@@ -39,9 +39,10 @@ _UP_DESCRIPTOR = {"type": ParameterType.PARAMETER_DOUBLE_ARRAY, "dynamic_typing"
 
 SMOOTHING_DEFAULT = 0.5  # tracking_smoothing: a lag of one frame (docs/RESULTS.md, Streams)
 RATE_DEFAULT = TrackerSettings.rate_deg_s  # tracking_rate_deg_s (sc3k_core.tracking)
-# min_pose_confidence: chosen on the val split so that at most 1 % of the published poses are
-# more than 10 degrees off on every deployment condition (docs/RESULTS.md, The trust gate)
-MIN_POSE_CONFIDENCE_DEFAULT = 0.0
+# min_pose_confidence: -1 = the checkpoint's threshold, chosen with its calibration (the
+# bundled model's on the val split, so that at most 1 % of the published poses are more than
+# 10 degrees off on every deployment condition: docs/RESULTS.md, The trust gate)
+MIN_POSE_CONFIDENCE_DEFAULT = -1.0
 NOISE_DEFAULT = TrackerSettings.noise_deg
 
 # name -> (default, description, extra descriptor fields, read_only)
@@ -123,8 +124,10 @@ PARAMETERS = {
                             "confidence (the estimated probability that it is within 10 degrees "
                             "of the truth, modulo the object's symmetry) is below it is "
                             "withheld from pose / poses (its keypoints and an inflated "
-                            "pose_with_covariance are still published); 0 = publish every pose",
-                            {"floating_point_range": _float_range(0.0, 1.0)}, False),
+                            "pose_with_covariance are still published); 0 = publish every "
+                            "pose; -1 = the checkpoint's threshold (fitted with its "
+                            "calibration; 0 for a checkpoint without one)",
+                            {"floating_point_range": _float_range(-1.0, 1.0)}, False),
     "max_pose_residual": (0.0, "trust gate: a pose whose keypoint alignment residual "
                           "(unit-sphere units) exceeds it is withheld like one below "
                           "min_pose_confidence; 0 = off",

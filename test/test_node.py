@@ -41,8 +41,11 @@ def cloud():
 
 @pytest.fixture(scope="module")
 def live(node_exe, install_env):
-    """A node with default parameters (sensor-data QoS input, bundled model)."""
-    node = NodeProcess(node_exe, install_env, {"diagnostics_period": 0.2}, namespace="/live")
+    """A node with default parameters (sensor-data QoS input, bundled model), except that
+    every pose is published (min_pose_confidence 0): these tests check poses of views the
+    trust gate may withhold (the gate: test_a_default_node_gates_on_the_checkpoints_threshold)."""
+    node = NodeProcess(node_exe, install_env, {"diagnostics_period": 0.2,
+                                               "min_pose_confidence": 0.0}, namespace="/live")
     client = Client(namespace="/live")
     client.wait_for_subscriber()
     yield node, client
@@ -167,7 +170,8 @@ def _reliable_node(node_exe, install_env, tag: str, params: dict | None = None):
     client), then checks the node stopped without a traceback."""
     node = NodeProcess(node_exe, install_env, {"input_reliability": "reliable",
                                                "input_depth": 100, "diagnostics_period": 0.2,
-                                               "warn_throttle_sec": 60.0, **(params or {})},
+                                               "warn_throttle_sec": 60.0,
+                                               "min_pose_confidence": 0.0, **(params or {})},
                        name=f"{tag}_node", namespace=f"/{tag}")
     client = Client(f"{tag}_client", reliable_input=True, node_name=f"{tag}_node",
                     namespace=f"/{tag}")
@@ -370,7 +374,8 @@ def test_bad_start_up_ends_with_one_clear_line(node_exe, install_env, params, ex
 
 
 def test_sigterm_shuts_down_cleanly(node_exe, install_env, cloud):
-    node = NodeProcess(node_exe, install_env, name="term_node", namespace="/term")
+    node = NodeProcess(node_exe, install_env, {"min_pose_confidence": 0.0}, name="term_node",
+                       namespace="/term")
     client = Client("term_client", node_name="term_node", namespace="/term")
     try:
         client.wait_for_subscriber()

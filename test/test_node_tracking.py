@@ -345,6 +345,43 @@ def test_no_symmetry_term_when_off_and_a_withheld_pose_is_counted_and_inflated(l
         _set(c, report_symmetries=True, max_pose_residual=0.0)
 
 
+def test_the_default_threshold_is_the_checkpoints_and_withholds_below_it(live,
+                                                                         bathtub_records):
+    """min_pose_confidence -1 (the node's default): the bundled checkpoint's threshold, fitted
+    with its calibration, is the one in effect; a view whose calibrated pose confidence is
+    below it is withheld for "confidence" (no `pose`, keypoints and pose_with_covariance
+    still out, counted); at 0 the same view's pose is published."""
+    from sc3k_core.estimator import KeypointEstimator
+    from sc3k_ros.node_params import MIN_POSE_CONFIDENCE_DEFAULT
+    assert MIN_POSE_CONFIDENCE_DEFAULT == -1.0
+    node, inbox = live
+    c = node.client
+    est = KeypointEstimator.from_checkpoint(device="cpu")
+    cut = est.calibrated_threshold
+    assert 0.0 < cut <= 1.0  # the bundled model carries a fitted threshold
+    rng = np.random.default_rng(21)
+    # a real view the gate withholds: the first rotated copy whose confidence is below it
+    view = next(v for v in ((rec.points @ R.T).astype(np.float32) for rec in bathtub_records
+                            for R in random_rotations(3, "so3", rng))
+                if est(v).pose_confidence < cut)
+    try:
+        _set(c, min_pose_confidence=-1.0, tracking=False)
+        h = stream_stamped(c, [view], "gate_cam", 15.0, inbox,
+                           need=("keypoints", "pose_with_covariance"), lockstep=True)[0]
+        d = _diagnostics_for(c, h)
+        assert float(d["min_pose_confidence_effective"]) == pytest.approx(cut)
+        assert d["last_withheld"] == "confidence"
+        assert float(d["last_pose_confidence"]) < cut
+        assert inbox.get("pose", h) is None and inbox.get("keypoints", h) is not None
+        _set(c, min_pose_confidence=0.0)
+        h = stream_stamped(c, [view], "gate_cam", 15.0, inbox, need=("pose",), lockstep=True)[0]
+        d = _diagnostics_for(c, h)
+        assert d["last_withheld"] == "none" and d["min_pose_confidence_effective"] == "0"
+        assert inbox.get("pose", h) is not None
+    finally:
+        _set(c, min_pose_confidence=0.0, tracking=True)
+
+
 def _asymmetric(bathtub_records):
     """The fixture's test bathtub without any 180-degree self-symmetry (evaluation's test)."""
     from sc3k_core.evaluate import prepare_objects

@@ -95,7 +95,8 @@ def test_node_with_bfloat16_on_a_cpu_without_it_publishes_and_says_so(bathtub_re
     env = dict(os.environ, **{DISABLE_ENV: "0"})
     cloud = bathtub_records[0].points
     warning = "precision bfloat16 requested, running float32"
-    with LiveNode({"precision": "bfloat16", "diagnostics_period": 0.2}, namespace="/bf16",
+    with LiveNode({"precision": "bfloat16", "diagnostics_period": 0.2,
+                   "min_pose_confidence": 0.0}, namespace="/bf16",
                   env=env, client_name="bf16_client") as live:
         c = live.client
         answer = c.exchange(xyz_to_cloud(cloud, c.header("a")), ("keypoints", "pose"), 30.0,
