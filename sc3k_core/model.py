@@ -38,7 +38,7 @@ class InferenceOptions(NamedTuple):
     """How an inference forward runs; never saved, never a model attribute (the estimator
     passes its settings' snapshot with each call)."""
     compute_dtype: torch.dtype | None = None  # the MLPs' matmuls (network.reduced_precision)
-    frame_rescore: int = 0  # pca_learned: candidates re-rated over every point (0 = off)
+    frame_rescore: int = 0  # candidate frames re-rated over every point (0 = off)
 
 
 class ModelOutput(NamedTuple):

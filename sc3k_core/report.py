@@ -74,7 +74,7 @@ def trust(data: dict, path: str) -> str:
     """The trust gate's risk and coverage per deployment condition at the thresholds swept."""
     r = data["results"]
     sweep = next(iter(r.values())).get("trust_sweep", {})
-    thresholds = [t for t in sweep if float(t) in (0.0, 0.5, 0.8, 0.9, 0.95, 0.97, 0.99)]
+    thresholds = [t for t in sweep if float(t) in (0.0, 0.5, 0.8, 0.9, 0.95, 0.99, 0.995)]
     L = ["| condition | " + " | ".join(f"conf >= {t}: published % / > 10 deg off %"
                                        for t in thresholds) + " |",
          "|---|" + "---|" * len(thresholds)]
@@ -134,6 +134,7 @@ def bench_targets(data: dict, path: str) -> str:
 BLOCKS = {
     "deployment": ("results_deployment/results.json", deployment),
     "deployment-pca-learned": ("results_deployment_pca_learned/results.json", deployment),
+    "deployment-quick": ("results_deployment_quick/results.json", deployment),
     "deployment-seed1": ("results_deployment_seed1/results.json", deployment),
     "trust": ("results_deployment/results.json", trust),
     "trust-val": ("results_trust_val/results.json", trust),
@@ -141,6 +142,7 @@ BLOCKS = {
     "streams": ("results_deployment/results.json", streams),
     "sweeps": ("results/results.json", sweeps),
     "airplane": ("results_airplane/results.json", deployment),
+    "airplane-all": ("results_airplane_all/results.json", deployment),
     "bench": ("bench/bench.json", bench_targets),
 }
 

@@ -62,10 +62,10 @@ class EstimatorSettings:
     # times faster on CPUs with AMX / AVX-512 BF16; geometry stays float32 / float64. Where
     # bfloat16 is not native (AVX2-only CPUs) float32 runs instead (precision.py).
     precision: str = "float32"
-    # pca_learned: the best this many of the 24 candidate frames are re-rated by their mean
-    # score over interleaved 256-point subsets of all the points the network gets, not one
-    # strided subset (canonical.rescored_logits; needs >= 512 points): fewer flips on noisy,
-    # partial and resampled clouds for a few ms per object. 0 = off.
+    # Candidate frames re-rated by their mean score over interleaved 256-point subsets of all
+    # the points the network gets, not one strided subset (canonical.rescored_logits; needs
+    # >= 512 points): grid_learned re-rates its 4 turns for any value >= 4 (fewer do the best
+    # this many), pca_learned the best this many of its 24 candidates. 0 = off.
     frame_rescore: int = 0
     # Where the pose's rotation comes from (pose.py): "frame", the model's canonical frame
     # (scale and translation from the keypoints), or "keypoints", SC3K's Procrustes of the
