@@ -22,14 +22,14 @@ demo: setup
 test: setup
 	$(PY) -m pytest -q test
 
-# docs/RESULTS.md's result files, then its tables (the airplane model is trained first: see
-# docs/RESULTS.md, Commands)
+# docs/RESULTS.md's result files from the bundled model, then its tables (the quick-recipe and
+# airplane rows need their own trainings first: docs/RESULTS.md, Commands)
 eval: setup
 	$(VENV)/bin/sc3k-eval --split test --conditions deployment --streams --out docs/results_deployment --quiet
 	$(VENV)/bin/sc3k-eval --split test --conditions deployment --seed 1 --out docs/results_deployment_seed1 --quiet
 	$(VENV)/bin/sc3k-eval --split val --conditions deployment --out docs/results_trust_val --quiet
 	$(VENV)/bin/sc3k-eval --model test/fixtures/models/sc3k_bathtub_pca_learned.safetensors --frame-rescore 4 --split test --conditions deployment --out docs/results_deployment_pca_learned --quiet
-	$(VENV)/bin/sc3k-eval --ceiling --split test --rotations 2 --out docs/results_ceiling --quiet
+	if test -f runs/quick/best.safetensors; then $(VENV)/bin/sc3k-eval --model runs/quick/best.safetensors --icp-iters 0 --split test --conditions deployment --out docs/results_deployment_quick --quiet; else echo "quick-recipe row kept: train runs/quick first (docs/RESULTS.md, Commands)"; fi
 	$(PY) -m sc3k_core.report
 
 bench: setup
