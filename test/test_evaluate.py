@@ -316,3 +316,25 @@ def test_fit_trust_writes_a_calibrated_checkpoint_with_its_inference_choices(tmp
     x = features(r.confidence, r.proposal_mass, r.pose.residual)
     assert r.pose_confidence == pytest.approx(float(calibration.probability(x)))
     assert 0.0 <= r.pose_confidence <= 1.0
+
+
+def test_any_viewpoint_partial_views_on_real_clouds_beat_the_principal_axes(tmp_path,
+                                                                            pca_learned_model_path):
+    """A short any-viewpoint evaluation on the 9 real test bathtubs (4 views each, sigma
+    0.005, seed 0): the bundled grid_learned model puts more single views within 10 degrees
+    (modulo self-symmetry) than the pca_learned checkpoint on the same views, whose principal
+    axes a partial view from below or the side moves. Measured with bathtub-v3: 75.0 %
+    against 36.1 % (medians 5.9 and 19.9 degrees); the floors leave room for another CPU's
+    rounding and for a retrained model."""
+    shares = {}
+    for name, model in (("grid", None), ("pca", pca_learned_model_path)):
+        out = tmp_path / name
+        extra = ["--model", model] if model else []
+        proc = _sc3k_eval("--split", "test", "--rotations", "4", "--conditions",
+                          "so3_partial_n0.005", "--out", out, "--pictures", "0", "--quiet",
+                          *extra, timeout=600)
+        assert proc.returncode == 0, proc.stderr
+        r = json.loads((out / "results.json").read_text())["results"]["so3_partial_n0.005"]
+        shares[name] = (r["view_within_10_sym"], r["view_error_median_deg_sym"])
+    assert shares["grid"][0] >= 40.0 and shares["grid"][1] <= 12.0, shares
+    assert shares["grid"][0] >= shares["pca"][0] + 10.0, shares
