@@ -58,16 +58,16 @@ PARAMETERS = {
                    False),
     # bfloat16: several times faster on CPUs with AMX / AVX-512 BF16 (many objects per
     # message); same accuracy on noisy and partial clouds, but exact rotation equivariance on
-    # clean whole clouds is lost (docs/RESULTS.md, Precision).
+    # clean whole clouds is lost.
     "precision": ("float32", "network matmul precision: float32 or bfloat16 (faster on CPUs "
                   "with AMX / AVX-512 BF16; not exactly rotation-equivariant)", {}, False),
     # The candidate frames re-rated by their mean score over interleaved 256-point subsets of
     # all the points (at least 512 needed). Off by default: with the bundled grid_learned model
-    # it changed no deployment row beyond one view in 98 on the val split, for ~12 ms per
+    # it changed no per-view share beyond one view in 196 on the val split, for 5.1 ms per
     # object on an AVX2-only CPU (docs/RESULTS.md, Choices made on the val split).
     "frame_rescore": (0, "candidate frames re-rated by the frame verifier's mean score over "
                       "interleaved subsets of all the network's input points (grid_learned: "
-                      "its 4 turns; pca_learned: the best this many of 24; ~12 ms per object "
+                      "its 4 turns; pca_learned: the best this many of 24; ~5 ms per object "
                       "on an AVX2-only CPU); 0 = off",
                       _limit("frame_rescore"), False),
     "pose_rotation": ("frame", "where the pose's rotation comes from: 'frame', the model's "
