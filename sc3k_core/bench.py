@@ -172,7 +172,7 @@ def bench_model_stages(model, n: int = 2048, repeats: int = 20) -> dict:
     keypoint network."""
     from .canonical import (LearnedCanonicalizer, candidate_clouds, candidate_frames,
                             icp_refine, rescored_logits)
-    from .frame_grid import _TURNS, GridCanonicalizer
+    from .frame_grid import GridCanonicalizer, turned_frames
     from .model import InferenceOptions
     from .settings import EstimatorSettings
     canon = model.canonicalizer
@@ -188,9 +188,7 @@ def bench_model_stages(model, n: int = 2048, repeats: int = 20) -> dict:
         cands = None
         if isinstance(canon, GridCanonicalizer):
             out["frame_proposal"] = timed(lambda: canon.propose(x), repeats, device=dev)
-            prop = canon.propose(x)
-            F = canon.cell_frames(prop, canon._best_cells(prop, None))
-            cands = F[:, None] @ _TURNS.to(x)[None]
+            cands = turned_frames(canon.proposed_frame(canon.propose(x)))
         elif isinstance(canon, LearnedCanonicalizer):
             cands = candidate_frames(x)
             out["candidate_frames"] = timed(lambda: candidate_frames(x), repeats, device=dev)

@@ -261,6 +261,17 @@ class Canonicalizer(nn.Module):
     def fit(self, clouds: np.ndarray, cfg: Config) -> None:
         """Fit to the training clouds (R, N, 3) (centred, unit scale); default: nothing."""
 
+    def fit_aligned_template(self, clouds: np.ndarray, cfg: Config) -> None:
+        """fit() of a canonicaliser that learns the training set's canonical pose: refuses
+        unaligned data, and takes the ICP target, the training set's mean shape already in the
+        canonical frame, as its template."""
+        if not cfg.data.aligned:
+            raise CanonicalizerError(f"model.canonicalizer={self.name} learns the training "
+                                     "set's canonical pose; with data.aligned=false use "
+                                     "pca_template")
+        self.template.copy_(torch.from_numpy(
+            aligned_template(clouds, cfg.model.template_points, cfg.train.seed)))
+
 
 class NoCanonicalizer(Canonicalizer):
     """The paper's plain path: the network sees the cloud as it comes (Q = I)."""
@@ -336,9 +347,4 @@ class LearnedCanonicalizer(_PrincipalCanonicalizer):
         return choice, logits, target
 
     def fit(self, clouds: np.ndarray, cfg: Config) -> None:
-        if not cfg.data.aligned:
-            raise CanonicalizerError("model.canonicalizer=pca_learned learns the training set's "
-                                     "canonical pose; with data.aligned=false use pca_template")
-        # The ICP target: the training set's mean shape, already in the canonical frame.
-        self.template.copy_(torch.from_numpy(
-            aligned_template(clouds, cfg.model.template_points, cfg.train.seed)))
+        self.fit_aligned_template(clouds, cfg)

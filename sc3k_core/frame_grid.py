@@ -33,9 +33,9 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from .canonical import (CanonicalFrame, Canonicalizer, CanonicalizerError, _subsample,
-                        aligned_template, candidate_clouds, icp_refine, keep_upright,
-                        nearest_candidate, principal_frames, rescored_logits)
+from .canonical import (CanonicalFrame, Canonicalizer, _subsample, candidate_clouds,
+                        icp_refine, keep_upright, nearest_candidate, principal_frames,
+                        rescored_logits)
 from .config import Config, ModelConfig
 from .geometry import octahedral_grid, rotation_exp
 from .network import FrameProposal, FrameScorer
@@ -43,6 +43,12 @@ from .symmetry import AXIS_TURNS
 
 # The identity, then the 180-degree turns about x, y, z (as tracking.TURNS).
 _TURNS = torch.from_numpy(np.concatenate([np.eye(3)[None], AXIS_TURNS])).float()
+
+
+def turned_frames(F: torch.Tensor) -> torch.Tensor:
+    """(B, 4, 3, 3) the frames F (B, 3, 3) and their 180-degree turns about their own axes
+    x, y, z: the verifier's candidates."""
+    return F[:, None] @ _TURNS.to(F)[None]
 # The 4 det +1 sign flips of a frame's columns: the sign choices of P's eigenvectors.
 _SIGNS = torch.from_numpy(np.stack([np.diag(s) for s in
                                     ((1, 1, 1), (1, -1, -1), (-1, 1, -1), (-1, -1, 1))])).float()
@@ -130,15 +136,20 @@ class GridCanonicalizer(Canonicalizer):
             scores = scores.masked_fill(~near, -torch.inf)
         return scores.argmax(1)
 
+    def proposed_frame(self, prop: Proposal, up: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, 3, 3) the frame of the proposal's most probable cell (within the up cone when
+        up is given), residual rotation applied: what the verifier's turns start from."""
+        return self.cell_frames(prop, self._best_cells(prop, up))
+
     def forward(self, x, true_rotation=None, teacher_forcing=False, up=None, compute_dtype=None,
                 rescore=0) -> GridFrame:
         if self.training:
             up = None  # the gravity prior only restricts the choice: nothing to train
         prop = self.propose(x, compute_dtype)
-        F = self.cell_frames(prop, self._best_cells(prop, up))
+        F = self.proposed_frame(prop, up)
         if self.training and true_rotation is not None:  # verify turns of a near-true frame
             F = true_rotation @ self._jitter(len(x), x)
-        cands = F[:, None] @ _TURNS.to(x)[None]  # (B, 4, 3, 3)
+        cands = turned_frames(F)
         n = 2 * self.cfg.score_points
         logits = self.frame_head(candidate_clouds(x, cands, n), compute_dtype)
         if rescore and not self.training:
@@ -175,8 +186,4 @@ class GridCanonicalizer(Canonicalizer):
         return rotation_exp(axis * angle)
 
     def fit(self, clouds: np.ndarray, cfg: Config) -> None:
-        if not cfg.data.aligned:
-            raise CanonicalizerError("model.canonicalizer=grid_learned learns the training set's "
-                                     "canonical pose; with data.aligned=false use pca_template")
-        self.template.copy_(torch.from_numpy(
-            aligned_template(clouds, cfg.model.template_points, cfg.train.seed)))
+        self.fit_aligned_template(clouds, cfg)

@@ -112,11 +112,10 @@ def grid_frame_terms(out, R: torch.Tensor, sym: torch.Tensor, grid: torch.Tensor
     true rotations; sym: (B, 3) bool, the 180-degree turns about the canonical x, y, z that
     are self-symmetries of the object (symmetry.self_symmetries): a frame they make
     equivalent is never punished as wrong; grid: (G, 3, 3) the cells."""
+    from .frame_grid import turned_frames
     from .geometry import rotation_log
-    from .symmetry import AXIS_TURNS
     prop = out.frame_proposal
-    turns = torch.cat([torch.eye(3)[None], torch.from_numpy(AXIS_TURNS).float()]).to(R)
-    targets = R[:, None] @ turns[None]  # (B, 4, 3, 3): the truth and its turned equivalents
+    targets = turned_frames(R)  # (B, 4, 3, 3): the truth and its turned equivalents
     valid = torch.cat([torch.ones_like(sym[:, :1]), sym], 1)  # (B, 4)
     cells = prop.principal[:, None] @ grid[None]  # (B, G, 3, 3)
     nearest = torch.einsum("bgij,beij->beg", cells, targets).argmax(2)  # (B, 4)

@@ -302,7 +302,8 @@ def test_fit_trust_writes_a_calibrated_checkpoint_with_its_inference_choices(tmp
                       "--fit-trust", out, timeout=600)
     assert proc.returncode == 0, proc.stderr
     tensors, meta = load_checkpoint(out)
-    bundled, bundled_meta = load_checkpoint(KeypointEstimator.from_checkpoint().model_path)
+    from sc3k_core.estimator import DEFAULT_MODEL
+    bundled, _ = load_checkpoint(DEFAULT_MODEL)
     assert set(tensors) == set(bundled)
     assert all(torch.equal(tensors[k], bundled[k]) for k in tensors)  # weights unchanged
     trust = meta["trust"]
