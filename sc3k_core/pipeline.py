@@ -130,7 +130,8 @@ class FramePipeline:
         frame, and they publish no pose anyway."""
         tracked = [k for k, o in enumerate(objects) if not o.withheld]
         outs, decisions = track_estimates(tracker, self.estimator.poses, job.stream, job.stamp_s,
-                                          [objects[k].estimate for k in tracked])
+                                          [objects[k].estimate for k in tracked],
+                                          [objects[k].cloud for k in tracked])
         objects = list(objects)
         for k, out, d in zip(tracked, outs, decisions):
             objects[k] = objects[k]._replace(estimate=out, decision=d)

@@ -22,6 +22,15 @@ What the filter assumes (docs/ARCHITECTURE.md, "The frame decision along a strea
   object re-oriented in a pick cell is not turned towards its last pose). An estimate farther
   than reach + 3 noise_deg from the track in every hypothesis is an object moved or
   re-placed: a new track starts from the cloud alone.
+- Motion seen in the cloud: when the hypothesis nearest the track's last pose is a turn of
+  the raw estimate, two stories explain the new cloud: the object turned a little and the
+  estimate flipped (the turn is right), or the object was re-placed near a turn of its last
+  pose and the estimate is right. Each implies a rotation R_h R_last^T of the object; the last
+  cloud turned by it (each cloud about its own centroid) should lie on the current one (a
+  trimmed two-way nearest-neighbour distance, motion_fit). When the raw estimate's move
+  explains the change more than `motion_check` times better than the turn's, the object was
+  re-placed: a new track starts from the cloud alone. A near-symmetric object fits both ways
+  and keeps its track.
 - Choice: the best evidence-plus-prior among the hypotheses the cloud does not rule out.
 So a pose the cloud determines stays the raw estimate (its turns are ruled out), and only a
 choice the cloud leaves open follows the track.
@@ -50,12 +59,18 @@ _TINY = 1e-12
 @dataclass(frozen=True)
 class TrackerSettings:
     rate_deg_s: float = 180.0  # how fast an object may turn (a robot turning a part in hand)
-    noise_deg: float = 10.0  # estimate-to-estimate jitter on top of the motion
+    # estimate-to-estimate jitter on top of the motion (6 and motion_check 2: chosen on the
+    # val split's streams, docs/RESULTS.md, Streams)
+    noise_deg: float = 6.0
     rule_out: float = 0.01  # a hypothesis below this share of the best evidence: never applied
     memory_s: float = 0.2  # time constant of a track's evidence average
     max_gap_s: float = 1.0  # a longer gap between two clouds of a track ends it
     max_jump: float = 0.5  # object radii: farther from a track's position is another object
     size_tolerance: float = 0.25  # relative radius change still the same object
+    # the track's hypothesis may explain the cloud's change at most this many times worse than
+    # the best hypothesis (0 = off: the motion prior alone decides; values under 1 act as 1)
+    motion_check: float = 2.0
+    motion_points: int = 256  # points of each cloud the motion check compares
     smoothing: float = 0.0  # weight of the previous published keypoints (0 = off)
     smoothing_gate: float = 0.1  # object radii: a keypoint change beyond it restarts the average
     max_tracks: int = 256  # streams kept; the least recently seen beyond it are forgotten
@@ -67,6 +82,9 @@ class Observation(NamedTuple):
     position: np.ndarray  # (3,) the object's origin in the input frame
     size: float  # its radius, same units
     evidence: np.ndarray  # (4,) the cloud's probability of R @ TURNS[j], j = 0..3
+    # (M, 3) a sample of the cloud about its centroid, in object radii, input frame axes (the
+    # motion check); None: no check
+    points: np.ndarray | None = None
 
 
 class TrackDecision(NamedTuple):
@@ -85,6 +103,7 @@ class _Track:
     size: float
     stamp: float
     evidence: np.ndarray  # (4,) averaged log-evidence of R @ TURNS[k]; published: index 0
+    points: np.ndarray | None = None  # the last cloud's sample (Observation.points)
     keypoints: np.ndarray | None = None  # the last published (smoothed) keypoints
     rotation: np.ndarray | None = None  # ... and frame (frame-based poses), smoothed too
     frames: int = 1
@@ -143,7 +162,8 @@ class PoseTracker:
             dt = stamp - track.stamp
             reach = s.rate_deg_s * dt
             to_track = rotation_angle_deg(hyps, track.R[None])  # (4,) to the last pose
-            if to_track.min() <= reach + 3.0 * s.noise_deg:
+            if to_track.min() <= reach + 3.0 * s.noise_deg and not self._moved_otherwise(
+                    track, obs, hyps, int(np.argmin(to_track))):
                 to_hyps = rotation_angle_deg(hyps[:, None], (track.R[None] @ TURNS)[None])
                 past = track.evidence[to_hyps.argmin(1)]  # the track's nearest hypothesis
                 weight = float(np.exp(-dt / max(s.memory_s, _TINY)))
@@ -159,6 +179,19 @@ class PoseTracker:
         return self._decided(fresh, obs, hyps, log_e, allowed, turn, stamp, True,
                              track is not None)
 
+    def _moved_otherwise(self, track: _Track, obs: Observation, hyps: np.ndarray,
+                         near: int) -> bool:
+        """Whether the cloud's change since the track's last cloud says the object was
+        re-placed: the motion prior's choice `near` would turn the raw estimate, and the raw
+        estimate's own move explains the change motion_check times better than that turn's.
+        (near = 0 turns nothing: no question to ask.)"""
+        s = self.settings
+        if near == 0 or s.motion_check <= 0 or obs.points is None or track.points is None:
+            return False
+        raw, turned = motion_fit(track.points, obs.points, hyps[[0, near]] @ track.R.T)
+        # a factor under 1 would call every cloud re-placed: 1 is the strictest check
+        return bool(turned > max(1.0, s.motion_check) * raw + _TINY)
+
     def _decided(self, track: _Track, obs: Observation, hyps, evidence: np.ndarray,
                  allowed: np.ndarray, turn: int, stamp: float, new: bool,
                  replaced: bool = False):
@@ -167,6 +200,7 @@ class PoseTracker:
         jump = 0.0 if new else float(rotation_angle_deg(hyps[turn], track.R))
         track.R, track.stamp = hyps[turn].copy(), stamp
         track.position, track.size = np.asarray(obs.position, np.float64), float(obs.size)
+        track.points = obs.points
         # re-indexed to the published pose: its turn m is obs.R @ TURNS[turn ^ m]
         track.evidence = evidence[[turn ^ m for m in range(4)]]
         track.frames = 1 if new else track.frames + 1
@@ -195,6 +229,29 @@ class PoseTracker:
         return out, rot
 
 
+def motion_fit(previous: np.ndarray, current: np.ndarray, moves: np.ndarray,
+               keep: float = 0.3) -> np.ndarray:
+    """How well each rigid move explains a cloud's change -> (H,) distances, object radii.
+
+    previous (M, 3), current (N, 3): samples of two clouds of one object, each about its own
+    centroid; moves (H, 3, 3): rotations of the object. For each move, the mean of the smallest
+    `keep` share of nearest-neighbour distances, both ways (previous moved -> current, and
+    current -> previous moved): trimmed, because two partial views share only part of the
+    surface and a fresh sampling never repeats a point. One (H, M, N) distance matrix gives
+    both ways (brute force: at a few hundred points faster than building KD-trees)."""
+    prev, cur = np.asarray(previous, np.float64), np.asarray(current, np.float64)
+    moved = np.einsum("hij,mj->hmi", np.asarray(moves, np.float64), prev)  # (H, M, 3)
+    d2 = (moved ** 2).sum(-1)[:, :, None] + (cur ** 2).sum(-1)[None, None] \
+        - 2.0 * moved @ cur.T  # (H, M, N) squared distances
+    there = np.sqrt(np.maximum(d2.min(2), 0.0))  # (H, M)
+    back = np.sqrt(np.maximum(d2.min(1), 0.0))  # (H, N)
+
+    def trimmed(d: np.ndarray) -> np.ndarray:  # (H, P) -> (H,)
+        k = max(1, int(keep * d.shape[1]))
+        return np.partition(d, k - 1, axis=1)[:, :k].mean(1)
+    return 0.5 * (trimmed(there) + trimmed(back))
+
+
 def _nearest_rotation(M: np.ndarray) -> np.ndarray:
     """The rotation nearest a 3 x 3 matrix (the chordal mean of averaged rotations)."""
     U, _, Vt = np.linalg.svd(M)
@@ -202,27 +259,42 @@ def _nearest_rotation(M: np.ndarray) -> np.ndarray:
     return U @ D @ Vt
 
 
-def observation(estimate, poses) -> Observation:
+def observation(estimate, poses, cloud=None, max_points: int = 256) -> Observation:
     """The tracker's view of an estimator.Estimate: its object pose (poses: the pose
-    interface, pose.PoseFitter), position, radius and the cloud's evidence for each turn (the
-    frame scorer's probability of each turned frame; no scorer: no evidence, all equal)."""
+    interface, pose.PoseFitter), position, radius, the cloud's evidence for each turn (the
+    frame scorer's probability of each turned frame; no scorer: no evidence, all equal) and,
+    given the estimate's PreparedCloud, a fixed sample of max_points of it for the motion
+    check."""
     from .pose import frame_confidence
+    from .preprocess import strided_indices
     obj = poses.object_pose(estimate)
+    points = None
+    if cloud is not None and max_points > 0:
+        pts = estimate.normalization.invert(
+            cloud.points[strided_indices(len(cloud.points), max_points)])
+        # about the sample's own centroid, not the pose's origin: the origin comes from the
+        # keypoints and jumps with a flipped estimate (0.1 object radii on a partial view),
+        # which the comparison would read as a bad fit of the right hypothesis
+        points = (pts - pts.mean(0)) / estimate.normalization.scale
     if estimate.frame is None:
         evidence = np.full(4, 0.25)
     else:
         evidence = np.array([frame_confidence(estimate.frame_probs, estimate.frame_candidates,
                                               estimate.frame @ T) for T in TURNS])
-    return Observation(obj.R, obj.t, float(estimate.normalization.scale), evidence)
+    return Observation(obj.R, obj.t, float(estimate.normalization.scale), evidence, points)
 
 
-def track_estimates(tracker: PoseTracker, poses, stream, stamp: float, estimates: list
-                    ) -> tuple[list, list]:
+def track_estimates(tracker: PoseTracker, poses, stream, stamp: float, estimates: list,
+                    clouds: list | None = None) -> tuple[list, list]:
     """The estimates (estimator.Estimate) of one message's objects on `stream` at `stamp` (s)
     through the tracker -> (the estimates to publish, TrackDecisions). poses: the pose
-    interface (pose.PoseFitter: object_pose, turned, refit). With smoothing the published
+    interface (pose.PoseFitter: object_pose, turned, refit); clouds: each estimate's
+    PreparedCloud (the motion check; None: no check). With smoothing the published
     keypoints are each track's average and the poses are refitted to them in one call."""
-    steps = tracker.update(stream, stamp, [observation(e, poses) for e in estimates])
+    n = tracker.settings.motion_points if tracker.settings.motion_check > 0 else 0
+    clouds = clouds if clouds is not None else [None] * len(estimates)
+    steps = tracker.update(stream, stamp, [observation(e, poses, c, n)
+                                           for e, c in zip(estimates, clouds)])
     outs, refit = [], []
     for k, (estimate, (d, track)) in enumerate(zip(estimates, steps)):
         out = estimate if d.turn == 0 else poses.turned(estimate, TURNS[d.turn])

@@ -60,6 +60,7 @@ class NodeConfig:
         tracking = TrackingConfig(TrackerSettings(
             rate_deg_s=float(v["tracking_rate_deg_s"]), noise_deg=float(v["tracking_noise_deg"]),
             max_gap_s=float(v["tracking_max_gap_sec"]),
+            motion_check=float(v["tracking_motion_check"]),
             smoothing=float(v["tracking_smoothing"]))) if v["tracking"] else None
         health = Thresholds(
             stale_input_sec=v["diag_stale_input_sec"], window_sec=v["diag_window_sec"],

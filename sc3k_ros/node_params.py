@@ -44,6 +44,7 @@ RATE_DEFAULT = TrackerSettings.rate_deg_s  # tracking_rate_deg_s (sc3k_core.trac
 # 10 degrees off on every deployment condition: docs/RESULTS.md, The trust gate)
 MIN_POSE_CONFIDENCE_DEFAULT = -1.0
 NOISE_DEFAULT = TrackerSettings.noise_deg
+MOTION_CHECK_DEFAULT = TrackerSettings.motion_check
 
 # name -> (default, description, extra descriptor fields, read_only)
 PARAMETERS = {
@@ -113,6 +114,12 @@ PARAMETERS = {
     "tracking_noise_deg": (NOISE_DEFAULT, "estimate-to-estimate jitter the motion bound allows "
                            "on top of the rate (deg)",
                            {"floating_point_range": _float_range(0.0, 90.0)}, False),
+    "tracking_motion_check": (MOTION_CHECK_DEFAULT, "before the track turns a raw estimate: "
+                              "when the raw estimate's own move explains the cloud's change "
+                              "since the stream's last cloud this many times better than the "
+                              "turn's, the object counts as re-placed and the cloud decides "
+                              "alone; 0 = off (the motion bound alone); values under 1 act as 1",
+                              {"floating_point_range": _float_range(0.0, 100.0)}, False),
     "tracking_smoothing": (SMOOTHING_DEFAULT, "weight of the previous keypoints in each "
                            "stream's exponential average (damps frame-to-frame jitter; lags a "
                            "moving object by w / (1 - w) frames); 0 = off",
@@ -160,7 +167,8 @@ PARAMETERS = {
 # value describe another decision and are dropped (model_path is read-only; set_reference does
 # not count: tracking works against the checkpoint's own reference).
 TRACK_RESET_PARAMETERS = ("up_axis", "tracking", "tracking_max_gap_sec",
-                          "tracking_rate_deg_s", "tracking_noise_deg", "tracking_smoothing")
+                          "tracking_rate_deg_s", "tracking_noise_deg", "tracking_motion_check",
+                          "tracking_smoothing")
 
 
 def up_from_parameter(value) -> tuple | None:

@@ -125,14 +125,15 @@ def _turned_about_up(cloud: np.ndarray, R: np.ndarray, t: np.ndarray) -> tuple:
 def test_set_reference_on_a_turned_frame_teaches_the_published_pose(bathtub_records):
     """A real bathtub that is near-symmetric about its up axis, on the turntable; one frame
     (1/15 s after the last) is that view turned by 180 degrees about the object's up axis, a
-    turn no object makes between two clouds, which the cloud itself cannot tell apart (the
+    turn no object makes between two clouds, which the frame scorer cannot tell apart (the
     estimate's own hypothesis, turned back, is the best-rated frame of the original view): the
     tracker publishes the turned-back pose, so this is a frame the tracker turns by
-    construction, not by a model's chance flip. ~/set_reference there teaches the published
+    construction, not by a model's chance flip (tracking_motion_check off: the motion check
+    would see the real turn in the points). ~/set_reference there teaches the published
     keypoints: that cloud's pose is the identity, and the poses after it (the same turn
     applied to the following views) follow the turntable, none 180 degrees off. Its own node:
     a taught reference cannot be untaught, and the other tests pose against the checkpoint's."""
-    with LiveNode(TRACK_PARAMS, name="teach_node", namespace="/teach",
+    with LiveNode(dict(TRACK_PARAMS, tracking_motion_check=0.0), name="teach_node", namespace="/teach",
                   client_name="teach_client") as node:
         c, inbox = node.client, StampedInbox(node.client)
         views = turntable_views(bathtub_records[1].points, LOCK_IN + 12, False,

@@ -9,7 +9,8 @@ import pytest
 from sc3k_core.estimator import KeypointEstimator
 from sc3k_core.geometry import axis_rotation, random_rotations, rotation_angle_deg
 from sc3k_core.streams import stream_pose_errors, turntable_views
-from sc3k_core.tracking import (TURNS, Observation, PoseTracker, TrackerSettings,
+from sc3k_core.symmetry import AXIS_TURNS, turn_ratios
+from sc3k_core.tracking import (TURNS, Observation, PoseTracker, TrackerSettings, motion_fit,
                                 track_estimates)
 
 OPEN = np.array([0.5, 0.0, 0.5, 0.0])  # the cloud cannot tell the y-turn from the raw
@@ -127,6 +128,67 @@ def test_smoothing_averages_small_changes_and_restarts_beyond_the_gate():
     assert off.smooth(t2, moved, 1.0)[0] is moved
 
 
+def _least_symmetric(records) -> tuple[np.ndarray, int]:
+    """The real bathtub (centred) and the TURNS index of the 180-degree turn with the largest
+    half-vs-half ratio (symmetry.turn_ratios: the object looks least like itself turned)."""
+    best = (0.0, None, 0)
+    for rec in records:
+        cloud = rec.points.astype(np.float64) - rec.points.mean(0)
+        ratios = turn_ratios(cloud[::8], AXIS_TURNS, np.random.default_rng(0))
+        if ratios.max() > best[0]:
+            best = (float(ratios.max()), cloud, 1 + int(np.argmax(ratios)))
+    return best[1], best[2]
+
+
+def _sampled(cloud, R, part, noise=0.005, seed=0):
+    """Every other point of a real cloud (part 0 or 1: two different samplings of one
+    surface), turned by R about the object's origin, with sensor noise."""
+    pts = cloud[part::2] @ R.T
+    return pts + np.random.default_rng(seed).normal(0.0, noise, pts.shape)
+
+
+def test_the_motion_fit_finds_the_move_that_explains_the_cloud(bathtub_records):
+    """Two samplings of the least symmetric real bathtub, the second turned by a known rotation:
+    of that move and its 180-degree turns, the true move explains the change best, by a wide
+    margin over the turn the object is least symmetric under."""
+    cloud, j = _least_symmetric(bathtub_records)
+    R = random_rotations(1, "so3", np.random.default_rng(4))[0]
+    fits = motion_fit(_sampled(cloud, np.eye(3), 0)[::4], _sampled(cloud, R, 1)[::4],
+                      R[None] @ TURNS)
+    assert int(np.argmin(fits)) == 0 and fits[j] > 2.0 * fits[0], fits
+
+
+def test_an_object_replaced_near_a_turn_of_its_last_pose_keeps_its_raw_pose(bathtub_records):
+    """The least symmetric real bathtub re-placed 1/15 s later in an orientation 4 degrees from a 180-degree turn
+    of its last pose, the frame evidence split evenly between the raw estimate and that turn:
+    the motion prior alone would turn the exact raw pose (motion_check 0); the cloud's change
+    shows a re-placement, and the raw estimate stands. A flipped raw estimate of an object
+    that did turn smoothly is still turned back with the check on."""
+    cloud, j = _least_symmetric(bathtub_records)
+    open_j = np.full(4, 1e-3)
+    open_j[[0, j]] = 0.5
+    R0 = random_rotations(1, "so3", np.random.default_rng(5))[0]
+    small = axis_rotation(np.radians(4.0), 0)[0]
+    at = lambda R, part: Observation(R, np.zeros(3), 1.0, open_j,  # noqa: E731
+                                     _sampled(cloud, R, part, seed=part)[::4])
+    replaced = R0 @ TURNS[j] @ small  # its turn j lies 4 degrees from R0
+    turned = small @ R0  # a smooth 4-degree turn of the object
+    default = TrackerSettings().motion_check
+    for check, expected in ((default, 0), (0.0, j)):
+        tracker = PoseTracker(TrackerSettings(motion_check=check))
+        _decide(tracker, "cam", 0.0, at(R0, 0))
+        d = _decide(tracker, "cam", 1 / 15, at(replaced, 1))[0]
+        assert d.turn == expected, check
+        assert d.replaced == (check > 0)
+    tracker = PoseTracker()
+    _decide(tracker, "cam", 0.0, at(R0, 0))
+    flipped = Observation(turned @ TURNS[j], np.zeros(3), 1.0, open_j,
+                          _sampled(cloud, turned, 1, seed=1)[::4])
+    d = _decide(tracker, "cam", 1 / 15, flipped)[0]
+    assert d.turn == j and not d.new_track
+    assert rotation_angle_deg(d.R, turned) < 1e-6
+
+
 @pytest.fixture(scope="module")
 def est():
     return KeypointEstimator.from_checkpoint(device="cpu")
@@ -138,9 +200,10 @@ def _stream(est, cloud, partial, frames, tracked, smoothing=0.0):
     rotations, truths = [], []
     views = turntable_views(cloud, frames, partial, np.random.default_rng(1))
     for k, (view, truth) in enumerate(views):
-        e = est(view)
-        if tracked:
-            (e,), _ = track_estimates(tracker, est.poses, "cam", k / 15.0, [e])
+        cloud = est.prepare(view)
+        e, = est.estimate_many([cloud])
+        if tracked:  # with the cloud: the motion check runs as in the node
+            (e,), _ = track_estimates(tracker, est.poses, "cam", k / 15.0, [e], [cloud])
         rotations.append(e.pose.R)
         truths.append(truth)
     return stream_pose_errors(rotations, truths, list(range(frames)), lock_in=16)
@@ -165,8 +228,9 @@ def test_a_reoriented_object_keeps_its_exact_pose(est, bathtub_records):
     tracker = PoseTracker()
     cloud = bathtub_records[0].points.astype(np.float64)
     for k, R in enumerate(random_rotations(12, "so3", np.random.default_rng(8))):
-        e = est((cloud @ R.T + 2.0).astype(np.float32))
-        (out,), (d,) = track_estimates(tracker, est.poses, "cam", k / 15.0, [e])
+        prepared = est.prepare((cloud @ R.T + 2.0).astype(np.float32))
+        e, = est.estimate_many([prepared])
+        (out,), (d,) = track_estimates(tracker, est.poses, "cam", k / 15.0, [e], [prepared])
         assert d.turn == 0, k
         np.testing.assert_allclose(out.pose.R, e.pose.R, atol=1e-12)
 
