@@ -92,6 +92,10 @@ def _job_flags(ap) -> None:
     job.add_argument("--streams", action="store_true", help="add the stream conditions "
                      "(sc3k_core.stream_eval: re-oriented objects at 1, 5, 15 Hz, many objects "
                      "with shuffled ids, turntables), tracked and untracked")
+    job.add_argument("--tracking", action="append", default=[], metavar="NAME=VALUE",
+                     help="--streams: a tracker setting of the tracked side (a field of "
+                     "sc3k_core.tracking.TrackerSettings, e.g. motion_check=0 or "
+                     "noise_deg=10); repeatable; default: the node's tracker")
     job.add_argument("--fit-trust", default="", metavar="OUT.safetensors",
                      help="fit the trust gate (calibrated pose confidence and the "
                      "min_pose_confidence meeting --max-risk on every condition; default "
@@ -134,7 +138,30 @@ def _checked_args(argv):
     if unknown:
         raise InputError(f"unknown sweep(s): {', '.join(sorted(unknown))}")
     args.condition_list = conditions_of(args)
+    args.tracking_settings = tracking_of(args.tracking)
     return args
+
+
+def tracking_of(pairs: list) -> object:
+    """--tracking NAME=VALUE pairs -> the stream evaluation's TrackerSettings (the node's,
+    with those fields changed); InputError naming a bad pair."""
+    import math
+    from .stream_eval import NODE_TRACKING
+    fields = {f.name: f.type for f in dataclasses.fields(NODE_TRACKING)}
+    changes = {}
+    for pair in pairs:
+        name, _, value = pair.partition("=")
+        if name not in fields or not value:
+            raise InputError(f"--tracking {pair}: expected NAME=VALUE with NAME one of "
+                             f"{', '.join(fields)}")
+        try:
+            number = float(value)
+        except ValueError:
+            raise InputError(f"--tracking {pair}: '{value}' is not a number") from None
+        if not math.isfinite(number) or number < 0:
+            raise InputError(f"--tracking {pair}: must be a finite number >= 0")
+        changes[name] = int(number) if fields[name] in (int, "int") else number
+    return dataclasses.replace(NODE_TRACKING, **changes)
 
 
 def _estimator(args):
@@ -188,7 +215,8 @@ def evaluation_job(args, est, records, objects, up_axis: int) -> int:
         from .stream_eval import stream_conditions
         streams = stream_conditions(est, objects, args.seed, progress=lambda name: None if
                                     args.quiet else print(f"stream condition {name}",
-                                                          file=sys.stderr))
+                                                          file=sys.stderr),
+                                    tracking=args.tracking_settings)
     report = _report(args, est, records, objects, up_axis, results, warnings, streams)
     _write(args, est, records, report, up_axis)
     return 0
@@ -210,6 +238,7 @@ def _report(args, est, records, objects, up_axis, results, warnings, streams) ->
               "warnings": warnings, "results": results}
     if streams is not None:
         report["streams"] = streams
+        report["tracking"] = dataclasses.asdict(args.tracking_settings)
     return report
 
 

@@ -27,6 +27,8 @@ from .streams import pool_streams, stream_pose_errors, turntable_views
 from .tracking import PoseTracker, TrackerSettings
 
 RATES_HZ = (1.0, 5.0, 15.0)
+# The tracker as the node runs it by default (keypoint_node's tracking_smoothing is 0.5)
+NODE_TRACKING = TrackerSettings(smoothing=0.5)
 FRAMES = 12  # clouds per reoriented stream
 NOISE = 0.005  # object radii, the deployment rows' partial-view noise
 
@@ -42,8 +44,8 @@ def _summary(errors: list) -> dict:
             "flips_sym": 100.0 * float(np.mean(e > 90.0))}
 
 
-def _pipeline(est, tracked: bool, smoothing: float) -> FramePipeline:
-    tracker = PoseTracker(TrackerSettings(smoothing=smoothing)) if tracked else None
+def _pipeline(est, tracked: bool, tracking: TrackerSettings) -> FramePipeline:
+    tracker = PoseTracker(tracking) if tracked else None
     return FramePipeline(est, tracker)
 
 
@@ -55,14 +57,14 @@ def _published(pipe: FramePipeline, clouds: list, stamp: float, instances=None) 
 
 
 def reorient(est, objects: list[EvalObject], partial: bool, rate_hz: float, seed: int,
-             smoothing: float = 0.5) -> dict:
+             tracking: TrackerSettings = NODE_TRACKING) -> dict:
     """reorient_<whole|partial>_<rate>hz, tracked and untracked."""
     out = {}
     for tracked in (True, False):
         errors = []
         rng = condition_seed(seed, f"reorient_{partial}_{rate_hz:g}")
         for obj in objects:
-            pipe = _pipeline(est, tracked, smoothing)
+            pipe = _pipeline(est, tracked, tracking)
             turns = with_identity([obj.turns])[0]
             for k, R in enumerate(random_rotations(FRAMES, "so3", rng)):
                 view = add_noise(any_view(obj.cloud, R, rng, partial), NOISE if partial else 0.0,
@@ -74,13 +76,13 @@ def reorient(est, objects: list[EvalObject], partial: bool, rate_hz: float, seed
 
 
 def multi_reorient(est, objects: list[EvalObject], n: int, seed: int, messages: int = 6,
-                   smoothing: float = 0.5) -> dict:
+                   tracking: TrackerSettings = NODE_TRACKING) -> dict:
     """multi<n>_reorient: n objects (taken in turn) 1.5 radii apart in one message at 1 Hz,
     each re-oriented before every message, instance ids shuffled every message."""
     out = {}
     for tracked in (True, False):
         rng = condition_seed(seed, f"multi{n}")
-        pipe = _pipeline(est, tracked, smoothing)
+        pipe = _pipeline(est, tracked, tracking)
         errors = []
         for m in range(messages):
             picked = [objects[i % len(objects)] for i in range(n)]
@@ -97,14 +99,14 @@ def multi_reorient(est, objects: list[EvalObject], n: int, seed: int, messages: 
 
 
 def turntable(est, objects: list[EvalObject], partial: bool, seed: int, frames: int = 120,
-              lock_in: int = 16, smoothing: float = 0.5) -> dict:
+              lock_in: int = 16, tracking: TrackerSettings = NODE_TRACKING) -> dict:
     """turntable_<whole|partial>: each object its own stream at 15 Hz (strict relative errors
     after lock-in, pooled over the objects), tracked and untracked."""
     out = {}
     for tracked in (True, False):
         runs = []
         for i, obj in enumerate(objects):
-            pipe = _pipeline(est, tracked, smoothing)
+            pipe = _pipeline(est, tracked, tracking)
             views = turntable_views(obj.cloud, frames, partial,
                                     condition_seed(seed, f"turntable_{partial}_{i}"))
             rotations = [_published(pipe, [v], k / 15.0)[None] for k, (v, _) in enumerate(views)]
@@ -115,19 +117,23 @@ def turntable(est, objects: list[EvalObject], partial: bool, seed: int, frames: 
 
 
 def stream_conditions(est, objects: list[EvalObject], seed: int = 0, turntable_objects: int = 12,
-                      progress=lambda name: None) -> dict:
-    """Every stream condition -> {"tracked": ..., "untracked": ...}."""
+                      progress=lambda name: None,
+                      tracking: TrackerSettings = NODE_TRACKING) -> dict:
+    """Every stream condition -> {"tracked": ..., "untracked": ...}; tracking: the tracked
+    side's settings (default: the node's)."""
     results = {}
     for partial in (False, True):
         for rate in RATES_HZ:
             name = f"reorient_{'partial' if partial else 'whole'}_{rate:g}hz"
             progress(name)
-            results[name] = reorient(est, objects, partial, rate, seed)
+            results[name] = reorient(est, objects, partial, rate, seed, tracking)
     for n in (4, 10):
         progress(f"multi{n}_reorient")
-        results[f"multi{n}_reorient"] = multi_reorient(est, objects, n, seed)
+        results[f"multi{n}_reorient"] = multi_reorient(est, objects, n, seed,
+                                                       tracking=tracking)
     for partial in (False, True):
         name = f"turntable_{'partial' if partial else 'whole'}"
         progress(name)
-        results[name] = turntable(est, objects[:turntable_objects], partial, seed)
+        results[name] = turntable(est, objects[:turntable_objects], partial, seed,
+                                  tracking=tracking)
     return results

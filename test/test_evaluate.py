@@ -281,6 +281,9 @@ def test_eval_rejects_bad_arguments_in_one_line(tmp_path, capsys):
                       (["--confidence-threshold", "1.5"], "--confidence-threshold"),
                       (["--frame-rescore", "25"], "frame_rescore must be in [0, 24]"),
                       (["--icp-iters", "51"], "--icp-iters must be in [0, 50]"),
+                      (["--streams", "--tracking", "magic=1"], "NAME one of"),
+                      (["--streams", "--tracking", "noise_deg=lots"], "not a number"),
+                      (["--streams", "--tracking", "motion_check=-1"], ">= 0"),
                       (["--data", str(tmp_path), "--category", "bathtub"], "annotation")):
         code = eval_main(["--data", str(KEYPOINTNET), "--limit", "2", "--out", str(tmp_path / "o"),
                           "--pictures", "0", "--quiet", *args])
@@ -339,3 +342,13 @@ def test_any_viewpoint_partial_views_on_real_clouds_beat_the_principal_axes(tmp_
         shares[name] = (r["view_within_10_sym"], r["view_error_median_deg_sym"])
     assert shares["grid"][0] >= 40.0 and shares["grid"][1] <= 12.0, shares
     assert shares["grid"][0] >= shares["pca"][0] + 10.0, shares
+
+
+def test_tracking_settings_of_the_stream_evaluation_are_the_nodes_unless_changed():
+    from sc3k_core.eval_cli import tracking_of
+    from sc3k_core.stream_eval import NODE_TRACKING
+    from sc3k_core.tracking import TrackerSettings
+    assert tracking_of([]) == NODE_TRACKING == TrackerSettings(smoothing=0.5)
+    changed = tracking_of(["motion_check=0", "noise_deg=10", "motion_points=128"])
+    assert (changed.motion_check, changed.noise_deg, changed.motion_points) == (0.0, 10.0, 128)
+    assert isinstance(changed.motion_points, int) and changed.smoothing == 0.5

@@ -52,3 +52,10 @@ def test_the_shipped_params_file_lists_every_parameter_with_its_default():
     for name, value in values.items():
         default = PARAMETERS[name][0]
         assert value == default or (value == [] and default == []), (name, value, default)
+
+
+def test_the_default_node_tracks_as_the_stream_evaluation_measures():
+    """sc3k-eval --streams reports the node's default tracker: the same settings."""
+    from sc3k_core.stream_eval import NODE_TRACKING
+    config = NodeConfig.from_parameters(_defaults())
+    assert config.tracking is not None and config.tracking.settings == NODE_TRACKING
