@@ -294,7 +294,7 @@ def track_estimates(tracker: PoseTracker, poses, stream, stamp: float, estimates
     n = tracker.settings.motion_points if tracker.settings.motion_check > 0 else 0
     clouds = clouds if clouds is not None else [None] * len(estimates)
     steps = tracker.update(stream, stamp, [observation(e, poses, c, n)
-                                           for e, c in zip(estimates, clouds)])
+                                           for e, c in zip(estimates, clouds, strict=True)])
     outs, refit = [], []
     for k, (estimate, (d, track)) in enumerate(zip(estimates, steps)):
         out = estimate if d.turn == 0 else poses.turned(estimate, TURNS[d.turn])

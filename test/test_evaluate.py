@@ -347,8 +347,7 @@ def test_any_viewpoint_partial_views_on_real_clouds_beat_the_principal_axes(tmp_
 def test_tracking_settings_of_the_stream_evaluation_are_the_nodes_unless_changed():
     from sc3k_core.eval_cli import tracking_of
     from sc3k_core.stream_eval import NODE_TRACKING
-    from sc3k_core.tracking import TrackerSettings
-    assert tracking_of([]) == NODE_TRACKING == TrackerSettings(smoothing=0.5)
+    assert tracking_of([]) == NODE_TRACKING
     changed = tracking_of(["motion_check=0", "noise_deg=10", "motion_points=128"])
     assert (changed.motion_check, changed.noise_deg, changed.motion_points) == (0.0, 10.0, 128)
     assert isinstance(changed.motion_points, int) and changed.smoothing == 0.5

@@ -133,8 +133,8 @@ def test_set_reference_on_a_turned_frame_teaches_the_published_pose(bathtub_reco
     keypoints: that cloud's pose is the identity, and the poses after it (the same turn
     applied to the following views) follow the turntable, none 180 degrees off. Its own node:
     a taught reference cannot be untaught, and the other tests pose against the checkpoint's."""
-    with LiveNode(dict(TRACK_PARAMS, tracking_motion_check=0.0), name="teach_node", namespace="/teach",
-                  client_name="teach_client") as node:
+    with LiveNode(dict(TRACK_PARAMS, tracking_motion_check=0.0), name="teach_node",
+                  namespace="/teach", client_name="teach_client") as node:
         c, inbox = node.client, StampedInbox(node.client)
         views = turntable_views(bathtub_records[1].points, LOCK_IN + 12, False,
                                 np.random.default_rng(1))

@@ -159,8 +159,9 @@ def test_the_motion_fit_finds_the_move_that_explains_the_cloud(bathtub_records):
 
 
 def test_an_object_replaced_near_a_turn_of_its_last_pose_keeps_its_raw_pose(bathtub_records):
-    """The least symmetric real bathtub re-placed 1/15 s later in an orientation 4 degrees from a 180-degree turn
-    of its last pose, the frame evidence split evenly between the raw estimate and that turn:
+    """The least symmetric real bathtub re-placed 1/15 s later in an orientation 4 degrees from
+    a 180-degree turn of its last pose, the frame evidence split evenly between the raw
+    estimate and that turn:
     the motion prior alone would turn the exact raw pose (motion_check 0); the cloud's change
     shows a re-placement, and the raw estimate stands. A flipped raw estimate of an object
     that did turn smoothly is still turned back with the check on."""
@@ -200,10 +201,10 @@ def _stream(est, cloud, partial, frames, tracked, smoothing=0.0):
     rotations, truths = [], []
     views = turntable_views(cloud, frames, partial, np.random.default_rng(1))
     for k, (view, truth) in enumerate(views):
-        cloud = est.prepare(view)
-        e, = est.estimate_many([cloud])
+        prepared = est.prepare(view)
+        e, = est.estimate_many([prepared])
         if tracked:  # with the cloud: the motion check runs as in the node
-            (e,), _ = track_estimates(tracker, est.poses, "cam", k / 15.0, [e], [cloud])
+            (e,), _ = track_estimates(tracker, est.poses, "cam", k / 15.0, [e], [prepared])
         rotations.append(e.pose.R)
         truths.append(truth)
     return stream_pose_errors(rotations, truths, list(range(frames)), lock_in=16)
