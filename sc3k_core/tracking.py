@@ -60,15 +60,16 @@ _TINY = 1e-12
 class TrackerSettings:
     rate_deg_s: float = 180.0  # how fast an object may turn (a robot turning a part in hand)
     # estimate-to-estimate jitter on top of the motion (6 and motion_check 2: chosen on the
-    # val split's streams, docs/RESULTS.md, Streams)
+    # val split's streams, docs/RESULTS.md, "Choices made on the val split")
     noise_deg: float = 6.0
     rule_out: float = 0.01  # a hypothesis below this share of the best evidence: never applied
     memory_s: float = 0.2  # time constant of a track's evidence average
     max_gap_s: float = 1.0  # a longer gap between two clouds of a track ends it
     max_jump: float = 0.5  # object radii: farther from a track's position is another object
     size_tolerance: float = 0.25  # relative radius change still the same object
-    # the track's hypothesis may explain the cloud's change at most this many times worse than
-    # the best hypothesis (0 = off: the motion prior alone decides; values under 1 act as 1)
+    # a turn the motion prior favours is dropped (the object was re-placed) when the raw
+    # estimate's own move explains the cloud's change this many times better than the turn's
+    # (0 = off: the motion prior alone decides; values under 1 act as 1)
     motion_check: float = 2.0
     motion_points: int = 256  # points of each cloud the motion check compares
     smoothing: float = 0.0  # weight of the previous published keypoints (0 = off)
@@ -270,12 +271,12 @@ def observation(estimate, poses, cloud=None, max_points: int = 256) -> Observati
     obj = poses.object_pose(estimate)
     points = None
     if cloud is not None and max_points > 0:
-        pts = estimate.normalization.invert(
-            cloud.points[strided_indices(len(cloud.points), max_points)])
-        # about the sample's own centroid, not the pose's origin: the origin comes from the
-        # keypoints and jumps with a flipped estimate (0.1 object radii on a partial view),
-        # which the comparison would read as a bad fit of the right hypothesis
-        points = (pts - pts.mean(0)) / estimate.normalization.scale
+        # the prepared cloud is already in object radii, input frame axes; centred on the
+        # sample's own centroid, not the pose's origin: the origin comes from the keypoints
+        # and jumps with a flipped estimate (0.1 object radii on a partial view), which the
+        # comparison would read as a bad fit of the right hypothesis
+        pts = cloud.points[strided_indices(len(cloud.points), max_points)].astype(np.float64)
+        points = pts - pts.mean(0)
     if estimate.frame is None:
         evidence = np.full(4, 0.25)
     else:
