@@ -15,7 +15,7 @@ one of two sources (EstimatorSettings.pose_rotation):
 `PoseFitter` holds the references: the checkpoint's (in the normalised object frame) and,
 after teaching, keypoints taught from a cloud (in the input frame). It is the small interface
 tracking uses: `object_pose` (the pose against the object's own frame, whatever was taught),
-`turned` (the other hypothesis of a discrete frame error) and `refit`.
+`turned` / `turned_many` (the other hypothesis of a discrete frame error) and `refit`.
 """
 from __future__ import annotations
 
@@ -144,15 +144,25 @@ class PoseFitter:
         object's origin: the keypoints move on the object and the pose becomes R @ turn
         (against the checkpoint's reference). The other hypothesis of a discrete frame error
         (tracking.py); its frame confidence is the scorer's belief in the turned frame."""
-        obj = self.object_pose(estimate)
-        M = obj.R @ turn @ obj.R.T
-        moved = estimate._replace(keypoints=(estimate.keypoints - obj.t) @ M.T + obj.t)
-        if estimate.rotation is not None:
-            moved = moved._replace(rotation=estimate.rotation @ turn)
-        moved = self.refit([moved])[0]
-        if estimate.frame is None:
-            return moved
-        frame = estimate.frame @ turn
-        moved = moved._replace(frame=frame, confidence=frame_confidence(
-            estimate.frame_probs, estimate.frame_candidates, frame))
-        return moved._replace(pose_confidence=self._pose_confidence(moved))
+        return self.turned_many([estimate], [turn])[0]
+
+    def turned_many(self, estimates: list, turns: list) -> list:
+        """turned() of each estimate by its turn (3, 3), the poses refitted in one batched
+        fit (per-call overhead, not arithmetic, is most of a single fit's cost)."""
+        moved = []
+        for estimate, turn in zip(estimates, turns, strict=True):
+            obj = self.object_pose(estimate)
+            M = obj.R @ turn @ obj.R.T
+            m = estimate._replace(keypoints=(estimate.keypoints - obj.t) @ M.T + obj.t)
+            if estimate.rotation is not None:
+                m = m._replace(rotation=estimate.rotation @ turn)
+            moved.append(m)
+        out = []
+        for estimate, turn, m in zip(estimates, turns, self.refit(moved)):
+            if estimate.frame is not None:
+                frame = estimate.frame @ turn
+                m = m._replace(frame=frame, confidence=frame_confidence(
+                    estimate.frame_probs, estimate.frame_candidates, frame))
+                m = m._replace(pose_confidence=self._pose_confidence(m))
+            out.append(m)
+        return out

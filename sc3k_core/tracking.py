@@ -22,15 +22,18 @@ What the filter assumes (docs/ARCHITECTURE.md, "The frame decision along a strea
   object re-oriented in a pick cell is not turned towards its last pose). An estimate farther
   than reach + 3 noise_deg from the track in every hypothesis is an object moved or
   re-placed: a new track starts from the cloud alone.
-- Motion seen in the cloud: when the hypothesis nearest the track's last pose is a turn of
-  the raw estimate, two stories explain the new cloud: the object turned a little and the
-  estimate flipped (the turn is right), or the object was re-placed near a turn of its last
-  pose and the estimate is right. Each implies a rotation R_h R_last^T of the object; the last
-  cloud turned by it (each cloud about its own centroid) should lie on the current one (a
-  trimmed two-way nearest-neighbour distance, motion_fit). When the raw estimate's move
+- Motion seen in the cloud: when the choice below would turn the raw estimate, two stories
+  explain the new cloud: the object turned a little and the estimate flipped (the turn is
+  right), or the object was re-placed near a turn of its last pose and the estimate is right.
+  Each implies a rotation R_h R_last^T of the object; the last cloud turned by it (each cloud
+  about its own centroid) should lie on the current one (a trimmed two-way nearest-neighbour
+  distance, motion_fit). When the raw estimate's move
   explains the change more than `motion_check` times better than the turn's, the object was
   re-placed: a new track starts from the cloud alone. A near-symmetric object fits both ways
-  and keeps its track.
+  and keeps its track. The check is made on the turn that would be published, whichever
+  hypothesis lies nearest the last pose (the two differ when the cloud rules the nearest out,
+  or when the evidence outweighs the motion prior). After a firing the cloud decides alone:
+  the hypothesis with the most evidence, normally the raw estimate.
 - Choice: the best evidence-plus-prior among the hypotheses the cloud does not rule out.
 So a pose the cloud determines stays the raw estimate (its turns are ruled out), and only a
 choice the cloud leaves open follows the track.
@@ -67,7 +70,7 @@ class TrackerSettings:
     max_gap_s: float = 1.0  # a longer gap between two clouds of a track ends it
     max_jump: float = 0.5  # object radii: farther from a track's position is another object
     size_tolerance: float = 0.25  # relative radius change still the same object
-    # a turn the motion prior favours is dropped (the object was re-placed) when the raw
+    # the turn the filter would publish is dropped (the object was re-placed) when the raw
     # estimate's own move explains the cloud's change this many times better than the turn's
     # (0 = off: the motion prior alone decides; values under 1 act as 1)
     motion_check: float = 2.0
@@ -92,7 +95,9 @@ class TrackDecision(NamedTuple):
     turn: int  # index into TURNS applied to the raw estimate (0 = the raw estimate)
     R: np.ndarray  # (3, 3) object rotation after the turn
     new_track: bool  # this frame started a track
-    replaced: bool  # ... because the object moved beyond reach of its track (or no evidence)
+    # ... because the object moved beyond reach of its track, or the motion check called it
+    # re-placed
+    replaced: bool
     belief: float  # the published hypothesis' share of the allowed averaged evidence
     jump_deg: float  # angle between the published pose and the track's previous one
 
@@ -163,8 +168,7 @@ class PoseTracker:
             dt = stamp - track.stamp
             reach = s.rate_deg_s * dt
             to_track = rotation_angle_deg(hyps, track.R[None])  # (4,) to the last pose
-            if to_track.min() <= reach + 3.0 * s.noise_deg and not self._moved_otherwise(
-                    track, obs, hyps, int(np.argmin(to_track))):
+            if to_track.min() <= reach + 3.0 * s.noise_deg:
                 to_hyps = rotation_angle_deg(hyps[:, None], (track.R[None] @ TURNS)[None])
                 past = track.evidence[to_hyps.argmin(1)]  # the track's nearest hypothesis
                 weight = float(np.exp(-dt / max(s.memory_s, _TINY)))
@@ -173,7 +177,8 @@ class PoseTracker:
                 beyond = np.maximum(0.0, to_track - reach)
                 score = avg - beyond ** 2 / (2.0 * max(s.noise_deg, _TINY) ** 2)
                 turn = int(np.argmax(np.where(allowed, score, -np.inf)))
-                return self._decided(track, obs, hyps, avg, allowed, turn, stamp, False)
+                if not self._moved_otherwise(track, obs, hyps, turn):
+                    return self._decided(track, obs, hyps, avg, allowed, turn, stamp, False)
         turn = int(np.argmax(log_e))
         fresh = _Track(hyps[turn].copy(), np.asarray(obs.position, np.float64), float(obs.size),
                        stamp, log_e)
@@ -181,15 +186,15 @@ class PoseTracker:
                              track is not None)
 
     def _moved_otherwise(self, track: _Track, obs: Observation, hyps: np.ndarray,
-                         near: int) -> bool:
+                         turn: int) -> bool:
         """Whether the cloud's change since the track's last cloud says the object was
-        re-placed: the motion prior's choice `near` would turn the raw estimate, and the raw
+        re-placed: the filter's choice `turn` would turn the raw estimate, and the raw
         estimate's own move explains the change motion_check times better than that turn's.
-        (near = 0 turns nothing: no question to ask.)"""
+        (turn = 0 turns nothing: no question to ask.)"""
         s = self.settings
-        if near == 0 or s.motion_check <= 0 or obs.points is None or track.points is None:
+        if turn == 0 or s.motion_check <= 0 or obs.points is None or track.points is None:
             return False
-        raw, turned = motion_fit(track.points, obs.points, hyps[[0, near]] @ track.R.T)
+        raw, turned = motion_fit(track.points, obs.points, hyps[[0, turn]] @ track.R.T)
         # a factor under 1 would call every cloud re-placed: 1 is the strictest check
         return bool(turned > max(1.0, s.motion_check) * raw + _TINY)
 
@@ -239,18 +244,22 @@ def motion_fit(previous: np.ndarray, current: np.ndarray, moves: np.ndarray,
     `keep` share of nearest-neighbour distances, both ways (previous moved -> current, and
     current -> previous moved): trimmed, because two partial views share only part of the
     surface and a fresh sampling never repeats a point. One (H, M, N) distance matrix gives
-    both ways (brute force: at a few hundred points faster than building KD-trees)."""
-    prev, cur = np.asarray(previous, np.float64), np.asarray(current, np.float64)
-    moved = np.einsum("hij,mj->hmi", np.asarray(moves, np.float64), prev)  # (H, M, 3)
-    d2 = (moved ** 2).sum(-1)[:, :, None] + (cur ** 2).sum(-1)[None, None] \
-        - 2.0 * moved @ cur.T  # (H, M, N) squared distances
+    both ways (brute force: at a few hundred points faster than building KD-trees). In float32:
+    distances of a few hundredths of a radius need no more, and it took a fifth of the float64
+    time on the AVX2 EPYC (256 x 256 points)."""
+    # the samples are in object radii (|p| <= ~1), where float32 keeps ~1e-7 of d2
+    prev, cur = np.asarray(previous, np.float32), np.asarray(current, np.float32)
+    moved = prev @ np.asarray(moves, np.float32).transpose(0, 2, 1)  # (H, M, 3)
+    # |R p - c|^2 = |p|^2 + |c|^2 - 2 (R p).c: a rotation keeps |p|
+    d2 = (prev ** 2).sum(-1)[None, :, None] + (cur ** 2).sum(-1)[None, None] \
+        - 2.0 * (moved @ cur.T)  # (H, M, N) squared distances
     there = np.sqrt(np.maximum(d2.min(2), 0.0))  # (H, M)
     back = np.sqrt(np.maximum(d2.min(1), 0.0))  # (H, N)
 
     def trimmed(d: np.ndarray) -> np.ndarray:  # (H, P) -> (H,)
         k = max(1, int(keep * d.shape[1]))
         return np.partition(d, k - 1, axis=1)[:, :k].mean(1)
-    return 0.5 * (trimmed(there) + trimmed(back))
+    return 0.5 * (trimmed(there) + trimmed(back)).astype(np.float64)
 
 
 def _nearest_rotation(M: np.ndarray) -> np.ndarray:
@@ -289,23 +298,26 @@ def track_estimates(tracker: PoseTracker, poses, stream, stamp: float, estimates
                     clouds: list | None = None) -> tuple[list, list]:
     """The estimates (estimator.Estimate) of one message's objects on `stream` at `stamp` (s)
     through the tracker -> (the estimates to publish, TrackDecisions). poses: the pose
-    interface (pose.PoseFitter: object_pose, turned, refit); clouds: each estimate's
+    interface (pose.PoseFitter: object_pose, turned_many, refit); clouds: each estimate's
     PreparedCloud (the motion check; None: no check). With smoothing the published
     keypoints are each track's average and the poses are refitted to them in one call."""
     n = tracker.settings.motion_points if tracker.settings.motion_check > 0 else 0
     clouds = clouds if clouds is not None else [None] * len(estimates)
     steps = tracker.update(stream, stamp, [observation(e, poses, c, n)
                                            for e, c in zip(estimates, clouds, strict=True)])
-    outs, refit = [], []
+    outs, refit = list(estimates), []
+    turned = [k for k, (d, _) in enumerate(steps) if d.turn != 0]
+    for k, moved in zip(turned, poses.turned_many([estimates[k] for k in turned],
+                                                  [TURNS[steps[k][0].turn] for k in turned])):
+        outs[k] = moved
     for k, (estimate, (d, track)) in enumerate(zip(estimates, steps)):
-        out = estimate if d.turn == 0 else poses.turned(estimate, TURNS[d.turn])
+        out = outs[k]
         if tracker.settings.smoothing > 0:
             keypoints, rotation = tracker.smooth(track, out.keypoints,
                                                  estimate.normalization.scale, out.rotation)
             if keypoints is not out.keypoints:
-                out = out._replace(keypoints=keypoints, rotation=rotation)
+                outs[k] = out._replace(keypoints=keypoints, rotation=rotation)
                 refit.append(k)
-        outs.append(out)
     for k, moved in zip(refit, poses.refit([outs[k] for k in refit])):
         outs[k] = moved
     return outs, [d for d, _ in steps]

@@ -114,8 +114,8 @@ PARAMETERS = {
     "tracking_noise_deg": (NOISE_DEFAULT, "estimate-to-estimate jitter the motion bound allows "
                            "on top of the rate (deg)",
                            {"floating_point_range": _float_range(0.0, 90.0)}, False),
-    "tracking_motion_check": (MOTION_CHECK_DEFAULT, "when the hypothesis nearest a track's "
-                              "last pose is a turn of the raw estimate and the raw estimate's "
+    "tracking_motion_check": (MOTION_CHECK_DEFAULT, "when the hypothesis the tracker would "
+                              "publish is a turn of the raw estimate and the raw estimate's "
                               "own move explains the object's change since its last cloud this "
                               "many times better than the turn's, the object counts as "
                               "re-placed and the cloud decides alone; 0 = off (the motion bound "

@@ -250,3 +250,26 @@ def test_turned_estimate_is_the_exact_turn_about_the_object_origin(est, bathtub_
         # the confidence is the scorer's belief in the turned frame, not the chosen one
         near = np.einsum("ij,cij->c", e.frame @ turn, e.frame_candidates) >= 1 - 1e-6
         assert tu.confidence == pytest.approx(float(e.frame_probs[near].sum()))
+
+
+def test_turned_many_turns_each_estimate_as_turned_does(est, bathtub_records):
+    """Several real bathtub views of one message turned in one call (one batched refit), one
+    of them without a frame: each is the estimate turned on its own (keypoints, pose,
+    confidences), and the frameless one keeps its confidences."""
+    rng = np.random.default_rng(2)
+    views = [turntable_views(rec.points, 1, k % 2 == 1, rng)[0][0]
+             for k, rec in enumerate(bathtub_records[:4])]
+    estimates = est.estimate_many([est.prepare(v) for v in views])
+    estimates[3] = estimates[3]._replace(frame=None)
+    turns = [TURNS[1 + k % 3] for k in range(len(estimates))]
+    for e, turn, many in zip(estimates, turns, est.poses.turned_many(estimates, turns)):
+        one = est.poses.turned(e, turn)
+        np.testing.assert_allclose(many.keypoints, one.keypoints, atol=1e-12)
+        np.testing.assert_allclose(many.pose.R, one.pose.R, atol=1e-9)
+        np.testing.assert_allclose(many.pose.t, one.pose.t, atol=1e-9)
+        assert (many.confidence, many.pose_confidence) == pytest.approx(
+            (one.confidence, one.pose_confidence), abs=1e-9)
+        assert rotation_angle_deg(many.pose.R, e.pose.R @ turn) < 1e-3
+    frameless = est.poses.turned_many(estimates[3:], turns[3:])[0]
+    assert (frameless.confidence, frameless.pose_confidence) == (estimates[3].confidence,
+                                                                  estimates[3].pose_confidence)
