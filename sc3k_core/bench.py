@@ -270,6 +270,49 @@ def bench_batch_settings(estimator, clouds: list, repeats: int = 20, blocks: int
     return {name: measured.get(name) or skipped[name] for name in BATCH_SETTINGS}
 
 
+def bench_tracking(estimator, clouds: list, repeats: int = 20, blocks: int = 3,
+                   rate_hz: float = 15.0) -> dict:
+    """The node's tracking step (tracking.track_estimates with the node's default settings:
+    motion check and smoothing on) for one message of 1 and of all `clouds` (each (N_i, 3)),
+    one camera stream at rate_hz, the estimates computed once beforehand:
+    - held: every raw estimate agrees with its track (the filter, the smoothing and its
+      refit);
+    - turned_back: every raw estimate is a 180-degree turn of its track's pose, which the
+      tracker turns back, so the motion check runs for every object too.
+    Both cases of one message size share a tracker (the tracks hold the unturned poses) and
+    are interleaved block by block (measure_blocks) -> {case: {"1": summary, "<len>": ...}}
+    (seconds per message; p50_ms / n is the cost per object; turned_share: the share of the
+    decisions that turned a raw estimate, expected 0 and 1 and printed beside the times, so a
+    row shows that it measured what it says)."""
+    from .stream_eval import NODE_TRACKING
+    from .tracking import TURNS, PoseTracker, track_estimates
+    prepared = [estimator.prepare(c) for c in clouds]
+    estimates = estimator.estimate_many(prepared)
+    turned = estimator.poses.turned_many(estimates, [TURNS[2]] * len(estimates))
+    conditions, turns = {}, {}
+    for n in sorted({1, len(prepared)}):
+        tracker, clock = PoseTracker(NODE_TRACKING), [0.0]
+
+        def step(key, batch, n=n, tracker=tracker, clock=clock):
+            clock[0] += 1.0 / rate_hz
+            t0 = time.perf_counter()
+            _, decisions = track_estimates(tracker, estimator.poses, "cam", clock[0],
+                                           batch[:n], prepared[:n])
+            elapsed = time.perf_counter() - t0
+            turns.setdefault(key, []).extend(d.turn != 0 for d in decisions)
+            return elapsed
+        step(None, estimates)  # the tracks start on the unturned poses
+        for case, batch in (("held", estimates), ("turned_back", turned)):
+            key = (case, str(n))
+            conditions[key] = lambda step=step, key=key, batch=batch: step(key, batch)
+    res = measure_blocks(conditions, repeats, blocks, warmup=1)
+    out: dict = {}
+    for (case, n), summary in res.items():
+        out.setdefault(case, {})[n] = dict(summary,
+                                           turned_share=float(np.mean(turns[(case, n)])))
+    return out
+
+
 def measure_blocks(conditions: dict, count: int, repeats: int, warmup: int) -> dict:
     """conditions: name -> fn() returning seconds or None (no answer). Every condition is
     warmed up first, then measured as `repeats` interleaved blocks of `count` (A B C A B C...),

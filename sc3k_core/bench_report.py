@@ -83,6 +83,26 @@ def _pipeline_lines(res: dict) -> list[str]:
           "(docs/PERFORMANCE.md)."]
     if "batch_settings" in res:
         L += _batch_lines(res["batch_settings"])
+    if "tracking" in res:
+        L += _tracking_lines(res["tracking"])
+    return L
+
+
+def _tracking_lines(tr: dict) -> list[str]:
+    """The node's tracking step per message, the estimates computed beforehand."""
+    sizes = list(next(iter(tr.values())))
+    labels = {"held": "raw estimates agree with their tracks",
+              "turned_back": "raw estimates turned back (motion check runs)"}
+    L = ["", "| tracking (node defaults, 15 Hz), ~3,000-point objects | " +
+         " | ".join(f"{n} object(s) p50 ms (per object)" for n in sizes) +
+         " | block p50s (ms) | decisions that turned |", "|---|" + "---|" * (len(sizes) + 2)]
+    for case, per in tr.items():
+        cells = [f"{per[n]['p50_ms']:.2f} ({per[n]['p50_ms'] / int(n):.2f})" for n in sizes]
+        blocks = "; ".join(", ".join(f"{v:.2f}" for v in per[n]["repeats"]["p50_ms"])
+                           for n in sizes)
+        share = "; ".join(f"{100 * per[n]['turned_share']:.0f} %" for n in sizes)
+        L.append(f"| {labels.get(case, case)} | " + " | ".join(cells) + f" | {blocks} | "
+                 f"{share} |")
     return L
 
 

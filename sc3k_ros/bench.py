@@ -347,6 +347,7 @@ def run_core(args, est, clouds: dict) -> dict:
     objects = object_scene(4 if quick else 10, 3000, np.random.default_rng(0))[2]
     res["batch_settings"] = core.bench_batch_settings(est, objects, 3 if quick else 10,
                                                       1 if quick else 3)
+    res["tracking"] = core.bench_tracking(est, objects, 3 if quick else 20, 1 if quick else 3)
     return res
 
 

@@ -43,10 +43,15 @@ def test_core_tables_name_the_machine_and_every_row_is_measured_or_says_why():
             assert per == {"not_supported": "not supported here: " + m["bfloat16_reason"]}
         else:
             assert set(per) == {"1", "4"} and per["4"]["repeats"]["p50_ms"], name
+    for case, share in (("held", 0.0), ("turned_back", 1.0)):
+        per = res["tracking"][case]
+        assert set(per) == {"1", "4"} and 0 < per["1"]["p50_ms"] <= per["1"]["p99_ms"], case
+        assert per["1"]["turned_share"] == per["4"]["turned_share"] == share, case
     md = bench.markdown(res)
     assert md.startswith(f"Machine: {m['cpu_model']}")
     for title in ("| network forward, batch 1 |", "| decimation to 2048 |",
-                  "| estimator end to end |", "| estimate_many, ~3,000-point objects |"):
+                  "| estimator end to end |", "| estimate_many, ~3,000-point objects |",
+                  "| tracking (node defaults, 15 Hz), ~3,000-point objects |"):
         assert title in md, title
     if not m["bfloat16_native"]:
         assert "| bfloat16 | not supported here: " in md
