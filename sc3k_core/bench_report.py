@@ -97,9 +97,7 @@ def _tracking_lines(tr: dict) -> list[str]:
          " | ".join(f"{n} object(s) p50 ms (per object)" for n in sizes) +
          " | block p50s (ms) | decisions that turned |", "|---|" + "---|" * (len(sizes) + 2)]
     for case, per in tr.items():
-        cells = [f"{per[n]['p50_ms']:.2f} ({per[n]['p50_ms'] / int(n):.2f})" for n in sizes]
-        blocks = "; ".join(", ".join(f"{v:.2f}" for v in per[n]["repeats"]["p50_ms"])
-                           for n in sizes)
+        cells, blocks = _per_size_cells(per, sizes, 2)
         share = "; ".join(f"{100 * per[n]['turned_share']:.0f} %" for n in sizes)
         L.append(f"| {labels.get(case, case)} | " + " | ".join(cells) + f" | {blocks} | "
                  f"{share} |")
@@ -117,11 +115,19 @@ def _batch_lines(bs: dict) -> list[str]:
             L.append(f"| {name} | " + " | ".join([per["not_supported"]] + ["-"] * len(sizes))
                      + " |")
             continue
-        cells = [f"{per[n]['p50_ms']:.1f} ({per[n]['p50_ms'] / int(n):.1f})" for n in sizes]
-        blocks = "; ".join(", ".join(f"{v:.1f}" for v in per[n]["repeats"]["p50_ms"])
-                           for n in sizes)
+        cells, blocks = _per_size_cells(per, sizes, 1)
         L.append(f"| {name} | " + " | ".join(cells) + f" | {blocks} |")
     return L
+
+
+def _per_size_cells(per: dict, sizes: list, digits: int) -> tuple[list[str], str]:
+    """One row's cells of a per-message-size measurement (summarize_repeats per size): each
+    size's "p50 (p50 per object)", and every block's p50, sizes separated by ";"."""
+    cells = [f"{per[n]['p50_ms']:.{digits}f} ({per[n]['p50_ms'] / int(n):.{digits}f})"
+             for n in sizes]
+    blocks = "; ".join(", ".join(f"{v:.{digits}f}" for v in per[n]["repeats"]["p50_ms"])
+                       for n in sizes)
+    return cells, blocks
 
 
 def core_markdown(res: dict) -> list[str]:

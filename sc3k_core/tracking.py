@@ -27,12 +27,12 @@ What the filter assumes (docs/ARCHITECTURE.md, "The frame decision along a strea
   right), or the object was re-placed near a turn of its last pose and the estimate is right.
   Each implies a rotation R_h R_last^T of the object; the last cloud turned by it (each cloud
   about its own centroid) should lie on the current one (a trimmed two-way nearest-neighbour
-  distance, motion_fit). When the raw estimate's move
-  explains the change more than `motion_check` times better than the turn's, the object was
-  re-placed: a new track starts from the cloud alone. A near-symmetric object fits both ways
-  and keeps its track. The check is made on the turn that would be published, whichever
-  hypothesis lies nearest the last pose (the two differ when the cloud rules the nearest out,
-  or when the evidence outweighs the motion prior). After a firing the cloud decides alone:
+  distance, motion_fit). When the raw estimate's move explains the change more than
+  `motion_check` times better than the turn's, the object was re-placed: a new track starts
+  from the cloud alone. A near-symmetric object fits both ways and keeps its track. The
+  check is made on the turn that would be published, whichever hypothesis lies nearest the
+  last pose (the two differ when the cloud rules the nearest out, or when the evidence
+  outweighs the motion prior). After a firing the cloud decides alone:
   the hypothesis with the most evidence, normally the raw estimate.
 - Choice: the best evidence-plus-prior among the hypotheses the cloud does not rule out.
 So a pose the cloud determines stays the raw estimate (its turns are ruled out), and only a
@@ -310,7 +310,7 @@ def track_estimates(tracker: PoseTracker, poses, stream, stamp: float, estimates
     for k, moved in zip(turned, poses.turned_many([estimates[k] for k in turned],
                                                   [TURNS[steps[k][0].turn] for k in turned])):
         outs[k] = moved
-    for k, (estimate, (d, track)) in enumerate(zip(estimates, steps)):
+    for k, (estimate, (_, track)) in enumerate(zip(estimates, steps)):
         out = outs[k]
         if tracker.settings.smoothing > 0:
             keypoints, rotation = tracker.smooth(track, out.keypoints,
