@@ -87,7 +87,7 @@ class KeypointEstimator:
         self.model, self.meta, self.model_path = model, dict(meta or {}), model_path
         self.device = next(model.parameters()).device
         self.trust = TrustModel.from_meta(self.meta.get("trust"))
-        self.poses = PoseFitter(reference, self.pose_confidence)
+        self.poses = PoseFitter(reference, self.pose_confidences)
         self.settings = settings or EstimatorSettings()
 
     @property
@@ -98,12 +98,16 @@ class KeypointEstimator:
             return 0.0
         return float((self.meta.get("trust") or {}).get("min_pose_confidence", 0.0))
 
-    def pose_confidence(self, estimate: Estimate) -> float:
-        """The estimate's calibrated pose confidence (Estimate.pose_confidence)."""
+    def pose_confidences(self, estimates: list) -> np.ndarray:
+        """The estimates' calibrated pose confidences (Estimate.pose_confidence) -> (B,), in
+        one evaluation of the trust model (a call's numpy overhead on three scalars is most of
+        its cost)."""
+        conf = np.array([e.confidence for e in estimates], np.float64)
         if self.trust is None:
-            return float(estimate.confidence)
-        x = trust_features(estimate.confidence, estimate.proposal_mass, estimate.pose.residual)
-        return float(self.trust.probability(x))
+            return conf
+        x = trust_features(conf, [e.proposal_mass for e in estimates],
+                           [e.pose.residual for e in estimates])
+        return self.trust.probability(x)
 
     @classmethod
     def from_checkpoint(cls, path: str | Path | None = None, device: str = "auto",
@@ -185,8 +189,9 @@ class KeypointEstimator:
         if frames is not None:
             estimates = [None if e is None else e._replace(rotation=frames[i].copy())
                          for i, e in enumerate(estimates)]
-        estimates = [None if e is None else e._replace(pose_confidence=self.pose_confidence(e))
-                     for e in estimates]
+        scored = [i for i, e in enumerate(estimates) if e is not None]
+        for i, c in zip(scored, self.pose_confidences([estimates[i] for i in scored])):
+            estimates[i] = estimates[i]._replace(pose_confidence=float(c))
         t4 = time.perf_counter()
         timings = {"decimate": 1e3 * (t2 - t1), "network": 1e3 * (t3 - t2),
                    "pose": 1e3 * (t4 - t3)}

@@ -71,34 +71,47 @@ def fit_poses(keypoints: np.ndarray, radii, reference: PoseReference,
 
 def _fixed_rotation_fit(ref: np.ndarray, kp: np.ndarray, R: np.ndarray):
     """Least-squares scale and translation of s * ref @ R.T + t onto kp, R (B, 3, 3) given.
-    ref (K, 3), kp (B, K, 3) -> (t (B, 3), s (B,), RMS residual (B,))."""
-    rc = ref - ref.mean(0)
-    turned = np.einsum("kj,bij->bki", rc, R)  # (B, K, 3): rc @ R.T
-    kc = kp - kp.mean(1, keepdims=True)
-    s = np.einsum("bki,bki->b", kc, turned) / max(float((rc ** 2).sum()), 1e-18)
+    ref (K, 3), kp (B, K, 3) -> (t (B, 3), s (B,), RMS residual (B,)).
+
+    About the centroids: s = <kp_c, ref_c R^T> / |ref_c|^2, t = mean(kp) - s R mean(ref), and
+    the residual is that of s ref_c R^T on kp_c (t cancels). Sums, not numpy means: at a few
+    objects a message the calls' overhead is the cost."""
+    K = len(ref)
+    ref_mean, kp_mean = ref.sum(0) / K, kp.sum(1) / K  # (3,), (B, 3)
+    rc = ref - ref_mean
+    turned = rc @ R.transpose(0, 2, 1)  # (B, K, 3)
+    kc = kp - kp_mean[:, None]
+    s = (kc * turned).sum((1, 2)) / max(float((rc ** 2).sum()), 1e-18)
     s = np.where(s > 0, s, 1.0)  # a layout opposite to the reference: no negative scale
-    t = kp.mean(1) - s[:, None] * np.einsum("j,bij->bi", ref.mean(0), R)
-    aligned = s[:, None, None] * np.einsum("kj,bij->bki", ref, R) + t[:, None]
-    residual = np.sqrt(((aligned - kp) ** 2).sum(-1).mean(-1))
+    t = kp_mean - s[:, None] * (R @ ref_mean)
+    residual = np.sqrt(((s[:, None, None] * turned - kc) ** 2).sum((1, 2)) / K)
     return t, s, residual
 
 
 def frame_confidence(probs: np.ndarray, candidates: np.ndarray, frame: np.ndarray) -> float:
     """The scorer's probability mass (probs (C,)) on candidates (C, 3, 3) within 90 degrees
     of frame (3, 3): angle <= 90 deg  <=>  trace(frame^T C_j) >= 1."""
-    near = np.einsum("ij,cij->c", frame, candidates) >= 1.0 - 1e-6
-    return float((probs * near).sum())
+    return float(frame_confidences(probs, candidates, np.asarray(frame)[None])[0])
+
+
+def frame_confidences(probs: np.ndarray, candidates: np.ndarray,
+                      frames: np.ndarray) -> np.ndarray:
+    """frame_confidence of each of frames (H, 3, 3), in one product -> (H,)."""
+    C = np.asarray(candidates).reshape(len(candidates), 9)
+    near = np.asarray(frames).reshape(-1, 9) @ C.T >= 1.0 - 1e-6  # (H, C)
+    return near @ np.asarray(probs, np.float64)
 
 
 class PoseFitter:
     """Poses of estimates (sc3k_core.estimator.Estimate) against the current reference."""
 
-    def __init__(self, checkpoint_keypoints: np.ndarray, pose_confidence=None):
-        """pose_confidence: estimate -> its calibrated pose confidence (the estimator's), so a
-        turned hypothesis carries its own; None: the frame confidence."""
+    def __init__(self, checkpoint_keypoints: np.ndarray, pose_confidences=None):
+        """pose_confidences: estimates (list) -> their calibrated pose confidences (B,) (the
+        estimator's), so a turned hypothesis carries its own; None: the frame confidence."""
         self.checkpoint = PoseReference(np.asarray(checkpoint_keypoints, np.float64), "object")
         self.reference = self.checkpoint  # one assignment swaps it (read by one worker)
-        self._pose_confidence = pose_confidence or (lambda e: float(e.confidence))
+        self._pose_confidences = pose_confidences or (
+            lambda es: np.array([e.confidence for e in es], np.float64))
 
     @property
     def num_keypoints(self) -> int:
@@ -147,22 +160,33 @@ class PoseFitter:
         return self.turned_many([estimate], [turn])[0]
 
     def turned_many(self, estimates: list, turns: list) -> list:
-        """turned() of each estimate by its turn (3, 3), the poses refitted in one batched
-        fit (per-call overhead, not arithmetic, is most of a single fit's cost)."""
-        moved = []
+        """turned() of each estimate by its turn (3, 3), without a refit.
+
+        Why no refit is needed: the turn moves the keypoints rigidly, k -> o + M (k - o)
+        (M = R_o turn R_o^T about the object pose (R_o, o)), and a frame-based pose's rotation
+        by the same M (Q -> Q turn, so R -> M R). Both pose fits are equivariant under a rigid
+        move of the data: the fixed-rotation fit of scale and translation, and the similarity
+        Procrustes (M is a proper rotation). So the refitted pose is the old one moved:
+        (M R, o + M (t - o), s, residual), against the checkpoint's reference and a taught one
+        alike (test_tracking checks it against a refit). It saves a batched fit per message,
+        most of a turned frame's cost."""
+        out = []
         for estimate, turn in zip(estimates, turns, strict=True):
             obj = self.object_pose(estimate)
             M = obj.R @ turn @ obj.R.T
-            m = estimate._replace(keypoints=(estimate.keypoints - obj.t) @ M.T + obj.t)
+            p = estimate.pose
+            m = estimate._replace(
+                keypoints=(estimate.keypoints - obj.t) @ M.T + obj.t,
+                pose=Pose(M @ p.R, obj.t + M @ (p.t - obj.t), p.scale, p.residual))
             if estimate.rotation is not None:
                 m = m._replace(rotation=estimate.rotation @ turn)
-            moved.append(m)
-        out = []
-        for estimate, turn, m in zip(estimates, turns, self.refit(moved)):
             if estimate.frame is not None:
                 frame = estimate.frame @ turn
                 m = m._replace(frame=frame, confidence=frame_confidence(
                     estimate.frame_probs, estimate.frame_candidates, frame))
-                m = m._replace(pose_confidence=self._pose_confidence(m))
             out.append(m)
+        framed = [k for k, e in enumerate(estimates) if e.frame is not None]
+        for k, c in zip(framed, self._pose_confidences([out[k] for k in framed]) if framed
+                        else ()):
+            out[k] = out[k]._replace(pose_confidence=float(c))
         return out

@@ -146,17 +146,21 @@ class PoseTracker:
         """Greedy nearest-first assignment of observations to tracks within max_jump object
         radii and size_tolerance of the track's size -> {observation index: track index}."""
         s = self.settings
-        pairs = []
-        for i, obs in enumerate(observations):
-            for j, t in enumerate(tracks):
-                dist = float(np.linalg.norm(np.asarray(obs.position) - t.position))
-                same_size = abs(obs.size / max(t.size, _TINY) - 1.0) <= s.size_tolerance
-                if same_size and dist <= s.max_jump * max(obs.size, t.size):
-                    pairs.append((dist / max(obs.size, _TINY), i, j))
+        if not tracks or not observations:
+            return {}
+        pos = np.array([o.position for o in observations], np.float64)  # (O, 3)
+        size = np.array([o.size for o in observations], np.float64)  # (O,)
+        t_pos = np.array([t.position for t in tracks])  # (T, 3)
+        t_size = np.array([t.size for t in tracks])  # (T,)
+        dist = np.linalg.norm(pos[:, None] - t_pos[None], axis=-1)  # (O, T)
+        same_size = np.abs(size[:, None] / np.maximum(t_size, _TINY)[None] - 1.0) \
+            <= s.size_tolerance
+        near = dist <= s.max_jump * np.maximum(size[:, None], t_size[None])
+        key = dist / np.maximum(size, _TINY)[:, None]
         out: dict = {}
-        for _, i, j in sorted(pairs):
+        for i, j in sorted(zip(*np.nonzero(same_size & near)), key=lambda ij: key[ij]):
             if i not in out and j not in out.values():
-                out[i] = j
+                out[int(i)] = int(j)
         return out
 
     def _step(self, track: _Track | None, obs: Observation, stamp: float):
@@ -167,9 +171,11 @@ class PoseTracker:
         if track is not None:
             dt = stamp - track.stamp
             reach = s.rate_deg_s * dt
-            to_track = rotation_angle_deg(hyps, track.R[None])  # (4,) to the last pose
+            # (4, 4) angles from each hypothesis to each of the track's; TURNS[0] = I, so
+            # column 0 is the angle to the track's last pose
+            to_hyps = rotation_angle_deg(hyps[:, None], (track.R[None] @ TURNS)[None])
+            to_track = to_hyps[:, 0]
             if to_track.min() <= reach + 3.0 * s.noise_deg:
-                to_hyps = rotation_angle_deg(hyps[:, None], (track.R[None] @ TURNS)[None])
                 past = track.evidence[to_hyps.argmin(1)]  # the track's nearest hypothesis
                 weight = float(np.exp(-dt / max(s.memory_s, _TINY)))
                 avg = weight * past + (1.0 - weight) * log_e
@@ -178,7 +184,8 @@ class PoseTracker:
                 score = avg - beyond ** 2 / (2.0 * max(s.noise_deg, _TINY) ** 2)
                 turn = int(np.argmax(np.where(allowed, score, -np.inf)))
                 if not self._moved_otherwise(track, obs, hyps, turn):
-                    return self._decided(track, obs, hyps, avg, allowed, turn, stamp, False)
+                    return self._decided(track, obs, hyps, avg, allowed, turn, stamp, False,
+                                         jump=float(to_track[turn]))
         turn = int(np.argmax(log_e))
         fresh = _Track(hyps[turn].copy(), np.asarray(obs.position, np.float64), float(obs.size),
                        stamp, log_e)
@@ -200,10 +207,10 @@ class PoseTracker:
 
     def _decided(self, track: _Track, obs: Observation, hyps, evidence: np.ndarray,
                  allowed: np.ndarray, turn: int, stamp: float, new: bool,
-                 replaced: bool = False):
-        """Record the published hypothesis `turn` on the track -> (TrackDecision, track)."""
+                 replaced: bool = False, jump: float = 0.0):
+        """Record the published hypothesis `turn` on the track -> (TrackDecision, track);
+        jump: its angle to the track's previous pose (0 on a new track)."""
         p = np.where(allowed, np.exp(evidence - evidence.max()), 0.0)
-        jump = 0.0 if new else float(rotation_angle_deg(hyps[turn], track.R))
         track.R, track.stamp = hyps[turn].copy(), stamp
         track.position, track.size = np.asarray(obs.position, np.float64), float(obs.size)
         track.points = obs.points
@@ -249,10 +256,15 @@ def motion_fit(previous: np.ndarray, current: np.ndarray, moves: np.ndarray,
     time on the AVX2 EPYC (256 x 256 points)."""
     # the samples are in object radii (|p| <= ~1), where float32 keeps ~1e-7 of d2
     prev, cur = np.asarray(previous, np.float32), np.asarray(current, np.float32)
-    moved = prev @ np.asarray(moves, np.float32).transpose(0, 2, 1)  # (H, M, 3)
-    # |R p - c|^2 = |p|^2 + |c|^2 - 2 (R p).c: a rotation keeps |p|
-    d2 = (prev ** 2).sum(-1)[None, :, None] + (cur ** 2).sum(-1)[None, None] \
-        - 2.0 * (moved @ cur.T)  # (H, M, N) squared distances
+    H, M, N = len(moves), len(prev), len(cur)
+    # |R p - c|^2 = |p|^2 + |c|^2 - 2 (R p).c (a rotation keeps |p|), as one product of
+    # [R p, |p|^2, 1] and [-2 c, 1, |c|^2]: no (H, M, N) temporaries for the sums
+    a = np.empty((H, M, 5), np.float32)
+    a[..., :3] = prev @ np.asarray(moves, np.float32).transpose(0, 2, 1)
+    a[..., 3], a[..., 4] = (prev ** 2).sum(-1), 1.0
+    b = np.empty((5, N), np.float32)
+    b[:3], b[3], b[4] = -2.0 * cur.T, 1.0, (cur ** 2).sum(-1)
+    d2 = (a.reshape(H * M, 5) @ b).reshape(H, M, N)  # squared distances
     there = np.sqrt(np.maximum(d2.min(2), 0.0))  # (H, M)
     back = np.sqrt(np.maximum(d2.min(1), 0.0))  # (H, N)
 
@@ -275,7 +287,7 @@ def observation(estimate, poses, cloud=None, max_points: int = 256) -> Observati
     frame scorer's probability of each turned frame; no scorer: no evidence, all equal) and,
     given the estimate's PreparedCloud, a fixed sample of max_points of it for the motion
     check."""
-    from .pose import frame_confidence
+    from .pose import frame_confidences
     from .preprocess import strided_indices
     obj = poses.object_pose(estimate)
     points = None
@@ -289,8 +301,8 @@ def observation(estimate, poses, cloud=None, max_points: int = 256) -> Observati
     if estimate.frame is None:
         evidence = np.full(4, 0.25)
     else:
-        evidence = np.array([frame_confidence(estimate.frame_probs, estimate.frame_candidates,
-                                              estimate.frame @ T) for T in TURNS])
+        evidence = frame_confidences(estimate.frame_probs, estimate.frame_candidates,
+                                     estimate.frame @ TURNS)
     return Observation(obj.R, obj.t, float(estimate.normalization.scale), evidence, points)
 
 

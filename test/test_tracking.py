@@ -252,6 +252,41 @@ def test_turned_estimate_is_the_exact_turn_about_the_object_origin(est, bathtub_
         assert tu.confidence == pytest.approx(float(e.frame_probs[near].sum()))
 
 
+@pytest.mark.parametrize("pose_rotation", ["frame", "keypoints"])
+@pytest.mark.parametrize("taught", [False, True])
+def test_a_turned_pose_is_the_pose_refitted_to_the_turned_keypoints(est, bathtub_records,
+                                                                    pose_rotation, taught):
+    """turned_many moves each pose with its keypoints instead of refitting it: on real
+    bathtub views, whole and partial, with frame-based and keypoint (Procrustes) rotations,
+    against the checkpoint's reference and a taught one, a refit of the turned keypoints
+    gives the same pose (to 1e-5 for Procrustes: its SVD jitter, geometry._SVD_JITTER, is
+    fixed in the frame of the data, so the refit itself is exact only to that)."""
+    rng = np.random.default_rng(5)
+    views = [turntable_views(rec.points, 1, k % 2 == 1, rng)[0][0]
+             for k, rec in enumerate(bathtub_records[:4])]
+    default = est.settings
+    try:
+        est.configure(pose_rotation=pose_rotation)
+        if taught:
+            seen = est(views[0])
+            est.poses.teach(seen.keypoints, seen.rotation)
+        estimates = est.estimate_many([est.prepare(v) for v in views])
+        assert (estimates[0].rotation is None) == (pose_rotation == "keypoints")
+        turns = [TURNS[1 + k % 3] for k in range(len(estimates))]
+        turned = est.poses.turned_many(estimates, turns)
+        tol = 1e-9 if pose_rotation == "frame" else 1e-5
+        for moved, refitted in zip(turned, est.poses.refit(turned)):
+            np.testing.assert_allclose(moved.pose.R, refitted.pose.R, atol=tol)
+            np.testing.assert_allclose(moved.pose.t, refitted.pose.t, atol=tol)
+            assert moved.pose.scale == pytest.approx(refitted.pose.scale, rel=tol)
+            assert moved.pose.residual == pytest.approx(refitted.pose.residual, abs=tol)
+        for e, moved in zip(estimates, turned):  # and they are real turns of the raw poses
+            assert rotation_angle_deg(moved.pose.R, e.pose.R) > 170.0 or taught
+    finally:
+        est.poses.reset()
+        est.set_settings(default)
+
+
 def test_turned_many_turns_each_estimate_as_turned_does(est, bathtub_records):
     """Several real bathtub views of one message turned in one call (one batched refit), one
     of them without a frame: each is the estimate turned on its own (keypoints, pose,
