@@ -10,7 +10,8 @@ T_b is T_(a xor b)).
 What the filter assumes (docs/ARCHITECTURE.md, "The frame decision along a stream"):
 - Evidence: the cloud's own say on each hypothesis is the frame scorer's probability of that
   hypothesis' frame (Observation.evidence; pose.frame_confidence of the turned frame). A
-  hypothesis the cloud gives less than `rule_out` of the best one's evidence is never applied.
+  hypothesis the cloud gives less than `rule_out` of the best one's evidence is not applied,
+  unless the cloud's own change overrules the scores (below).
 - Memory: each track keeps an average of its hypotheses' log-evidence, the past weighted by
   exp(-dt / memory_s), so at camera rate one view does not decide alone, and after a pause
   the current cloud does.
@@ -34,9 +35,18 @@ What the filter assumes (docs/ARCHITECTURE.md, "The frame decision along a strea
   last pose (the two differ when the cloud rules the nearest out, or when the evidence
   outweighs the motion prior). After a firing the cloud decides alone:
   the hypothesis with the most evidence, normally the raw estimate.
-- Choice: the best evidence-plus-prior among the hypotheses the cloud does not rule out.
-So a pose the cloud determines stays the raw estimate (its turns are ruled out), and only a
-choice the cloud leaves open follows the track.
+- The same comparison the other way: when the scores rule out the track's continuation (the
+  hypothesis nearest its last pose) and the choice would jump beyond the motion bound's reach
+  (reach + 3 noise_deg: a turn faster than rate_deg_s allows), the continuation's move is
+  compared with the choice's; when it explains the change motion_check times better, the
+  object barely moved and the scores are wrong about this view (seen on partial views of
+  near-symmetric parts turning slowly: the scorer swapping front and back at 0.99), and the
+  continuation is published. Its frame confidence is the scorer's, so the trust gate still
+  withholds it while the scores disagree.
+- Choice: the best evidence-plus-prior among the hypotheses the cloud does not rule out,
+  unless the cloud's own change says otherwise (the two comparisons above).
+So a pose the cloud determines stays the raw estimate (its turns are ruled out, and its
+move explains the change), and only a choice the cloud leaves open follows the track.
 
 Objects are matched to a stream's tracks by position and size, not by instance id (ids from a
 segmentation may swap between messages). A turn S about object axis a, through the object's
@@ -65,14 +75,16 @@ class TrackerSettings:
     # estimate-to-estimate jitter on top of the motion (6 and motion_check 2: chosen on the
     # val split's streams, docs/RESULTS.md, "Choices made on the val split")
     noise_deg: float = 6.0
-    rule_out: float = 0.01  # a hypothesis below this share of the best evidence: never applied
+    rule_out: float = 0.01  # a hypothesis below this share of the best evidence: not applied
     memory_s: float = 0.2  # time constant of a track's evidence average
     max_gap_s: float = 1.0  # a longer gap between two clouds of a track ends it
     max_jump: float = 0.5  # object radii: farther from a track's position is another object
     size_tolerance: float = 0.25  # relative radius change still the same object
     # the turn the filter would publish is dropped (the object was re-placed) when the raw
-    # estimate's own move explains the cloud's change this many times better than the turn's
-    # (0 = off: the motion prior alone decides; values under 1 act as 1)
+    # estimate's own move explains the cloud's change this many times better than the turn's,
+    # and a continuation the scores ruled out is kept when its move explains the change this
+    # many times better than the choice's (0 = off: the scores and the motion prior alone
+    # decide; values under 1 act as 1)
     motion_check: float = 2.0
     motion_points: int = 256  # points of each cloud the motion check compares
     smoothing: float = 0.0  # weight of the previous published keypoints (0 = off)
@@ -183,7 +195,10 @@ class PoseTracker:
                 beyond = np.maximum(0.0, to_track - reach)
                 score = avg - beyond ** 2 / (2.0 * max(s.noise_deg, _TINY) ** 2)
                 turn = int(np.argmax(np.where(allowed, score, -np.inf)))
-                if not self._moved_otherwise(track, obs, hyps, turn):
+                out_of_reach = bool(to_track[turn] > reach + 3.0 * s.noise_deg)
+                turn, replaced = self._motion_says(track, obs, hyps, turn,
+                                                   int(np.argmin(to_track)), out_of_reach)
+                if not replaced:
                     return self._decided(track, obs, hyps, avg, allowed, turn, stamp, False,
                                          jump=float(to_track[turn]))
         turn = int(np.argmax(log_e))
@@ -192,18 +207,34 @@ class PoseTracker:
         return self._decided(fresh, obs, hyps, log_e, allowed, turn, stamp, True,
                              track is not None)
 
-    def _moved_otherwise(self, track: _Track, obs: Observation, hyps: np.ndarray,
-                         turn: int) -> bool:
-        """Whether the cloud's change since the track's last cloud says the object was
-        re-placed: the filter's choice `turn` would turn the raw estimate, and the raw
-        estimate's own move explains the change motion_check times better than that turn's.
-        (turn = 0 turns nothing: no question to ask.)"""
+    def _motion_says(self, track: _Track, obs: Observation, hyps: np.ndarray, turn: int,
+                     near: int, out_of_reach: bool) -> tuple[int, bool]:
+        """What the cloud's change since the track's last cloud says about the filter's choice
+        `turn`, given the track's continuation `near` (the hypothesis nearest its last pose;
+        within the motion bound's reach) and whether the choice lies beyond that reach
+        -> (the turn to publish, whether the object was re-placed). Each hypothesis h implies
+        the move R_h R_last^T; motion_fit says how well each explains the change.
+        - The choice jumps beyond the reach (only scores that rule the continuation out make
+          it do so) and the continuation is a turn of the raw estimate: if the continuation's
+          move explains the change motion_check times better than the choice's, the object
+          barely moved and the scores are wrong about this view (a near-symmetric part seen
+          turning): the continuation is published.
+        - The choice turns the raw estimate: if the raw estimate's move explains the change
+          motion_check times better, the object was re-placed (a new track starts).
+        No check when neither applies, with the check off, or without samples."""
         s = self.settings
-        if turn == 0 or s.motion_check <= 0 or obs.points is None or track.points is None:
-            return False
-        raw, turned = motion_fit(track.points, obs.points, hyps[[0, turn]] @ track.R.T)
-        # a factor under 1 would call every cloud re-placed: 1 is the strictest check
-        return bool(turned > max(1.0, s.motion_check) * raw + _TINY)
+        hold = out_of_reach and near not in (0, turn)
+        if not (hold or turn != 0) or s.motion_check <= 0 or obs.points is None \
+                or track.points is None:
+            return turn, False
+        asked = sorted({0, turn, near})
+        fit = dict(zip(asked, motion_fit(track.points, obs.points,
+                                         hyps[asked] @ track.R.T)))
+        # a factor under 1 would overturn every choice: 1 is the strictest check
+        k = max(1.0, s.motion_check)
+        if hold and fit[turn] > k * fit[near] + _TINY:
+            return near, False
+        return turn, bool(turn != 0 and fit[turn] > k * fit[0] + _TINY)
 
     def _decided(self, track: _Track, obs: Observation, hyps, evidence: np.ndarray,
                  allowed: np.ndarray, turn: int, stamp: float, new: bool,

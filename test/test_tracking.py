@@ -1,11 +1,14 @@
 """Tracking along a stream (sc3k_core.tracking): the filter's rules on known rotations and
-evidence (a turn the cloud rules out is never applied, a choice it leaves open follows the
+evidence (a turn the scores rule out is not applied, a choice they leave open follows the
 track, the motion bound grows with time, objects are matched by position and size, evidence
-accumulates), and real KeypointNet bathtubs through the bundled model: a turntable stream
-never flips once tracked, and a re-oriented object's exact pose stays exact."""
+accumulates), the cloud's change on real KeypointNet bathtubs (a re-placement keeps the raw
+pose, a part seen turning keeps its track against confidently flipped scores), and real
+bathtubs through the bundled model: a turntable stream never flips once tracked, and a
+re-oriented object's exact pose stays exact."""
 import numpy as np
 import pytest
 
+from sc3k_core.augment import look_at
 from sc3k_core.estimator import KeypointEstimator
 from sc3k_core.geometry import axis_rotation, random_rotations, rotation_angle_deg
 from sc3k_core.streams import stream_pose_errors, turntable_views
@@ -38,8 +41,9 @@ def test_a_choice_the_cloud_leaves_open_follows_the_track():
 
 
 def test_a_turn_the_cloud_rules_out_is_never_applied():
-    """However near the track the turned frame is, a cloud that rules the turn out gets its
-    raw estimate published: a pose the cloud determines stays exact."""
+    """However near the track the turned frame is, a cloud whose scores rule the turn out (and
+    no sample of the cloud to say otherwise) gets its raw estimate published: a pose the cloud
+    determines stays exact."""
     tracker = PoseTracker()
     R0 = np.eye(3)
     for k in range(20):  # a long, confident track
@@ -188,6 +192,32 @@ def test_an_object_replaced_near_a_turn_of_its_last_pose_keeps_its_raw_pose(bath
     d = _decide(tracker, "cam", 1 / 15, flipped)[0]
     assert d.turn == j and not d.new_track
     assert rotation_angle_deg(d.R, turned) < 1e-6
+
+
+def test_a_part_seen_turning_keeps_its_track_when_the_scores_flip_confidently(
+        bathtub_records):
+    """Two consecutive partial views of a real bathtub on a turntable (1 degree apart, fresh
+    samplings, 1/15 s): the second's raw estimate is flipped by the 180-degree turn about the
+    object's x axis, and its scores rule the right pose out (0.999 against 1e-4). The cloud's
+    change says the object barely moved (the 1-degree move explains it 4.5 times better than
+    the flip's), so the track's continuation, the right pose, is published. With the motion
+    check off the scores decide, and the flip is published."""
+    (v0, truth0), (v1, truth1) = turntable_views(bathtub_records[1].points, 2, True,
+                                                 np.random.default_rng(3))
+    e = np.radians(40.0)  # turntable_views' camera: the object's pose in it is truth_k @ C
+    C = look_at(2.5 * np.array([0.0, np.sin(e), np.cos(e)]), np.array([0.0, 1.0, 0.0]))
+    x_turn = 1  # TURNS[1]: 180 degrees about the object's x
+
+    def seen(view, R):
+        pts = view.astype(np.float64)[::6]
+        return Observation(R, view.mean(0).astype(np.float64), 1.0, SURE, pts - pts.mean(0))
+    for check, published in ((TrackerSettings().motion_check, truth1 @ C),
+                             (0.0, truth1 @ C @ TURNS[x_turn])):
+        tracker = PoseTracker(TrackerSettings(motion_check=check))
+        _decide(tracker, "cam", 0.0, seen(v0, truth0 @ C))
+        d = _decide(tracker, "cam", 1 / 15, seen(v1, truth1 @ C @ TURNS[x_turn]))[0]
+        assert rotation_angle_deg(d.R, published) < 1e-4, check
+        assert d.turn == (x_turn if check else 0) and not d.new_track
 
 
 @pytest.fixture(scope="module")
