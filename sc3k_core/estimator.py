@@ -74,10 +74,14 @@ def _orthonormal(R: np.ndarray) -> np.ndarray:
 
 
 class KeypointEstimator:
-    # On a CPU a larger batch leaves the caches (the frame scorer's activations are 24
-    # candidate clouds per object) and costs more per cloud than a loop over chunks of this
-    # many points (measured: scorer 5 -> 15 ms per object at 10 objects in one batch).
-    CHUNK_POINTS = 4096
+    # On a CPU a many-object batch runs in chunks of at most this many points. In float32
+    # the per-point layers already work in blocks that stay in the caches
+    # (network.mlp_max_blocked), so a larger batch only saves per-call work: 10 objects x
+    # 2,048 points in one forward took 116 against 139 ms in chunks of 4,096 (one thread,
+    # AVX2 EPYC; pca_learned 129 against 147). bfloat16 has no blocked path, and there
+    # 4,096 points per chunk measured best (Intel host, AMX).
+    CHUNK_POINTS = 32768
+    CHUNK_POINTS_BFLOAT16 = 4096
 
     def __init__(self, model: KeypointModel, reference: np.ndarray,
                  settings: EstimatorSettings | None = None, meta: dict | None = None,
@@ -226,8 +230,10 @@ class KeypointEstimator:
         clouds = np.asarray(clouds, np.float32)
         ups = None if up is None else \
             np.broadcast_to(np.asarray(up, np.float32), (len(clouds), 3))
+        chunk = self.CHUNK_POINTS_BFLOAT16 if options.compute_dtype == torch.bfloat16 \
+            else self.CHUNK_POINTS
         step = len(clouds) if self.device.type != "cpu" else \
-            max(1, self.CHUNK_POINTS // max(1, clouds.shape[1]))
+            max(1, chunk // max(1, clouds.shape[1]))
         parts = [self._forward_chunk(clouds[i:i + step],
                                      None if ups is None else ups[i:i + step], options)
                  for i in range(0, len(clouds), step)]

@@ -135,6 +135,21 @@ def test_batched_poses_equal_one_cloud_at_a_time(bathtub_records):
             assert abs(many.pose.scale - one.scale) < 1e-9
 
 
+def test_a_many_object_batch_answers_as_its_clouds_one_at_a_time(bathtub_records):
+    """estimate_many runs a CPU batch in chunks of CHUNK_POINTS points: one chunk for six real
+    clouds, or one cloud per chunk, gives the same keypoints, frames and confidences (to
+    float32 precision: only the GEMMs' blocking differs)."""
+    est = KeypointEstimator.from_checkpoint(device="cpu")
+    prepared = [est.prepare(r.points) for r in bathtub_records[:6]]
+    whole = est.estimate_many(prepared)
+    est.CHUNK_POINTS = 1  # one cloud per forward
+    single = est.estimate_many(prepared)
+    for a, b in zip(whole, single, strict=True):
+        np.testing.assert_allclose(a.keypoints, b.keypoints, atol=1e-5)
+        np.testing.assert_allclose(a.rotation, b.rotation, atol=1e-5)
+        assert a.confidence == pytest.approx(b.confidence, abs=1e-5)
+
+
 def test_a_precision_name_it_does_not_know_is_a_settings_error():
     from sc3k_core.settings import EstimatorSettings, SettingsError
     est = KeypointEstimator.from_checkpoint(device="cpu")
