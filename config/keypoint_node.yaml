@@ -23,12 +23,15 @@
     up_axis: []               # gravity UP in the cloud's frame, e.g. [0.0, -1.0, 0.0] for a
                               # horizontal camera's optical frame; []: unknown (full 3D search)
     tracking: true            # keep each object's front/back consistent where the cloud leaves
-                              # it open (objects matched per frame_id by position and size)
+                              # it open or its change says the part barely moved (objects
+                              # matched per frame_id by position and size)
     tracking_max_gap_sec: 1.0       # a longer gap between two clouds starts a new track
     tracking_rate_deg_s: 180.0      # how fast an object may turn: at most rate x dt between
     tracking_noise_deg: 6.0         # two clouds, give or take this jitter
     tracking_motion_check: 2.0      # re-placed, not turned, when the raw estimate's move
-                                    # explains the cloud's change this much better; 0: off
+                                    # explains the cloud's change this much better; the
+                                    # track held against a jump beyond reach when its
+                                    # continuation's does; 0: off (both)
     tracking_smoothing: 0.5         # weight of the previous keypoints (damps jitter, lags a
                                     # moving object by w / (1 - w) frames); 0: off
     report_symmetries: true   # near-symmetry axes: pose_with_covariance + /diagnostics

@@ -165,8 +165,10 @@ class PoseFitter:
         Why no refit is needed: the turn moves the keypoints rigidly, k -> o + M (k - o)
         (M = R_o turn R_o^T about the object pose (R_o, o)), and a frame-based pose's rotation
         by the same M (Q -> Q turn, so R -> M R). Both pose fits are equivariant under a rigid
-        move of the data: the fixed-rotation fit of scale and translation, and the similarity
-        Procrustes (M is a proper rotation). So the refitted pose is the old one moved:
+        move of the data: the fixed-rotation fit of scale and translation exactly, the
+        similarity Procrustes (M is a proper rotation) up to its SVD jitter (~1e-6,
+        geometry._SVD_JITTER, fixed in the data's frame). So the refitted pose is the old one
+        moved:
         (M R, o + M (t - o), s, residual), against the checkpoint's reference and a taught one
         alike (test_tracking checks it against a refit). It saves a batched fit per message,
         most of a turned frame's cost."""

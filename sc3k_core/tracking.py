@@ -35,14 +35,15 @@ What the filter assumes (docs/ARCHITECTURE.md, "The frame decision along a strea
   last pose (the two differ when the cloud rules the nearest out, or when the evidence
   outweighs the motion prior). After a firing the cloud decides alone:
   the hypothesis with the most evidence, normally the raw estimate.
-- The same comparison the other way: when the scores rule out the track's continuation (the
-  hypothesis nearest its last pose) and the choice would jump beyond the motion bound's reach
-  (reach + 3 noise_deg: a turn faster than rate_deg_s allows), the continuation's move is
-  compared with the choice's; when it explains the change motion_check times better, the
-  object barely moved and the scores are wrong about this view (seen on partial views of
-  near-symmetric parts turning slowly: the scorer swapping front and back at 0.99), and the
-  continuation is published. Its frame confidence is the scorer's, so the trust gate still
-  withholds it while the scores disagree.
+- The same comparison the other way: when the choice would jump beyond the motion bound's
+  reach (reach + 3 noise_deg: a turn faster than rate_deg_s allows; normally because the
+  scores rule out the track's continuation, the hypothesis nearest its last pose), the
+  continuation's move is compared with the choice's; when it explains the change
+  motion_check times better, the object barely moved and the scores are wrong about this view
+  (seen on partial views of near-symmetric parts turning slowly: the scorer swapping front and
+  back at 0.99), and the continuation is published (still subject to the re-placement test
+  above). Its frame confidence is the scorer's, so a calibrated trust gate (the bundled
+  model's) withholds it while the scores disagree.
 - Choice: the best evidence-plus-prior among the hypotheses the cloud does not rule out,
   unless the cloud's own change says otherwise (the two comparisons above).
 So a pose the cloud determines stays the raw estimate (its turns are ruled out, and its
@@ -82,9 +83,9 @@ class TrackerSettings:
     size_tolerance: float = 0.25  # relative radius change still the same object
     # the turn the filter would publish is dropped (the object was re-placed) when the raw
     # estimate's own move explains the cloud's change this many times better than the turn's,
-    # and a continuation the scores ruled out is kept when its move explains the change this
-    # many times better than the choice's (0 = off: the scores and the motion prior alone
-    # decide; values under 1 act as 1)
+    # and the track's continuation is kept against a choice beyond the motion reach when its
+    # move explains the change this many times better than the choice's (0 = off: the scores
+    # and the motion prior alone decide; values under 1 act as 1)
     motion_check: float = 2.0
     motion_points: int = 256  # points of each cloud the motion check compares
     smoothing: float = 0.0  # weight of the previous published keypoints (0 = off)
@@ -214,26 +215,29 @@ class PoseTracker:
         within the motion bound's reach) and whether the choice lies beyond that reach
         -> (the turn to publish, whether the object was re-placed). Each hypothesis h implies
         the move R_h R_last^T; motion_fit says how well each explains the change.
-        - The choice jumps beyond the reach (only scores that rule the continuation out make
-          it do so) and the continuation is a turn of the raw estimate: if the continuation's
-          move explains the change motion_check times better than the choice's, the object
-          barely moved and the scores are wrong about this view (a near-symmetric part seen
-          turning): the continuation is published.
-        - The choice turns the raw estimate: if the raw estimate's move explains the change
-          motion_check times better, the object was re-placed (a new track starts).
+        - The choice jumps beyond the reach (normally because the scores rule the
+          continuation out; the evidence memory can add to it) and the continuation is a turn
+          of the raw estimate: if the continuation's move explains the change motion_check
+          times better than the choice's, the object barely moved and the scores are wrong
+          about this view (a near-symmetric part seen turning): the continuation is published.
+        - The turn to publish is a turn of the raw estimate: if the raw estimate's move
+          explains the change motion_check times better, the object was re-placed (a new
+          track starts).
         No check when neither applies, with the check off, or without samples."""
         s = self.settings
         hold = out_of_reach and near not in (0, turn)
         if not (hold or turn != 0) or s.motion_check <= 0 or obs.points is None \
                 or track.points is None:
             return turn, False
-        asked = sorted({0, turn, near})
+        asked = sorted({0, turn} | ({near} if hold else set()))
         fit = dict(zip(asked, motion_fit(track.points, obs.points,
                                          hyps[asked] @ track.R.T)))
         # a factor under 1 would overturn every choice: 1 is the strictest check
         k = max(1.0, s.motion_check)
         if hold and fit[turn] > k * fit[near] + _TINY:
-            return near, False
+            turn = near
+        # a published turn of the raw estimate, held or chosen, still answers to the raw
+        # estimate's own move (when the choice was the raw estimate itself, it cannot fire)
         return turn, bool(turn != 0 and fit[turn] > k * fit[0] + _TINY)
 
     def _decided(self, track: _Track, obs: Observation, hyps, evidence: np.ndarray,

@@ -118,10 +118,10 @@ PARAMETERS = {
                               "publish is a turn of the raw estimate and the raw estimate's "
                               "own move explains the object's change since its last cloud this "
                               "many times better than the turn's, the object counts as "
-                              "re-placed and the cloud decides alone; when the scores rule out "
-                              "the track's continuation, the choice lies beyond the motion "
-                              "bound's reach and the continuation's move explains the change "
-                              "this many times better, the track holds; 0 = off "
+                              "re-placed and the cloud decides alone; when the choice lies beyond "
+                              "the motion bound's reach and the track's continuation's move "
+                              "explains the change this many times better, the track holds; "
+                              "0 = off "
                               "(the scores and the motion bound alone); values under 1 act as 1",
                               {"floating_point_range": _float_range(0.0, 100.0)}, False),
     "tracking_smoothing": (SMOOTHING_DEFAULT, "weight of the previous keypoints in each "

@@ -141,6 +141,8 @@ def test_a_many_object_batch_answers_as_its_clouds_one_at_a_time(bathtub_records
     float32 precision: only the GEMMs' blocking differs)."""
     est = KeypointEstimator.from_checkpoint(device="cpu")
     prepared = [est.prepare(r.points) for r in bathtub_records[:6]]
+    # the six are one chunk with the shipped chunk size (the model's 2,048 points each)
+    assert len(prepared) * len(est.model_input(prepared[0]).points) <= est.CHUNK_POINTS
     whole = est.estimate_many(prepared)
     est.CHUNK_POINTS = 1  # one cloud per forward
     single = est.estimate_many(prepared)

@@ -40,7 +40,7 @@ def test_a_choice_the_cloud_leaves_open_follows_the_track():
         assert rotation_angle_deg(d.R, step @ R0) < 1e-6
 
 
-def test_a_turn_the_cloud_rules_out_is_never_applied():
+def test_a_turn_the_scores_rule_out_is_not_applied_without_the_clouds_change():
     """However near the track the turned frame is, a cloud whose scores rule the turn out (and
     no sample of the cloud to say otherwise) gets its raw estimate published: a pose the cloud
     determines stays exact."""
@@ -311,14 +311,14 @@ def test_a_turned_pose_is_the_pose_refitted_to_the_turned_keypoints(est, bathtub
             assert moved.pose.scale == pytest.approx(refitted.pose.scale, rel=tol)
             assert moved.pose.residual == pytest.approx(refitted.pose.residual, abs=tol)
         for e, moved in zip(estimates, turned):  # and they are real turns of the raw poses
-            assert rotation_angle_deg(moved.pose.R, e.pose.R) > 170.0 or taught
+            assert rotation_angle_deg(moved.pose.R, e.pose.R) > 170.0
     finally:
         est.poses.reset()
         est.set_settings(default)
 
 
 def test_turned_many_turns_each_estimate_as_turned_does(est, bathtub_records):
-    """Several real bathtub views of one message turned in one call (one batched refit), one
+    """Several real bathtub views of one message turned in one call, one
     of them without a frame: each is the estimate turned on its own (keypoints, pose,
     confidences), and the frameless one keeps its confidences."""
     rng = np.random.default_rng(2)
