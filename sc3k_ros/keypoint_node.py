@@ -238,6 +238,12 @@ def main(args=None) -> int:
     except STARTUP_ERRORS as exc:  # already logged FATAL through the node's logger
         print(f"keypoint_node: error: {exc}", file=sys.stderr)
         code = 1
+    except RuntimeError:
+        # A signal that shuts the context down while the executor builds its wait set makes
+        # rclpy raise RCLError ("the given context is not valid"), not
+        # ExternalShutdownException: after a shutdown that is a clean stop too.
+        if rclpy.ok():
+            raise
     finally:
         if node is not None:
             node.destroy_node()
