@@ -168,10 +168,9 @@ class PoseFitter:
         move of the data: the fixed-rotation fit of scale and translation exactly, the
         similarity Procrustes (M is a proper rotation) up to its SVD jitter (~1e-6,
         geometry._SVD_JITTER, fixed in the data's frame). So the refitted pose is the old one
-        moved:
-        (M R, o + M (t - o), s, residual), against the checkpoint's reference and a taught one
-        alike (test_tracking checks it against a refit). It saves a batched fit per message,
-        most of a turned frame's cost."""
+        moved, (M R, o + M (t - o), s, residual), against the checkpoint's reference and a
+        taught one alike (test_tracking checks it against a refit). It saves a batched fit per
+        message, most of a turned frame's cost."""
         out = []
         for estimate, turn in zip(estimates, turns, strict=True):
             obj = self.object_pose(estimate)
@@ -188,7 +187,6 @@ class PoseFitter:
                     estimate.frame_probs, estimate.frame_candidates, frame))
             out.append(m)
         framed = [k for k, e in enumerate(estimates) if e.frame is not None]
-        for k, c in zip(framed, self._pose_confidences([out[k] for k in framed]) if framed
-                        else ()):
+        for k, c in zip(framed, self._pose_confidences([out[k] for k in framed])):
             out[k] = out[k]._replace(pose_confidence=float(c))
         return out

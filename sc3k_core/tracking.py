@@ -184,11 +184,12 @@ class PoseTracker:
         if track is not None:
             dt = stamp - track.stamp
             reach = s.rate_deg_s * dt
+            horizon = reach + 3.0 * s.noise_deg  # beyond it in every hypothesis: moved
             # (4, 4) angles from each hypothesis to each of the track's; TURNS[0] = I, so
             # column 0 is the angle to the track's last pose
             to_hyps = rotation_angle_deg(hyps[:, None], (track.R[None] @ TURNS)[None])
             to_track = to_hyps[:, 0]
-            if to_track.min() <= reach + 3.0 * s.noise_deg:
+            if to_track.min() <= horizon:
                 past = track.evidence[to_hyps.argmin(1)]  # the track's nearest hypothesis
                 weight = float(np.exp(-dt / max(s.memory_s, _TINY)))
                 avg = weight * past + (1.0 - weight) * log_e
@@ -196,7 +197,7 @@ class PoseTracker:
                 beyond = np.maximum(0.0, to_track - reach)
                 score = avg - beyond ** 2 / (2.0 * max(s.noise_deg, _TINY) ** 2)
                 turn = int(np.argmax(np.where(allowed, score, -np.inf)))
-                out_of_reach = bool(to_track[turn] > reach + 3.0 * s.noise_deg)
+                out_of_reach = bool(to_track[turn] > horizon)
                 turn, replaced = self._motion_says(track, obs, hyps, turn,
                                                    int(np.argmin(to_track)), out_of_reach)
                 if not replaced:
