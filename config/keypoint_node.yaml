@@ -31,7 +31,8 @@
     tracking_motion_check: 2.0      # re-placed, not turned, when the raw estimate's move
                                     # explains the cloud's change this much better; the
                                     # track held against a jump beyond reach when its
-                                    # continuation's does; 0: off (both)
+                                    # continuation's does (by more after re-placements);
+                                    # 0: off (both)
     tracking_smoothing: 0.5         # weight of the previous keypoints (damps jitter, lags a
                                     # moving object by w / (1 - w) frames); 0: off
     report_symmetries: true   # near-symmetry axes: pose_with_covariance + /diagnostics

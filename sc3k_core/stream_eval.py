@@ -4,7 +4,7 @@ with the node's defaults), tracked and untracked side by side on the same clouds
 
 - reorient_<whole|partial>_<rate>hz: one object re-placed on the same spot in a random
   orientation before every cloud (a pick cell where the next part lands where the last one
-  was, or a robot turning the part in its hand), at 1, 5 and 15 clouds per second;
+  was, or a robot turning the part in its hand), at 1, 2, 5 and 15 clouds per second;
 - multi<n>_reorient: n objects of one camera in one message, each re-oriented between
   messages, instance ids shuffled every message (segmentation ids are not stable);
 - turntable_<whole|partial>: each object turning 1 degree per frame in front of a fixed camera
@@ -26,7 +26,7 @@ from .pipeline import FramePipeline, Job, PipelineConfig
 from .streams import pool_streams, stream_pose_errors, turntable_views
 from .tracking import PoseTracker, TrackerSettings
 
-RATES_HZ = (1.0, 5.0, 15.0)
+RATES_HZ = (1.0, 2.0, 5.0, 15.0)
 # The tracker as the node runs it by default (keypoint_node's tracking_smoothing is 0.5)
 NODE_TRACKING = TrackerSettings(smoothing=0.5)
 FRAMES = 12  # clouds per reoriented stream

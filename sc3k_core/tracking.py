@@ -13,16 +13,26 @@ What the filter assumes (docs/ARCHITECTURE.md, "The frame decision along a strea
   hypothesis the cloud gives less than `rule_out` of the best one's evidence is not applied,
   unless the cloud's own change overrules the scores (below).
 - Memory: each track keeps an average of its hypotheses' log-evidence, the past weighted by
-  exp(-dt / memory_s), so at camera rate one view does not decide alone, and after a pause
-  the current cloud does.
-- Motion: between two clouds dt apart an object turns by at most reach = rate_deg_s * dt,
-  give or take noise_deg of estimate jitter: a hypothesis at angle d from the track's last
-  pose gets the log-prior -max(0, d - reach)^2 / (2 noise_deg^2). At camera rate that makes a
-  180-degree turn between two clouds all but impossible (the track holds); once the reach
-  covers a half turn (1 s at 180 deg/s) every hypothesis is as likely (the cloud decides: an
-  object re-oriented in a pick cell is not turned towards its last pose). An estimate farther
-  than reach + 3 noise_deg from the track in every hypothesis is an object moved or
-  re-placed: a new track starts from the cloud alone.
+  exp(-dt / memory_s) times the chance that the object was not re-placed (below), so at
+  camera rate one view does not decide alone, and after a pause or a re-placement the current
+  cloud does.
+- Motion, a mixture of two stories: the object turned smoothly, by at most
+  reach = rate_deg_s * dt between two clouds dt apart, give or take noise_deg of estimate
+  jitter (uniform within the reach, a Gaussian fall-off beyond it), or it was re-placed
+  (picked and put down in any orientation: uniform over SO(3)). Each hypothesis at angle d
+  from the track's last pose gets the log of the mixture's density, with the track's
+  re-placement share p as the weight (motion_log_prior). While p is small (a part seen turning
+  smoothly, the share at its floor) a 180-degree turn between two clouds at camera rate is all
+  but impossible (the track holds); while p is near 1 (a pick cell re-placing the part before
+  every cloud) the prior is all but flat, and the cloud's own preference decides. p starts
+  at replace_rate on a new object's track (0.9: a new track leans on the cloud far more than
+  one that has seen smooth motion) and follows the posterior probability of a re-placement
+  after each cloud (an online EM step, memory replace_memory clouds; replaced_share). A cloud
+  farther than reach + 3 noise_deg from the track in every hypothesis counts as a
+  re-placement, and starts a new track from the cloud alone (keeping p); so does a firing of
+  the re-placement test below, and a continuation held by the cloud's change (below) counts
+  as smooth motion. Once the reach covers a half turn (1 s at 180 deg/s) every hypothesis is
+  as likely whatever p.
 - Motion seen in the cloud: when the choice below would turn the raw estimate, two stories
   explain the new cloud: the object turned a little and the estimate flipped (the turn is
   right), or the object was re-placed near a turn of its last pose and the estimate is right.
@@ -39,7 +49,8 @@ What the filter assumes (docs/ARCHITECTURE.md, "The frame decision along a strea
   reach (reach + 3 noise_deg: a turn faster than rate_deg_s allows; normally because the
   scores rule out the track's continuation, the hypothesis nearest its last pose), the
   continuation's move is compared with the choice's; when it explains the change
-  motion_check times better, the object barely moved and the scores are wrong about this view
+  motion_check / (1 - p) times better (the more re-placements the track has seen, the more
+  the change must say), the object barely moved and the scores are wrong about this view
   (seen on partial views of near-symmetric parts turning slowly: the scorer swapping front and
   back at 0.99), and the continuation is published (still subject to the re-placement test
   above). Its frame confidence is the scorer's, so a calibrated trust gate (the bundled
@@ -68,6 +79,9 @@ from .symmetry import AXIS_TURNS
 # The identity, then the 180-degree turns about the object frame's axes x, y, z.
 TURNS = np.concatenate([np.eye(3)[None], AXIS_TURNS])
 _TINY = 1e-12
+# bounds of a track's re-placement share: above 0, a hypothesis beyond the reach is never
+# impossible; below 1, a stream that starts turning smoothly is seen to (its share decays)
+REPLACE_MIN, REPLACE_MAX = 0.01, 0.999
 
 
 @dataclass(frozen=True)
@@ -84,13 +98,22 @@ class TrackerSettings:
     # the turn the filter would publish is dropped (the object was re-placed) when the raw
     # estimate's own move explains the cloud's change this many times better than the turn's,
     # and the track's continuation is kept against a choice beyond the motion reach when its
-    # move explains the change this many times better than the choice's (0 = off: the scores
-    # and the motion prior alone decide; values under 1 act as 1)
+    # move explains the change this many times better than the choice's, divided by 1 - the
+    # track's re-placement share (0 = off: the scores and the motion prior alone decide;
+    # values under 1 act as 1)
     motion_check: float = 2.0
     motion_points: int = 256  # points of each cloud the motion check compares
     smoothing: float = 0.0  # weight of the previous published keypoints (0 = off)
     smoothing_gate: float = 0.1  # object radii: a keypoint change beyond it restarts the average
     max_tracks: int = 256  # streams kept; the least recently seen beyond it are forgotten
+    # the motion prior is a mixture: an object turns smoothly within the reach, or it was
+    # re-placed (picked and put down in any orientation, uniform over SO(3)); the share of
+    # re-placed clouds starts at replace_rate on a new object's track and follows what the
+    # track's clouds show (an online maximum-likelihood estimate, memory of replace_memory
+    # clouds), kept within [REPLACE_MIN, REPLACE_MAX] (0.9 and 3: chosen on the val split's
+    # streams, docs/RESULTS.md, "Choices made on the val split")
+    replace_rate: float = 0.9
+    replace_memory: float = 3.0
 
 
 class Observation(NamedTuple):
@@ -126,6 +149,14 @@ class _Track:
     keypoints: np.ndarray | None = None  # the last published (smoothed) keypoints
     rotation: np.ndarray | None = None  # ... and frame (frame-based poses), smoothed too
     frames: int = 1
+    # the estimated share of this object's clouds that re-place it (TrackerSettings.replace_rate)
+    replace_rate: float = TrackerSettings.replace_rate
+
+
+def _bounded_share(rate: float) -> float:
+    """A re-placement share within [REPLACE_MIN, REPLACE_MAX] (NaN: the prior's start)."""
+    rate = float(rate) if np.isfinite(rate) else TrackerSettings.replace_rate
+    return float(np.clip(rate, REPLACE_MIN, REPLACE_MAX))
 
 
 def _log_evidence(obs: Observation) -> np.ndarray:
@@ -181,6 +212,7 @@ class PoseTracker:
         log_e = _log_evidence(obs)
         hyps = np.asarray(obs.R)[None] @ TURNS  # (4, 3, 3)
         allowed = log_e >= np.log(max(s.rule_out, _TINY))
+        rate = _bounded_share(s.replace_rate) if track is None else track.replace_rate
         if track is not None:
             dt = stamp - track.stamp
             reach = s.rate_deg_s * dt
@@ -191,26 +223,43 @@ class PoseTracker:
             to_track = to_hyps[:, 0]
             if to_track.min() <= horizon:
                 past = track.evidence[to_hyps.argmin(1)]  # the track's nearest hypothesis
-                weight = float(np.exp(-dt / max(s.memory_s, _TINY)))
+                # the evidence memory belongs to the smooth branch: a re-placed object's
+                # past views say nothing about its new orientation
+                weight = float(np.exp(-dt / max(s.memory_s, _TINY))) * (1.0 - rate)
                 avg = weight * past + (1.0 - weight) * log_e
                 avg -= avg.max()
-                beyond = np.maximum(0.0, to_track - reach)
-                score = avg - beyond ** 2 / (2.0 * max(s.noise_deg, _TINY) ** 2)
-                turn = int(np.argmax(np.where(allowed, score, -np.inf)))
-                out_of_reach = bool(to_track[turn] > horizon)
-                turn, replaced = self._motion_says(track, obs, hyps, turn,
-                                                   int(np.argmin(to_track)), out_of_reach)
+                prior = motion_log_prior(to_track, reach, s.noise_deg, rate)
+                choice = int(np.argmax(np.where(allowed, avg + prior, -np.inf)))
+                out_of_reach = bool(to_track[choice] > horizon)
+                turn, replaced = self._motion_says(track, obs, hyps, choice,
+                                                   int(np.argmin(to_track)), out_of_reach, rate)
                 if not replaced:
+                    # a held continuation: the cloud's change says the object barely moved, a
+                    # smooth-motion cloud (as a firing of the check is a re-placement); the
+                    # scores, which ruled it out, would read it as a re-placement
+                    seen = 0.0 if turn != choice else \
+                        replaced_share(np.where(allowed, avg, -np.inf), prior, rate)
+                    track.replace_rate = self._followed(rate, seen)
                     return self._decided(track, obs, hyps, avg, allowed, turn, stamp, False,
                                          jump=float(to_track[turn]))
+            rate = self._followed(rate, 1.0)  # moved beyond reach, or re-placed by the check
         turn = int(np.argmax(log_e))
         fresh = _Track(hyps[turn].copy(), np.asarray(obs.position, np.float64), float(obs.size),
-                       stamp, log_e)
+                       stamp, log_e, replace_rate=rate)
         return self._decided(fresh, obs, hyps, log_e, allowed, turn, stamp, True,
                              track is not None)
 
+    def _followed(self, rate: float, seen: float) -> float:
+        """A track's re-placement share after one more cloud whose share was `seen` (the
+        posterior probability that this cloud re-placed the object; 1 when it moved beyond
+        reach): the online EM step of the mixture's weight, memory replace_memory clouds."""
+        if not np.isfinite(seen):
+            return rate
+        step = 1.0 / max(1.0, self.settings.replace_memory)
+        return _bounded_share(rate + step * (seen - rate))
+
     def _motion_says(self, track: _Track, obs: Observation, hyps: np.ndarray, turn: int,
-                     near: int, out_of_reach: bool) -> tuple[int, bool]:
+                     near: int, out_of_reach: bool, rate: float) -> tuple[int, bool]:
         """What the cloud's change since the track's last cloud says about the filter's choice
         `turn`, given the track's continuation `near` (the hypothesis nearest its last pose;
         within the motion bound's reach) and whether the choice lies beyond that reach
@@ -218,9 +267,10 @@ class PoseTracker:
         the move R_h R_last^T; motion_fit says how well each explains the change.
         - The choice jumps beyond the reach (normally because the scores rule the
           continuation out; the evidence memory can add to it) and the continuation is a turn
-          of the raw estimate: if the continuation's move explains the change motion_check
-          times better than the choice's, the object barely moved and the scores are wrong
-          about this view (a near-symmetric part seen turning): the continuation is published.
+          of the raw estimate: if the continuation's move explains the change
+          motion_check / (1 - rate) times better than the choice's (rate: the track's
+          re-placement share), the object barely moved and the scores are wrong about this
+          view (a near-symmetric part seen turning): the continuation is published.
         - The turn to publish is a turn of the raw estimate: if the raw estimate's move
           explains the change motion_check times better, the object was re-placed (a new
           track starts).
@@ -235,7 +285,9 @@ class PoseTracker:
                                          hyps[asked] @ track.R.T)))
         # a factor under 1 would overturn every choice: 1 is the strictest check
         k = max(1.0, s.motion_check)
-        if hold and fit[turn] > k * fit[near] + _TINY:
+        # holding overrules the cloud's scores on the smooth branch's word: the more of the
+        # track's clouds were re-placements, the more the change must say
+        if hold and fit[turn] > k / (1.0 - rate) * fit[near] + _TINY:
             turn = near
         # a published turn of the raw estimate, held or chosen, still answers to the raw
         # estimate's own move (when the choice was the raw estimate itself, it cannot fire)
@@ -276,6 +328,38 @@ class PoseTracker:
         track.keypoints = np.array(out, np.float64)
         track.rotation = None if rot is None else np.array(rot, np.float64)
         return out, rot
+
+
+def ball_share(radius_deg: float) -> float:
+    """The share of SO(3) (Haar measure) within radius_deg of a rotation: the probability that
+    a uniformly random rotation's angle is at most that, (theta - sin theta) / pi."""
+    theta = np.radians(min(max(radius_deg, 0.0), 180.0))
+    return float((theta - np.sin(theta)) / np.pi)
+
+
+def motion_log_prior(to_track: np.ndarray, reach: float, noise_deg: float,
+                     rate: float) -> np.ndarray:
+    """Log-density (against the uniform density on SO(3)) of each hypothesis' move under the
+    motion mixture -> (H,). to_track (H,): each hypothesis' angle to the track's last pose
+    (deg); reach: how far the object may have turned since (deg); rate: the share of
+    re-placements. Smooth motion: uniform within the reach, a Gaussian fall-off of noise_deg
+    beyond it, normalised (about: the fall-off is not a ball's edge) over the ball of radius
+    reach + noise_deg; a re-placement: uniform.
+    log((1 - rate) smooth + rate): a hypothesis beyond the reach costs at most log(rate)
+    against the uniform, so a cloud whose scores are sure enough can still overrule the track
+    when re-placements are common, and almost never when they are rare."""
+    beyond = np.maximum(0.0, np.asarray(to_track, np.float64) - reach)
+    smooth = np.exp(-beyond ** 2 / (2.0 * max(noise_deg, _TINY) ** 2)) \
+        / max(ball_share(reach + noise_deg), _TINY)
+    return np.log((1.0 - rate) * smooth + rate)
+
+
+def replaced_share(log_evidence: np.ndarray, log_prior: np.ndarray, rate: float) -> float:
+    """The posterior probability that the object was re-placed, given each hypothesis'
+    log-evidence (H,) (-inf: ruled out) and motion_log_prior (H,): the re-placement
+    component's share of the evidence-weighted mixture, rate sum(e) / sum(e f)."""
+    e = np.exp(log_evidence - np.max(log_evidence))
+    return float(rate * e.sum() / max(float((e * np.exp(log_prior)).sum()), _TINY))
 
 
 def motion_fit(previous: np.ndarray, current: np.ndarray, moves: np.ndarray,

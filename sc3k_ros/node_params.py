@@ -100,16 +100,19 @@ PARAMETERS = {
                 _UP_DESCRIPTOR, False),
     "tracking": (True, "keep each object's frame choice (front/back) consistent from cloud to "
                  "cloud where the cloud leaves it open: a filter over the 180-degree turns "
-                 "weighing the frame scorer's evidence and a motion bound; objects are matched "
+                 "weighing the frame scorer's evidence and a motion prior (a smooth turn or "
+                 "a re-placement, weighed by what each track has seen); objects are matched "
                  "per frame_id by position and size", {}, False),
     "tracking_max_gap_sec": (1.0, "a longer gap between two clouds of one stream (header "
                              "stamps; arrival time when the stamp is zero) starts a new track",
                              {"floating_point_range": _float_range(0.0, 3600.0)}, False),
     "tracking_rate_deg_s": (RATE_DEFAULT, "how fast an object may turn (deg/s): between two "
                             "clouds dt apart it turns at most rate x dt, give or take "
-                            "tracking_noise_deg (at camera rate a 180-degree turn is all but "
-                            "impossible; once rate x dt covers a half turn the cloud decides); "
-                            "an estimate beyond that reach + 3 x noise starts a new track",
+                            "tracking_noise_deg, unless it was re-placed (on a part seen "
+                            "turning smoothly a 180-degree turn at camera rate is all but "
+                            "impossible; where the stream re-places the part, or once rate x dt "
+                            "covers a half turn, the cloud decides); an estimate beyond that "
+                            "reach + 3 x noise starts a new track",
                             {"floating_point_range": _float_range(0.0, 36000.0)}, False),
     "tracking_noise_deg": (NOISE_DEFAULT, "estimate-to-estimate jitter the motion bound allows "
                            "on top of the rate (deg)",
@@ -120,7 +123,8 @@ PARAMETERS = {
                               "many times better than the turn's, the object counts as "
                               "re-placed and the cloud decides alone; when the choice lies beyond "
                               "the motion bound's reach and the track's continuation's move "
-                              "explains the change this many times better, the track holds; "
+                              "explains the change this many times better (divided by 1 - the "
+                              "track's re-placement share), the track holds; "
                               "0 = off "
                               "(the scores and the motion bound alone); values under 1 act as 1",
                               {"floating_point_range": _float_range(0.0, 100.0)}, False),

@@ -13,8 +13,9 @@ from sc3k_core.estimator import KeypointEstimator
 from sc3k_core.geometry import axis_rotation, random_rotations, rotation_angle_deg
 from sc3k_core.streams import stream_pose_errors, turntable_views
 from sc3k_core.symmetry import AXIS_TURNS, turn_ratios
-from sc3k_core.tracking import (TURNS, Observation, PoseTracker, TrackerSettings, motion_fit,
-                                track_estimates)
+from sc3k_core.tracking import (REPLACE_MAX, REPLACE_MIN, TURNS, Observation, PoseTracker,
+                                TrackerSettings, ball_share, motion_fit, motion_log_prior,
+                                replaced_share, track_estimates)
 
 OPEN = np.array([0.5, 0.0, 0.5, 0.0])  # the cloud cannot tell the y-turn from the raw
 SURE = np.array([0.999, 1e-4, 1e-4, 1e-4])  # the cloud rules every turn out
@@ -54,9 +55,10 @@ def test_a_turn_the_scores_rule_out_is_not_applied_without_the_clouds_change():
 
 def test_the_motion_prior_holds_at_camera_rate_and_lets_the_cloud_decide_after_a_pause():
     """The prior's width is noise + rate x dt: 1/15 s after the last cloud a flipped raw
-    estimate is turned back (a 180-degree turn is all but impossible), 1 s later the cloud's
-    evidence decides (a pick cell re-oriented the part), and a change beyond 3 widths in
-    every hypothesis starts a new track (re-placed)."""
+    estimate is turned back (a 180-degree turn is far less likely than a small one, even on a
+    new track's second cloud, whose re-placement share is still at its start), 1 s later the
+    cloud's evidence decides (a pick cell re-oriented the part), and a change beyond 3 widths
+    in every hypothesis starts a new track (re-placed)."""
     settings = TrackerSettings(rate_deg_s=180.0, noise_deg=10.0)
     lean = np.array([0.7, 0.0, 0.3, 0.0])  # the cloud prefers its raw estimate, not sure
     for dt, turn in ((1 / 15, 2), (1.0, 0)):
@@ -69,6 +71,76 @@ def test_the_motion_prior_holds_at_camera_rate_and_lets_the_cloud_decide_after_a
     far = axis_rotation(np.radians(90.0), 0)[0]  # every hypothesis > 3 x 19 degrees away
     d = _decide(tracker, "cam", 0.05, _obs(far, OPEN))[0]
     assert d.replaced and d.new_track and d.turn == 0
+
+
+def test_a_stream_of_re_placements_lets_the_cloud_decide_what_its_change_cannot_tell():
+    """The same last cloud at 5 clouds a second, after two histories: its raw estimate is
+    preferred by the cloud, not sure (0.7 against 0.3), its y-turn lies 20 degrees from the
+    track's last pose, and no sample of the cloud tells a move from a re-placement. After a
+    part turning smoothly (the track's re-placement share at its floor) the turn is published:
+    the raw estimate would be a half turn in a fifth of a second. After a stream whose
+    clouds each re-placed the part beyond reach of its last pose (the share near 1) the motion
+    prior is all but flat, and the cloud's own preference, the raw estimate, is published."""
+    lean = np.array([0.7, 0.0, 0.3, 0.0])
+    rng = np.random.default_rng(8)
+    last = random_rotations(1, "so3", rng)[0]
+    final = _obs(last @ axis_rotation(np.radians(20.0), 2)[0] @ TURNS[2], lean)
+    smooth = PoseTracker()
+    for k in range(16):  # 5 degrees a cloud about z, ending at `last`
+        _decide(smooth, "cam", k / 5, _obs(last @ axis_rotation(np.radians(5.0 * (k - 15)),
+                                                                 2)[0], SURE))
+    replaced = PoseTracker()
+    for k in range(16):  # each cloud re-placed over 60 degrees from every turn of the last
+        R = last if k == 15 else random_rotations(1, "so3", rng)[0]
+        while 0 < k < 15 and rotation_angle_deg(
+                R[None] @ TURNS, replaced.tracks["cam"][0].R[None]).min() <= 60.0:
+            R = random_rotations(1, "so3", rng)[0]
+        _decide(replaced, "cam", k / 5, _obs(R, SURE))
+    assert smooth.tracks["cam"][0].replace_rate == REPLACE_MIN
+    assert replaced.tracks["cam"][0].replace_rate > 0.99
+    assert _decide(smooth, "cam", 16 / 5, final)[0].turn == 2
+    d = _decide(replaced, "cam", 16 / 5, final)[0]
+    assert d.turn == 0 and not d.new_track
+
+
+def test_a_pick_cell_re_placing_the_part_at_2_hz_is_seen_as_one():
+    """A part re-placed in a random orientation before every cloud, 2 clouds a second (the
+    reach, 90 degrees, usually holds some turn of the new estimate), each cloud preferring its
+    raw estimate, not sure (0.7 against 0.3 for the y-turn): the track's re-placement share
+    rises to near 1 within a few clouds and the raw estimate is published every time after.
+    With the share held at its floor (the smooth-turn story alone) the same stream gets the
+    part turned towards the previous part's pose on many clouds."""
+    lean = np.array([0.7, 0.0, 0.3, 0.0])
+    Rs = random_rotations(40, "so3", np.random.default_rng(11))
+    learning, fixed = PoseTracker(), PoseTracker(TrackerSettings(replace_rate=REPLACE_MIN,
+                                                                 replace_memory=1e12))
+    turned_learning = turned_fixed = 0
+    for k, R in enumerate(Rs):
+        d = _decide(learning, "cam", k / 2, _obs(R, lean))[0]
+        turned_fixed += _decide(fixed, "cam", k / 2, _obs(R, lean))[0].turn != 0
+        if k >= 10:
+            turned_learning += d.turn != 0
+            assert learning.tracks["cam"][0].replace_rate > 0.8, k
+    assert turned_learning == 0
+    assert turned_fixed >= 5, turned_fixed
+
+
+def test_the_motion_mixture_is_a_density_on_so3():
+    """ball_share is the rotation-angle CDF of a uniform rotation; the mixture's log-density
+    is never under log(rate), flat once the reach covers a half turn (the posterior share of
+    a re-placement is then the prior's), and a hypothesis within reach on a smooth track
+    leaves almost no share to a re-placement."""
+    assert ball_share(0.0) == 0.0 and ball_share(180.0) == pytest.approx(1.0)
+    assert ball_share(90.0) == pytest.approx((np.pi / 2 - 1.0) / np.pi)
+    angles = np.array([3.0, 60.0, 120.0, 178.0])
+    for rate in (REPLACE_MIN, 0.5, REPLACE_MAX):
+        prior = motion_log_prior(angles, 12.0, 6.0, rate)
+        assert np.all(prior >= np.log(rate) - 1e-12) and prior[0] > prior[-1]
+        flat = motion_log_prior(angles, 180.0, 6.0, rate)
+        assert np.allclose(flat, flat[0])
+        assert replaced_share(np.log([0.7, 0.1, 0.1, 0.1]), flat, rate) == pytest.approx(rate)
+    smooth = motion_log_prior(angles, 12.0, 6.0, REPLACE_MIN)
+    assert replaced_share(np.log([0.5, 1e-3, 1e-3, 0.5]), smooth, REPLACE_MIN) < 1e-3
 
 
 def test_objects_are_matched_by_position_and_size_not_by_order():
@@ -185,6 +257,11 @@ def test_an_object_replaced_near_a_turn_of_its_last_pose_keeps_its_raw_pose(bath
         d = _decide(tracker, "cam", 1 / 15, at(replaced, 1))[0]
         assert d.turn == expected, check
         assert d.replaced == (check > 0)
+        if check:  # the new track keeps the object's re-placement share, one more seen
+            start = TrackerSettings().replace_rate
+            memory = TrackerSettings().replace_memory
+            assert tracker.tracks["cam"][0].replace_rate == pytest.approx(
+                start + (1.0 - start) / memory)
     tracker = PoseTracker()
     _decide(tracker, "cam", 0.0, at(R0, 0))
     flipped = Observation(turned @ TURNS[j], np.zeros(3), 1.0, open_j,
@@ -196,14 +273,17 @@ def test_an_object_replaced_near_a_turn_of_its_last_pose_keeps_its_raw_pose(bath
 
 def test_a_part_seen_turning_keeps_its_track_when_the_scores_flip_confidently(
         bathtub_records):
-    """Two consecutive partial views of a real bathtub on a turntable (1 degree apart, fresh
-    samplings, 1/15 s): the second's raw estimate is flipped by the 180-degree turn about the
-    object's x axis, and its scores rule the right pose out (0.999 against 1e-4). The cloud's
-    change says the object barely moved (the 1-degree move explains it 4.5 times better than
-    the flip's), so the track's continuation, the right pose, is published. With the motion
-    check off the scores decide, and the flip is published."""
-    (v0, truth0), (v1, truth1) = turntable_views(bathtub_records[1].points, 2, True,
-                                                 np.random.default_rng(3))
+    """Twenty consecutive partial views of a real bathtub on a turntable (1 degree apart,
+    fresh samplings, 1/15 s): the first fifteen estimated right, so the track has seen a part
+    turning smoothly (its re-placement share falls to the floor); the last five raw estimates
+    are flipped by the 180-degree turn about the object's x axis, and their scores rule the
+    right pose out (0.999 against 1e-4). Each cloud's change says the object barely moved (the
+    1-degree move explains it several times better than the flip's), so the track's
+    continuation, the right pose, is published on all five (a held cloud counts as smooth
+    motion, so the next hold needs no more). With the motion check off the scores decide, and
+    the flips are published; on a new track's second cloud (the share still at its start)
+    the change is not enough to overrule the scores."""
+    views = turntable_views(bathtub_records[1].points, 20, True, np.random.default_rng(3))
     e = np.radians(40.0)  # turntable_views' camera: the object's pose in it is truth_k @ C
     C = look_at(2.5 * np.array([0.0, np.sin(e), np.cos(e)]), np.array([0.0, 1.0, 0.0]))
     x_turn = 1  # TURNS[1]: 180 degrees about the object's x
@@ -211,13 +291,24 @@ def test_a_part_seen_turning_keeps_its_track_when_the_scores_flip_confidently(
     def seen(view, R):
         pts = view.astype(np.float64)[::6]
         return Observation(R, view.mean(0).astype(np.float64), 1.0, SURE, pts - pts.mean(0))
-    for check, published in ((TrackerSettings().motion_check, truth1 @ C),
-                             (0.0, truth1 @ C @ TURNS[x_turn])):
+    for check in (TrackerSettings().motion_check, 0.0):
         tracker = PoseTracker(TrackerSettings(motion_check=check))
-        _decide(tracker, "cam", 0.0, seen(v0, truth0 @ C))
-        d = _decide(tracker, "cam", 1 / 15, seen(v1, truth1 @ C @ TURNS[x_turn]))[0]
-        assert rotation_angle_deg(d.R, published) < 1e-4, check
-        assert d.turn == (x_turn if check else 0) and not d.new_track
+        for k, (v, truth) in enumerate(views[:15]):
+            _decide(tracker, "cam", k / 15, seen(v, truth @ C))
+        assert tracker.tracks["cam"][0].replace_rate == REPLACE_MIN
+        for k, (v, truth) in enumerate(views[15:], start=15):
+            d = _decide(tracker, "cam", k / 15, seen(v, truth @ C @ TURNS[x_turn]))[0]
+            published = truth @ C if check else truth @ C @ TURNS[x_turn]
+            assert rotation_angle_deg(d.R, published) < 1e-4, (check, k)
+            assert d.turn == (x_turn if check else 0) and not d.new_track, (check, k)
+        if check:
+            assert tracker.tracks["cam"][0].replace_rate == REPLACE_MIN
+    tracker = PoseTracker()
+    (v0, truth0), (v1, truth1) = views[14], views[15]
+    _decide(tracker, "cam", 0.0, seen(v0, truth0 @ C))
+    d = _decide(tracker, "cam", 1 / 15, seen(v1, truth1 @ C @ TURNS[x_turn]))[0]
+    assert d.turn == 0 and not d.new_track and not d.replaced
+    assert rotation_angle_deg(d.R, truth1 @ C @ TURNS[x_turn]) < 1e-4
 
 
 @pytest.fixture(scope="module")
