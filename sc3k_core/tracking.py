@@ -104,7 +104,10 @@ class TrackerSettings:
     motion_check: float = 2.0
     motion_points: int = 256  # points of each cloud the motion check compares
     smoothing: float = 0.0  # weight of the previous published keypoints (0 = off)
-    smoothing_gate: float = 0.1  # object radii: a keypoint change beyond it restarts the average
+    # object radii: a keypoint change beyond it restarts the average (0.2: over the natural
+    # jitter of fresh noisy views, whose RMS change stays under 0.15 on the val turntables;
+    # docs/RESULTS.md, "Choices made on the val split")
+    smoothing_gate: float = 0.2
     max_tracks: int = 256  # streams kept; the least recently seen beyond it are forgotten
     # the motion prior is a mixture: an object turns smoothly within the reach, or it was
     # re-placed (picked and put down in any orientation, uniform over SO(3)); the share of

@@ -103,7 +103,7 @@ def test_turntable_stream_tracked_holds_the_frame_raw_flips(live, bathtub_record
             assert tracked["frames_evaluated"] >= 0.9 * (frames - LOCK_IN) - 1
             assert tracked["flips"] == 0, tracked
             # Unsmoothed the jitter of fresh noisy views measures 4-6 degrees; the default
-            # tracking_smoothing 0.5 brings it to ~2.5 (docs/RESULTS.md, Streams).
+            # tracking_smoothing 0.5 brings it to ~2 (docs/RESULTS.md, Streams).
             assert tracked["jump_p95_deg"] <= 5.0, tracked
             label = f"track_turntable{i}"
             assert int(d[f"{label}_tracks"]) == 1 and int(d[f"{label}_frames"]) == n_tracked
