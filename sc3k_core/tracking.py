@@ -139,6 +139,8 @@ class TrackDecision(NamedTuple):
     replaced: bool
     belief: float  # the published hypothesis' share of the allowed averaged evidence
     jump_deg: float  # angle between the published pose and the track's previous one
+    # the track's re-placement share after this cloud (how often its clouds re-place it)
+    replace_share: float = TrackerSettings.replace_rate
 
 
 @dataclass
@@ -311,7 +313,7 @@ class PoseTracker:
         if new:
             track.keypoints = track.rotation = None
         return TrackDecision(turn, hyps[turn], new, replaced, float(p[turn] / p.sum()),
-                             jump), track
+                             jump, track.replace_rate), track
 
     def smooth(self, track: _Track, keypoints: np.ndarray, size: float,
                rotation: np.ndarray | None = None):

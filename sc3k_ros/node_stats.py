@@ -41,11 +41,13 @@ class ObjectReport(NamedTuple):
 class StreamCounts:
     """Per stream (frame_id, instance): tracks started, frames of the current track, frames
     published turned away from the raw estimate, tracks restarted because the object moved
-    beyond reach of its track (re-placed, or turned faster than the rate bound)."""
-    __slots__ = ("tracks", "frames", "turned", "replaced")
+    beyond reach of its track (re-placed, or turned faster than the rate bound), and the
+    current track's re-placement share (tracking.TrackDecision.replace_share)."""
+    __slots__ = ("tracks", "frames", "turned", "replaced", "replace_share")
 
     def __init__(self):
         self.tracks = self.frames = self.turned = self.replaced = 0
+        self.replace_share = float("nan")
 
 
 class Snapshot(NamedTuple):
@@ -90,6 +92,7 @@ class NodeStats:
             counts.frames += 1
             counts.turned += decision.turn != 0
             counts.replaced += decision.replaced
+            counts.replace_share = float(decision.replace_share)
             while len(self._streams) > MAX_STREAMS:
                 self._streams.popitem(last=False)
             self._counters["tracks_started"] += decision.new_track
@@ -124,6 +127,7 @@ class NodeStats:
 def _copy(c: StreamCounts) -> StreamCounts:
     out = StreamCounts()
     out.tracks, out.frames, out.turned, out.replaced = c.tracks, c.frames, c.turned, c.replaced
+    out.replace_share = c.replace_share
     return out
 
 
@@ -176,7 +180,8 @@ def diagnostic_values(snap: Snapshot, window, node_values: dict, tracking: dict)
             label = frame if instance is None else f"{frame}#{instance}"
             values.update({f"track_{label}_tracks": c.tracks, f"track_{label}_frames": c.frames,
                            f"track_{label}_turned": c.turned,
-                           f"track_{label}_replaced": c.replaced})
+                           f"track_{label}_replaced": c.replaced,
+                           f"track_{label}_replace_share": f"{c.replace_share:.3f}"})
     if snap.header is not None:  # lets a client match the per-object values to its message
         values["last_frame_id"] = snap.header.frame_id
         values["last_stamp"] = f"{snap.header.stamp.sec}.{snap.header.stamp.nanosec:09d}"

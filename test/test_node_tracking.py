@@ -108,6 +108,8 @@ def test_turntable_stream_tracked_holds_the_frame_raw_flips(live, bathtub_record
             label = f"track_turntable{i}"
             assert int(d[f"{label}_tracks"]) == 1 and int(d[f"{label}_frames"]) == n_tracked
             assert int(d[f"{label}_turned"]) > 0  # the tracker, not luck, held the frame
+            # a part seen turning smoothly: its track's re-placement share at the floor
+            assert float(d[f"{label}_replace_share"]) < 0.1, d
             assert d["tracking"] == "on" and "tracking_ms_p95" in d
             raw_flips += raw["flips"]
     finally:
@@ -394,7 +396,8 @@ def test_a_reoriented_object_keeps_its_exact_pose_over_dds(live, bathtub_records
     """One real test bathtub without self-symmetry, whole and clean, re-placed on the same
     spot in a random orientation before every cloud, at camera rate, tracking on (the node's
     default): every published pose is the untracked estimate's (the cloud determines it; no
-    turn towards the previous orientation)."""
+    turn towards the previous orientation), and /diagnostics reports the track's re-placement
+    share near 1."""
     from sc3k_core.estimator import KeypointEstimator
     node, inbox = live
     est = KeypointEstimator.from_checkpoint(device="cpu")
@@ -406,6 +409,9 @@ def test_a_reoriented_object_keeps_its_exact_pose_over_dds(live, bathtub_records
     errors = [rotation_angle_deg(pose_matrix(inbox.get("pose", h))[0], est(c).pose.R)
               for h, c in zip(headers, clouds) if inbox.get("pose", h) is not None]
     assert len(errors) == len(clouds) and max(errors) < 0.01, errors
+    # the stream is seen for what it is: nearly every cloud re-placed the part
+    d = _diagnostics_for(node.client, headers[-1])
+    assert float(d["track_reorient_cam_replace_share"]) > 0.9, d
 
 
 def test_labelled_objects_with_shuffled_ids_keep_their_poses_over_dds(bathtub_records):
