@@ -139,8 +139,7 @@ class TrackDecision(NamedTuple):
     replaced: bool
     belief: float  # the published hypothesis' share of the allowed averaged evidence
     jump_deg: float  # angle between the published pose and the track's previous one
-    # the track's re-placement share after this cloud (how often its clouds re-place it)
-    replace_share: float = TrackerSettings.replace_rate
+    replace_share: float  # the track's re-placement share after this cloud
 
 
 @dataclass

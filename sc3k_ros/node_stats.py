@@ -126,8 +126,8 @@ class NodeStats:
 
 def _copy(c: StreamCounts) -> StreamCounts:
     out = StreamCounts()
-    out.tracks, out.frames, out.turned, out.replaced = c.tracks, c.frames, c.turned, c.replaced
-    out.replace_share = c.replace_share
+    for name in StreamCounts.__slots__:  # every field, so a new one cannot be left out
+        setattr(out, name, getattr(c, name))
     return out
 
 
