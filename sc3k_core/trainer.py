@@ -271,6 +271,11 @@ def _resume(run: TrainingRun) -> None:
     run.optimizer = torch.optim.Adam(run.model.parameters(), lr=run.cfg.train.lr)
     if loaded.optimizer_state is not None:
         run.optimizer.load_state_dict(loaded.optimizer_state)
+        # The state keeps Adam's moments; the rate is this run's train.lr (the default is the
+        # recipe's, so a plain resume continues as before, and `--resume train.lr=1e-4` is a
+        # lower-rate phase of the same run).
+        for group in run.optimizer.param_groups:
+            group["lr"] = run.cfg.train.lr
     run.start_epoch = int(loaded.meta.get("epoch", 0))
     run.commands = list(loaded.meta.get("commands", []))
     run.prior_seconds = float(loaded.meta.get("train_seconds", 0.0))

@@ -54,6 +54,13 @@ def test_train_resume_and_load(tmp_path):
     _, _, meta3, optim3 = load_model(out / "last.safetensors")
     step = lambda o: int(next(iter(o["state"].values()))["step"])  # noqa: E731
     assert step(optim3) == step(optim) + 2  # 8 samples / batch 4: two more steps
+    assert optim3["param_groups"][0]["lr"] == cfg.train.lr
+    # a resume with another train.lr continues the run at that rate (a lower-rate phase)
+    cfg4 = load_config(None, TINY + ["train.epochs=4", "train.lr=1e-4", f"train.out_dir={out}"])
+    train(cfg4, resume=True, show_progress=False)
+    _, _, meta4, optim4 = load_model(out / "last.safetensors")
+    assert meta4["epoch"] == 4 and optim4["param_groups"][0]["lr"] == 1e-4
+    assert step(optim4) == step(optim3) + 2
     # the best checkpoint carries the pose reference and loads in the estimator
     est = KeypointEstimator.from_checkpoint(best, device="cpu")
     cloud = next(iter((KEYPOINTNET / "pcds" / "02808440").glob("*.pcd")))
