@@ -66,7 +66,10 @@ def farthest_point_sample(points: np.ndarray, n: int, rng: np.random.Generator |
     start = 0 if rng is None else int(rng.integers(len(points)))
     if n >= len(points):
         return np.arange(len(points))
-    height = 3 if len(points) < 4096 else (5 if len(points) < 65536 else 7)
+    # The bucket tree's height only changes the speed (the sample is exact FPS either way):
+    # 4 below 4,096 points was 15-35 % faster than 3 for 2,048 or 1,024 of 1,500-4,095 points
+    # (one core, AMD EPYC; e.g. 3,000 -> 2,048: 2.27 -> 1.88 ms), 5 above.
+    height = 4 if len(points) < 4096 else (5 if len(points) < 65536 else 7)
     # fpsample works in float32/float64 and cannot handle huge magnitudes well; points here
     # are already finite.
     idx = fpsample.bucket_fps_kdline_sampling(points, n, h=height, start_idx=start)

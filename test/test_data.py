@@ -123,6 +123,22 @@ def test_farthest_point_sampling_spreads_points_more_than_a_random_subset():
     assert spacing(pts[idx]) > spacing(rand)
 
 
+def test_farthest_point_sample_is_exact_at_every_tree_height():
+    """Each pick is a point farthest from the picks before it (the greedy FPS property), for
+    clouds on both sides of the 4,096 points where the bucket tree's height changes."""
+    pts = _real_cloud().astype(np.float32)
+    rng = np.random.default_rng(0)
+    for n_points in (len(pts), 5000):
+        cloud = pts[rng.choice(len(pts), n_points)] + rng.normal(0, 2e-3, (n_points, 3)) \
+            .astype(np.float32) if n_points != len(pts) else pts
+        idx = farthest_point_sample(cloud, 200)
+        assert len(np.unique(idx)) == 200
+        d = np.linalg.norm(cloud - cloud[idx[0]], axis=1)
+        for k in idx[1:]:
+            assert d[k] >= d.max() - 1e-6
+            d = np.minimum(d, np.linalg.norm(cloud - cloud[k], axis=1))
+
+
 def test_decimation_gives_the_requested_size_padding_with_existing_points():
     pts = _real_cloud()
     padded = decimate(pts[:100], 256)
