@@ -106,6 +106,9 @@ class TrainConfig:
     threads: int = 0  # 0: leave PyTorch's default
     out_dir: str = "runs/default"
     max_minutes: float = 0.0  # 0: no wall-clock limit; >0 stops after the epoch that passes it
+    # best.safetensors: "val" = the epoch with the lowest val SC3K loss, "last" = the last epoch
+    # (the end of a lower-rate phase: `--resume train.lr=1e-4 train.select=last`)
+    select: str = "val"
     max_bad_steps: int = 20  # consecutive non-finite steps before the run stops
     max_train_samples: int = 0  # 0: all (small values make CI runs short)
     max_val_samples: int = 0
@@ -153,6 +156,7 @@ class Config:
             (t.epochs >= 1, "train.epochs must be >= 1"),
             (t.batch_size >= 1, "train.batch_size must be >= 1"),
             (t.lr > 0, "train.lr must be > 0"),
+            (t.select in ("val", "last"), "train.select must be 'val' or 'last'"),
             (_device_name_ok(t.device), "train.device must be auto, cpu, cuda or cuda:N"),
             (self.data.source in ("keypointnet", "folder", "bag"),
              "data.source must be keypointnet, folder or bag"),

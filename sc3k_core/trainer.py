@@ -39,10 +39,13 @@ from .model_io import load_model, save_model
 from .preprocess import model_input, prepare_cloud
 from .symmetry import self_symmetry_mask
 
-# The best checkpoint is the one with the lowest validation SC3K loss (the paper's terms). The
-# frame head's cross-entropy is left out: it overfits early (train 0.2 vs val 1.1 on the
-# bathtubs) and would otherwise pick an early epoch whose keypoints are worse.
-SELECTION = "val_sc3k_loss"
+# The best checkpoint (train.select "val") is the one with the lowest validation SC3K loss
+# (the paper's terms). The frame head's cross-entropy is left out: it overfits early (train
+# 0.2 vs val 1.1 on the bathtubs) and would otherwise pick an early epoch whose keypoints are
+# worse. train.select "last" takes the run's last epoch instead: the end of a lower-rate phase
+# (docs/RESULTS.md, "The low-rate phase"), which the val loss does not rank above the
+# noisier high-rate epochs.
+SELECTIONS = {"val": "val_sc3k_loss", "last": "last_epoch"}
 LOSS_KEYS = ("total", "sep", "shape", "vol", "ovr", "con", "pose")
 
 
@@ -280,7 +283,7 @@ def _resume(run: TrainingRun) -> None:
     run.commands = list(loaded.meta.get("commands", []))
     run.prior_seconds = float(loaded.meta.get("train_seconds", 0.0))
     # A best score under another selection metric is not comparable: start the best afresh.
-    if loaded.meta.get("selection") == SELECTION:
+    if loaded.meta.get("selection") == SELECTIONS[run.cfg.train.select]:
         run.best_val = float(loaded.meta.get("best_val_loss", math.inf))
     if run.rank == 0:
         _restore_log(run, loaded.meta.get("log_record"))
@@ -457,13 +460,14 @@ def save_epoch(run: TrainingRun, epoch: int, result: EpochResult, val_terms: dic
     if run.rank != 0:
         return False
     score = val_terms["sc3k"]
-    improved = score < run.best_val
-    run.best_val = min(run.best_val, score)
+    last = run.cfg.train.select == "last"
+    improved = last or score < run.best_val
+    run.best_val = score if last else min(run.best_val, score)
     record = {"epoch": epoch, "train": result.terms, "val": val_terms,
               "skipped_steps": result.skipped, "seconds": round(elapsed, 1)}
     run.out_dir.mkdir(parents=True, exist_ok=True)
     ref = _reference_keypoints(run.model, run.reference_clouds[:1], run.device)
-    meta = {"epoch": epoch, "best_val_loss": run.best_val, "selection": SELECTION,
+    meta = {"epoch": epoch, "best_val_loss": run.best_val, "selection": SELECTIONS[run.cfg.train.select],
             "val": val_terms, "train": result.terms, "data": _data_meta(run),
             "log_record": record,  # restores the log line if a kill comes before it
             "commands": run.commands + ([run.command] if run.command else []),

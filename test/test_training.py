@@ -61,6 +61,16 @@ def test_train_resume_and_load(tmp_path):
     _, _, meta4, optim4 = load_model(out / "last.safetensors")
     assert meta4["epoch"] == 4 and optim4["param_groups"][0]["lr"] == 1e-4
     assert step(optim4) == step(optim3) + 2
+    # train.select=last: the best checkpoint is the run's last epoch, finalised
+    cfg5 = load_config(None, TINY + ["train.epochs=6", "train.lr=1e-4", "train.select=last",
+                                     f"train.out_dir={out}"])
+    train(cfg5, resume=True, show_progress=False)
+    best5, _, meta5, _ = load_model(out / "best.safetensors")
+    last5 = load_model(out / "last.safetensors").model
+    assert meta5["epoch"] == meta5["best_epoch"] == 6 and meta5["selection"] == "last_epoch"
+    assert not meta5["reference"].startswith("provisional")
+    for (name, a), b in zip(best5.state_dict().items(), last5.state_dict().values()):
+        assert torch.equal(a, b), name
     # the best checkpoint carries the pose reference and loads in the estimator
     est = KeypointEstimator.from_checkpoint(best, device="cpu")
     cloud = next(iter((KEYPOINTNET / "pcds" / "02808440").glob("*.pcd")))
@@ -89,6 +99,8 @@ def test_cli_progress_and_one_line_errors(tmp_path):
     out = _cli(["--quiet", "train.epochs=0", f"train.out_dir={tmp_path}"])
     assert out.returncode == 2 and "train.epochs must be >= 1" in out.stderr
     assert "Traceback" not in out.stderr
+    out = _cli(["--quiet", "train.select=best", f"train.out_dir={tmp_path}"])
+    assert out.returncode == 2 and "train.select must be 'val' or 'last'" in out.stderr
     out = _cli(["data.root=/nonexistent", f"train.out_dir={tmp_path}"])
     assert out.returncode == 2 and "annotation file not found" in out.stderr
     out = _cli(["model.arch=resnet"])
