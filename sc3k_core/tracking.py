@@ -90,7 +90,11 @@ class TrackerSettings:
     # estimate-to-estimate jitter on top of the motion (6 and motion_check 2: chosen on the
     # val split's streams, docs/RESULTS.md, "Choices made on the val split")
     noise_deg: float = 6.0
-    rule_out: float = 0.01  # a hypothesis below this share of the best evidence: not applied
+    # a hypothesis below this share of the best evidence: not applied (1e-4: the frame scorer
+    # swaps the front and back of near-symmetric partial views at up to 1 - 5e-4, while the
+    # wrong turns of a view that fixes its frame get 1e-6 and less; chosen on the val split's
+    # turntables, docs/RESULTS.md, "Choices made on the val split")
+    rule_out: float = 1e-4
     memory_s: float = 0.2  # time constant of a track's evidence average
     max_gap_s: float = 1.0  # a longer gap between two clouds of a track ends it
     max_jump: float = 0.5  # object radii: farther from a track's position is another object

@@ -18,7 +18,7 @@ from sc3k_core.tracking import (REPLACE_MAX, REPLACE_MIN, TURNS, Observation, Po
                                 replaced_share, track_estimates)
 
 OPEN = np.array([0.5, 0.0, 0.5, 0.0])  # the cloud cannot tell the y-turn from the raw
-SURE = np.array([0.999, 1e-4, 1e-4, 1e-4])  # the cloud rules every turn out
+SURE = np.array([0.999, 1e-6, 1e-6, 1e-6])  # the cloud rules every turn out
 
 
 def _obs(R, evidence, position=(0.0, 0.0, 1.0), size=0.3):
@@ -166,9 +166,13 @@ def test_at_camera_rate_only_a_cloud_that_rules_the_track_out_overturns_it():
         _decide(tracker, "cam", k / 15, _obs(np.eye(3), [0.7, 0.0, 0.3, 0.0]))
     flipped = TURNS[2]
     weak = [_decide(tracker, "cam", (10 + k) / 15, _obs(flipped, [0.8, 0.0, 0.2, 0.0]))[0].turn
-            for k in range(20)]
-    assert weak == [2] * 20  # held: the raw flip is turned back every frame
-    d = _decide(tracker, "cam", 30 / 15, _obs(flipped, [0.995, 0.0, 0.005, 0.0]))[0]
+            for k in range(19)]
+    assert weak == [2] * 19  # held: the raw flip is turned back every frame
+    # a confident swap that leaves the track's frame 0.5 % (a near-symmetric partial view's
+    # score, not a ruling out: TrackerSettings.rule_out) is held too
+    d = _decide(tracker, "cam", 29 / 15, _obs(flipped, [0.995, 0.0, 0.005, 0.0]))[0]
+    assert d.turn == 2
+    d = _decide(tracker, "cam", 30 / 15, _obs(flipped, [0.99999, 0.0, 1e-5, 0.0]))[0]
     assert d.turn == 0  # the track's frame is ruled out by this cloud: the raw is published
 
 
@@ -277,7 +281,7 @@ def test_a_part_seen_turning_keeps_its_track_when_the_scores_flip_confidently(
     fresh samplings, 1/15 s): the first fifteen estimated right, so the track has seen a part
     turning smoothly (its re-placement share falls to the floor); the last five raw estimates
     are flipped by the 180-degree turn about the object's x axis, and their scores rule the
-    right pose out (0.999 against 1e-4). Each cloud's change says the object barely moved (the
+    right pose out (0.999 against 1e-6). Each cloud's change says the object barely moved (the
     1-degree move explains it several times better than the flip's), so the track's
     continuation, the right pose, is published on all five (a held cloud counts as smooth
     motion, so the next hold needs no more). With the motion check off the scores decide, and
