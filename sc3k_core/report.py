@@ -136,6 +136,7 @@ BLOCKS = {
     "deployment-pca-learned": ("results_deployment_pca_learned/results.json", deployment),
     "deployment-quick": ("results_deployment_quick/results.json", deployment),
     "deployment-seed1": ("results_deployment_seed1/results.json", deployment),
+    "deployment-12views": ("results_deployment_12/results.json", deployment),
     "trust": ("results_deployment/results.json", trust),
     "trust-val": ("results_trust_val/results.json", trust),
     "ceiling": ("results_ceiling/ceiling.json", ceiling),

@@ -327,8 +327,8 @@ def test_any_viewpoint_partial_views_on_real_clouds_beat_the_principal_axes(tmp_
     """A short any-viewpoint evaluation on the 9 real test bathtubs (4 views each, sigma
     0.005, seed 0): the bundled grid_learned model puts more single views within 10 degrees
     (modulo self-symmetry) than the pca_learned checkpoint on the same views, whose principal
-    axes a partial view from below or the side moves. Measured with bathtub-v3: 75.0 %
-    against 36.1 % (medians 5.9 and 19.9 degrees); the floors leave room for another CPU's
+    axes a partial view from below or the side moves. Measured with bathtub-v4: 86.1 %
+    against 36.1 % (medians 2.5 and 19.9 degrees); the floors leave room for another CPU's
     rounding and for a retrained model."""
     shares = {}
     for name, model in (("grid", None), ("pca", pca_learned_model_path)):

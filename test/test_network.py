@@ -198,6 +198,10 @@ def test_blocked_float32_inference_computes_what_the_layer_by_layer_path_does(
         assert network.blocked_inference(cands)
         monkeypatch.setattr(network, "blocked_inference", lambda *a, **k: False)
         for n, x in clouds.items():
-            torch.testing.assert_close(blocked[n], model.network(x), rtol=1e-5, atol=1e-5)
+            # float32 rounding of the reassociated sums grows with the values (the bundled
+            # model's logits reach ~250 on these clouds): a tolerance relative to their scale
+            ref = model.network(x)
+            scale = max(1.0, float(ref.abs().max()))
+            torch.testing.assert_close(blocked[n], ref, rtol=1e-5, atol=1e-6 * scale)
         torch.testing.assert_close(scores, model.canonicalizer.frame_head(cands), rtol=1e-5,
                                    atol=1e-5)
