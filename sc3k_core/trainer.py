@@ -46,6 +46,11 @@ from .symmetry import self_symmetry_mask
 # (docs/RESULTS.md, "The low-rate phase"), which the val loss does not rank above the
 # noisier high-rate epochs.
 SELECTIONS = {"val": "val_sc3k_loss", "last": "last_epoch"}
+
+
+def _selection(cfg: Config) -> str:
+    """The name of the run's selection rule, stored in every checkpoint's metadata."""
+    return SELECTIONS[cfg.train.select]
 LOSS_KEYS = ("total", "sep", "shape", "vol", "ovr", "con", "pose")
 
 
@@ -283,7 +288,7 @@ def _resume(run: TrainingRun) -> None:
     run.commands = list(loaded.meta.get("commands", []))
     run.prior_seconds = float(loaded.meta.get("train_seconds", 0.0))
     # A best score under another selection metric is not comparable: start the best afresh.
-    if loaded.meta.get("selection") == SELECTIONS[run.cfg.train.select]:
+    if loaded.meta.get("selection") == _selection(run.cfg):
         run.best_val = float(loaded.meta.get("best_val_loss", math.inf))
     if run.rank == 0:
         _restore_log(run, loaded.meta.get("log_record"))
@@ -467,7 +472,7 @@ def save_epoch(run: TrainingRun, epoch: int, result: EpochResult, val_terms: dic
               "skipped_steps": result.skipped, "seconds": round(elapsed, 1)}
     run.out_dir.mkdir(parents=True, exist_ok=True)
     ref = _reference_keypoints(run.model, run.reference_clouds[:1], run.device)
-    meta = {"epoch": epoch, "best_val_loss": run.best_val, "selection": SELECTIONS[run.cfg.train.select],
+    meta = {"epoch": epoch, "best_val_loss": run.best_val, "selection": _selection(run.cfg),
             "val": val_terms, "train": result.terms, "data": _data_meta(run),
             "log_record": record,  # restores the log line if a kill comes before it
             "commands": run.commands + ([run.command] if run.command else []),

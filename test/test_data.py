@@ -128,9 +128,8 @@ def test_farthest_point_sample_is_exact_at_every_tree_height():
     clouds on both sides of the 4,096 points where the bucket tree's height changes."""
     pts = _real_cloud().astype(np.float32)
     rng = np.random.default_rng(0)
-    for n_points in (len(pts), 5000):
-        cloud = pts[rng.choice(len(pts), n_points)] + rng.normal(0, 2e-3, (n_points, 3)) \
-            .astype(np.float32) if n_points != len(pts) else pts
+    denser = pts[rng.choice(len(pts), 5000)] + rng.normal(0, 2e-3, (5000, 3)).astype(np.float32)
+    for cloud in (pts, denser):
         idx = farthest_point_sample(cloud, 200)
         assert len(np.unique(idx)) == 200
         d = np.linalg.norm(cloud - cloud[idx[0]], axis=1)
