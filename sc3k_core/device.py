@@ -3,6 +3,7 @@ estimator, trainer), one place that sets the process-wide thread count, and the 
 of this machine's CPU that every benchmark and evaluation report carries."""
 from __future__ import annotations
 
+import os
 import platform
 
 import torch
@@ -45,6 +46,26 @@ def set_torch_threads(threads: int) -> None:
     Called by process entry points (node, CLIs, benchmark), never by library objects."""
     if threads > 0:
         torch.set_num_threads(int(threads))
+
+
+def available_cores() -> int:
+    """CPUs this process may run on: its affinity mask, so `taskset` and container limits
+    count, not the host's CPUs."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def use_torch_threads(threads: int) -> int:
+    """The calling thread's torch intra-op thread count becomes threads (0 = one per core),
+    only where it differs; -> the count now in use. The OpenMP team of a parallel op is the
+    calling thread's setting, so the thread that runs the ops calls this (the node's
+    inference thread, per message)."""
+    wanted = int(threads) if threads > 0 else available_cores()
+    if torch.get_num_threads() != wanted:
+        torch.set_num_threads(wanted)
+    return wanted
 
 
 # cpuinfo flags that decide which kernels run (precision.py; docs/PERFORMANCE.md).

@@ -24,7 +24,7 @@ from std_srvs.srv import Trigger
 
 from msg_tools.cloud_decode import CloudFormatError
 from sc3k_core.checkpoint import CheckpointError
-from sc3k_core.device import DeviceError, set_torch_threads
+from sc3k_core.device import DeviceError, use_torch_threads
 from sc3k_core.estimator import KeypointEstimator
 from sc3k_core.pipeline import FramePipeline
 from sc3k_core.preprocess import InputError
@@ -64,7 +64,9 @@ class KeypointNode(Node):
         self.config = NodeConfig.from_parameters(
             {name: self.get_parameter(name).value for name in PARAMETERS})
         v = self.config.values
-        set_torch_threads(v["threads"])  # the node is the process: it owns torch's threads
+        # The node is the process: it owns torch's threads. The inference thread sets its own
+        # count per message (threads, or batch_threads for several objects: node_work).
+        self.torch_threads = use_torch_threads(v["threads"])
         self.estimator = KeypointEstimator.from_checkpoint(v["model_path"] or None, v["device"],
                                                            self.config.estimator)
         self.pipeline = FramePipeline(self.estimator, self.config.new_tracker())
@@ -211,6 +213,7 @@ class KeypointNode(Node):
                 "num_points": self.estimator.num_points,
                 "precision_requested": precision.requested,
                 "precision_effective": precision.effective,
+                "torch_threads": str(self.torch_threads),
                 "min_pose_confidence_effective":
                     f"{self.pipeline.confidence_threshold(config.pipeline):g}",
                 "up_axis": "none" if up is None else vector_text(up)},

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import time
 
+from sc3k_core.device import use_torch_threads
 from sc3k_ros.node_stats import ObjectReport
 
 
@@ -14,6 +15,8 @@ def process_job(node, job) -> None:
     config = node.config
     teach = node.take_teach_request()
     taught = False
+    node.torch_threads = use_torch_threads(config.values["batch_threads"] if len(job.clouds) > 1
+                                           else config.values["threads"])
     try:
         result = node.pipeline.process(job, config.pipeline, teach)
         taught = result.taught

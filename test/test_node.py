@@ -435,7 +435,8 @@ def test_params_file_applies_to_a_renamed_node(node_exe, install_env, tmp_path):
 def multi(node_exe, install_env):
     """Many objects per message: instance field 'label', at most 2 instances."""
     yield from _reliable_node(node_exe, install_env, "multi",
-                              {"instance_field": "label", "max_instances": 2})
+                              {"instance_field": "label", "max_instances": 2,
+                               "batch_threads": 2})
 
 
 def _scene(cloud):
@@ -485,6 +486,15 @@ def test_many_objects_one_message(multi, cloud):
     assert diag["last_instances"] == "3,7" and float(diag["instance_3_residual"]) >= 0
     # found after the poses went out (off their latency), still reported per instance
     assert "instance_3_symmetry_axes" in diag and "instance_7_symmetry_axes" in diag
+    # several objects ran on batch_threads, one object runs on threads (1 by default)
+    assert diag["torch_threads"] == "2"
+    one = xyz_to_cloud(cloud, client.header("one"),
+                       fields={"label": np.full(len(cloud), 4, np.uint32)})
+    client.exchange(one, need_pose=False, resend=False)
+    assert client.wait_for(lambda: "one" in client.pose_arrays, 5)
+    assert len(client.pose_arrays["one"].poses) == 1
+    diag = client.diagnostics_when(lambda d: d.get("torch_threads") == "1", 5)
+    assert diag["torch_threads"] == "1"
 
 
 def test_objects_all_too_small_publish_empty_outputs_and_bad_labels_are_rejected(multi, cloud):

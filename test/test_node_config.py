@@ -59,3 +59,15 @@ def test_the_default_node_tracks_as_the_stream_evaluation_measures():
     from sc3k_core.stream_eval import NODE_TRACKING
     config = NodeConfig.from_parameters(_defaults())
     assert config.tracking is not None and config.tracking.settings == NODE_TRACKING
+
+
+def test_use_torch_threads_sets_the_count_and_zero_means_every_core():
+    import torch
+    from sc3k_core.device import available_cores, use_torch_threads
+    before = torch.get_num_threads()
+    try:
+        assert use_torch_threads(1) == 1 and torch.get_num_threads() == 1
+        assert use_torch_threads(0) == available_cores() == torch.get_num_threads()
+        assert use_torch_threads(3) == 3 and torch.get_num_threads() == 3
+    finally:
+        torch.set_num_threads(before)
