@@ -22,20 +22,33 @@ import numpy as np
 from sc3k_core import bench as core
 from sc3k_core import bench_report
 from sc3k_core.checkpoint import CheckpointError
+from sc3k_core.device import cpu_description
 from sc3k_ros.demo import SAMPLES
 from sc3k_core.streams import pool_streams, stream_pose_errors, turntable_views
 from sc3k_ros.harness import (LiveNode, StampedInbox, pose_matrix, shutdown_ros,
                               stream_stamped)
 
 MULTI_COUNTS = (1, 4, 10, 20)
-MULTI_TARGET_P50_MS = 60.0  # 10 objects in one message: the latency target, reported
+# 10 objects in one message: the latency target, reported; it depends on the CPU kind
+# (docs/PERFORMANCE.md, Targets): 60 ms with AVX-512, 100 ms on an AVX2-only CPU.
+MULTI_TARGET_P50_MS = {"AVX-512": 60.0, "AVX2": 100.0}
+
+
+def multi_target_ms() -> float:
+    """This machine's 10-object target (ms): the AVX-512 figure where the CPU has AVX-512."""
+    isa = cpu_description()["cpu_isa"]
+    return MULTI_TARGET_P50_MS["AVX-512" if "AVX-512" in isa else "AVX2"]
 # The many-objects settings the multi-object bench also runs (README, "Many objects per
 # message"; their accuracy: docs/RESULTS.md, Precision and points per object): bfloat16
 # matmuls, 1024 points per object and no re-rating of the best candidate frames, then also a
-# uniform random decimation.
+# uniform random decimation. Last, the defaults and the many-objects settings with one torch
+# thread for a message of several objects (batch_threads 1): what batch_threads' default (one
+# per core) is measured against.
 MULTI_FAST_SETTINGS = (core.MANY_OBJECTS_SETTINGS,
                        {**core.MANY_OBJECTS_SETTINGS, "decimation": "random"},
-                       {**core.MANY_OBJECTS_SETTINGS, "precision": "float32"})
+                       {**core.MANY_OBJECTS_SETTINGS, "precision": "float32"},
+                       {"batch_threads": 1},
+                       {**core.MANY_OBJECTS_SETTINGS, "batch_threads": 1})
 
 
 def sample_clouds() -> list[np.ndarray]:
@@ -245,9 +258,10 @@ def multi_summary(res: dict, counts, wrong: dict, proto: dict, params: dict) -> 
         out["ten_single_objects"] = ten
         out["ten_single_per_object_p50_ms"] = ten["p50_ms"] / 10
         out["ten_in_one_message_speedup"] = ten["p50_ms"] / res["10"]["p50_ms"]
-        out["target_10_objects"] = {"p50_ms_max": MULTI_TARGET_P50_MS,
+        target = multi_target_ms()
+        out["target_10_objects"] = {"p50_ms_max": target,
                                     "p50_ms": res["10"]["p50_ms"],
-                                    "met": res["10"]["p50_ms"] <= MULTI_TARGET_P50_MS}
+                                    "met": res["10"]["p50_ms"] <= target}
     return out
 
 
@@ -304,7 +318,6 @@ def bench_turntable(args, quick: bool) -> dict:
 def machine(est) -> dict:
     import torch
 
-    from sc3k_core.device import cpu_description
     from sc3k_core.precision import bfloat16_support
     native, reason = bfloat16_support(est.device)
     return {"platform": platform.platform(), "processor": platform.processor(),

@@ -81,6 +81,9 @@ def test_node_tables_from_a_tiny_run_over_dds(tmp_path):
     mo = res["multi_object"]
     assert set(mo["objects"]) == {"1", "4", "10"} and mo["single_object"]["p50_ms"] > 0
     assert all(r["lost"] == 0 and r["wrong_pose_count"] == 0 for r in mo["objects"].values())
+    # the 10-object target of this CPU kind (docs/PERFORMANCE.md, Targets)
+    target = 60.0 if "AVX-512" in res["machine"]["cpu_isa"] else 100.0
+    assert mo["target_10_objects"]["p50_ms_max"] == target
     tt = res["turntable"]
     for key in ("whole_tracking", "whole_raw", "partial_tracking", "partial_raw"):
         assert tt[key]["sent"] == 20 and tt[key]["streams"] == 1
