@@ -16,7 +16,7 @@
     max_instances: 32         # per message; the largest instances are kept
     device: auto              # auto | cpu | cuda
     threads: 1                # 0: torch default (one per core)
-    batch_threads: 0          # torch threads for several objects per message; 0: one per core
+    batch_threads: 0          # torch threads for several objects per message; 0: torch default
     input_reliability: best_effort   # sensor-data QoS; 'reliable' for reliable publishers
     input_depth: 1
     publish_markers: true

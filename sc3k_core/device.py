@@ -1,9 +1,9 @@
 """Torch device and thread settings: one validation of device names (config, node,
-estimator, trainer), one place that sets the process-wide thread count, and the description
-of this machine's CPU that every benchmark and evaluation report carries."""
+estimator, trainer), the places that set torch's thread count (process-wide for the entry
+points, per calling thread for the node's inference thread), and the description of this
+machine's CPU that every benchmark and evaluation report carries."""
 from __future__ import annotations
 
-import os
 import platform
 
 import torch
@@ -48,21 +48,18 @@ def set_torch_threads(threads: int) -> None:
         torch.set_num_threads(int(threads))
 
 
-def available_cores() -> int:
-    """CPUs this process may run on: its affinity mask, so `taskset` and container limits
-    count, not the host's CPUs."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
+# torch's own default intra-op thread count (one per physical core, or OMP_NUM_THREADS),
+# read before any entry point changes it: what a thread count of 0 stands for.
+_TORCH_DEFAULT_THREADS = torch.get_num_threads()
 
 
 def use_torch_threads(threads: int) -> int:
-    """The calling thread's torch intra-op thread count becomes threads (0 = one per core),
-    only where it differs; -> the count now in use. The OpenMP team of a parallel op is the
-    calling thread's setting, so the thread that runs the ops calls this (the node's
-    inference thread, per message)."""
-    wanted = int(threads) if threads > 0 else available_cores()
+    """The calling thread's torch intra-op thread count becomes threads (0 = torch's default:
+    one per physical core, or OMP_NUM_THREADS), only where it differs; -> the count now in
+    use. With torch's OpenMP backend the team of a parallel op is the calling thread's
+    setting, so the thread that runs the ops calls this (the node's inference thread, per
+    message)."""
+    wanted = int(threads) if threads > 0 else _TORCH_DEFAULT_THREADS
     if torch.get_num_threads() != wanted:
         torch.set_num_threads(wanted)
     return wanted

@@ -88,11 +88,11 @@ PARAMETERS = {
     "threads": (1, "torch intra-op threads; 0 = torch default (one per core)",
                 {"integer_range": _int_range(0, 256)}, True),
     # A message of several objects is one batched forward, large enough that a second core
-    # pays (10 objects of 3,000 points: estimator 124 -> 96 ms in-process, round trip -14 ms
-    # in each of 6 interleaved node rounds, AMD EPYC; docs/PERFORMANCE.md).
+    # pays (10 objects of 3,000 points through DDS on a 2-core AMD EPYC: 113.9 -> 91.5 ms in
+    # one benchmark run; docs/PERFORMANCE.md).
     "batch_threads": (0, "torch intra-op threads for a message of several objects "
-                      "(instance_field); 0 = one per core", {"integer_range": _int_range(0, 256)},
-                      True),
+                      "(instance_field); 0 = torch default (one per core)",
+                      {"integer_range": _int_range(0, 256)}, True),
     "input_reliability": ("best_effort", "cloud_in QoS reliability: best_effort (sensor data) "
                           "or reliable", {}, True),
     "input_depth": (1, "cloud_in queue depth (keep last)", {"integer_range": _int_range(1, 100)},

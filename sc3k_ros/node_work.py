@@ -13,10 +13,10 @@ from sc3k_ros.node_stats import ObjectReport
 def process_job(node, job) -> None:
     """node: the KeypointNode (its config, pipeline, outputs, stats, health, worker)."""
     config = node.config
-    teach = node.take_teach_request()
-    taught = False
     node.torch_threads = use_torch_threads(config.values["batch_threads"] if len(job.clouds) > 1
                                            else config.values["threads"])
+    teach = node.take_teach_request()
+    taught = False
     try:
         result = node.pipeline.process(job, config.pipeline, teach)
         taught = result.taught

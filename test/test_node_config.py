@@ -61,13 +61,27 @@ def test_the_default_node_tracks_as_the_stream_evaluation_measures():
     assert config.tracking is not None and config.tracking.settings == NODE_TRACKING
 
 
-def test_use_torch_threads_sets_the_count_and_zero_means_every_core():
+def test_use_torch_threads_sets_the_calling_threads_count_and_zero_means_torchs_default():
+    """The node's inference thread sets its own count per message: a count set in another
+    thread applies there (what the node relies on), 0 is torch's default."""
+    import threading
+
     import torch
-    from sc3k_core.device import available_cores, use_torch_threads
+    from sc3k_core import device
     before = torch.get_num_threads()
+    seen = {}
+
+    def worker():
+        seen["set"] = device.use_torch_threads(3)
+        seen["now"] = torch.get_num_threads()
+        seen["zero"] = device.use_torch_threads(0)
+        seen["zero_now"] = torch.get_num_threads()
     try:
-        assert use_torch_threads(1) == 1 and torch.get_num_threads() == 1
-        assert use_torch_threads(0) == available_cores() == torch.get_num_threads()
-        assert use_torch_threads(3) == 3 and torch.get_num_threads() == 3
+        assert device.use_torch_threads(1) == 1 and torch.get_num_threads() == 1
+        t = threading.Thread(target=worker)
+        t.start()
+        t.join()
+        assert seen["set"] == seen["now"] == 3
+        assert seen["zero"] == seen["zero_now"] == device._TORCH_DEFAULT_THREADS >= 1
     finally:
         torch.set_num_threads(before)
