@@ -294,7 +294,7 @@ def run_condition(est: KeypointEstimator, objects: list[EvalObject], cond: Condi
                  for th in MARKING_SWEEP}
         out.update(pair_metrics(kp, R, objects, marked.reshape(n_obj, n_views), sweep,
                                 answers.rotations.reshape(n_obj, n_views, 3, 3)))
-    out.update(view_pose_metrics(answers, R, objects))
+    out.update(view_pose_metrics(answers, R, objects, est.calibrated_threshold))
     out.update(degeneracy(back, out))
     return out
 
@@ -311,9 +311,12 @@ def view_errors_sym(answers: ViewAnswers, R: np.ndarray, objects: list[EvalObjec
                      for p, t, ts in zip(answers.rotations, truth, turns)])
 
 
-def view_pose_metrics(answers: ViewAnswers, R: np.ndarray, objects: list[EvalObject]) -> dict:
+def view_pose_metrics(answers: ViewAnswers, R: np.ndarray, objects: list[EvalObject],
+                      default_threshold: float | None = None) -> dict:
     """Per-view pose errors modulo symmetry and the trust gate's risk and coverage
-    (metrics.risk_coverage) over TRUST_SWEEP thresholds of the pose confidence."""
+    (metrics.risk_coverage) over TRUST_SWEEP thresholds of the pose confidence, and at
+    default_threshold (the checkpoint's own, what the node's default gate applies) as
+    "trust_default" when given."""
     errors = view_errors_sym(answers, R, objects)
     out = {"view_error_median_deg_sym": float(np.median(errors)),
            "view_within_10_sym": 100.0 * float(np.mean(errors <= 10.0)),
@@ -321,6 +324,9 @@ def view_pose_metrics(answers: ViewAnswers, R: np.ndarray, objects: list[EvalObj
            "pose_confidence_median": float(np.median(answers.pose_confidence))}
     out["trust_sweep"] = {f"{th:g}": metrics.risk_coverage(errors, answers.pose_confidence, th)
                           for th in TRUST_SWEEP}
+    if default_threshold is not None:
+        out["trust_default"] = {"threshold": float(default_threshold), **metrics.risk_coverage(
+            errors, answers.pose_confidence, default_threshold)}
     return out
 
 

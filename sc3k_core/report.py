@@ -75,15 +75,22 @@ def trust(data: dict, path: str) -> str:
     r = data["results"]
     sweep = next(iter(r.values())).get("trust_sweep", {})
     thresholds = [t for t in sweep if float(t) in (0.0, 0.5, 0.8, 0.9, 0.95, 0.99, 0.995)]
-    L = ["| condition | " + " | ".join(f"conf >= {t}: published % / > 10 deg off %"
-                                       for t in thresholds) + " |",
-         "|---|" + "---|" * len(thresholds)]
+    # The checkpoint's own threshold (the node's default gate), where the file has it.
+    default = next(iter(r.values())).get("trust_default")
+    extra = [] if default is None else \
+        [f"default, conf >= {default['threshold']:g}: published % / > 10 deg off % (count)"]
+    L = ["| condition | " + " | ".join([f"conf >= {t}: published % / > 10 deg off %"
+                                        for t in thresholds] + extra) + " |",
+         "|---|" + "---|" * (len(thresholds) + len(extra))]
     for key, label in DEPLOYMENT_ROWS:
         if key not in r or "trust_sweep" not in r[key]:
             continue
-        s = r[key]["trust_sweep"]
-        L.append(f"| {label} | " + " | ".join(f"{s[t]['coverage']:.1f} / {s[t]['risk']:.2f}"
-                                              for t in thresholds) + " |")
+        s, d = r[key]["trust_sweep"], r[key].get("trust_default")
+        cells = [f"{s[t]['coverage']:.1f} / {s[t]['risk']:.2f}" for t in thresholds]
+        if extra:
+            cells.append(f"{d['coverage']:.1f} / {d['risk']:.2f} ({d['published']})" if d
+                         else "-")
+        L.append(f"| {label} | " + " | ".join(cells) + " |")
     L += ["", _source(data, path)]
     return "\n".join(L)
 

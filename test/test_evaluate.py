@@ -115,6 +115,15 @@ def test_conditions_run_on_the_nodes_pipeline_with_strict_and_sym_pose_metrics(e
     # same seed, same numbers: a condition's draws depend on its name only
     again = ev.run_condition(est, objects, ev.parse_condition("table_partial_n0.005"), 3, seed=0)
     assert again == part
+    # the node's default gate: the checkpoint's threshold, counted as the sweep's points are
+    assert part["trust_default"]["threshold"] == est.calibrated_threshold > 0.5
+    cond = ev.parse_condition("table_partial_n0.005")
+    views, R = ev.condition_views(objects, cond, 3, 0)
+    answers = ev.view_estimates(est, views, cond.decimation, None)
+    m = ev.view_pose_metrics(answers, R.reshape(len(objects), 3, 3, 3), objects, 0.5)
+    assert m["trust_default"] == {"threshold": 0.5, **m["trust_sweep"]["0.5"]}
+    assert m["trust_sweep"] == part["trust_sweep"]  # the same views as run_condition's
+    assert 0 < m["trust_default"]["published"] <= len(views)
 
 
 def _angles_deg(estimates, directions: np.ndarray, up_axis: int) -> np.ndarray:
