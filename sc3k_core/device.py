@@ -1,6 +1,6 @@
 """Torch device and thread settings: one validation of device names (config, node,
-estimator, trainer), the places that set torch's thread count (process-wide for the entry
-points, per calling thread for the node's inference thread), and the description of this
+estimator, trainer), the one place that sets torch's thread count (for the entry points at
+start-up and for the node's inference thread per message), and the description of this
 machine's CPU that every benchmark and evaluation report carries."""
 from __future__ import annotations
 
@@ -41,13 +41,6 @@ def resolve_device(name: str) -> torch.device:
     return device
 
 
-def set_torch_threads(threads: int) -> None:
-    """Process-wide torch intra-op thread count; 0 keeps torch's default (one per core).
-    Called by process entry points (node, CLIs, benchmark), never by library objects."""
-    if threads > 0:
-        torch.set_num_threads(int(threads))
-
-
 # torch's own default intra-op thread count (one per physical core, or OMP_NUM_THREADS),
 # read before any entry point changes it: what a thread count of 0 stands for.
 _TORCH_DEFAULT_THREADS = torch.get_num_threads()
@@ -56,9 +49,10 @@ _TORCH_DEFAULT_THREADS = torch.get_num_threads()
 def use_torch_threads(threads: int) -> int:
     """The calling thread's torch intra-op thread count becomes threads (0 = torch's default:
     one per physical core, or OMP_NUM_THREADS), only where it differs; -> the count now in
-    use. With torch's OpenMP backend the team of a parallel op is the calling thread's
-    setting, so the thread that runs the ops calls this (the node's inference thread, per
-    message)."""
+    use. Called by process entry points (node, CLIs, benchmark) at start-up, which also sets
+    the count a new thread starts with, never by library objects. With torch's OpenMP backend
+    the team of a parallel op is the calling thread's setting, so the thread that runs the ops
+    calls this (the node's inference thread, per message)."""
     wanted = int(threads) if threads > 0 else _TORCH_DEFAULT_THREADS
     if torch.get_num_threads() != wanted:
         torch.set_num_threads(wanted)

@@ -31,7 +31,7 @@ from .canonical import CanonicalizerError
 from .checkpoint import CheckpointError, load_checkpoint
 from .config import Config
 from .data import CloudRecord, load_records
-from .device import DeviceError, resolve_device, set_torch_threads
+from .device import DeviceError, resolve_device, use_torch_threads
 from .geometry import random_rotations, small_rotations
 from .losses import LossTerms, pair_loss
 from .model import KeypointModel
@@ -51,6 +51,8 @@ SELECTIONS = {"val": "val_sc3k_loss", "last": "last_epoch"}
 def _selection(cfg: Config) -> str:
     """The name of the run's selection rule, stored in every checkpoint's metadata."""
     return SELECTIONS[cfg.train.select]
+
+
 LOSS_KEYS = ("total", "sep", "shape", "vol", "ovr", "con", "pose")
 
 
@@ -224,7 +226,7 @@ def setup_run(cfg: Config, show_progress: bool = True) -> TrainingRun:
         if device.type == "cuda":
             device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
             torch.cuda.set_device(device)
-    set_torch_threads(t.threads)
+    use_torch_threads(t.threads)
     torch.manual_seed(t.seed + rank)
     run = TrainingRun(cfg, device, rank, world, show_progress)
     if rank == 0 and run.out_dir.is_dir():

@@ -22,7 +22,7 @@ import numpy as np
 from sc3k_core import bench as core
 from sc3k_core import bench_report
 from sc3k_core.checkpoint import CheckpointError
-from sc3k_core.device import cpu_description
+from sc3k_core.device import cpu_description, use_torch_threads
 from sc3k_ros.demo import SAMPLES
 from sc3k_core.streams import pool_streams, stream_pose_errors, turntable_views
 from sc3k_ros.harness import (LiveNode, StampedInbox, pose_matrix, shutdown_ros,
@@ -38,6 +38,8 @@ def multi_target_ms() -> float:
     """This machine's 10-object target (ms): the AVX-512 figure where the CPU has AVX-512."""
     isa = cpu_description()["cpu_isa"]
     return MULTI_TARGET_P50_MS["AVX-512" if "AVX-512" in isa else "AVX2"]
+
+
 # The many-objects settings the multi-object bench also runs (README, "Many objects per
 # message"; their accuracy: docs/RESULTS.md, Precision and points per object): bfloat16
 # matmuls, 1024 points per object and no re-rating of the best candidate frames, then also a
@@ -383,9 +385,8 @@ def train_steps(quick: bool, dev, ratios: dict) -> dict:
 
 
 def run(args) -> dict:
-    from sc3k_core.device import set_torch_threads
     from sc3k_core.estimator import KeypointEstimator
-    set_torch_threads(args.threads)
+    use_torch_threads(args.threads)
     est = KeypointEstimator.from_checkpoint(args.model or None, device=args.device)  # fails early on a bad model
     from sc3k_core.eval_cli import sha256
     res = {"machine": machine(est), "quick": args.quick, "model": str(est.model_path),

@@ -20,10 +20,10 @@ def _args(*extra):
 def test_core_tables_name_the_machine_and_every_row_is_measured_or_says_why():
     """The core part of a quick run: every table present and well-formed; a setting this CPU
     cannot run natively is a 'not supported here: <reason>' row, never an error."""
-    from sc3k_core.device import set_torch_threads
+    from sc3k_core.device import use_torch_threads
     from sc3k_core.estimator import KeypointEstimator
     args = _args("--no-node")
-    set_torch_threads(1)
+    use_torch_threads(1)
     est = KeypointEstimator.from_checkpoint(device="cpu")
     res = {"machine": bench.machine(est), "quick": True}
     res.update(bench.run_core(args, est, {"2048": bench.surface_cloud(2048),
