@@ -106,6 +106,11 @@ class TrainConfig:
     threads: int = 0  # 0: leave PyTorch's default
     out_dir: str = "runs/default"
     max_minutes: float = 0.0  # 0: no wall-clock limit; >0 stops after the epoch that passes it
+    # The low-rate phase: the run's last share of its budget (of train.epochs, or of
+    # train.max_minutes when that comes first) trains at lr * low_lr_factor, and
+    # best.safetensors is chosen among that phase's epochs. 0: one rate throughout.
+    low_lr_share: float = 0.25
+    low_lr_factor: float = 0.1
     # best.safetensors: "val" = the epoch with the lowest val SC3K loss, "last" = the last epoch
     # (the end of a lower-rate phase: `--resume train.lr=1e-4 train.select=last`)
     select: str = "val"
@@ -156,6 +161,8 @@ class Config:
             (t.epochs >= 1, "train.epochs must be >= 1"),
             (t.batch_size >= 1, "train.batch_size must be >= 1"),
             (t.lr > 0, "train.lr must be > 0"),
+            (0 <= t.low_lr_share < 1, "train.low_lr_share must be in [0, 1)"),
+            (0 < t.low_lr_factor <= 1, "train.low_lr_factor must be in (0, 1]"),
             (t.select in ("val", "last"), "train.select must be 'val' or 'last'"),
             (_device_name_ok(t.device), "train.device must be auto, cpu, cuda or cuda:N"),
             (self.data.source in ("keypointnet", "folder", "bag"),

@@ -7,8 +7,8 @@ writes. ``out_dir`` receives last.safetensors (every epoch, with optimiser state
 ``train`` runs these steps in order; each is a function of one ``TrainingRun``:
 setup_run (device, processes, seed, stale temporary files) -> load_data (clouds per split) ->
 init_or_resume (model + optimiser: a fitted canonicaliser, or the last checkpoint) ->
-make_loaders -> per epoch: train_one_epoch, validate, save_epoch -> finalise (the pose
-reference of the best checkpoint).
+make_loaders -> per epoch: set_epoch_rate (the low-rate phase at the end of the budget),
+train_one_epoch, validate, save_epoch -> finalise (the pose reference of the best checkpoint).
 """
 from __future__ import annotations
 
@@ -29,7 +29,7 @@ from tqdm import tqdm
 from .augment import augment_view, table_training_view
 from .canonical import CanonicalizerError
 from .checkpoint import CheckpointError, load_checkpoint
-from .config import Config
+from .config import Config, TrainConfig
 from .data import CloudRecord, load_records
 from .device import DeviceError, resolve_device, use_torch_threads
 from .geometry import random_rotations, small_rotations
@@ -42,9 +42,8 @@ from .symmetry import self_symmetry_mask
 # The best checkpoint (train.select "val") is the one with the lowest validation SC3K loss
 # (the paper's terms). The frame head's cross-entropy is left out: it overfits early (train
 # 0.2 vs val 1.1 on the bathtubs) and would otherwise pick an early epoch whose keypoints are
-# worse. train.select "last" takes the run's last epoch instead: the end of a lower-rate phase
-# (docs/RESULTS.md, "The low-rate phase"), which the val loss does not rank above the
-# noisier high-rate epochs.
+# worse. The score starts afresh when the low-rate phase begins (set_epoch_rate), so a run
+# that reaches it keeps one of its epochs. train.select "last" takes the run's last epoch.
 SELECTIONS = {"val": "val_sc3k_loss", "last": "last_epoch"}
 
 
@@ -142,6 +141,8 @@ class TrainingRun:
     optimizer: torch.optim.Optimizer | None = None
     start_epoch: int = 0
     best_val: float = math.inf
+    low_rate_since: int = 0  # the first epoch of the low-rate phase; 0: not reached
+    rate: float = 0.0  # the current epoch's learning rate
     # make_loaders
     net: torch.nn.Module | None = None  # the model, or its DistributedDataParallel wrapper
     train_set: RotationPairs | None = None
@@ -199,6 +200,7 @@ def train(cfg: Config, resume: bool = False, show_progress: bool = True,
         make_loaders(run)
         started = time.monotonic()
         for epoch in range(run.start_epoch + 1, cfg.train.epochs + 1):
+            run.rate = set_epoch_rate(run, epoch, time.monotonic() - started)
             result = train_one_epoch(run, epoch)
             val_terms = validate(run)
             elapsed = time.monotonic() - started
@@ -281,12 +283,10 @@ def _resume(run: TrainingRun) -> None:
     run.optimizer = torch.optim.Adam(run.model.parameters(), lr=run.cfg.train.lr)
     if loaded.optimizer_state is not None:
         run.optimizer.load_state_dict(loaded.optimizer_state)
-        # The state keeps Adam's moments; the rate is this run's train.lr (the default is the
-        # recipe's, so a plain resume continues as before, and `--resume train.lr=1e-4` is a
-        # lower-rate phase of the same run).
-        for group in run.optimizer.param_groups:
-            group["lr"] = run.cfg.train.lr
+        # The state keeps Adam's moments; the rate is this invocation's (set_epoch_rate, per
+        # epoch, from train.lr and the low-rate phase).
     run.start_epoch = int(loaded.meta.get("epoch", 0))
+    run.low_rate_since = int(loaded.meta.get("low_rate_since", 0))  # a phase, once begun, stays
     run.commands = list(loaded.meta.get("commands", []))
     run.prior_seconds = float(loaded.meta.get("train_seconds", 0.0))
     # A best score under another selection metric is not comparable: start the best afresh.
@@ -319,6 +319,36 @@ def make_loaders(run: TrainingRun) -> None:
     val_sampler = DistributedSampler(run.val_set, run.world, run.rank, shuffle=False) \
         if run.distributed else None
     run.val_loader = DataLoader(run.val_set, batch_size=bs, sampler=val_sampler)
+
+
+def in_low_rate_phase(t: TrainConfig, epoch: int, elapsed: float) -> bool:
+    """Whether `epoch` (1-based), starting `elapsed` seconds into this invocation, falls in the
+    run's last train.low_lr_share of train.epochs or of train.max_minutes (whichever budget
+    ends the run first: a time-bound run gets its phase too)."""
+    if t.low_lr_share <= 0:
+        return False
+    start = 1.0 - t.low_lr_share
+    by_epochs = epoch - 1 >= start * t.epochs
+    by_time = t.max_minutes > 0 and elapsed >= start * 60.0 * t.max_minutes
+    return by_epochs or by_time
+
+
+def set_epoch_rate(run: TrainingRun, epoch: int, elapsed: float) -> float:
+    """Set the optimiser's rate for `epoch` and return it: train.lr, then train.lr *
+    train.low_lr_factor from the first epoch of the low-rate phase on. At that epoch the best
+    score starts afresh, so best.safetensors (select "val") is one of the phase's epochs: at
+    the high rate the val loss ranks epoch-to-epoch swings of the front / back decisions, not
+    better models (docs/RESULTS.md, "The low-rate phase")."""
+    t = run.cfg.train
+    # Every rank decides alike (the time differs a little between processes).
+    if not run.low_rate_since and _all_ranks(run, in_low_rate_phase(t, epoch, elapsed)):
+        run.low_rate_since = epoch
+        run.best_val = math.inf
+        run.say(f"epoch {epoch}: low-rate phase, lr {t.lr * t.low_lr_factor:g}")
+    rate = t.lr * (t.low_lr_factor if run.low_rate_since else 1.0)
+    for group in run.optimizer.param_groups:
+        group["lr"] = rate
+    return rate
 
 
 def train_one_epoch(run: TrainingRun, epoch: int) -> EpochResult:
@@ -471,7 +501,7 @@ def save_epoch(run: TrainingRun, epoch: int, result: EpochResult, val_terms: dic
     improved = last or score < run.best_val
     run.best_val = score if last else min(run.best_val, score)
     record = {"epoch": epoch, "train": result.terms, "val": val_terms,
-              "skipped_steps": result.skipped, "seconds": round(elapsed, 1)}
+              "skipped_steps": result.skipped, "seconds": round(elapsed, 1), "lr": run.rate}
     run.out_dir.mkdir(parents=True, exist_ok=True)
     ref = _reference_keypoints(run.model, run.reference_clouds[:1], run.device)
     meta = {"epoch": epoch, "best_val_loss": run.best_val, "selection": _selection(run.cfg),
@@ -479,6 +509,7 @@ def save_epoch(run: TrainingRun, epoch: int, result: EpochResult, val_terms: dic
             "log_record": record,  # restores the log line if a kill comes before it
             "commands": run.commands + ([run.command] if run.command else []),
             "train_seconds": round(run.prior_seconds + elapsed, 1),
+            "low_rate_since": run.low_rate_since,
             "reference": "provisional: keypoints on the first reference cloud (training "
                          "did not finish this checkpoint; sc3k-train --resume does)"}
     if improved:

@@ -3,6 +3,7 @@ DDP on gloo, SIGKILL at random moments, and the estimator loading the result."""
 import json
 import os
 import random
+import re
 import signal
 import subprocess
 import sys
@@ -14,12 +15,12 @@ import torch
 
 from conftest import KEYPOINTNET, ROOT
 from sc3k_core.checkpoint import CheckpointError
-from sc3k_core.config import load_config
+from sc3k_core.config import ConfigError, TrainConfig, load_config
 from sc3k_core.estimator import KeypointEstimator
 from sc3k_core.model_io import load_model
-from sc3k_core.trainer import (LOSS_KEYS, TrainingError, finalise, init_or_resume, load_data,
-                               make_loaders, save_epoch, setup_run, train, train_one_epoch,
-                               validate)
+from sc3k_core.trainer import (LOSS_KEYS, TrainingError, finalise, in_low_rate_phase,
+                               init_or_resume, load_data, make_loaders, save_epoch, setup_run,
+                               train, train_one_epoch, validate)
 
 pytestmark = pytest.mark.timeout(900)
 
@@ -55,15 +56,17 @@ def test_train_resume_and_load(tmp_path):
     step = lambda o: int(next(iter(o["state"].values()))["step"])  # noqa: E731
     assert step(optim3) == step(optim) + 2  # 8 samples / batch 4: two more steps
     assert optim3["param_groups"][0]["lr"] == cfg.train.lr
-    # a resume with another train.lr continues the run at that rate (a lower-rate phase)
-    cfg4 = load_config(None, TINY + ["train.epochs=4", "train.lr=1e-4", f"train.out_dir={out}"])
+    # a resume with another train.lr continues the run at that rate (with the automatic
+    # low-rate phase off, which would begin at epoch 4 of 4)
+    cfg4 = load_config(None, TINY + ["train.epochs=4", "train.lr=1e-4", "train.low_lr_share=0",
+                                     f"train.out_dir={out}"])
     train(cfg4, resume=True, show_progress=False)
     _, _, meta4, optim4 = load_model(out / "last.safetensors")
     assert meta4["epoch"] == 4 and optim4["param_groups"][0]["lr"] == 1e-4
     assert step(optim4) == step(optim3) + 2
     # train.select=last: the best checkpoint is the run's last epoch, finalised
     cfg5 = load_config(None, TINY + ["train.epochs=6", "train.lr=1e-4", "train.select=last",
-                                     f"train.out_dir={out}"])
+                                     "train.low_lr_share=0", f"train.out_dir={out}"])
     train(cfg5, resume=True, show_progress=False)
     best5, _, meta5, _ = load_model(out / "best.safetensors")
     last5 = load_model(out / "last.safetensors").model
@@ -78,6 +81,40 @@ def test_train_resume_and_load(tmp_path):
     r = est(read_cloud_file(cloud))
     assert r.keypoints.shape == (10, 3) and np.isfinite(r.pose.R).all()
     assert "reference" in est.meta
+
+
+def test_low_rate_phase_ends_the_budget_of_epochs_or_minutes():
+    t = TrainConfig(epochs=100)  # the defaults: the last quarter at a tenth of the rate
+    assert not in_low_rate_phase(t, 75, 0.0) and in_low_rate_phase(t, 76, 0.0)
+    timed = TrainConfig(epochs=100000, max_minutes=60)  # the time budget comes first
+    assert not in_low_rate_phase(timed, 50, 44.9 * 60) and in_low_rate_phase(timed, 50, 45 * 60)
+    assert not in_low_rate_phase(TrainConfig(epochs=100000), 50, 1e6)  # no time budget
+    off = TrainConfig(epochs=100, max_minutes=60, low_lr_share=0.0)
+    assert not in_low_rate_phase(off, 100, 3600.0)
+    for bad, message in (("train.low_lr_share=1", "train.low_lr_share must be in [0, 1)"),
+                         ("train.low_lr_factor=0", "train.low_lr_factor must be in (0, 1]")):
+        with pytest.raises(ConfigError, match=re.escape(message)):
+            load_config(None, [bad])
+
+
+def test_low_rate_phase_in_a_run_and_after_resume(tmp_path):
+    """Epochs 3-4 of 4 at lr * 0.1; best.safetensors is one of them; a resume with a larger
+    epoch budget stays in the phase the run has begun."""
+    out = tmp_path / "run"
+    cfg = load_config(None, TINY + ["train.epochs=4", "train.low_lr_share=0.5",
+                                    f"train.out_dir={out}"])
+    train(cfg, show_progress=False)
+    log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    assert [r["lr"] for r in log] == pytest.approx([1e-3, 1e-3, 1e-4, 1e-4])
+    _, _, meta, _ = load_model(out / "best.safetensors")
+    assert meta["low_rate_since"] == 3 and meta["best_epoch"] >= 3
+    _, _, last, optim = load_model(out / "last.safetensors")
+    assert optim["param_groups"][0]["lr"] == pytest.approx(1e-4)
+    cfg2 = load_config(None, TINY + ["train.epochs=5", "train.low_lr_share=0.1",
+                                     f"train.out_dir={out}"])  # by epochs alone: epoch 5 high
+    train(cfg2, resume=True, show_progress=False)
+    log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    assert log[-1]["epoch"] == 5 and log[-1]["lr"] == pytest.approx(1e-4)
 
 
 def test_resume_restores_the_log_line_a_kill_left_unwritten(tmp_path):
