@@ -78,6 +78,11 @@ def test_pip_install_gets_the_sc3k_names(tmp_path):
     text = next(tmp_path.glob("*.dist-info")).joinpath("entry_points.txt").read_text()
     names = sorted(line.split("=")[0].strip() for line in text.splitlines() if "=" in line)
     assert names == ["keypoint_node", "sc3k-bench", "sc3k-demo", "sc3k-eval", "sc3k-train"]
+    # one version everywhere: the wheel's metadata, package.xml and sc3k_core.__version__
+    import sc3k_core
+    version = next(tmp_path.glob("*.dist-info")).name.split("-")[1].removesuffix(".dist")
+    assert f"<version>{version}</version>" in (ROOT / "package.xml").read_text()
+    assert sc3k_core.__version__ == version
 
 
 def test_keypoints_and_pose_carry_the_input_header(live, cloud):
