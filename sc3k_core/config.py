@@ -106,13 +106,13 @@ class TrainConfig:
     threads: int = 0  # 0: leave PyTorch's default
     out_dir: str = "runs/default"
     max_minutes: float = 0.0  # 0: no wall-clock limit; >0 stops after the epoch that passes it
-    # The low-rate phase: the run's last share of its budget (of train.epochs, or of
-    # train.max_minutes when that comes first) trains at lr * low_lr_factor, and
+    # The low-rate phase: the run's last share of its budget (of train.epochs, or of this
+    # invocation's train.max_minutes when that comes first) trains at lr * low_lr_factor, and
     # best.safetensors is chosen among that phase's epochs. 0: one rate throughout.
     low_lr_share: float = 0.25
     low_lr_factor: float = 0.1
     # best.safetensors: "val" = the epoch with the lowest val SC3K loss, "last" = the last epoch
-    # (the end of a lower-rate phase: `--resume train.lr=1e-4 train.select=last`)
+    # (the end of the low-rate phase)
     select: str = "val"
     max_bad_steps: int = 20  # consecutive non-finite steps before the run stops
     max_train_samples: int = 0  # 0: all (small values make CI runs short)

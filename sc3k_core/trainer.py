@@ -2,7 +2,8 @@
 
 Single process or torchrun (DistributedDataParallel; gloo on CPU, nccl on CUDA); only rank 0
 writes. ``out_dir`` receives last.safetensors (every epoch, with optimiser state), best.safetensors
-(lowest validation loss) and log.jsonl (one line per epoch with every loss term).
+(lowest validation loss, among the low-rate phase's epochs once the run has reached it) and
+log.jsonl (one line per epoch with every loss term and the rate).
 
 ``train`` runs these steps in order; each is a function of one ``TrainingRun``:
 setup_run (device, processes, seed, stale temporary files) -> load_data (clouds per split) ->
@@ -205,7 +206,10 @@ def train(cfg: Config, resume: bool = False, show_progress: bool = True,
             val_terms = validate(run)
             elapsed = time.monotonic() - started
             save_epoch(run, epoch, result, val_terms, elapsed)
-            if cfg.train.max_minutes and elapsed > 60 * cfg.train.max_minutes:
+            # Every rank stops after the same epoch (the clocks differ a little, and a rank
+            # that stopped alone would leave the others waiting in a collective).
+            if _all_ranks(run, cfg.train.max_minutes > 0 and
+                          elapsed > 60 * cfg.train.max_minutes):
                 break
         return finalise(run)
     finally:
@@ -323,13 +327,14 @@ def make_loaders(run: TrainingRun) -> None:
 
 def in_low_rate_phase(t: TrainConfig, epoch: int, elapsed: float) -> bool:
     """Whether `epoch` (1-based), starting `elapsed` seconds into this invocation, falls in the
-    run's last train.low_lr_share of train.epochs or of train.max_minutes (whichever budget
-    ends the run first: a time-bound run gets its phase too)."""
+    run's last train.low_lr_share of train.epochs (floor(share * epochs) epochs: none for a
+    run of fewer than 1 / share epochs) or of this invocation's train.max_minutes (whichever
+    budget ends the run first: a time-bound run gets its phase too)."""
     if t.low_lr_share <= 0:
         return False
-    start = 1.0 - t.low_lr_share
-    by_epochs = epoch - 1 >= start * t.epochs
-    by_time = t.max_minutes > 0 and elapsed >= start * 60.0 * t.max_minutes
+    phase_epochs = math.floor(t.low_lr_share * t.epochs + 1e-9)  # 0.7 * 10 is 7.000...01
+    by_epochs = phase_epochs > 0 and epoch > t.epochs - phase_epochs
+    by_time = t.max_minutes > 0 and elapsed >= (1.0 - t.low_lr_share) * 60.0 * t.max_minutes
     return by_epochs or by_time
 
 
@@ -340,12 +345,14 @@ def set_epoch_rate(run: TrainingRun, epoch: int, elapsed: float) -> float:
     the high rate the val loss ranks epoch-to-epoch swings of the front / back decisions, not
     better models (docs/RESULTS.md, "The low-rate phase")."""
     t = run.cfg.train
+    on = t.low_lr_share > 0  # 0 turns the phase off, also in a run that had begun it
     # Every rank decides alike (the time differs a little between processes).
-    if not run.low_rate_since and _all_ranks(run, in_low_rate_phase(t, epoch, elapsed)):
+    if on and not run.low_rate_since and \
+            _all_ranks(run, in_low_rate_phase(t, epoch, elapsed)):
         run.low_rate_since = epoch
         run.best_val = math.inf
         run.say(f"epoch {epoch}: low-rate phase, lr {t.lr * t.low_lr_factor:g}")
-    rate = t.lr * (t.low_lr_factor if run.low_rate_since else 1.0)
+    rate = t.lr * (t.low_lr_factor if on and run.low_rate_since else 1.0)
     for group in run.optimizer.param_groups:
         group["lr"] = rate
     return rate

@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from conftest import KEYPOINTNET, ROOT
+from sc3k_core import trainer
 from sc3k_core.checkpoint import CheckpointError
 from sc3k_core.config import ConfigError, TrainConfig, load_config
 from sc3k_core.estimator import KeypointEstimator
@@ -91,23 +92,36 @@ def test_low_rate_phase_ends_the_budget_of_epochs_or_minutes():
     assert not in_low_rate_phase(TrainConfig(epochs=100000), 50, 1e6)  # no time budget
     off = TrainConfig(epochs=100, max_minutes=60, low_lr_share=0.0)
     assert not in_low_rate_phase(off, 100, 3600.0)
+    seven = TrainConfig(epochs=10, low_lr_share=0.7)  # 0.7 * 10 is not exactly 7 in floats
+    assert [e for e in range(1, 11) if in_low_rate_phase(seven, e, 0.0)] == list(range(4, 11))
+    short = TrainConfig(epochs=3)  # a quarter of 3 epochs is no whole epoch: no phase
+    assert not any(in_low_rate_phase(short, e, 0.0) for e in (1, 2, 3))
     for bad, message in (("train.low_lr_share=1", "train.low_lr_share must be in [0, 1)"),
                          ("train.low_lr_factor=0", "train.low_lr_factor must be in (0, 1]")):
         with pytest.raises(ConfigError, match=re.escape(message)):
             load_config(None, [bad])
 
 
-def test_low_rate_phase_in_a_run_and_after_resume(tmp_path):
-    """Epochs 3-4 of 4 at lr * 0.1; best.safetensors is one of them; a resume with a larger
-    epoch budget stays in the phase the run has begun."""
+def test_low_rate_phase_in_a_run_and_after_resume(tmp_path, monkeypatch):
+    """Epochs 3-4 of 4 at lr * 0.1; best.safetensors is the phase's best even when an earlier
+    epoch scored lower; a resume with a larger epoch budget stays in the phase the run has
+    begun, and train.low_lr_share=0 ends it."""
+    real_validate = trainer.validate
+    scores = iter([1.0, 0.5, 2.0, 3.0])  # epoch 2 is the best before the phase, 3 in it
+
+    def validate_with_scores(run):
+        return dict(real_validate(run), sc3k=next(scores))
+
+    monkeypatch.setattr(trainer, "validate", validate_with_scores)
     out = tmp_path / "run"
     cfg = load_config(None, TINY + ["train.epochs=4", "train.low_lr_share=0.5",
                                     f"train.out_dir={out}"])
     train(cfg, show_progress=False)
+    monkeypatch.undo()
     log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
     assert [r["lr"] for r in log] == pytest.approx([1e-3, 1e-3, 1e-4, 1e-4])
     _, _, meta, _ = load_model(out / "best.safetensors")
-    assert meta["low_rate_since"] == 3 and meta["best_epoch"] >= 3
+    assert meta["low_rate_since"] == 3 and meta["best_epoch"] == 3
     _, _, last, optim = load_model(out / "last.safetensors")
     assert optim["param_groups"][0]["lr"] == pytest.approx(1e-4)
     cfg2 = load_config(None, TINY + ["train.epochs=5", "train.low_lr_share=0.1",
@@ -115,6 +129,11 @@ def test_low_rate_phase_in_a_run_and_after_resume(tmp_path):
     train(cfg2, resume=True, show_progress=False)
     log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
     assert log[-1]["epoch"] == 5 and log[-1]["lr"] == pytest.approx(1e-4)
+    cfg3 = load_config(None, TINY + ["train.epochs=6", "train.low_lr_share=0",
+                                     f"train.out_dir={out}"])
+    train(cfg3, resume=True, show_progress=False)
+    log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    assert log[-1]["epoch"] == 6 and log[-1]["lr"] == pytest.approx(1e-3)
 
 
 def test_resume_restores_the_log_line_a_kill_left_unwritten(tmp_path):
@@ -159,12 +178,14 @@ def test_two_process_ddp_on_gloo(tmp_path):
     env = dict(os.environ, OMP_NUM_THREADS="1")
     proc = subprocess.run(
         [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
-         "-m", "sc3k_core.cli", "--quiet", "train.epochs=2", "train.device=cpu",
-         f"train.out_dir={out}"] + TINY, cwd=ROOT, capture_output=True, text=True, timeout=600,
-        env=env)
+         "-m", "sc3k_core.cli", "--quiet", "train.epochs=4", "train.low_lr_share=0.5",
+         "train.max_minutes=600", "train.device=cpu", f"train.out_dir={out}"] + TINY,
+        cwd=ROOT, capture_output=True, text=True, timeout=600, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
     log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
-    assert [r["epoch"] for r in log] == [1, 2]  # rank 0 alone writes
+    assert [r["epoch"] for r in log] == [1, 2, 3, 4]  # rank 0 alone writes
+    # the ranks enter the low-rate phase together and stop together (collective decisions)
+    assert [r["lr"] for r in log] == pytest.approx([1e-3, 1e-3, 1e-4, 1e-4])
     model, ref, meta, _ = load_model(out / "best.safetensors")
     assert ref.shape == (10, 3)
     KeypointEstimator.from_checkpoint(out / "best.safetensors", device="cpu")
