@@ -143,7 +143,6 @@ class TrainingRun:
     start_epoch: int = 0
     best_val: float = math.inf
     low_rate_since: int = 0  # the first epoch of the low-rate phase; 0: not reached
-    rate: float = 0.0  # the current epoch's learning rate
     # make_loaders
     net: torch.nn.Module | None = None  # the model, or its DistributedDataParallel wrapper
     train_set: RotationPairs | None = None
@@ -201,7 +200,7 @@ def train(cfg: Config, resume: bool = False, show_progress: bool = True,
         make_loaders(run)
         started = time.monotonic()
         for epoch in range(run.start_epoch + 1, cfg.train.epochs + 1):
-            run.rate = set_epoch_rate(run, epoch, time.monotonic() - started)
+            set_epoch_rate(run, epoch, time.monotonic() - started)
             result = train_one_epoch(run, epoch)
             val_terms = validate(run)
             elapsed = time.monotonic() - started
@@ -338,24 +337,22 @@ def in_low_rate_phase(t: TrainConfig, epoch: int, elapsed: float) -> bool:
     return by_epochs or by_time
 
 
-def set_epoch_rate(run: TrainingRun, epoch: int, elapsed: float) -> float:
-    """Set the optimiser's rate for `epoch` and return it: train.lr, then train.lr *
+def set_epoch_rate(run: TrainingRun, epoch: int, elapsed: float) -> None:
+    """Set the optimiser's rate for `epoch`: train.lr, then train.lr *
     train.low_lr_factor from the first epoch of the low-rate phase on. At that epoch the best
     score starts afresh, so best.safetensors (select "val") is one of the phase's epochs: at
     the high rate the val loss ranks epoch-to-epoch swings of the front / back decisions, not
     better models (docs/RESULTS.md, "The low-rate phase")."""
     t = run.cfg.train
-    on = t.low_lr_share > 0  # 0 turns the phase off, also in a run that had begun it
     # Every rank decides alike (the time differs a little between processes).
-    if on and not run.low_rate_since and \
-            _all_ranks(run, in_low_rate_phase(t, epoch, elapsed)):
+    if not run.low_rate_since and _all_ranks(run, in_low_rate_phase(t, epoch, elapsed)):
         run.low_rate_since = epoch
         run.best_val = math.inf
         run.say(f"epoch {epoch}: low-rate phase, lr {t.lr * t.low_lr_factor:g}")
-    rate = t.lr * (t.low_lr_factor if on and run.low_rate_since else 1.0)
+    # low_lr_share 0 turns the phase off, also in a run that had begun it
+    low = t.low_lr_share > 0 and run.low_rate_since
     for group in run.optimizer.param_groups:
-        group["lr"] = rate
-    return rate
+        group["lr"] = t.lr * (t.low_lr_factor if low else 1.0)
 
 
 def train_one_epoch(run: TrainingRun, epoch: int) -> EpochResult:
@@ -508,7 +505,8 @@ def save_epoch(run: TrainingRun, epoch: int, result: EpochResult, val_terms: dic
     improved = last or score < run.best_val
     run.best_val = score if last else min(run.best_val, score)
     record = {"epoch": epoch, "train": result.terms, "val": val_terms,
-              "skipped_steps": result.skipped, "seconds": round(elapsed, 1), "lr": run.rate}
+              "skipped_steps": result.skipped, "seconds": round(elapsed, 1),
+              "lr": run.optimizer.param_groups[0]["lr"]}
     run.out_dir.mkdir(parents=True, exist_ok=True)
     ref = _reference_keypoints(run.model, run.reference_clouds[:1], run.device)
     meta = {"epoch": epoch, "best_val_loss": run.best_val, "selection": _selection(run.cfg),
