@@ -85,6 +85,7 @@ def _estimator_flags(ap) -> None:
 
 
 def _job_flags(ap) -> None:
+    from .evaluate import GATE_RISK_PCT
     job = ap.add_argument_group("other jobs and conditions")
     job.add_argument("--ceiling", action="store_true", help="measure the frame hypothesis "
                      "families' ceilings instead (sc3k_core.ceiling; default conditions: partial "
@@ -101,7 +102,8 @@ def _job_flags(ap) -> None:
                      "min_pose_confidence meeting --max-risk on every condition; default "
                      "conditions: deployment) on these views and write the checkpoint with it "
                      "to OUT (use --split val)")
-    job.add_argument("--max-risk", type=float, default=1.0, help="--fit-trust: the most "
+    job.add_argument("--max-risk", type=float, default=GATE_RISK_PCT,
+                     help="--fit-trust: the most "
                      "published poses more than 10 degrees off, modulo symmetry, in %%")
 
 

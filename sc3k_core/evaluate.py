@@ -56,6 +56,9 @@ MARKING_SWEEP = (0.5, 0.6, 0.7, 0.8, 0.9)
 # Pose-confidence thresholds whose risk (published poses > 10 degrees off, modulo symmetry) and
 # coverage (share published) every condition reports: the trust gate's risk-coverage curve.
 TRUST_SWEEP = (0.0, 0.5, 0.7, 0.8, 0.85, 0.9, 0.93, 0.95, 0.97, 0.98, 0.99, 0.995)
+# The risk a pick task is promised (% of published poses > 10 degrees off): the default of
+# sc3k-eval --max-risk, at which the best reachable coverage is reported.
+GATE_RISK_PCT = 1.0
 BATCH = 32  # views per batched forward
 # A model whose keypoints collapsed must never read as a perfect one (ME 0, pose error 0):
 # below these the condition is flagged. Object radius is 1; a bathtub's keypoints sit ~1 apart.
@@ -327,6 +330,24 @@ def view_pose_metrics(answers: ViewAnswers, R: np.ndarray, objects: list[EvalObj
     if default_threshold is not None:
         out["trust_default"] = {"threshold": float(default_threshold), **metrics.risk_coverage(
             errors, answers.pose_confidence, default_threshold)}
+    out["trust_best"] = best_gate_coverage(errors, answers)
+    return out
+
+
+def best_gate_coverage(errors: np.ndarray, answers: ViewAnswers) -> dict:
+    """What a gate could publish at GATE_RISK_PCT % risk on these views with the threshold
+    chosen on them (metrics.best_coverage, an upper bound): on the calibrated pose confidence
+    and on each raw signal alone, so a shortfall reads as the signals' (no calibration of them
+    can do better) or the calibration's. errors: (V,) degrees modulo symmetry."""
+    out = {"max_risk": GATE_RISK_PCT,
+           "pose_confidence": metrics.best_coverage(errors, answers.pose_confidence,
+                                                    GATE_RISK_PCT)}
+    if answers.trust_features is not None:
+        f = np.asarray(answers.trust_features, np.float64)
+        # trust.FEATURES: higher frame confidence and proposal mass, lower residual = trusted
+        for name, score in (("frame_confidence", f[:, 0]), ("proposal_mass", f[:, 1]),
+                            ("keypoint_residual", -f[:, 2])):
+            out[name] = metrics.best_coverage(errors, score, GATE_RISK_PCT)
     return out
 
 

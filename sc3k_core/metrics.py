@@ -179,3 +179,25 @@ def risk_coverage(errors_deg: np.ndarray, confidence: np.ndarray, threshold: flo
     n = int(published.sum())
     risk = 100.0 * float(np.mean(errors[published] > limit_deg)) if n else 0.0
     return {"coverage": 100.0 * n / max(len(errors), 1), "risk": risk, "published": n}
+
+
+def best_coverage(errors_deg: np.ndarray, score: np.ndarray, max_risk: float = 1.0,
+                  limit_deg: float = 10.0) -> dict:
+    """The most any threshold on score can publish at a risk of at most max_risk %, with the
+    threshold chosen on these very views (errors (V,) degrees, score (V,), higher = more
+    trusted): an upper bound for any calibration of that score, not a threshold to deploy.
+    -> {"coverage": %, "risk": %, "published": count, "threshold": the score it takes (None
+    when even the best-scored views exceed max_risk)}. Views of equal score are published
+    together, as a gate would."""
+    errors, score = np.asarray(errors_deg, np.float64), np.asarray(score, np.float64)
+    order = np.argsort(-score, kind="stable")
+    s, bad = score[order], errors[order] > limit_deg
+    # a cut may only fall after the last view of a run of equal scores
+    ends = np.flatnonzero(np.append(s[1:] != s[:-1], True)) if len(s) else np.zeros(0, int)
+    risk = 100.0 * np.cumsum(bad)[ends] / (ends + 1)
+    ok = np.flatnonzero(risk <= max_risk + 1e-9)
+    if not len(ok):
+        return {"coverage": 0.0, "risk": 0.0, "published": 0, "threshold": None}
+    cut = ends[ok[-1]]
+    return {"coverage": 100.0 * (cut + 1) / len(s), "risk": float(risk[ok[-1]]),
+            "published": int(cut + 1), "threshold": float(s[cut])}

@@ -79,6 +79,10 @@ def trust(data: dict, path: str) -> str:
     default = next(iter(r.values())).get("trust_default")
     extra = [] if default is None else \
         [f"default, conf >= {default['threshold']:g}: published % / > 10 deg off % (count)"]
+    best = next(iter(r.values())).get("trust_best")
+    if best is not None:
+        extra.append(f"most publishable at <= {best['max_risk']:g} % off, threshold chosen on "
+                     "these views: conf % / best single signal %")
     L = ["| condition | " + " | ".join([f"conf >= {t}: published % / > 10 deg off %"
                                         for t in thresholds] + extra) + " |",
          "|---|" + "---|" * (len(thresholds) + len(extra))]
@@ -87,12 +91,25 @@ def trust(data: dict, path: str) -> str:
             continue
         s, d = r[key]["trust_sweep"], r[key].get("trust_default")
         cells = [f"{s[t]['coverage']:.1f} / {s[t]['risk']:.2f}" for t in thresholds]
-        if extra:
+        if default is not None:
             cells.append(f"{d['coverage']:.1f} / {d['risk']:.2f} ({d['published']})" if d
                          else "-")
+        if best is not None:
+            cells.append(_best_gate_cell(r[key].get("trust_best")))
         L.append(f"| {label} | " + " | ".join(cells) + " |")
     L += ["", _source(data, path)]
     return "\n".join(L)
+
+
+def _best_gate_cell(best: dict | None) -> str:
+    """evaluate.best_gate_coverage's answer: the calibrated confidence's coverage and the best
+    raw signal's (named)."""
+    if not best:
+        return "-"
+    signals = {k: v for k, v in best.items() if k not in ("max_risk", "pose_confidence")}
+    name = max(signals, key=lambda k: signals[k]["coverage"]) if signals else None
+    tail = f" / {signals[name]['coverage']:.1f} ({name.replace('_', ' ')})" if name else ""
+    return f"{best['pose_confidence']['coverage']:.1f}{tail}"
 
 
 def ceiling(data: dict, path: str) -> str:

@@ -124,6 +124,15 @@ def test_conditions_run_on_the_nodes_pipeline_with_strict_and_sym_pose_metrics(e
     assert m["trust_default"] == {"threshold": 0.5, **m["trust_sweep"]["0.5"]}
     assert m["trust_sweep"] == part["trust_sweep"]  # the same views as run_condition's
     assert 0 < m["trust_default"]["published"] <= len(views)
+    # the most a gate could publish at 1 % risk on these views: no swept threshold does more
+    best = m["trust_best"]
+    assert best["max_risk"] == 1.0 and set(best) == {
+        "max_risk", "pose_confidence", "frame_confidence", "proposal_mass", "keypoint_residual"}
+    assert all(s["coverage"] <= best["pose_confidence"]["coverage"] + 1e-9
+               for s in m["trust_sweep"].values() if s["risk"] <= 1.0)
+    assert all(0 <= b["risk"] <= 1.0 and 0 <= b["coverage"] <= 100 for k, b in best.items()
+               if k != "max_risk")
+    assert part["trust_best"] == best
 
 
 def _angles_deg(estimates, directions: np.ndarray, up_axis: int) -> np.ndarray:

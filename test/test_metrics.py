@@ -113,3 +113,29 @@ def test_keypoint_spread_known_values():
     assert metrics.keypoint_spread(np.stack([tri, tri * 3])) == pytest.approx([1.0, 3.0])
     assert metrics.keypoint_spread(collapsed[None]) == pytest.approx([0.0])
     assert metrics.keypoint_spread(line[None]) == pytest.approx([2.0])
+
+
+def test_best_coverage_hand_checked():
+    """The largest published set at <= max_risk %, cut only between different scores."""
+    errors = np.array([1, 2, 50, 3, 4, 120, 5, 6], float)  # two views > 10 degrees off
+    score = np.array([.9, .8, .7, .6, .5, .4, .3, .2])
+    # by score: ok ok BAD ok ok BAD ok ok -> risk after each: 0 0 33 25 20 33 29 25 %
+    assert metrics.best_coverage(errors, score, 25.0) == {
+        "coverage": 100.0, "risk": 25.0, "published": 8, "threshold": 0.2}
+    assert metrics.best_coverage(errors, score, 20.0) == {
+        "coverage": 62.5, "risk": 20.0, "published": 5, "threshold": 0.5}
+    assert metrics.best_coverage(errors, score, 1.0)["published"] == 2
+    # a tie: views of one score are published together, so the bad one takes its twin along
+    tied = np.array([.9, .7, .7, .6, .5, .4, .3, .2])
+    assert metrics.best_coverage(errors, tied, 1.0)["published"] == 1
+    # the best-scored view is wrong: nothing can be published at 1 %
+    assert metrics.best_coverage(errors, -score, 1.0)["published"] == 2  # the two 0.2/0.3 ok
+    assert metrics.best_coverage(errors[[2, 0]], np.array([1.0, 0.5]), 1.0) == {
+        "coverage": 0.0, "risk": 0.0, "published": 0, "threshold": None}
+    # it is the upper bound of the sweep at the same risk: no threshold publishes more
+    rng = np.random.default_rng(0)
+    e, c = rng.uniform(0, 30, 200), rng.random(200)
+    best = metrics.best_coverage(e, c, 50.0)
+    assert all(metrics.risk_coverage(e, c, t)["coverage"] <= best["coverage"]
+               for t in np.linspace(0, 1, 101) if metrics.risk_coverage(e, c, t)["risk"] <= 50)
+    assert metrics.risk_coverage(e, c, best["threshold"])["coverage"] == best["coverage"]
