@@ -338,7 +338,8 @@ def best_gate_coverage(errors: np.ndarray, answers: ViewAnswers) -> dict:
     """What a gate could publish at GATE_RISK_PCT % risk on these views with the threshold
     chosen on them (metrics.best_coverage, an upper bound): on the calibrated pose confidence
     and on each raw signal alone, so a shortfall reads as the signals' (no calibration of them
-    can do better) or the calibration's. errors: (V,) degrees modulo symmetry."""
+    can do better) or the calibration's. errors: (V,) degrees modulo symmetry. A raw signal's
+    "threshold" is on its trust.features scale (logit, minus the log residual)."""
     out = {"max_risk": GATE_RISK_PCT,
            "pose_confidence": metrics.best_coverage(errors, answers.pose_confidence,
                                                     GATE_RISK_PCT)}
