@@ -103,8 +103,8 @@ def _job_flags(ap) -> None:
                      "conditions: deployment) on these views and write the checkpoint with it "
                      "to OUT (use --split val)")
     job.add_argument("--max-risk", type=float, default=GATE_RISK_PCT,
-                     help="--fit-trust: the most "
-                     "published poses more than 10 degrees off, modulo symmetry, in %%")
+                     help="--fit-trust: the most published poses more than 10 degrees off, "
+                     "modulo symmetry, in %%")
 
 
 def conditions_of(args) -> list | None:

@@ -25,6 +25,11 @@ from sc3k_core.trainer import (LOSS_KEYS, TrainingError, finalise, in_low_rate_p
 
 pytestmark = pytest.mark.timeout(900)
 
+
+def _read_log(folder) -> list[dict]:
+    """A run's log.jsonl, one dict per epoch line."""
+    return [json.loads(line) for line in (folder / "log.jsonl").read_text().splitlines()]
+
 TINY = [f"data.root={KEYPOINTNET}", "model.num_points=256", "train.batch_size=4",
         "train.max_train_samples=8", "train.max_val_samples=4", "train.threads=1"]
 
@@ -39,7 +44,7 @@ def test_train_resume_and_load(tmp_path):
     out = tmp_path / "run"
     cfg = load_config(None, TINY + ["train.epochs=2", f"train.out_dir={out}"])
     best = train(cfg, show_progress=False)
-    log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    log = _read_log(out)
     assert [r["epoch"] for r in log] == [1, 2]
     for r in log:
         assert {"total", "sep", "shape", "vol", "ovr", "con", "pose", "frame"} <= set(r["train"])
@@ -51,7 +56,7 @@ def test_train_resume_and_load(tmp_path):
     # resume continues with the same optimiser state and epoch counter
     cfg2 = load_config(None, TINY + ["train.epochs=3", f"train.out_dir={out}"])
     train(cfg2, resume=True, show_progress=False)
-    log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    log = _read_log(out)
     assert [r["epoch"] for r in log] == [1, 2, 3]
     _, _, meta3, optim3 = load_model(out / "last.safetensors")
     step = lambda o: int(next(iter(o["state"].values()))["step"])  # noqa: E731
@@ -118,7 +123,7 @@ def test_low_rate_phase_in_a_run_and_after_resume(tmp_path, monkeypatch):
                                     f"train.out_dir={out}"])
     train(cfg, show_progress=False)
     monkeypatch.undo()
-    log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    log = _read_log(out)
     assert [r["lr"] for r in log] == pytest.approx([1e-3, 1e-3, 1e-4, 1e-4])
     _, _, meta, _ = load_model(out / "best.safetensors")
     assert meta["low_rate_since"] == 3 and meta["best_epoch"] == 3
@@ -127,12 +132,12 @@ def test_low_rate_phase_in_a_run_and_after_resume(tmp_path, monkeypatch):
     cfg2 = load_config(None, TINY + ["train.epochs=5", "train.low_lr_share=0.1",
                                      f"train.out_dir={out}"])  # by epochs alone: epoch 5 high
     train(cfg2, resume=True, show_progress=False)
-    log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    log = _read_log(out)
     assert log[-1]["epoch"] == 5 and log[-1]["lr"] == pytest.approx(1e-4)
     cfg3 = load_config(None, TINY + ["train.epochs=6", "train.low_lr_share=0",
                                      f"train.out_dir={out}"])
     train(cfg3, resume=True, show_progress=False)
-    log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    log = _read_log(out)
     assert log[-1]["epoch"] == 6 and log[-1]["lr"] == pytest.approx(1e-3)
 
 
@@ -146,7 +151,7 @@ def test_resume_restores_the_log_line_a_kill_left_unwritten(tmp_path):
     (out / "log.jsonl").write_text(lines[0] + "\n")  # epoch 2's line lost, its checkpoint kept
     train(load_config(None, TINY + ["train.epochs=3", f"train.out_dir={out}"]), resume=True,
           show_progress=False)
-    log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    log = _read_log(out)
     assert [r["epoch"] for r in log] == [1, 2, 3]
     assert log[1] == json.loads(lines[1])  # the restored line is the one that was written
 
@@ -182,7 +187,7 @@ def test_two_process_ddp_on_gloo(tmp_path):
          "train.max_minutes=600", "train.device=cpu", f"train.out_dir={out}"] + TINY,
         cwd=ROOT, capture_output=True, text=True, timeout=600, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    log = _read_log(out)
     assert [r["epoch"] for r in log] == [1, 2, 3, 4]  # rank 0 alone writes
     # the ranks enter the low-rate phase together and stop together (collective decisions)
     assert [r["lr"] for r in log] == pytest.approx([1e-3, 1e-3, 1e-4, 1e-4])
@@ -265,7 +270,7 @@ def test_sigkill_at_random_moments_then_resume(tmp_path):
                  + args[2:])
     assert final.returncode == 0, final.stderr
     assert not list(out.glob(".*.tmp"))
-    log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    log = _read_log(out)
     assert log[-1]["epoch"] == completed_epochs[-1] + 1
     assert [r["epoch"] for r in log] == list(range(1, completed_epochs[-1] + 2))
 
@@ -287,7 +292,7 @@ def test_occasional_non_finite_steps_are_counted_in_the_log(tmp_path):
                                     "train.batch_size=1", "train.max_bad_steps=50",
                                     f"train.out_dir={tmp_path}"])
     train(cfg, show_progress=False)
-    log = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    log = _read_log(tmp_path)
     assert sum(r["skipped_steps"] for r in log) > 0
     _, _, meta, _ = load_model(tmp_path / "last.safetensors")  # weights stayed finite
 
