@@ -25,13 +25,13 @@ from sc3k_core.trainer import (LOSS_KEYS, TrainingError, finalise, in_low_rate_p
 
 pytestmark = pytest.mark.timeout(900)
 
+TINY = [f"data.root={KEYPOINTNET}", "model.num_points=256", "train.batch_size=4",
+        "train.max_train_samples=8", "train.max_val_samples=4", "train.threads=1"]
+
 
 def _read_log(folder) -> list[dict]:
     """A run's log.jsonl, one dict per epoch line."""
     return [json.loads(line) for line in (folder / "log.jsonl").read_text().splitlines()]
-
-TINY = [f"data.root={KEYPOINTNET}", "model.num_points=256", "train.batch_size=4",
-        "train.max_train_samples=8", "train.max_val_samples=4", "train.threads=1"]
 
 
 def _cli(args, **kw):
