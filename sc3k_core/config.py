@@ -115,6 +115,9 @@ class TrainConfig:
     # (the end of the low-rate phase)
     select: str = "val"
     max_bad_steps: int = 20  # consecutive non-finite steps before the run stops
+    # The run ends by fitting its gate into best.safetensors (calibrate.py): the turns the
+    # training clouds declare and the trust calibration on the val split's deployment views.
+    fit_gate: bool = True
     max_train_samples: int = 0  # 0: all (small values make CI runs short)
     max_val_samples: int = 0
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .preprocess import finite_points
+from .preprocess import finite_points, model_input, prepare_cloud
 
 CLOUD_SUFFIXES = (".pcd", ".ply", ".npy")
 
@@ -157,3 +157,11 @@ def load_records(source: str, root: str, split: str = "train", category: str = "
     if source == "bag":
         return read_bag(root, topic, limit)
     raise DataError(f"unknown data source '{source}'")
+
+
+def prepare_clouds(records: list[CloudRecord], num_points: int, seed: int) -> np.ndarray:
+    """Records -> (R, num_points, 3) float32 clouds: the model-input path (finite points,
+    centred in their unit sphere, then FPS-decimated), as training sees them."""
+    rng = np.random.default_rng(seed)
+    return np.stack([model_input(prepare_cloud(rec.points), num_points, "fps", rng).points
+                     for rec in records])

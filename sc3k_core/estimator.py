@@ -21,13 +21,14 @@ import torch
 from .device import resolve_device
 from .model import InferenceOptions, KeypointModel
 from .model_io import load_model
-from .pose import Pose, PoseFitter, fit_poses, frame_confidence
+from .pose import Pose, PoseFitter, fit_poses, frame_confidence, frame_confidences
 from .precision import PrecisionChoice, resolve_precision
 from .preprocess import InputError, ModelInput, Normalization, PreparedCloud, model_input, \
     prepare_cloud, strided_indices
 from .settings import EstimatorSettings
 from .symmetry import AXIS_TURNS, DEFAULT_RATIO, turn_ratios
-from .trust import TrustModel, features as trust_features
+from .trust import Calibration, Signals, TrustGate
+from .turns import TURNS, DeclaredSymmetry, group_indices, group_key
 
 DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "sc3k_bathtub.safetensors"
 
@@ -50,9 +51,17 @@ class Estimate(NamedTuple):
     # keypoint-based poses
     rotation: np.ndarray | None = None
     # Calibrated probability that the pose is within 10 degrees of the truth, modulo the
-    # object's symmetry (trust.TrustModel, from the checkpoint); without a calibration in the
-    # checkpoint, the frame confidence. The node's min_pose_confidence gate reads it.
+    # object's symmetry and the promise's turns (trust.TrustGate, from the checkpoint);
+    # without a calibration, the frame scorer's probability of the pose's class under those
+    # turns. The node's min_pose_confidence gate reads it.
     pose_confidence: float = 1.0
+    # (4,) the probability of the pose turned by turns.TURNS[m] (m = 0: the pose itself): the
+    # frame scorer's, or along a stream the tracker's (tracking.TrackDecision.turn_probs);
+    # [1, 0, 0, 0] without a scorer. A declared turn's entry is its alternative's probability.
+    turn_probs: np.ndarray | None = None
+    # (4,) grid_learned: the proposal's mass within 45 degrees of the pose turned by TURNS[m]
+    # (frame_grid.CLASS_MASS_DEG); None for the other frame families
+    proposal_turn_mass: np.ndarray | None = None
 
 
 class _Forward(NamedTuple):
@@ -63,6 +72,7 @@ class _Forward(NamedTuple):
     candidates: np.ndarray | None  # (B, C, 3, 3)
     mass: np.ndarray | None = None  # (B,) grid_learned proposal mass
     rotations: np.ndarray | None = None  # (B, 3, 3) the canonical frames Q
+    turn_mass: np.ndarray | None = None  # (B, 4) grid_learned proposal mass per turn
 
 
 def _orthonormal(R: np.ndarray) -> np.ndarray:
@@ -90,28 +100,44 @@ class KeypointEstimator:
         reference keypoints (normalised object frame)."""
         self.model, self.meta, self.model_path = model, dict(meta or {}), model_path
         self.device = next(model.parameters()).device
-        self.trust = TrustModel.from_meta(self.meta.get("trust"))
+        self.gate = TrustGate.from_meta(self.meta.get("trust"))
+        self.symmetry = DeclaredSymmetry.from_meta(self.meta.get("symmetry"))
         self.poses = PoseFitter(reference, self.pose_confidences)
         self.settings = settings or EstimatorSettings()
 
+    # --- the promise ----------------------------------------------------------------------
+    @property
+    def symmetric_turns(self) -> tuple:
+        """The turns the published pose's promise is modulo: the settings' override, else the
+        checkpoint's declaration (none for a checkpoint without one)."""
+        if self.settings.symmetric_turns is not None:
+            return self.settings.symmetric_turns
+        return self.symmetry.turns if self.symmetry is not None else ()
+
+    @property
+    def calibration(self) -> Calibration | None:
+        """The trust calibration of the promise in effect (None: the checkpoint has none for
+        these turns)."""
+        return None if self.gate is None else self.gate.for_group(group_key(self.symmetric_turns))
+
     @property
     def calibrated_threshold(self) -> float:
-        """The checkpoint's min_pose_confidence (chosen with its calibration: sc3k-eval
-        --fit-trust); 0.0 (publish every pose) for a checkpoint without a calibration."""
-        if self.trust is None:
-            return 0.0
-        return float((self.meta.get("trust") or {}).get("min_pose_confidence", 0.0))
+        """The min_pose_confidence fitted with the calibration in effect (the lowest meeting
+        the checkpoint's risk on every deployment condition of its val split); 0.0 (publish
+        every pose) without a calibration."""
+        calibration = self.calibration
+        return 0.0 if calibration is None else calibration.threshold
 
     def pose_confidences(self, estimates: list) -> np.ndarray:
         """The estimates' calibrated pose confidences (Estimate.pose_confidence) -> (B,), in
         one evaluation of the trust model (a call's numpy overhead on three scalars is most of
-        its cost)."""
-        conf = np.array([e.confidence for e in estimates], np.float64)
-        if self.trust is None:
-            return conf
-        x = trust_features(conf, [e.proposal_mass for e in estimates],
-                           [e.pose.residual for e in estimates])
-        return self.trust.probability(x)
+        its cost); without a calibration, the frame scorer's probability of each estimate's
+        class under the promise's turns (the pose and its declared alternatives)."""
+        signals = Signals.of(estimates)
+        calibration = self.calibration
+        if calibration is None:
+            return signals.turn_probs[:, list(group_indices(self.symmetric_turns))].sum(1)
+        return calibration.model.of(signals, self.symmetric_turns)
 
     @classmethod
     def from_checkpoint(cls, path: str | Path | None = None, device: str = "auto",
@@ -212,14 +238,19 @@ class KeypointEstimator:
             if skip_nonfinite:
                 return None
             raise InputError("non-finite result (degenerate cloud)")
-        est = Estimate(keypoints, pose, len(cloud.points), {}, cloud.normalization)
+        est = Estimate(keypoints, pose, len(cloud.points), {}, cloud.normalization,
+                       turn_probs=np.eye(4)[0])
         if out.probs is None:
             return est
         frame = out.candidates[i, int(out.probs[i].argmax())]
         return est._replace(confidence=frame_confidence(out.probs[i], out.candidates[i], frame),
                             frame=frame, frame_probs=out.probs[i],
                             frame_candidates=out.candidates[i],
-                            proposal_mass=1.0 if out.mass is None else float(out.mass[i]))
+                            proposal_mass=1.0 if out.mass is None else float(out.mass[i]),
+                            turn_probs=frame_confidences(out.probs[i], out.candidates[i],
+                                                         frame @ TURNS),
+                            proposal_turn_mass=None if out.turn_mass is None
+                            else out.turn_mass[i].copy())
 
     def _forward(self, clouds: np.ndarray, up: np.ndarray | None,
                  settings: EstimatorSettings) -> _Forward:
@@ -242,8 +273,11 @@ class KeypointEstimator:
         if parts[0].probs is None:
             return _Forward(kp, None, None, None, rotations)
         mass = None if parts[0].mass is None else np.concatenate([p.mass for p in parts])
+        turn_mass = None if parts[0].turn_mass is None else \
+            np.concatenate([p.turn_mass for p in parts])
         return _Forward(kp, np.concatenate([p.probs for p in parts]),
-                        np.concatenate([p.candidates for p in parts]), mass, rotations)
+                        np.concatenate([p.candidates for p in parts]), mass, rotations,
+                        turn_mass)
 
     def _forward_chunk(self, clouds: np.ndarray, up: np.ndarray | None,
                        options: InferenceOptions) -> _Forward:
@@ -260,7 +294,10 @@ class KeypointEstimator:
             prob = torch.softmax(out.frame_logits.double(), 1).cpu().numpy()  # (b, C)
             mass = None if out.proposal_mass is None else \
                 out.proposal_mass.double().cpu().numpy()
-            return _Forward(kp, prob, out.frame_candidates.double().cpu().numpy(), mass, Q)
+            turn_mass = None if out.proposal_turn_mass is None else \
+                out.proposal_turn_mass.double().cpu().numpy()
+            return _Forward(kp, prob, out.frame_candidates.double().cpu().numpy(), mass, Q,
+                            turn_mass)
 
     # --- what the observed cloud says about the pose -----------------------------------------
     def symmetry_axes(self, estimate: Estimate, cloud: PreparedCloud,

@@ -79,6 +79,9 @@ def _estimator_flags(ap) -> None:
                      "points (the node's frame_rescore; 0: off)")
     est.add_argument("--pose-rotation", default=EstimatorSettings.pose_rotation,
                      help=f"the node's pose_rotation: {', '.join(POSE_ROTATIONS)}")
+    est.add_argument("--symmetric-turns", default=None, metavar="TURNS", help="the turns "
+                     "the promise is modulo (the node's symmetric_turns): e.g. y, xyz, or "
+                     "'none' for the strict promise; default: the model's declaration")
     est.add_argument("--icp-iters", type=int, default=-1, help="ICP refinement steps of the "
                      "canonical frame (a checkpoint's inference choice, kept in the "
                      "checkpoint --fit-trust writes; -1: the checkpoint's own)")
@@ -98,13 +101,18 @@ def _job_flags(ap) -> None:
                      "sc3k_core.tracking.TrackerSettings, e.g. motion_check=0 or "
                      "noise_deg=10); repeatable; default: the node's tracker")
     job.add_argument("--fit-trust", default="", metavar="OUT.safetensors",
-                     help="fit the trust gate (calibrated pose confidence and the "
-                     "min_pose_confidence meeting --max-risk on every condition; default "
-                     "conditions: deployment) on these views and write the checkpoint with it "
-                     "to OUT (use --split val)")
+                     help="fit the gate on these views (use --split val) and write the "
+                     "checkpoint with it to OUT: the turns the data's train split declares and, "
+                     "for each group of turns, the calibrated pose confidence and the "
+                     "min_pose_confidence meeting --max-risk on every condition (default "
+                     "conditions: deployment); what every training run does at its end")
+    job.add_argument("--trust-weights", default="", metavar="CKPT",
+                     help="--fit-trust: keep this checkpoint's calibrations and choose only "
+                     "the thresholds on these views (how a calibration transfers to another "
+                     "model or category)")
     job.add_argument("--max-risk", type=float, default=GATE_RISK_PCT,
-                     help="--fit-trust: the most published poses more than 10 degrees off, "
-                     "modulo symmetry, in %%")
+                     help="--fit-trust: the most published poses off the promise (more "
+                     "than 10 degrees off modulo symmetry and the declared turns), in %%")
 
 
 def conditions_of(args) -> list | None:
@@ -172,12 +180,14 @@ def _estimator(args):
     from .settings import SettingsError
     est = KeypointEstimator.from_checkpoint(args.model, device=args.device)
     try:
+        turns = None if args.symmetric_turns is None else \
+            () if args.symmetric_turns.lower() == "none" else tuple(args.symmetric_turns)
         est.configure(num_points=args.num_points, precision=args.precision,
                       decimation=args.decimation, frame_rescore=args.frame_rescore,
-                      pose_rotation=args.pose_rotation)
+                      pose_rotation=args.pose_rotation, symmetric_turns=turns)
     except SettingsError as exc:
         raise InputError(f"--num-points / --precision / --decimation / --frame-rescore / "
-                         f"--pose-rotation: {exc}") from None
+                         f"--pose-rotation / --symmetric-turns: {exc}") from None
     if args.icp_iters >= 0:  # the model config's field, read on every forward
         if args.icp_iters > 50:
             raise InputError("--icp-iters must be in [0, 50]")
@@ -195,9 +205,9 @@ def run_eval(argv) -> int:
     records = load_records(args.source, args.data, args.split, args.category, args.topic,
                            args.limit)
     up_axis = int(est.meta.get("config", {}).get("augment", {}).get("up_axis", 1))
-    objects = prepare_objects(records, args.seed)
     if args.fit_trust:
-        return fit_trust_job(args, est, objects, up_axis)
+        return fit_trust_job(args, est, records)
+    objects = prepare_objects(records, args.seed)
     if args.ceiling:
         return ceiling_job(args, est, objects, up_axis)
     return evaluation_job(args, est, records, objects, up_axis)
@@ -236,7 +246,12 @@ def _report(args, est, records, objects, up_axis, results, warnings, streams) ->
                                 icp_iters=est.model.cfg.icp_iters),
               "precision": est.precision._asdict(), "machine": cpu_description(),
               "up_axis": up_axis, "confidence_threshold": args.confidence_threshold,
-              "symmetries": symmetry_census(objects), "degenerate": bool(warnings),
+              "symmetries": symmetry_census(objects),
+              "promise": {"turns": list(est.symmetric_turns),
+                          "declared": None if est.symmetry is None else est.symmetry.to_meta(),
+                          "min_pose_confidence": est.calibrated_threshold,
+                          "calibrated": est.calibration is not None},
+              "degenerate": bool(warnings),
               "warnings": warnings, "results": results}
     if streams is not None:
         report["streams"] = streams
@@ -280,32 +295,30 @@ def ceiling_job(args, est, objects, up_axis: int) -> int:
     return 0
 
 
-def fit_trust_job(args, est, objects, up_axis: int) -> int:
-    """--fit-trust: the calibration and threshold (trust_fit), written into a copy of the
-    checkpoint (its weights unchanged) and printed per condition."""
+def fit_trust_job(args, est, records) -> int:
+    """--fit-trust: the gate (calibrate.py): the turns the model's training split declares
+    (the same data's config train split) and every group's trust calibration on these views,
+    written into a copy of the checkpoint (its weights unchanged)."""
+    from .calibrate import declaration, fit_gate, write_gate
     from .config import Config
-    from .evaluate import DEPLOYMENT, parse_condition
-    from .model_io import load_model, save_model
-    from .trust_fit import collect, fit
-    conds = args.condition_list or [parse_condition(n) for n in DEPLOYMENT]
-    samples = collect(est, objects, conds, args.rotations, args.seed, up_axis)
-    how = (f"{args.split} split of {args.category}, {len(objects)} objects x {args.rotations} "
-           f"views, conditions {', '.join(c.name for c in conds)}, seed {args.seed}")
-    result = fit(samples, args.max_risk, how)
-    loaded = load_model(est.model_path)
-    meta = {k: v for k, v in loaded.meta.items() if k not in ("format", "format_version",
-                                                              "tensor_sha256")}
-    meta["config"]["model"]["icp_iters"] = est.model.cfg.icp_iters  # as fitted
-    meta["trust"] = dict(result.model.to_meta(), min_pose_confidence=result.min_pose_confidence,
-                         max_risk_pct=args.max_risk)
-    save_model(args.fit_trust, loaded.model, Config.from_dict(meta["config"]), loaded.reference,
-               meta)
-    print(f"min_pose_confidence {result.min_pose_confidence:g} (at most {args.max_risk:g} % "
-          "of the published poses more than 10 deg off on every condition)")
-    for cond, rows in result.table.items():
-        cells = "; ".join(f"threshold {t}: published {r['coverage']:.1f} %, risk "
-                          f"{r['risk']:.2f} %" for t, r in rows.items())
-        print(f"  {cond}: {cells}")
+    from .data import load_records
+    cfg = Config.from_dict(est.meta.get("config"))
+    train = load_records(args.source, args.data, cfg.data.train_split, args.category, args.topic)
+    symmetry = declaration(train, cfg.train.seed, f"{len(train)} {cfg.data.train_split} "
+                                                  f"clouds of {args.source} {args.category}")
+    weights = None
+    if args.trust_weights:
+        from .checkpoint import load_checkpoint
+        from .trust import TrustGate
+        weights = TrustGate.from_meta(load_checkpoint(args.trust_weights)[1].get("trust"))
+        if weights is None:
+            raise InputError(f"--trust-weights {args.trust_weights}: the checkpoint has no "
+                             "trust calibration")
+    gate = fit_gate(est, records, symmetry, args.max_risk, args.rotations, args.seed,
+                    f"{args.split} split of {args.category}, ", args.condition_list, weights)
+    write_gate(est.model_path, args.fit_trust, gate, icp_iters=est.model.cfg.icp_iters)
+    for line in gate.lines:
+        print(line)
     print(f"wrote {args.fit_trust}")
     return 0
 

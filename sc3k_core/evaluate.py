@@ -31,8 +31,9 @@ from .augment import add_noise, any_view, dense_resample, random_subset, table_v
 from .data import CloudRecord
 from .estimator import KeypointEstimator
 from .geometry import random_rotations, rotation_angle_deg
-from .preprocess import DECIMATION_METHODS, decimate, prepare_cloud
+from .preprocess import DECIMATION_METHODS, decimate, prepare_cloud, strided_indices
 from .symmetry import AXIS_TURNS, self_symmetries
+from .turns import TURNS, group_indices
 
 NOISE_LEVELS = (0.0, 0.02, 0.04, 0.06)
 DECIMATION_LEVELS = (2048, 1024, 512, 256, 128, 64)
@@ -215,7 +216,8 @@ class ViewAnswers(NamedTuple):
     symmetry_axes: np.ndarray  # (V,) int, len(est.symmetry_axes(...)) (0 when not asked)
     rotations: np.ndarray | None = None  # (V, 3, 3) the poses' R (against the checkpoint's)
     pose_confidence: np.ndarray | None = None  # (V,) Estimate.pose_confidence
-    trust_features: np.ndarray | None = None  # (V, 3) trust.features of each estimate
+    signals: object = None  # trust.Signals of the estimates
+    translations: np.ndarray | None = None  # (V, 3) the poses' t (the object's origin)
 
 
 def view_estimates(est: KeypointEstimator, views: list[np.ndarray], decimation: str = "",
@@ -224,7 +226,7 @@ def view_estimates(est: KeypointEstimator, views: list[np.ndarray], decimation: 
     normalisation and model), BATCH views per forward. decimation: the estimator's decimation
     for these views ("" = its current setting); ups: None or (V, 3) gravity up of each view in
     its frame; axes: also run est.symmetry_axes on each view."""
-    from .trust import features
+    from .trust import Signals
     saved = est.settings
     found = []
     try:
@@ -239,13 +241,12 @@ def view_estimates(est: KeypointEstimator, views: list[np.ndarray], decimation: 
     finally:
         est.set_settings(saved)  # immutable settings: swapping the object back restores them
     es = [e for e, _ in found]
-    conf = np.array([e.confidence for e in es], np.float64)
-    return ViewAnswers(np.stack([e.keypoints for e in es]), conf,
-                       np.array([n for _, n in found]),
-                       np.stack([est.poses.object_pose(e).R for e in es]),
-                       np.array([e.pose_confidence for e in es], np.float64),
-                       features(conf, [e.proposal_mass for e in es],
-                                [e.pose.residual for e in es]))
+    poses = [est.poses.object_pose(e) for e in es]
+    return ViewAnswers(np.stack([e.keypoints for e in es]),
+                       np.array([e.confidence for e in es], np.float64),
+                       np.array([n for _, n in found]), np.stack([p.R for p in poses]),
+                       np.array([e.pose_confidence for e in es], np.float64), Signals.of(es),
+                       np.stack([p.t for p in poses]))
 
 
 def view_keypoints(est: KeypointEstimator, views: list[np.ndarray], decimation: str = "",
@@ -297,55 +298,129 @@ def run_condition(est: KeypointEstimator, objects: list[EvalObject], cond: Condi
                  for th in MARKING_SWEEP}
         out.update(pair_metrics(kp, R, objects, marked.reshape(n_obj, n_views), sweep,
                                 answers.rotations.reshape(n_obj, n_views, 3, 3)))
-    out.update(view_pose_metrics(answers, R, objects, est.calibrated_threshold))
+    out.update(view_pose_metrics(answers, R, objects, est.calibrated_threshold,
+                                 est.symmetric_turns))
     out.update(degeneracy(back, out))
     return out
+
+
+def view_turn_errors(answers: ViewAnswers, R: np.ndarray, objects: list[EvalObject]
+                     ) -> np.ndarray:
+    """(V, 4) each view's absolute pose error (degrees) modulo its object's self-symmetry,
+    against the truth turned by turns.TURNS[m]: column 0 is the error itself, column m the
+    error were the object turned 180 degrees about its axis m. The promise of a group of
+    declared turns reads the smallest of its columns (promise_errors). R: (O, V', 3, 3) the
+    views' true rotations."""
+    n_views = R.shape[1]
+    sym = metrics.with_identity([o.turns for o in objects for _ in range(n_views)])
+    truth = R.reshape(-1, 3, 3)
+    return np.array([[min(float(rotation_angle_deg(p, t @ S @ T)) for S in ts) for T in TURNS]
+                     for p, t, ts in zip(answers.rotations, truth, sym)])
 
 
 def view_errors_sym(answers: ViewAnswers, R: np.ndarray, objects: list[EvalObject]
                     ) -> np.ndarray:
     """(V,) each view's absolute pose error (degrees) modulo its object's self-symmetry: the
     pose (against the checkpoint's reference, in the canonical object frame) against the
-    view's true rotation R (O, V', 3, 3) -- what a robot acting on the pose risks."""
-    n_views = R.shape[1]
-    turns = metrics.with_identity([o.turns for o in objects for _ in range(n_views)])
-    truth = R.reshape(-1, 3, 3)
-    return np.array([min(float(rotation_angle_deg(p, t @ S)) for S in ts)
-                     for p, t, ts in zip(answers.rotations, truth, turns)])
+    view's true rotation R (O, V', 3, 3) -- strict front / back."""
+    return view_turn_errors(answers, R, objects)[:, 0]
+
+
+def promise_errors(turn_errors: np.ndarray, turns: tuple) -> np.ndarray:
+    """(V,) the errors (view_turn_errors (V, 4)) modulo the group the named turns generate:
+    what the promise of a pose declaring those turns reads."""
+    return np.asarray(turn_errors)[:, list(group_indices(turns))].min(1)
 
 
 def view_pose_metrics(answers: ViewAnswers, R: np.ndarray, objects: list[EvalObject],
-                      default_threshold: float | None = None) -> dict:
-    """Per-view pose errors modulo symmetry and the trust gate's risk and coverage
-    (metrics.risk_coverage) over TRUST_SWEEP thresholds of the pose confidence, and at
-    default_threshold (the checkpoint's own, what the node's default gate applies) as
-    "trust_default" when given."""
-    errors = view_errors_sym(answers, R, objects)
-    out = {"view_error_median_deg_sym": float(np.median(errors)),
-           "view_within_10_sym": 100.0 * float(np.mean(errors <= 10.0)),
-           "view_flip_rate_sym": 100.0 * float(np.mean(errors > 90.0)),
+                      default_threshold: float | None = None, turns: tuple = ()) -> dict:
+    """Per-view pose errors, strict front / back (modulo the object's own symmetry: `_sym`)
+    and modulo the promise's turns too (`_promise`), the trust gate's risk and coverage
+    (metrics.risk_coverage, on the promise) over TRUST_SWEEP thresholds of the pose
+    confidence and at default_threshold (the checkpoint's own, what the node's default gate
+    applies) as "trust_default" when given, the share of its published poses off by a
+    declared turn only, and the field's metrics (field_metrics)."""
+    turn_errors = view_turn_errors(answers, R, objects)
+    errors, strict = promise_errors(turn_errors, turns), turn_errors[:, 0]
+    out = {"promise_turns": "".join(turns),
+           "view_error_median_deg_sym": float(np.median(strict)),
+           "view_within_10_sym": 100.0 * float(np.mean(strict <= 10.0)),
+           "view_flip_rate_sym": 100.0 * float(np.mean(strict > 90.0)),
+           "view_error_median_deg_promise": float(np.median(errors)),
+           "view_within_10_promise": 100.0 * float(np.mean(errors <= 10.0)),
+           "view_flip_rate_promise": 100.0 * float(np.mean(errors > 90.0)),
            "pose_confidence_median": float(np.median(answers.pose_confidence))}
     out["trust_sweep"] = {f"{th:g}": metrics.risk_coverage(errors, answers.pose_confidence, th)
                           for th in TRUST_SWEEP}
     if default_threshold is not None:
+        published = answers.pose_confidence >= default_threshold
         out["trust_default"] = {"threshold": float(default_threshold), **metrics.risk_coverage(
-            errors, answers.pose_confidence, default_threshold)}
-    out["trust_best"] = best_gate_coverage(errors, answers)
+            errors, answers.pose_confidence, default_threshold),
+            "strict_risk": metrics.risk_coverage(strict, answers.pose_confidence,
+                                                 default_threshold)["risk"],
+            "turned_only": 100.0 * float(np.mean((strict > 10.0)[published] &
+                                                 (errors <= 10.0)[published]))
+            if published.any() else 0.0}
+    out["trust_best"] = best_gate_coverage(errors, answers, turns)
+    out.update(field_metrics(answers, R, objects, turns, errors))
     return out
 
 
-def best_gate_coverage(errors: np.ndarray, answers: ViewAnswers) -> dict:
+# BOP's MSSD recall averages the recall over these thresholds (shares of the diameter)
+MSSD_THRESHOLDS = tuple(np.round(np.arange(0.05, 0.51, 0.05), 2))
+ADDS_THRESHOLD = 0.1  # ADD-S: mean closest-point distance under 0.1 of the diameter
+FIELD_POINTS = 256  # object points the distance metrics use
+
+
+def field_metrics(answers: ViewAnswers, R: np.ndarray, objects: list[EvalObject],
+                  turns: tuple, promise: np.ndarray) -> dict:
+    """The field's pose metrics of the published poses (rigid: R and t against the truth's
+    rotation and the object's centre, its true size), so our table reads next to the
+    category-level literature:
+    - BOP's MSSD recall (Hodan et al., ECCV 2020 challenge): the maximum distance of the
+      object's points under the two poses, the smallest over its symmetries (here the object's
+      own and the declared turns), recall averaged over MSSD_THRESHOLDS of the diameter;
+    - NOCS-style shares (Wang et al., CVPR 2019) within 5 and 10 degrees, the declared turn
+      forgiven as NOCS forgives a phone's (the promise's errors);
+    - ADD-S under 0.1 of the diameter (Hinterstoisser et al., ACCV 2012; symmetric: mean
+      closest-point distance)."""
+    from scipy.spatial import cKDTree
+    n_views = R.shape[1]
+    truth = R.reshape(-1, 3, 3)
+    group = TURNS[list(group_indices(turns))]
+    mssd, adds = [], []
+    for o, obj in enumerate(objects):
+        pts = obj.cloud[strided_indices(len(obj.cloud), FIELD_POINTS)].astype(np.float64)
+        diameter = max(metrics.diameter(obj.cloud), 1e-9)
+        tree = cKDTree(pts)
+        syms = [S @ T for S in metrics.with_identity([obj.turns])[0] for T in group]
+        for v in range(o * n_views, (o + 1) * n_views):
+            est_pts = pts @ answers.rotations[v].T + answers.translations[v]
+            mssd.append(min(float(np.linalg.norm(est_pts - pts @ (truth[v] @ S).T,
+                                                 axis=1).max()) for S in syms) / diameter)
+            # the estimated points in the object's frame, nearest true point
+            adds.append(float(tree.query(est_pts @ truth[v])[0].mean()) / diameter)
+    mssd, adds = np.array(mssd), np.array(adds)
+    return {"bop_mssd_recall": 100.0 * float(np.mean([np.mean(mssd < t)
+                                                     for t in MSSD_THRESHOLDS])),
+            "nocs_5deg": 100.0 * float(np.mean(promise <= 5.0)),
+            "nocs_10deg": 100.0 * float(np.mean(promise <= 10.0)),
+            "adds_01d": 100.0 * float(np.mean(adds < ADDS_THRESHOLD))}
+
+
+def best_gate_coverage(errors: np.ndarray, answers: ViewAnswers, turns: tuple = ()) -> dict:
     """What a gate could publish at GATE_RISK_PCT % risk on these views with the threshold
     chosen on them (metrics.best_coverage, an upper bound): on the calibrated pose confidence
-    and on each raw signal alone, so a shortfall reads as the signals' (no calibration of them
-    can do better) or the calibration's. errors: (V,) degrees modulo symmetry. A raw signal's
-    "threshold" is on its trust.features scale (logit, minus the log residual)."""
+    and on each raw signal alone (read modulo the promise's turns, as the gate reads them),
+    so a shortfall reads as the signals' (no calibration of them can do better) or the
+    calibration's. errors: (V,) degrees off the promise. A raw signal's "threshold" is on its
+    trust feature's scale (logit, minus the log residual)."""
     out = {"max_risk": GATE_RISK_PCT,
            "pose_confidence": metrics.best_coverage(errors, answers.pose_confidence,
                                                     GATE_RISK_PCT)}
-    if answers.trust_features is not None:
-        f = np.asarray(answers.trust_features, np.float64)
-        # trust.FEATURES: higher frame confidence and proposal mass, lower residual = trusted
+    if answers.signals is not None:
+        f = answers.signals.features(turns)
+        # trust.FEATURES: higher class confidence and proposal mass, lower residual = trusted
         for name, score in (("frame_confidence", f[:, 0]), ("proposal_mass", f[:, 1]),
                             ("keypoint_residual", -f[:, 2])):
             out[name] = metrics.best_coverage(errors, score, GATE_RISK_PCT)
@@ -512,9 +587,12 @@ def markdown_table(results: dict) -> str:
 
 def streams_table(streams: dict) -> str:
     """stream_eval's conditions, tracked beside untracked (errors modulo symmetry; the
-    turntable rows: strict relative errors after lock-in and frame-to-frame jumps)."""
+    turntable rows: strict relative errors after lock-in and frame-to-frame jumps), and what
+    the default gate publishes of the tracked poses."""
     lines = ["| stream condition | tracked: flips % / within 10 % / median deg | untracked: "
-             "flips % / within 10 % / median deg | tracked jump p95 deg |", "|---|---|---|---|"]
+             "flips % / within 10 % / median deg | tracked jump p95 deg | tracked, default "
+             "gate: published % / off the promise (turntables: flips beyond a declared "
+             "turn) |", "|---|---|---|---|---|"]
     for name, r in streams.items():
         cells = []
         for key in ("tracked", "untracked"):
@@ -527,6 +605,11 @@ def streams_table(streams: dict) -> str:
                 cells.append(f"{flips:.1f} / {t.get('within_10_pct', float('nan')):.1f} / "
                              f"{t.get('median_error_deg', float('nan')):.2f} (strict)")
         jump = r["tracked"].get("jump_p95_deg")
+        shown = r["tracked"].get("published_pct")
+        # a turntable's truth is relative to its first frame after lock-in: its promise is read
+        # as flips beyond a declared turn, not as 10 degrees from an absolute truth
+        off = r["tracked"].get("published_flips_promise", r["tracked"].get("published_off_promise"))
+        gate = "-" if shown is None else f"{shown:.1f} / {off}"
         lines.append(f"| {name} | {cells[0]} | {cells[1]} | "
-                     f"{'-' if jump is None else f'{jump:.2f}'} |")
+                     f"{'-' if jump is None else f'{jump:.2f}'} | {gate} |")
     return "\n".join(lines)

@@ -71,8 +71,16 @@ class GridFrame(NamedTuple):
     candidates: torch.Tensor | None
     proposal: Proposal | None = None
     proposal_mass: torch.Tensor | None = None  # (B,) probability within MASS_DEG of F
+    # (B, 4) probability within CLASS_MASS_DEG of the chosen frame turned by TURNS[m]: a
+    # pose's class under a group of declared turns holds the sum over the group (trust.Signals)
+    proposal_turn_mass: torch.Tensor | None = None
+
 
 MASS_DEG = 15.0  # the proposal's probability within this angle of its best frame
+# ... and within this angle of each turn of that frame: the regions stay disjoint (the turns
+# are 180 degrees apart), and 45 rated the views best among 15-60 on the val split
+# (docs/RESULTS.md, "The trust gate")
+CLASS_MASS_DEG = 45.0
 
 
 def _variant_cells(O: np.ndarray, n_local: int) -> np.ndarray:
@@ -167,15 +175,19 @@ class GridCanonicalizer(Canonicalizer):
             Q = icp_refine(x, Q, self.template, 2 * self.cfg.score_points, self.cfg.icp_iters)
         if up is not None:
             Q = keep_upright(Q, up, self.cfg.up_axis)
-        return GridFrame(Q, logits, target, cands, prop, self._mass(prop, F))
+        chosen = cands[torch.arange(len(x)), logits.argmax(1)]
+        return GridFrame(Q, logits, target, cands, prop, self._mass(prop, F[:, None])[:, 0],
+                         self._mass(prop, turned_frames(chosen), CLASS_MASS_DEG))
 
-    def _mass(self, prop: Proposal, F: torch.Tensor) -> torch.Tensor:
-        """(B,) the proposal's probability on cells within MASS_DEG of the frame F (B, 3, 3)
-        it led to: near 1 when the proposal is sure, low when it spread over far frames."""
+    def _mass(self, prop: Proposal, frames: torch.Tensor, within_deg: float = MASS_DEG
+              ) -> torch.Tensor:
+        """(B, M) the proposal's probability on cells within within_deg of each of frames
+        (B, M, 3, 3): near 1 when the proposal is sure of a frame, low when it spread over
+        far frames."""
         cells = prop.principal[:, None] @ self.grid[None]  # (B, G, 3, 3)
-        cos = (torch.einsum("bgij,bij->bg", cells, F) - 1.0) / 2.0
-        near = cos >= float(np.cos(np.radians(MASS_DEG)))
-        return (prop.log_probs.exp() * near).sum(1)
+        cos = (torch.einsum("bgij,bmij->bmg", cells, frames) - 1.0) / 2.0  # (B, M, G)
+        near = cos >= float(np.cos(np.radians(within_deg)))
+        return (prop.log_probs.exp()[:, None] * near).sum(2)
 
     def _jitter(self, B: int, like: torch.Tensor) -> torch.Tensor:
         """(B, 3, 3) random rotations about uniform axes by angles up to verify_jitter_deg."""

@@ -21,6 +21,19 @@ def bbox_diagonal(points: np.ndarray) -> float:
     return float(np.linalg.norm(points.max(0) - points.min(0)))
 
 
+def diameter(points: np.ndarray) -> float:
+    """The largest distance between two points of a cloud (N, 3): the object diameter BOP's
+    thresholds are shares of (over the convex hull's vertices; all points when flat)."""
+    from scipy.spatial import ConvexHull, QhullError
+    from scipy.spatial.distance import pdist
+    pts = np.asarray(points, np.float64)
+    try:
+        pts = pts[ConvexHull(pts).vertices]
+    except (QhullError, ValueError):
+        pass
+    return float(pdist(pts).max()) if len(pts) > 1 else 0.0
+
+
 def coverage(kp: np.ndarray, pc: np.ndarray) -> float:
     """100 (1 - |vol(PCD) - vol(KP)| / vol(PCD)), vol = bounding-box diagonal; 0 when
     vol(KP) > 2 vol(PCD)."""
@@ -129,6 +142,9 @@ def sym_matching_errors(kp_a: np.ndarray, kp_b: np.ndarray, R_a: np.ndarray, R_b
 
 FLIP_DEG = 90.0  # a pair further off than this has a discrete frame error (front/back, ...)
 WITHIN_DEG = (5, 10, 20)
+# A published pose's promise: within this many degrees of the truth (modulo the object's own
+# symmetry and the declared turns); the trust gate's risk counts the poses beyond it.
+PROMISE_DEG = 10.0
 
 
 def pose_error_summary(errors_deg: np.ndarray, suffix: str = "") -> dict:
@@ -170,7 +186,7 @@ def keypoint_spread(kp: np.ndarray) -> np.ndarray:
 
 
 def risk_coverage(errors_deg: np.ndarray, confidence: np.ndarray, threshold: float,
-                  limit_deg: float = 10.0) -> dict:
+                  limit_deg: float = PROMISE_DEG) -> dict:
     """The trust gate at one threshold: views (errors (V,) degrees, confidence (V,)) with
     confidence >= threshold are published -> {"coverage": % published, "risk": % of the
     published more than limit_deg off (0 when none is published), "published": count}."""
@@ -182,7 +198,7 @@ def risk_coverage(errors_deg: np.ndarray, confidence: np.ndarray, threshold: flo
 
 
 def best_coverage(errors_deg: np.ndarray, score: np.ndarray, max_risk: float = 1.0,
-                  limit_deg: float = 10.0) -> dict:
+                  limit_deg: float = PROMISE_DEG) -> dict:
     """The most any threshold on score can publish at a risk of at most max_risk %, with the
     threshold chosen on these very views (errors (V,) degrees, score (V,), higher = more
     trusted): an upper bound for any calibration of that score, not a threshold to deploy.

@@ -52,6 +52,8 @@ class ModelOutput(NamedTuple):
     frame_proposal: object = None  # grid_learned: frame_grid.Proposal (the training losses')
     proposal_mass: torch.Tensor | None = None  # (B,) grid_learned: the proposal's sureness
     rotation: torch.Tensor | None = None  # (B, 3, 3) Q: net_points = normalised input @ Q
+    # (B, 4) grid_learned: the proposal's mass near the chosen frame turned by TURNS[m]
+    proposal_turn_mass: torch.Tensor | None = None
 
 
 def _flatten_canonicalizer_keys(module, state_dict, prefix, local_metadata) -> None:
@@ -116,4 +118,5 @@ class KeypointModel(nn.Module):
         keypoints = (kc @ Q.transpose(1, 2)) * scale + centre
         return ModelOutput(keypoints, weights, xc, kc, frame.logits, frame.target,
                            frame.candidates, getattr(frame, "proposal", None),
-                           getattr(frame, "proposal_mass", None), Q)
+                           getattr(frame, "proposal_mass", None), Q,
+                           getattr(frame, "proposal_turn_mass", None))

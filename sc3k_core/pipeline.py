@@ -19,6 +19,7 @@ import numpy as np
 
 from .preprocess import PreparedCloud
 from .tracking import PoseTracker, TrackDecision, track_estimates
+from .turns import TURNS, group_indices
 
 
 class Job(NamedTuple):
@@ -40,6 +41,18 @@ class PipelineConfig:
     report_symmetries: bool = True  # find the observed clouds' near-symmetry axes
 
 
+class Hypothesis(NamedTuple):
+    """The published pose or one of its declared alternatives (the pose turned 180 degrees
+    about one of the object's own axes), with the probability the node gives it: the frame
+    scorer's, or along a stream the tracker's, normalised over the pose and its alternatives
+    (given that the promise holds, the truth is this hypothesis with this probability)."""
+    turn: int  # index into turns.TURNS: 0 the pose itself, 1-3 turned about x, y, z
+    R: np.ndarray  # (3, 3) rotation in the input frame (against the current reference)
+    t: np.ndarray  # (3,)
+    probability: float
+    axis: np.ndarray | None  # (3,) the object axis turned about, in the input frame (None: 0)
+
+
 class ObjectResult(NamedTuple):
     """One object of a processed message."""
     instance: int | None
@@ -51,6 +64,7 @@ class ObjectResult(NamedTuple):
     withheld: str
     decision: TrackDecision | None  # None: not tracked (tracking off, or withheld by residual)
     axes: np.ndarray | None = None  # symmetry axes (M, 3); None: not computed
+    hypotheses: tuple = ()  # Hypothesis: the pose first, then its declared alternatives
 
     @property
     def gated(self) -> bool:
@@ -68,6 +82,7 @@ class FrameResult(NamedTuple):
     nonfinite: int  # objects skipped (instances) or rejected (single object): non-finite
     taught: bool  # this message's first object became the pose reference
     track_ms: float | None  # tracking time (None: tracking off)
+    turns: tuple = ()  # the turns the published poses' promise was modulo (the settings')
 
     @property
     def single(self) -> bool:
@@ -107,7 +122,22 @@ class FramePipeline:
         taught = teach and bool(objects)
         if taught:
             objects = self._teach(objects)
-        return FrameResult(job, objects, nonfinite, taught, track_ms)
+        turns = self.estimator.symmetric_turns
+        objects = [o._replace(hypotheses=self.hypotheses(o.estimate, turns)) for o in objects]
+        return FrameResult(job, objects, nonfinite, taught, track_ms, turns)
+
+    def hypotheses(self, estimate, turns: tuple) -> tuple:
+        """The estimate's pose and its declared alternatives (Hypothesis), in group order."""
+        group = group_indices(turns)
+        probs = np.asarray(estimate.turn_probs if estimate.turn_probs is not None
+                           else np.eye(4)[0], np.float64)[list(group)]
+        probs = probs / probs.sum() if probs.sum() > 0 else np.eye(len(group))[0]
+        turned = self.estimator.poses.turned_many([estimate] * (len(group) - 1),
+                                                  [TURNS[k] for k in group[1:]])
+        poses = [estimate.pose] + [e.pose for e in turned]
+        axes = self.estimator.poses.object_pose(estimate).R.T  # rows: the object's axes
+        return tuple(Hypothesis(k, p.R, p.t, float(q), None if k == 0 else axes[k - 1].copy())
+                     for k, p, q in zip(group, poses, probs))
 
     def confidence_threshold(self, config: PipelineConfig) -> float:
         """The min_pose_confidence in effect: the config's, or for a negative one the

@@ -26,6 +26,7 @@ import torch
 
 from .geometry import procrustes
 from .preprocess import InputError
+from .turns import reindexed, turn_index
 
 
 class Pose(NamedTuple):
@@ -185,6 +186,11 @@ class PoseFitter:
                 frame = estimate.frame @ turn
                 m = m._replace(frame=frame, confidence=frame_confidence(
                     estimate.frame_probs, estimate.frame_candidates, frame))
+            k = turn_index(turn)
+            if estimate.turn_probs is not None:
+                m = m._replace(turn_probs=reindexed(estimate.turn_probs, k))
+            if estimate.proposal_turn_mass is not None:
+                m = m._replace(proposal_turn_mass=reindexed(estimate.proposal_turn_mass, k))
             out.append(m)
         framed = [k for k, e in enumerate(estimates) if e.frame is not None]
         for k, c in zip(framed, self._pose_confidences([out[k] for k in framed])):

@@ -70,6 +70,34 @@ def deployment(data: dict, path: str) -> str:
     return "\n".join(L)
 
 
+def promise(data: dict, path: str) -> str:
+    """What a published pose promises, per deployment condition: the views within the promise
+    (and strictly), what the checkpoint's default gate publishes and how many of those break
+    the promise, and the field's metrics (BOP, NOCS, ADD-S)."""
+    r, p = data["results"], data.get("promise", {})
+    turns = ", ".join(p.get("turns", [])) or "none"
+    L = ["| condition | per view within 10 deg: promise % / strict % | default gate: published "
+         "% / off the promise % (count) / strictly off % | BOP MSSD recall % | NOCS-style "
+         "5 / 10 deg % | ADD-S < 0.1 d % |", "|---|---|---|---|---|---|"]
+    for key, label in DEPLOYMENT_ROWS:
+        c = r.get(key)
+        if not c or "view_within_10_promise" not in c:
+            continue
+        d = c.get("trust_default", {})
+        off = round(d.get("risk", 0.0) * d.get("published", 0) / 100.0)
+        L.append(f"| {label} | {_f(c['view_within_10_promise'])} / "
+                 f"{_f(c.get('view_within_10_sym'))} | {_f(d.get('coverage'))} / "
+                 f"{_f(d.get('risk'), 2)} ({off}) / {_f(d.get('strict_risk'), 2)} | "
+                 f"{_f(c.get('bop_mssd_recall'))} | {_f(c.get('nocs_5deg'))} / "
+                 f"{_f(c.get('nocs_10deg'))} | {_f(c.get('adds_01d'))} |")
+    n = data.get("dataset", {}).get("objects")
+    L += ["", f"{n} objects ({data.get('dataset', {}).get('split')} split), "
+          f"{data.get('rotations_per_object')} views each, seed {data.get('seed')}; promise "
+          f"modulo the declared turns: {turns}; default gate min_pose_confidence "
+          f"{p.get('min_pose_confidence', float('nan')):g}. " + _source(data, path)]
+    return "\n".join(L)
+
+
 def trust(data: dict, path: str) -> str:
     """The trust gate's risk and coverage per deployment condition at the thresholds swept."""
     r = data["results"]
@@ -162,6 +190,10 @@ BLOCKS = {
     "deployment-seed1": ("results_deployment_seed1/results.json", deployment),
     "deployment-12views": ("results_deployment_12/results.json", deployment),
     "trust": ("results_deployment/results.json", trust),
+    "promise": ("results_deployment/results.json", promise),
+    "promise-seed1": ("results_deployment_seed1/results.json", promise),
+    "promise-val": ("results_trust_val/results.json", promise),
+    "promise-airplane": ("results_airplane/results.json", promise),
     "trust-val": ("results_trust_val/results.json", trust),
     "ceiling": ("results_ceiling/ceiling.json", ceiling),
     "streams": ("results_deployment/results.json", streams),

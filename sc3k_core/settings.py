@@ -13,6 +13,7 @@ import numpy as np
 
 from .precision import PRECISIONS
 from .preprocess import DECIMATION_METHODS
+from .turns import parse_turns
 
 
 class SettingsError(ValueError):
@@ -71,6 +72,10 @@ class EstimatorSettings:
     # (scale and translation from the keypoints), or "keypoints", SC3K's Procrustes of the
     # reference keypoints; a model without a canonicaliser always uses "keypoints".
     pose_rotation: str = "frame"
+    # The 180-degree turns the published pose's promise is modulo (turns.py): None = the
+    # model's declaration (from its training clouds), () = none (the strict promise: front
+    # and back must be right), or names such as ('y',).
+    symmetric_turns: tuple | None = None
 
     def __post_init__(self):
         for f in fields(self):
@@ -87,6 +92,11 @@ class EstimatorSettings:
             raise SettingsError(f"decimation must be one of {', '.join(DECIMATION_METHODS)}")
         if self.pose_rotation not in POSE_ROTATIONS:
             raise SettingsError(f"pose_rotation must be one of {', '.join(POSE_ROTATIONS)}")
+        if self.symmetric_turns is not None:
+            try:
+                object.__setattr__(self, "symmetric_turns", parse_turns(self.symmetric_turns))
+            except (TypeError, ValueError) as exc:
+                raise SettingsError(f"symmetric_turns: {exc}") from None
 
     def replace(self, **changes) -> "EstimatorSettings":
         """A new, checked settings object with these fields changed (SettingsError for an

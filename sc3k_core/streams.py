@@ -42,23 +42,35 @@ def turntable_views(cloud: np.ndarray, frames: int, partial: bool, rng: np.rando
     return views
 
 
-def stream_pose_errors(rotations: list, truths: list, frames: list[int], lock_in: int) -> dict:
-    """Pose metrics of a stream. rotations: estimated (3, 3) of the answered frames, truths:
-    their true rotations, frames: their frame numbers. Relative pose error of each answered
-    frame after lock-in against the first answered frame at or after lock_in (deg; flips:
-    > 90), and the frame-to-frame jump: the error of the estimated rotation between
-    consecutive answered frames."""
+def stream_pose_errors(rotations: list, truths: list, frames: list[int], lock_in: int,
+                       turns: np.ndarray | None = None, published: list | None = None) -> dict:
+    """Pose metrics of a stream. rotations: estimated (3, 3) object rotations of the answered
+    frames, truths: their true rotations, frames: their frame numbers. Relative pose error of
+    each answered frame after lock-in against the first answered frame at or after lock_in
+    (deg; flips: > 90), and the frame-to-frame jump: the error of the estimated rotation
+    between consecutive answered frames. turns (G, 3, 3): the promise's group of turns about
+    the object's own axes: the relative errors modulo them too (a frame off by a declared turn
+    against the reference frame is no flip of the promise; the turn's axes are read from the
+    reference frame's estimate). published: per answered frame, whether the trust gate
+    published it (the share after lock-in, and the promise's flips among those published)."""
     after = [i for i, k in enumerate(frames) if k >= lock_in]
     if len(after) < 2:
         return {"frames_evaluated": 0}
     r0 = after[0]
 
-    def err(a, b):  # estimated vs true rotation from answered frame a to b
+    def err(a, b, turn=np.eye(3)):  # estimated vs true rotation from answered frame a to b
         est = rotations[b] @ rotations[a].T
-        return float(rotation_angle_deg(est.T @ truths[b] @ truths[a].T))
+        move = rotations[a] @ turn @ rotations[a].T  # the turn, about frame a's object axes
+        return float(rotation_angle_deg(est.T @ truths[b] @ truths[a].T @ move))
     rel = np.array([err(r0, i) for i in after[1:]])
     jumps = np.array([err(a, b) for a, b in zip(after[:-1], after[1:])])
-    return {"reference_frame": frames[r0], "frames_evaluated": len(rel),
+    extra = {}
+    if turns is not None:
+        promise = np.array([min(err(r0, i, T) for T in turns) for i in after[1:]])
+        extra["errors_promise_deg"] = promise.round(3).tolist()
+    if published is not None:
+        extra["published"] = [bool(published[i]) for i in after[1:]]
+    return {**extra, "reference_frame": frames[r0], "frames_evaluated": len(rel),
             "median_error_deg": float(np.median(rel)),
             "p95_error_deg": float(np.percentile(rel, 95)), "flips": int((rel > 90).sum()),
             "within_10_pct": float(100.0 * np.mean(rel < 10.0)),
@@ -82,4 +94,12 @@ def pool_streams(runs: list[dict]) -> dict:
     if len(jumps):
         out.update(jump_p95_deg=float(np.percentile(jumps, 95)),
                    jumps_over_30_pct=float(100.0 * np.mean(jumps > 30.0)))
+    if all("errors_promise_deg" in r and "published" in r for r in runs if r.get("errors_deg")):
+        promise = np.concatenate([r.get("errors_promise_deg", []) for r in runs])
+        shown = np.concatenate([r.get("published", []) for r in runs]).astype(bool)
+        if len(promise):
+            out.update(published_pct=float(100.0 * shown.mean()),
+                       flips_promise=int((promise > 90).sum()),
+                       published_flips_promise=int((promise[shown] > 90).sum()),
+                       published_off_promise=int((promise[shown] > 10).sum()))
     return out

@@ -90,3 +90,12 @@ def self_symmetries(points: np.ndarray, ratio: float = DEFAULT_RATIO,
     rng = rng if rng is not None else np.random.default_rng(0)
     keep = turn_ratios(points, turns, rng) <= ratio
     return np.asarray(turns, np.float64)[keep]
+
+
+def symmetry_masks(clouds, seed: int) -> np.ndarray:
+    """(R, 3) bool: each clean canonical cloud's (R clouds (N, 3)) 180-degree
+    self-symmetries about x, y, z (self_symmetry_mask; cloud i draws from its own random
+    stream (seed, i)). The training losses' symmetry rule and the declared turns
+    (turns.declare) read them."""
+    return np.stack([self_symmetry_mask(c, np.random.default_rng([seed, i]))
+                     for i, c in enumerate(clouds)]) if len(clouds) else np.zeros((0, 3), bool)

@@ -74,10 +74,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .geometry import rotation_angle_deg
-from .symmetry import AXIS_TURNS
-
-# The identity, then the 180-degree turns about the object frame's axes x, y, z.
-TURNS = np.concatenate([np.eye(3)[None], AXIS_TURNS])
+from .turns import TURNS  # the identity, then the 180-degree turns about x, y, z
 _TINY = 1e-12
 # bounds of a track's re-placement share: above 0, a hypothesis beyond the reach is never
 # impossible; below 1, a stream that starts turning smoothly is seen to (its share decays)
@@ -144,6 +141,10 @@ class TrackDecision(NamedTuple):
     belief: float  # the published hypothesis' share of the allowed averaged evidence
     jump_deg: float  # angle between the published pose and the track's previous one
     replace_share: float  # the track's re-placement share after this cloud
+    # (4,) the probability of the published pose turned by TURNS[m] (m = 0: itself), from
+    # the track's averaged evidence over the hypotheses the cloud does not rule out: what the
+    # stream says about each alternative
+    turn_probs: np.ndarray
 
 
 @dataclass
@@ -315,8 +316,9 @@ class PoseTracker:
         track.frames = 1 if new else track.frames + 1
         if new:
             track.keypoints = track.rotation = None
-        return TrackDecision(turn, hyps[turn], new, replaced, float(p[turn] / p.sum()),
-                             jump, track.replace_rate), track
+        p = p / p.sum()
+        return TrackDecision(turn, hyps[turn], new, replaced, float(p[turn]), jump,
+                             track.replace_rate, p[[turn ^ m for m in range(4)]]), track
 
     def smooth(self, track: _Track, keypoints: np.ndarray, size: float,
                rotation: np.ndarray | None = None):
@@ -460,4 +462,6 @@ def track_estimates(tracker: PoseTracker, poses, stream, stamp: float, estimates
                 refit.append(k)
     for k, moved in zip(refit, poses.refit([outs[k] for k in refit])):
         outs[k] = moved
+    # the alternatives' probabilities a published pose announces are the stream's
+    outs = [o._replace(turn_probs=d.turn_probs) for o, (d, _) in zip(outs, steps)]
     return outs, [d for d, _ in steps]

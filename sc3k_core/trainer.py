@@ -31,14 +31,14 @@ from .augment import augment_view, table_training_view
 from .canonical import CanonicalizerError
 from .checkpoint import CheckpointError, load_checkpoint
 from .config import Config, TrainConfig
-from .data import CloudRecord, load_records
+from .data import CloudRecord, load_records, prepare_clouds
 from .device import DeviceError, resolve_device, use_torch_threads
 from .geometry import random_rotations, small_rotations
 from .losses import LossTerms, pair_loss
 from .model import KeypointModel
 from .model_io import load_model, save_model
 from .preprocess import model_input, prepare_cloud
-from .symmetry import self_symmetry_mask
+from .symmetry import symmetry_masks
 
 # The best checkpoint (train.select "val") is the one with the lowest validation SC3K loss
 # (the paper's terms). The frame head's cross-entropy is left out: it overfits early (train
@@ -58,20 +58,6 @@ LOSS_KEYS = ("total", "sep", "shape", "vol", "ovr", "con", "pose")
 
 class TrainingError(RuntimeError):
     """Training cannot go on; the message says why."""
-
-
-def prepare_clouds(records: list[CloudRecord], num_points: int, seed: int) -> np.ndarray:
-    """Records -> (R, num_points, 3) float32 clouds: the model-input path (finite points,
-    centred in their unit sphere, then FPS-decimated)."""
-    rng = np.random.default_rng(seed)
-    return np.stack([model_input(prepare_cloud(rec.points), num_points, "fps", rng).points for rec in records])
-
-
-def symmetry_masks(clouds: np.ndarray, seed: int) -> np.ndarray:
-    """(R, 3) bool: each canonical cloud's 180-degree self-symmetries about x, y, z
-    (symmetry.self_symmetry_mask; each cloud its own random stream)."""
-    return np.stack([self_symmetry_mask(c, np.random.default_rng([seed, i]))
-                     for i, c in enumerate(clouds)]) if len(clouds) else np.zeros((0, 3), bool)
 
 
 class RotationPairs(Dataset):
@@ -553,7 +539,31 @@ def finalise(run: TrainingRun) -> Path:
     for key in ("format", "format_version", "tensor_sha256"):  # save_model writes them anew
         meta.pop(key, None)
     save_model(run.best_path, model, Config.from_dict(meta["config"]), ref, meta)
+    if run.cfg.train.fit_gate:
+        fit_run_gate(run)
     return run.best_path
+
+
+def fit_run_gate(run: TrainingRun) -> None:
+    """Rank 0, after finalise: the best checkpoint's declared turns (from the training clouds'
+    own symmetry masks) and trust gate (its val split's deployment views), written into it.
+    Clouds without a shared canonical pose (data.aligned=false) declare nothing and give the
+    gate no truth to fit on."""
+    from .calibrate import declaration, fit_gate, write_gate
+    from .estimator import KeypointEstimator
+    from .turns import declare
+    cfg = run.cfg
+    aligned = cfg.data.aligned
+    symmetry = declaration(run.train_recs, cfg.train.seed,
+                           f"the training clouds of {run.data_summary.removeprefix('data: ')}") \
+        if aligned else declare(np.zeros((0, 3), bool), "none: data.aligned=false, the clouds "
+                                "share no pose")
+    est = KeypointEstimator.from_checkpoint(run.best_path, str(run.device))
+    gate = fit_gate(est, run.val_recs if aligned else [], symmetry,
+                    how=f"the val clouds of {run.data_summary.removeprefix('data: ')}: ")
+    write_gate(run.best_path, run.best_path, gate)
+    for line in gate.lines:
+        run.say(line)
 
 
 def _reference_keypoints(model: KeypointModel, clouds: np.ndarray, device, limit: int = 128

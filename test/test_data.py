@@ -99,7 +99,7 @@ def test_training_and_inference_feed_the_network_the_same_cloud(bathtub_records)
     prepared clouds are exactly what the estimator builds with the same decimation and rng
     seed, in any frame and units the cloud comes in."""
     from sc3k_core.estimator import KeypointEstimator
-    from sc3k_core.trainer import prepare_clouds
+    from sc3k_core.data import prepare_clouds
     est = KeypointEstimator.from_checkpoint(device="cpu")
     est.configure(decimation="fps", seed=3)
     for rec in bathtub_records[:3]:

@@ -120,8 +120,14 @@ def test_conditions_run_on_the_nodes_pipeline_with_strict_and_sym_pose_metrics(e
     cond = ev.parse_condition("table_partial_n0.005")
     views, R = ev.condition_views(objects, cond, 3, 0)
     answers = ev.view_estimates(est, views, cond.decimation, None)
-    m = ev.view_pose_metrics(answers, R.reshape(len(objects), 3, 3, 3), objects, 0.5)
-    assert m["trust_default"] == {"threshold": 0.5, **m["trust_sweep"]["0.5"]}
+    m = ev.view_pose_metrics(answers, R.reshape(len(objects), 3, 3, 3), objects, 0.5,
+                             est.symmetric_turns)
+    default = dict(m["trust_default"])
+    strict_risk, turned_only = default.pop("strict_risk"), default.pop("turned_only")
+    assert default == {"threshold": 0.5, **m["trust_sweep"]["0.5"]}
+    # strict front / back judges the same published poses: never a smaller risk, and what it
+    # adds is the poses off by a declared turn only
+    assert strict_risk >= default["risk"] and 0.0 <= turned_only <= strict_risk
     assert m["trust_sweep"] == part["trust_sweep"]  # the same views as run_condition's
     assert 0 < m["trust_default"]["published"] <= len(views)
     # the most a gate could publish at 1 % risk on these views: no swept threshold does more
@@ -316,7 +322,7 @@ def test_fit_trust_writes_a_calibrated_checkpoint_with_its_inference_choices(tmp
     its estimator's pose confidence is the calibration's probability (in [0, 1], not the raw
     frame confidence)."""
     from sc3k_core.checkpoint import load_checkpoint
-    from sc3k_core.trust import TrustModel, features
+    from sc3k_core.trust import FEATURES, Signals, TrustGate
     out = tmp_path / "trusted.safetensors"
     proc = _sc3k_eval("--split", "test", "--rotations", "2", "--conditions",
                       "table_partial_n0.005,so3_partial_n0.005", "--icp-iters", "2",
@@ -327,17 +333,27 @@ def test_fit_trust_writes_a_calibrated_checkpoint_with_its_inference_choices(tmp
     bundled, _ = load_checkpoint(DEFAULT_MODEL)
     assert set(tensors) == set(bundled)
     assert all(torch.equal(tensors[k], bundled[k]) for k in tensors)  # weights unchanged
-    trust = meta["trust"]
-    assert 0.0 <= trust["min_pose_confidence"] <= 1.0 and trust["max_risk_pct"] == 1.0
-    assert f"min_pose_confidence {trust['min_pose_confidence']:g}" in proc.stdout
+    # the declaration from the fixtures' 8 train clouds, every group's calibration
+    assert meta["symmetry"]["declared"] == ["y"] and meta["symmetry"]["clouds"] == 8
+    gate = TrustGate.from_meta(meta["trust"])
+    assert set(gate.calibrations) == {"", "x", "y", "z", "xyz"} and gate.max_risk_pct == 1.0
+    assert all(c.model.features == FEATURES and 0.0 <= c.threshold <= 1.0
+               for c in gate.calibrations.values())
+    assert f"min_pose_confidence {gate.for_group('y').threshold:g}" in proc.stdout
     assert meta["config"]["model"]["icp_iters"] == 2
-    calibration = TrustModel.from_meta(trust)
     est = KeypointEstimator.from_checkpoint(out, device="cpu")
-    assert est.model.cfg.icp_iters == 2
+    assert est.model.cfg.icp_iters == 2 and est.symmetric_turns == ("y",)
+    assert est.calibrated_threshold == gate.for_group("y").threshold
     r = est(bathtub_records[0].points)
-    x = features(r.confidence, r.proposal_mass, r.pose.residual)
-    assert r.pose_confidence == pytest.approx(float(calibration.probability(x)))
+    calibration = gate.for_group("y").model
+    assert r.pose_confidence == pytest.approx(float(calibration.of(Signals.of([r]), "y")[0]))
     assert 0.0 <= r.pose_confidence <= 1.0
+    # the strict promise (the node's symmetric_turns: []) reads the empty group's calibration
+    est.configure(symmetric_turns=())
+    assert est.calibrated_threshold == gate.for_group("").threshold
+    strict = est(bathtub_records[0].points)
+    assert strict.pose_confidence == pytest.approx(
+        float(gate.for_group("").model.of(Signals.of([strict]), "")[0]))
 
 
 def test_any_viewpoint_partial_views_on_real_clouds_beat_the_principal_axes(tmp_path,

@@ -13,13 +13,14 @@ from conftest import ROOT
 # test_every_module_has_a_declared_layer: a new module is placed in a layer on purpose.
 LAYERS = {
     "core": {"sc3k_core." + m for m in (
-        "augment", "bench", "bench_report", "canonical", "ceiling", "checkpoint", "cli",
+        "augment", "bench", "bench_report", "calibrate", "canonical", "ceiling", "checkpoint", "cli",
         "config", "data", "device", "estimator", "eval_cli", "evaluate", "frame_grid", "geometry",
         "losses", "metrics", "model", "model_io", "network", "pipeline", "plots", "pose",
         "precision", "preprocess", "report", "settings", "stream_eval", "streams", "symmetry",
-        "tracking", "trainer", "trust", "trust_fit")},
+        "tracking", "trainer", "trust", "trust_fit", "turns")},
     "messages": {"msg_tools." + m for m in (
-        "builders", "cloud_decode", "colors", "covariance", "instances", "rotation")},
+        "builders", "cloud_decode", "colors", "covariance", "hypotheses", "instances",
+        "rotation")},
     "node_helpers": {"sc3k_ros." + m for m in (
         "latest_worker", "message_jobs", "node_config", "node_diagnostics", "node_params",
         "node_stats", "node_work")},

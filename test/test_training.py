@@ -87,6 +87,14 @@ def test_train_resume_and_load(tmp_path):
     r = est(read_cloud_file(cloud))
     assert r.keypoints.shape == (10, 3) and np.isfinite(r.pose.R).all()
     assert "reference" in est.meta
+    # ... and the gate the run fitted at its end: the turns its 8 training bathtubs declare
+    # (the turn about up: most are symmetric under it) and every group's trust calibration
+    # on its 4 val clouds, so the model's node publishes with a calibrated promise
+    assert est.symmetry.turns == ("y",) and est.symmetry.clouds == 8
+    assert set(est.gate.calibrations) == {"", "x", "y", "z", "xyz"}
+    assert est.calibration is not None and 0.0 <= est.calibrated_threshold <= 1.0
+    assert "4 objects x 4 views" in est.gate.fitted_on
+    assert 0.0 <= r.pose_confidence <= 1.0
 
 
 def test_low_rate_phase_ends_the_budget_of_epochs_or_minutes():
@@ -359,7 +367,9 @@ def test_rotation_pairs_with_table_views_and_symmetry_masks(bathtub_records):
     mask (grid_learned's training terms read it)."""
     from scipy.spatial import cKDTree
     from sc3k_core.config import Config
-    from sc3k_core.trainer import RotationPairs, prepare_clouds, symmetry_masks
+    from sc3k_core.symmetry import symmetry_masks
+    from sc3k_core.data import prepare_clouds
+    from sc3k_core.trainer import RotationPairs
     clouds = prepare_clouds(bathtub_records[:2], 2048, 0)
     sym = symmetry_masks(clouds, 0)
     cfg = Config()

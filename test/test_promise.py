@@ -1,0 +1,124 @@
+"""What a published pose promises: the declared turns (from the training clouds, by rule), the
+pose's alternatives with their probabilities, and the calibrated gate of each promise; in the
+core on real KeypointNet bathtubs, and over real DDS against the real node process."""
+import numpy as np
+import pytest
+
+from sc3k_core.data import prepare_clouds
+from sc3k_core.estimator import KeypointEstimator
+from sc3k_core.geometry import random_rotations, rotation_angle_deg
+from sc3k_core.pipeline import FramePipeline, Job, PipelineConfig
+from sc3k_core.symmetry import symmetry_masks
+from sc3k_core.trust import Signals
+from sc3k_core.turns import (GROUP_KEYS, TURNS, DeclaredSymmetry, declare, group_indices,
+                             group_key, parse_turns, reindexed, turn_index)
+
+
+def test_turns_form_the_klein_group_and_two_turns_imply_the_third():
+    for i in range(4):
+        for j in range(4):
+            np.testing.assert_array_equal(TURNS[i] @ TURNS[j], TURNS[i ^ j])
+        assert turn_index(TURNS[i]) == i
+    assert group_indices(()) == (0,) and group_indices(["y"]) == (0, 2)
+    assert group_indices(["x", "y"]) == (0, 1, 2, 3) and group_key("yx") == "xyz"
+    assert {group_key(t) for t in ((), "x", "y", "z", "xz")} == set(GROUP_KEYS)
+    assert parse_turns(["Y", "y", " z"]) == ("y", "z")
+    with pytest.raises(ValueError, match="'q' is not a turn axis"):
+        parse_turns(["q"])
+    # probabilities of a pose's turns, seen from the pose turned about y: its own turn is y
+    np.testing.assert_array_equal(reindexed([0.6, 0.1, 0.25, 0.05], 2), [0.25, 0.05, 0.6, 0.1])
+
+
+def test_a_turn_is_declared_when_half_the_clouds_are_symmetric_under_it():
+    masks = np.array([[True, True, False], [False, True, False], [False, True, True],
+                      [False, False, True]])
+    d = declare(masks, "four clouds")
+    assert d.turns == ("y", "z") and d.shares == (0.25, 0.75, 0.5) and d.clouds == 4
+    assert declare(masks, level=0.6).turns == ("y",)  # at least the level: z's half is not
+    assert declare(masks[:3]).turns == ("y",)  # one cloud of three under z
+    assert declare(np.zeros((0, 3), bool)).turns == ()
+    again = DeclaredSymmetry.from_meta(d.to_meta())
+    assert again.turns == d.turns and again.shares == d.shares and again.source == "four clouds"
+    assert DeclaredSymmetry.from_meta(None) is None and DeclaredSymmetry.from_meta({}) is None
+
+
+def test_the_bathtubs_declare_the_turn_about_up_and_nothing_else(bathtub_records):
+    """The rule on the real fixture bathtubs (canonical clouds, the training input path):
+    8 of the 9 test bathtubs are symmetric about their up axis (fixtures README), none under
+    the turns that put them upside down."""
+    clouds = prepare_clouds(bathtub_records, 2048, 0)
+    d = declare(symmetry_masks(clouds, 0))
+    assert d.turns == ("y",) and d.shares[1] >= 0.8 and d.shares[0] < 0.5 > d.shares[2]
+    # a box-like shape declares every turn: an axis-aligned cuboid's surface
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-1, 1, (3000, 3)) * [1.0, 0.5, 0.3]
+    face = rng.integers(0, 3, len(pts))
+    pts[np.arange(len(pts)), face] = np.sign(rng.normal(size=len(pts))) * \
+        np.array([1.0, 0.5, 0.3])[face]
+    assert declare(symmetry_masks([pts.astype(np.float32)] * 3, 0)).turns == ("x", "y", "z")
+
+
+@pytest.fixture(scope="module")
+def est():
+    return KeypointEstimator.from_checkpoint(device="cpu")
+
+
+def test_the_bundled_model_declares_y_and_carries_every_groups_gate(est):
+    assert est.symmetry is not None and est.symmetry.turns == ("y",)
+    assert est.symmetry.clouds == 344 and est.symmetric_turns == ("y",)
+    assert set(est.gate.calibrations) == set(GROUP_KEYS)
+    promised = est.calibrated_threshold
+    est.configure(symmetric_turns=())
+    try:
+        assert est.symmetric_turns == () and est.calibrated_threshold != promised
+    finally:
+        est.configure(symmetric_turns=None)
+
+
+def test_a_pose_and_its_alternative_are_the_estimate_and_its_turn(est, bathtub_records):
+    """Each object's hypotheses: the pose first, then the pose turned 180 degrees about the
+    object's own up axis; their probabilities are the scorer's for those frames, normalised
+    over the two; a turn moves the rotation only (the object's origin stays)."""
+    pipe = FramePipeline(est, None)
+    clouds = [est.prepare((r.points @ R.T).astype(np.float32)) for r, R in
+              zip(bathtub_records[:4], random_rotations(4, "so3", np.random.default_rng(3)))]
+    result = pipe.process(Job(None, "cam", clouds, [3, 5, 7, 9], 0.0, 0.0),
+                          PipelineConfig(report_symmetries=False))
+    assert result.turns == ("y",)
+    for o in result.objects:
+        pose, alt = o.hypotheses
+        assert (pose.turn, alt.turn) == (0, 2)
+        np.testing.assert_allclose(pose.R, o.estimate.pose.R)
+        np.testing.assert_allclose(alt.R, o.estimate.pose.R @ TURNS[2], atol=1e-9)
+        np.testing.assert_allclose(alt.t, pose.t)
+        p = o.estimate.turn_probs
+        assert pose.probability + alt.probability == pytest.approx(1.0)
+        assert pose.probability == pytest.approx(p[0] / (p[0] + p[2]))
+        np.testing.assert_allclose(alt.axis, o.estimate.pose.R[:, 1], atol=1e-9)
+        # the calibrated confidence reads the promise's calibration (modulo the turn about y)
+        promised = est.gate.for_group("y").model.of(Signals.of([o.estimate]), "y")[0]
+        assert o.estimate.pose_confidence == pytest.approx(float(promised))
+    est.configure(symmetric_turns=())
+    try:
+        strict = pipe.process(Job(None, "cam", clouds, [3, 5, 7, 9], 0.0, 0.0),
+                              PipelineConfig(report_symmetries=False))
+        assert strict.turns == () and all(len(o.hypotheses) == 1 for o in strict.objects)
+        assert all(o.hypotheses[0].probability == 1.0 for o in strict.objects)
+    finally:
+        est.configure(symmetric_turns=None)
+
+
+def test_the_default_gate_publishes_most_views_and_keeps_the_promise(est, bathtub_records):
+    """The bundled model's default gate on the 9 real test bathtubs, whole and turned at
+    random, clean: most poses published, none of them off the promise (within 10 degrees of
+    the truth modulo the object's own symmetry and the turn about up). Measured: 36 of 36."""
+    from sc3k_core.evaluate import (condition_views, parse_condition, prepare_objects,
+                                    promise_errors, view_estimates, view_turn_errors)
+    objects = prepare_objects(bathtub_records)
+    views, R = condition_views(objects, parse_condition("so3_whole"), 4, 0)
+    answers = view_estimates(est, views, axes=False)
+    errors = promise_errors(view_turn_errors(answers, R.reshape(len(objects), 4, 3, 3),
+                                             objects), est.symmetric_turns)
+    published = answers.pose_confidence >= est.calibrated_threshold
+    assert published.mean() >= 0.75, answers.pose_confidence
+    assert (errors[published] <= 10.0).all(), errors[published]
