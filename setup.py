@@ -24,7 +24,7 @@ def console_scripts(argv: list) -> list:
 
 setup(
     name=package_name,
-    version="0.11.1",
+    version="0.12.0",
     packages=["sc3k_ros", "sc3k_core", "msg_tools"],
     package_data={"sc3k_core": ["models/*.safetensors", "models/*.md"],
                   "sc3k_ros": ["samples/*.pcd", "samples/*.md"]},

@@ -23,6 +23,9 @@
     marker_diameter: 0.02
     up_axis: []               # gravity UP in the cloud's frame, e.g. [0.0, -1.0, 0.0] for a
                               # horizontal camera's optical frame; []: unknown (full 3D search)
+    symmetric_turns: [model]  # the turns the published pose's promise is modulo (announced on
+                              # pose_hypotheses): [model] the model's declaration, e.g. [y];
+                              # []: none (the strict promise: front and back must be right)
     tracking: true            # keep each object's front/back consistent where the cloud leaves
                               # it open or its change says the part barely moved (objects
                               # matched per frame_id by position and size)

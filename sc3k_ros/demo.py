@@ -4,11 +4,12 @@ Starts the real node as its own process (own ROS_DOMAIN_ID, localhost discovery)
 each bundled sample cloud rotated, translated, noisy and decimated, three ways: whole, as a
 single-view partial cloud of the object on a table, and as a partial view from any direction
 (what one depth camera sees); prints the keypoints, whether the pose was published or
-withheld by the trust gate with its pose confidence, the frame confidence and near-symmetry
-axes, compares each pose with the transform that was applied (strictly, and modulo a
-180-degree turn about a reported symmetry axis), then plays a short turntable stream of
-partial views with tracking off and on (published and withheld poses), and saves a picture
-(keypoints coloured by id over the cloud).
+withheld by the trust gate with its pose confidence, the promise the node made (within 10
+degrees modulo the model's declared turns), each declared alternative and its probability
+(from `pose_hypotheses`), and whether the truth (the rotation applied to the canonical sample)
+is the pose, an alternative, or neither; then plays a short turntable stream of partial views
+with tracking off and on (published and withheld poses), and saves a picture (keypoints
+coloured by id over the cloud).
 """
 from __future__ import annotations
 
@@ -52,15 +53,18 @@ def _axes_of(text: str) -> np.ndarray:
 def ask(live, pts: np.ndarray, frame: str, timeout: float) -> dict:
     """One cloud to the node -> keypoints (K, 3), the pose rotation R (3, 3) (from
     pose_with_covariance, which carries a withheld pose too), whether `pose` published it,
-    round trip ms, and the frame confidence, pose confidence, withheld reason and symmetry
-    axes (M, 3) the node's /diagnostics report for that very message (matched by frame_id
-    and stamp). Re-sent every 0.5 s: the demo uses the node's default best-effort input."""
+    the hypotheses (pose_hypotheses rows: the pose and its declared alternatives), round trip
+    ms, and the frame confidence, pose confidence, withheld reason and symmetry axes (M, 3)
+    the node's /diagnostics report for that very message (matched by frame_id and stamp).
+    Re-sent every 0.5 s: the demo uses the node's default best-effort input."""
     from msg_tools.builders import xyz_to_cloud
     from msg_tools.cloud_decode import cloud_to_xyz
+    from msg_tools.hypotheses import hypotheses_of
     from sc3k_ros.harness import pose_matrix
     c = live.client
     msg = xyz_to_cloud(pts.astype(np.float32), c.header(frame))
-    answer = c.exchange(msg, ("keypoints", "pose_with_covariance"), timeout, resend_every=0.5)
+    answer = c.exchange(msg, ("keypoints", "pose_with_covariance", "pose_hypotheses"), timeout,
+                        resend_every=0.5)
     if answer is None:
         raise RuntimeError(f"no answer from keypoint_node for {frame}")
     stamp = f"{msg.header.stamp.sec}.{msg.header.stamp.nanosec:09d}"
@@ -72,25 +76,19 @@ def ask(live, pts: np.ndarray, frame: str, timeout: float) -> dict:
     return {"keypoints": cloud_to_xyz(answer.messages["keypoints"]).xyz,
             "R": pose_matrix(answer.messages["pose_with_covariance"].pose)[0],
             "published": published, "ms": 1e3 * answer.latency_s,
+            "hypotheses": hypotheses_of(answer.messages["pose_hypotheses"]),
+            "turns": diag.get("symmetric_turns", "none"),
             "confidence": float(diag.get("last_confidence", "nan")),
             "pose_confidence": float(diag.get("last_pose_confidence", "nan")),
             "withheld": diag.get("last_withheld", "?"),
             "axes": _axes_of(diag.get("last_symmetry_axes", ""))}
 
 
-def pose_errors(R_got: np.ndarray, R_expected: np.ndarray, axes: np.ndarray) -> tuple:
-    """(strict error, error modulo a 180-degree turn about one of the axes, that axis or None)
-    in degrees. Axes are in the sensor frame, through the object: a pose turned about one of
-    them describes an object that looks the same, so a grasp there is as good."""
-    strict = _angle_deg(R_got, R_expected)
-    best, axis = strict, None
-    for a in axes:
-        u = a / np.linalg.norm(a)
-        turn = 2.0 * np.outer(u, u) - np.eye(3)  # 180 degrees about u
-        err = _angle_deg(R_got, turn @ R_expected)
-        if err < best:
-            best, axis = err, a
-    return strict, best, axis
+def truth_errors(hypotheses: list, R_true: np.ndarray, own: np.ndarray) -> list[float]:
+    """Each hypothesis' error (degrees) against the applied rotation R_true (3, 3), modulo the
+    sample's own exact symmetry (own: (S, 3, 3) turns of its canonical cloud, identity
+    included)."""
+    return [min(_angle_deg(h["R"], R_true @ S) for S in own) for h in hypotheses]
 
 
 def _views(rec, args, rng) -> dict:
@@ -117,35 +115,52 @@ def _views(rec, args, rng) -> dict:
 
 
 def play(live, records, args) -> list[dict]:
-    """Each sample's untouched canonical cloud gives the baseline pose; each view's pose must
-    differ from it by the rotation applied. -> one row per (sample, view)."""
+    """Each sample is a canonical KeypointNet cloud, so the rotation applied to make a view is
+    the truth the bundled model's pose (against its canonical reference) is judged by. -> one
+    row per (sample, view)."""
     from sc3k_core.preprocess import normalization_of
+    from sc3k_core.symmetry import self_symmetries
     rng = np.random.default_rng(args.seed)
     rows = []
     for i, rec in enumerate(records):
-        R_canon = ask(live, rec.points, f"sample{i}_canonical", args.timeout)["R"]
+        norm = normalization_of(rec.points)
+        own = np.concatenate([np.eye(3)[None], self_symmetries(norm.apply(rec.points))])
         for k, (view, (pts, R)) in enumerate(_views(rec, args, rng).items()):
             got = ask(live, pts, f"sample{i}_view{k}", args.timeout)
-            strict, modulo, axis = pose_errors(got["R"], R @ R_canon, got["axes"])
-            norm = normalization_of(pts)
-            rows.append(dict(got, name=rec.name, view=view, points=len(pts), strict=strict,
-                             modulo=modulo, axis=axis, cloud=norm.apply(pts),
-                             kp_norm=norm.apply(got["keypoints"])))
+            errors = truth_errors(got["hypotheses"], R, own)
+            best = int(np.argmin(errors))
+            view_norm = normalization_of(pts)
+            rows.append(dict(got, name=rec.name, view=view, points=len(pts), errors=errors,
+                             strict=errors[0], truth=best if errors[best] <= PROMISE_DEG else -1,
+                             cloud=view_norm.apply(pts), kp_norm=view_norm.apply(got["keypoints"])))
             _print_row(rows[-1], args.noise)
     return rows
 
 
+PROMISE_DEG = 10.0  # the promise: within 10 degrees (sc3k_core.metrics.PROMISE_DEG)
+AXIS = {0: "", 1: "x", 2: "y", 3: "z"}
+
+
+def _hypothesis_name(h: dict) -> str:
+    return "the pose" if h["hypothesis"] == 0 else f"the pose turned about its {AXIS[h['turn']]}"
+
+
 def _print_row(r: dict, noise: float) -> None:
-    axes = ", ".join("(" + " ".join(f"{v:.2f}" for v in a) + ")" for a in r["axes"]) or "none"
-    flip = (f"; {r['modulo']:.1f} deg modulo the 180-degree turn about symmetry axis "
-            f"({' '.join(f'{v:.2f}' for v in r['axis'])}): a symmetric flip, same shape"
-            if r["axis"] is not None and r["strict"] > 90 else "")
     fate = "PUBLISHED on pose" if r["published"] else \
         f"WITHHELD ({r['withheld']}: on pose_with_covariance only, covariance inflated)"
+    turns = r["turns"]
+    promise = "within 10 deg of the truth, modulo the object's own symmetry" + (
+        f" and the turn about {turns}" if turns != "none" else "")
+    hyps = "; ".join(f"{_hypothesis_name(h)} {h['probability']:.2f}" for h in r["hypotheses"])
+    if r["truth"] < 0:
+        truth = f"neither ({min(r['errors']):.1f} deg off): the promise is broken"
+    else:
+        truth = f"{_hypothesis_name(r['hypotheses'][r['truth']])} ({r['errors'][r['truth']]:.1f} deg)"
     print(f"\n{r['name']} ({r['view']}): {r['points']} points, noise {noise} radii; {fate}, "
-          f"pose confidence {r['pose_confidence']:.2f}; pose error vs applied rotation "
-          f"{r['strict']:.1f} deg{flip}; frame confidence {r['confidence']:.2f}; symmetry axes "
-          f"{axes}; round trip {r['ms']:.0f} ms")
+          f"pose confidence {r['pose_confidence']:.2f}; round trip {r['ms']:.0f} ms")
+    print(f"  promise: {promise}")
+    print(f"  hypotheses (probability): {hyps}")
+    print(f"  truth: {truth}")
     print("  keypoints (id: x y z, sensor frame):")
     for k, p in enumerate(r["keypoints"]):
         print(f"    {k}: {p[0]: .4f} {p[1]: .4f} {p[2]: .4f}")
@@ -189,18 +204,28 @@ def _pose_of(msg):
 
 
 def _print_summary(rows: list, stream: dict | None, rec_name: str, picture: Path) -> None:
-    print("\n| sample | view | points | published | pose confidence | pose error (deg) | "
-          "modulo symmetry (deg) | round trip (ms) |\n|---|---|---|---|---|---|---|---|")
+    print("\n| sample | view | points | published | pose confidence | alternatives | truth is "
+          "| its error (deg) | round trip (ms) |\n|---|---|---|---|---|---|---|---|---|")
     for r in rows:
+        alts = ", ".join(f"{AXIS[h['turn']]} {h['probability']:.2f}"
+                         for h in r["hypotheses"][1:]) or "none"
+        truth = "neither" if r["truth"] < 0 else \
+            ("the pose" if r["truth"] == 0 else f"alternative {AXIS[r['hypotheses'][r['truth']]['turn']]}")
         print(f"| {r['name']} | {r['view']} | {r['points']} | "
               f"{'yes' if r['published'] else 'withheld'} | {r['pose_confidence']:.2f} | "
-              f"{r['strict']:.1f} | {r['modulo']:.1f} | {r['ms']:.0f} |")
+              f"{alts} | {truth} | {min(r['errors']):.1f} | {r['ms']:.0f} |")
+    published = [r for r in rows if r["published"]]
+    broken = sum(r["truth"] < 0 for r in published)
+    print(f"\n{len(published)} of {len(rows)} sample views published, {broken} of them breaking "
+          f"the promise; the truth was the pose itself for "
+          f"{sum(r['truth'] == 0 for r in published)} and a declared alternative for "
+          f"{sum(r['truth'] > 0 for r in published)}")
     for view in sorted({r["view"] for r in rows}):
         of = [r for r in rows if r["view"] == view]
-        pub = [r["modulo"] for r in of if r["published"]]
+        pub = [min(r["errors"]) for r in of if r["published"]]
         worst = f"worst published {max(pub):.1f} deg" if pub else "none published"
-        print(f"{view}: {len(pub)} of {len(of)} published; modulo symmetry, median "
-              f"{np.median([r['modulo'] for r in of]):.1f} deg over all, {worst}")
+        print(f"{view}: {len(pub)} of {len(of)} published; modulo the promise, median "
+              f"{np.median([min(r['errors']) for r in of]):.1f} deg over all, {worst}")
     if stream:
         print(f"\nturntable, {rec_name}: {stream['on']['sent']} partial views at 15 Hz, 1 "
               f"degree per frame; judged from frame {LOCK_IN} on")

@@ -181,7 +181,7 @@ def output_types() -> dict:
     from geometry_msgs.msg import PoseArray, PoseStamped, PoseWithCovarianceStamped
     from sensor_msgs.msg import PointCloud2
     return {"keypoints": PointCloud2, "pose": PoseStamped, "poses": PoseArray,
-            "pose_with_covariance": PoseWithCovarianceStamped}
+            "pose_with_covariance": PoseWithCovarianceStamped, "pose_hypotheses": PointCloud2}
 
 
 def collector(key_of, store: dict, arrived: dict):
@@ -197,7 +197,8 @@ def collector(key_of, store: dict, arrived: dict):
 
 class Client:
     """An rclpy node that publishes clouds on `cloud_in` and collects the node's outputs by
-    the input's frame_id (`keypoints`, `poses` (PoseStamped), `pose_arrays`, `diagnostics`)."""
+    the input's frame_id (`keypoints`, `poses` (PoseStamped), `pose_arrays`, `covariances`,
+    `hypotheses` (pose_hypotheses), `diagnostics`)."""
 
     def __init__(self, name: str = "sc3k_client", namespace: str = "",
                  reliable_input: bool = False, node_name: str = "keypoint_node",
@@ -217,8 +218,10 @@ class Client:
         self.poses: dict = {}          # PoseStamped on `pose`
         self.pose_arrays: dict = {}    # PoseArray on `poses`
         self.covariances: dict = {}    # PoseWithCovarianceStamped on `pose_with_covariance`
+        self.hypotheses: dict = {}     # PointCloud2 on `pose_hypotheses`
         self.inbox = {"keypoints": self.keypoints, "pose": self.poses, "poses": self.pose_arrays,
-                      "pose_with_covariance": self.covariances}
+                      "pose_with_covariance": self.covariances,
+                      "pose_hypotheses": self.hypotheses}
         # topic -> frame_id -> perf_counter at arrival
         self.arrivals: dict[str, dict[str, float]] = {t: {} for t in self.inbox}
         # /diagnostics is one topic for every node: only those with this node's status are

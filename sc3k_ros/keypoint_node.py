@@ -88,7 +88,15 @@ class KeypointNode(Node):
         self.get_logger().info(
             f"keypoint_node ready: model {est.model_path} ({est.model.cfg.arch}, "
             f"K={est.num_keypoints}, {est.num_points} points, device {est.device}, "
-            f"precision {est.precision.effective})")
+            f"precision {est.precision.effective}); a published pose is within 10 degrees "
+            f"of the truth modulo {self._promise_text()}, min_pose_confidence "
+            f"{self.pipeline.confidence_threshold(self.config.pipeline):g}")
+
+    def _promise_text(self) -> str:
+        """The turns the promise forgives, in words (start-up line)."""
+        turns = self.estimator.symmetric_turns
+        named = ", ".join(f"the turn about {a}" for a in turns)
+        return f"the object's own symmetry and {named}" if turns else "the object's own symmetry"
 
     def _warn_precision(self) -> None:
         """One WARN line when the precision asked for does not run natively here (bfloat16 on
@@ -216,6 +224,10 @@ class KeypointNode(Node):
                 "torch_threads": str(self.torch_threads),
                 "min_pose_confidence_effective":
                     f"{self.pipeline.confidence_threshold(config.pipeline):g}",
+                "symmetric_turns": ",".join(self.estimator.symmetric_turns) or "none",
+                "symmetric_turns_declared": "none (the model declares nothing)"
+                    if self.estimator.symmetry is None else self.estimator.symmetry.summary(),
+                "trust_calibrated": str(self.estimator.calibration is not None).lower(),
                 "up_axis": "none" if up is None else vector_text(up)},
             {"tracking": "off"} if tracker is None else
             {"tracking": "on", "tracks_active": sum(map(len, tracker.tracks.values()))})

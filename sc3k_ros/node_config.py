@@ -16,7 +16,8 @@ from sc3k_core.settings import EstimatorSettings, SettingsError
 from sc3k_core.tracking import PoseTracker, TrackerSettings
 from sc3k_ros.node_diagnostics import Thresholds
 from sc3k_ros.node_params import (PARAMETERS, TRACK_RESET_PARAMETERS, ParameterValueError,
-                                  up_from_parameter, validate_parameter)
+                                  turns_from_parameter, up_from_parameter,
+                                  validate_parameter)
 
 
 @dataclass(frozen=True)
@@ -56,7 +57,8 @@ class NodeConfig:
             num_points=int(v["num_points"]), decimation=v["decimation"],
             precision=v["precision"], min_points=int(v["min_points"]),
             frame_rescore=int(v["frame_rescore"]), up=up_from_parameter(v["up_axis"]),
-            pose_rotation=str(v["pose_rotation"]))
+            pose_rotation=str(v["pose_rotation"]),
+            symmetric_turns=turns_from_parameter(v["symmetric_turns"]))
         tracking = TrackingConfig(TrackerSettings(
             rate_deg_s=float(v["tracking_rate_deg_s"]), noise_deg=float(v["tracking_noise_deg"]),
             max_gap_s=float(v["tracking_max_gap_sec"]),

@@ -3,7 +3,9 @@
 
 Single object: `keypoints` (x, y, z, id) always, `pose` unless the trust gate withheld it,
 `markers`; after the symmetry test, `pose_with_covariance` always (a withheld pose with its
-covariance inflated: msg_tools.covariance.withheld_covariance). Instances: `keypoints` with an
+covariance inflated: msg_tools.covariance.withheld_covariance). Both modes: `pose_hypotheses`,
+one row per object's pose and per declared alternative, with their probabilities
+(msg_tools.hypotheses). Instances: `keypoints` with an
 instance field and a `poses` PoseArray of the published poses, both in ascending instance id
 (poses[i] belongs to the i-th instance of the keypoint cloud), and the withheld instances'
 keypoints on `keypoints_withheld` (same fields); an empty message (all instances skipped)
@@ -23,6 +25,7 @@ from msg_tools.builders import (instance_keypoints_to_cloud, instance_markers,
                                 keypoints_to_cloud, keypoints_to_markers, pose_to_msg,
                                 pose_with_covariance_to_msg, poses_to_array)
 from msg_tools.covariance import pose_covariance, withheld_covariance
+from msg_tools.hypotheses import hypotheses_to_cloud
 
 OUTPUT_QOS = QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=10,
                         reliability=QoSReliabilityPolicy.RELIABLE,
@@ -45,12 +48,15 @@ class OutputPublishers:
         self.pose = pub(PoseStamped, "pose", OUTPUT_QOS)
         self.poses = pub(PoseArray, "poses", OUTPUT_QOS)
         self.pose_cov = pub(PoseWithCovarianceStamped, "pose_with_covariance", OUTPUT_QOS)
+        self.hypotheses = pub(PointCloud2, "pose_hypotheses", OUTPUT_QOS)
         self.markers = pub(MarkerArray, "markers", OUTPUT_QOS)
         self.diagnostics = pub(DiagnosticArray, "/diagnostics", 10)
 
     def publish(self, result, markers: float | None) -> None:
-        """The message's keypoints and pose(s) (markers: their diameter, None = off)."""
+        """The message's keypoints and pose(s), and every pose's hypotheses (markers: their
+        diameter, None = off)."""
         header = result.job.header
+        self.hypotheses.publish(hypotheses_to_cloud(hypothesis_rows(result), header))
         if result.single:
             return self._single(header, result.objects[0], markers)
         kept = [o for o in result.objects if not o.gated]
@@ -80,11 +86,19 @@ class OutputPublishers:
         obj = result.objects[0]
         est = obj.estimate
         cov = pose_covariance(est.pose.residual, est.normalization.scale, est.confidence,
-                              obj.axes)
+                              obj.axes, [(h.axis, h.probability) for h in obj.hypotheses[1:]])
         if obj.gated:
             cov = withheld_covariance(cov)
         self.pose_cov.publish(pose_with_covariance_to_msg(est.pose.R, est.pose.t, cov,
                                                           result.job.header))
+
+
+def hypothesis_rows(result) -> list:
+    """hypotheses_to_cloud's rows of a FrameResult: per object (instance 0 in single-object
+    mode), its pose and declared alternatives."""
+    return [(o.instance or 0, rank, h.turn, h.R, h.t, h.probability,
+             o.estimate.pose_confidence, int(not o.gated))
+            for o in result.objects for rank, h in enumerate(o.hypotheses)]
 
 
 def _stacked(objects: list) -> tuple[np.ndarray, list]:

@@ -8,6 +8,7 @@ from sc3k_core.device import DeviceError, check_device_name
 from sc3k_core.preprocess import DECIMATION_METHODS
 from sc3k_core.settings import LIMITS
 from sc3k_core.tracking import TrackerSettings
+from sc3k_core.turns import parse_turns
 
 RELIABILITY = ("best_effort", "reliable")
 
@@ -35,6 +36,12 @@ def _float_range(lo: float, hi: float) -> list:
 # or on the command line arrives as NOT_SET (None), and `[0,-1,0]` as an integer array. All of
 # them are accepted here and checked by up_from_parameter, with a reason when refused.
 _UP_DESCRIPTOR = {"type": ParameterType.PARAMETER_DOUBLE_ARRAY, "dynamic_typing": True}
+
+
+# symmetric_turns: the same dynamic typing, for the same reason (`[]` arrives as NOT_SET);
+# the default names the model's own declaration
+_TURNS_DESCRIPTOR = {"type": ParameterType.PARAMETER_STRING_ARRAY, "dynamic_typing": True}
+MODEL_TURNS = "model"
 
 
 SMOOTHING_DEFAULT = 0.5  # tracking_smoothing: a lag of one frame (docs/RESULTS.md, Streams)
@@ -104,6 +111,12 @@ PARAMETERS = {
                 "[0.0, -1.0, 0.0] for a horizontal camera's optical frame; empty = unknown "
                 "(full 3D rotation search). Changing it restarts every track",
                 _UP_DESCRIPTOR, False),
+    "symmetric_turns": ([MODEL_TURNS], "the 180-degree turns about the object's own axes the "
+                        "published pose's promise is modulo (each announced as an alternative "
+                        "with its probability on pose_hypotheses): ['model'] = the model's "
+                        "declaration (from its training clouds), e.g. ['y'] for the turn "
+                        "about up, [] = none (the strict promise: front and back must be "
+                        "right)", _TURNS_DESCRIPTOR, False),
     "tracking": (True, "keep each object's frame choice (front/back) consistent from cloud to "
                  "cloud where the cloud leaves it open: a filter over the 180-degree turns "
                  "weighing the frame scorer's evidence and a motion prior (a smooth turn or "
@@ -206,6 +219,25 @@ def up_from_parameter(value) -> tuple | None:
     return tuple(float(v) for v in items)
 
 
+def turns_from_parameter(value) -> tuple | None:
+    """symmetric_turns parameter value -> None (the model's declaration) or a tuple of turn
+    names (empty: none); ParameterValueError with the reason. [] arrives as NOT_SET (None)
+    or an empty array: no turns."""
+    if value is None:
+        return ()
+    if isinstance(value, (str, bytes, bool, int, float)) or not hasattr(value, "__len__"):
+        raise ParameterValueError("symmetric_turns must be an array of turn names, e.g. ['y'], "
+                                  "['model'] or []")
+    items = [str(v) for v in value]
+    if items == [MODEL_TURNS]:
+        return None
+    try:
+        return parse_turns(items)
+    except ValueError as exc:
+        raise ParameterValueError(f"symmetric_turns: {exc}; or ['model'] for the model's "
+                                  "declaration") from None
+
+
 def validate_parameter(name: str, value) -> None:
     """Raise ParameterValueError with a reason for values the descriptors cannot express and
     the node's own parameters. The estimator's settings (num_points, decimation, precision,
@@ -214,6 +246,9 @@ def validate_parameter(name: str, value) -> None:
     reason the node gives."""
     if name == "up_axis":
         up_from_parameter(value)
+        return
+    if name == "symmetric_turns":
+        turns_from_parameter(value)
         return
     if name == "device":
         try:

@@ -36,6 +36,7 @@ class ObjectReport(NamedTuple):
     withheld: str  # "" = published; else why the trust gate withheld the pose
     turn: int  # the tracker's turn applied (0 = raw; -1 = not tracked)
     axes: np.ndarray | None  # symmetry axes (M, 3); None = not computed (off, or gated)
+    alternatives: tuple = ()  # (turn name, probability) of each declared alternative
 
 
 class StreamCounts:
@@ -194,7 +195,8 @@ def object_values(objects: list) -> dict:
     alignment RMS, unit-sphere units), _confidence (frame choice), _pose_confidence
     (calibrated: the trust gate's), _withheld (none, residual or confidence), _points, _turn
     (the tracker's 180-degree turn: none, x, y or z about the object's own axes; untracked),
-    _symmetry_axes (unit axes in the input frame, ';'-separated; none); 'last_' keys in
+    _symmetry_axes (unit axes in the input frame, ';'-separated; none), _alternatives (each
+    declared alternative's turn axis and probability, e.g. 'y 0.310'; none); 'last_' keys in
     single-object mode."""
     out = {}
     if objects and objects[0].instance is not None:
@@ -210,6 +212,8 @@ def object_values(objects: list) -> dict:
         if o.axes is not None:
             out[f"{prefix}_symmetry_axes"] = "; ".join(vector_text(a) for a in o.axes) \
                 or "none"
+        out[f"{prefix}_alternatives"] = "; ".join(f"{n} {p:.3f}" for n, p in o.alternatives) \
+            or "none"
     return out
 
 

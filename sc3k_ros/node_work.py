@@ -7,7 +7,7 @@ from __future__ import annotations
 import time
 
 from sc3k_core.device import use_torch_threads
-from sc3k_ros.node_stats import ObjectReport
+from sc3k_ros.node_stats import TURN_NAMES, ObjectReport
 
 
 def process_job(node, job) -> None:
@@ -84,4 +84,6 @@ def _symmetry(node, result, config):
 def _reports(result) -> list:
     return [ObjectReport(o.instance, o.estimate.num_input_points, o.estimate.pose.residual,
                          o.estimate.confidence, o.estimate.pose_confidence, o.withheld,
-                         o.turn, o.axes) for o in result.objects]
+                         o.turn, o.axes, tuple((TURN_NAMES[h.turn], h.probability)
+                                               for h in o.hypotheses[1:]))
+            for o in result.objects]

@@ -370,3 +370,37 @@ def test_pose_with_covariance_builder():
         pose_with_covariance_to_msg(R, np.zeros(3), np.eye(3), Header())
     with pytest.raises(ValueError, match="finite"):
         pose_with_covariance_to_msg(R, np.zeros(3), np.full((6, 6), np.nan), Header())
+
+
+def test_pose_covariance_adds_each_alternatives_share_about_its_axis():
+    """A declared alternative turned about axis a with probability p: p pi^2 about a, nothing
+    perpendicular to it; a NaN probability reads as certain doubt (1), not as none."""
+    base = pose_covariance(0.02, 0.5, 0.8)
+    a = np.array([0.0, 2.0, 0.0])
+    with_alt = pose_covariance(0.02, 0.5, 0.8, alternatives=[(a, 0.3)])
+    np.testing.assert_allclose(with_alt - base, np.pi ** 2 * 0.3 * np.diag([0, 0, 0, 0, 1, 0]),
+                               atol=1e-12)
+    nan = pose_covariance(0.02, 0.5, 0.8, alternatives=[(a, float("nan"))])
+    assert nan[4, 4] - base[4, 4] == pytest.approx(np.pi ** 2)
+
+
+def test_pose_hypotheses_cloud_round_trip():
+    """hypotheses_to_cloud and hypotheses_of are inverses: every field of every row, the
+    orientation as the rotation it came from; an empty table is a valid cloud."""
+    from msg_tools.hypotheses import FIELDS, hypotheses_of, hypotheses_to_cloud
+    from sc3k_core.geometry import random_rotations
+    R = random_rotations(3, "so3", np.random.default_rng(0))
+    rows = [(7, 0, 0, R[0], [1.0, 2.0, 3.0], 0.75, 0.97, 1),
+            (7, 1, 2, R[0] @ np.diag([-1.0, 1.0, -1.0]), [1.0, 2.0, 3.0], 0.25, 0.97, 1),
+            (9, 0, 0, R[1], [-1.0, 0.5, 4.0], 1.0, 0.42, 0)]
+    msg = hypotheses_to_cloud(rows, Header(frame_id="cam"))
+    assert [f.name for f in msg.fields] == list(FIELDS) and msg.width == 3
+    back = hypotheses_of(msg)
+    for row, got in zip(rows, back):
+        assert (got["instance"], got["hypothesis"], got["turn"]) == row[:3]
+        np.testing.assert_allclose(got["R"], row[3], atol=1e-9)
+        np.testing.assert_allclose(got["t"], row[4], atol=1e-6)
+        assert got["probability"] == pytest.approx(row[5]) and got["confidence"] == \
+            pytest.approx(row[6]) and got["published"] == bool(row[7])
+    empty = hypotheses_to_cloud([], Header(frame_id="cam"))
+    assert empty.width == 0 and hypotheses_of(empty) == []

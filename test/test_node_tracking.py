@@ -289,6 +289,19 @@ def _rotation_block(msg) -> np.ndarray:
 
 def test_pose_with_covariance_matches_pose_and_is_wide_about_symmetry_axes(live,
                                                                            bathtub_records):
+    """The strict promise (symmetric_turns [], no alternative in the covariance: that term is
+    test_pose_hypotheses_announce_the_declared_alternative_over_dds's): the pose of `pose`,
+    free about the observed near-symmetry axes, the isotropic variance elsewhere."""
+    node, inbox = live
+    c = node.client
+    _set(c, symmetric_turns=[])
+    try:
+        _pose_with_covariance_about_symmetry_axes(live, bathtub_records)
+    finally:
+        _set(c, symmetric_turns=["model"])
+
+
+def _pose_with_covariance_about_symmetry_axes(live, bathtub_records):
     node, inbox = live
     c = node.client
     R = random_rotations(1, "so3", np.random.default_rng(2))[0]
@@ -317,14 +330,15 @@ def test_pose_with_covariance_matches_pose_and_is_wide_about_symmetry_axes(live,
 
 def test_no_symmetry_term_when_off_and_a_withheld_pose_is_counted_and_inflated(live,
                                                                              bathtub_records):
-    """report_symmetries off: an isotropic rotation covariance. max_pose_residual beyond any
+    """report_symmetries off and the strict promise: an isotropic rotation covariance.
+    max_pose_residual beyond any
     real alignment: the pose is withheld (counted by reason, no `pose`), the keypoints still
     go out, and pose_with_covariance carries the same pose with no orientation information."""
     node, inbox = live
     c = node.client
     cloud = bathtub_records[1].points
     try:
-        _set(c, report_symmetries=False)
+        _set(c, report_symmetries=False, symmetric_turns=[])  # no alternative's term either
         h = stream_stamped(c, [cloud], "nosym_cam", 15.0, inbox,
                            need=("pose", "pose_with_covariance"), lockstep=True)[0]
         published = _rotation_block(inbox.get("pose_with_covariance", h))
@@ -345,7 +359,7 @@ def test_no_symmetry_term_when_off_and_a_withheld_pose_is_counted_and_inflated(l
         np.testing.assert_allclose(np.diag(withheld[3:, 3:]) - np.diag(rot), np.pi ** 2,
                                    rtol=1e-2)  # no orientation information
     finally:
-        _set(c, report_symmetries=True, max_pose_residual=0.0)
+        _set(c, report_symmetries=True, max_pose_residual=0.0, symmetric_turns=["model"])
 
 
 def test_the_default_threshold_is_the_checkpoints_and_withholds_below_it(live,
@@ -449,3 +463,53 @@ def test_labelled_objects_with_shuffled_ids_keep_their_poses_over_dds(bathtub_re
         rc, out, err = node.close()
     assert worst < 0.01, worst
     assert "Traceback" not in err
+
+
+def test_pose_hypotheses_announce_the_declared_alternative_over_dds(live, bathtub_records):
+    """The bundled model declares the turn about up: one message gives, on pose_hypotheses
+    with the input's header, the pose (row 0, the very pose published on `pose`) and its
+    alternative turned 180 degrees about the object's up axis, with probabilities summing to
+    1; pose_with_covariance's rotation variance about that axis holds the alternative's share
+    of pi^2. With symmetric_turns [] (the strict promise) only the pose is announced and the
+    strict calibration's threshold is the one in effect; a turn that is no axis is refused."""
+    from msg_tools.hypotheses import hypotheses_of
+    from sc3k_core.estimator import KeypointEstimator
+    node, inbox = live
+    c = node.client
+    hyp_inbox = StampedInbox(c, ("pose", "pose_with_covariance", "pose_hypotheses"))
+    R = random_rotations(1, "so3", np.random.default_rng(5))[0]
+    cloud = (bathtub_records[2].points @ R.T + 0.3).astype(np.float32)
+    h = stream_stamped(c, [cloud], "hyp_cam", 15.0, hyp_inbox,
+                       need=("pose", "pose_with_covariance", "pose_hypotheses"),
+                       lockstep=True)[0]
+    msg = hyp_inbox.get("pose_hypotheses", h)
+    assert msg.header == h
+    rows = hypotheses_of(msg)
+    assert [(r["hypothesis"], r["turn"]) for r in rows] == [(0, 0), (1, 2)]
+    assert all(r["published"] for r in rows)
+    assert sum(r["probability"] for r in rows) == pytest.approx(1.0, abs=1e-6)
+    R_pose, t_pose = pose_matrix(hyp_inbox.get("pose", h))
+    np.testing.assert_allclose(rows[0]["R"], R_pose, atol=1e-6)
+    np.testing.assert_allclose(rows[1]["R"], R_pose @ np.diag([-1.0, 1.0, -1.0]), atol=1e-6)
+    np.testing.assert_allclose(rows[1]["t"], t_pose, atol=1e-5)
+    cov = _rotation_block(hyp_inbox.get("pose_with_covariance", h))
+    up = R_pose[:, 1]
+    assert up @ cov[3:, 3:] @ up >= rows[1]["probability"] * np.pi ** 2 - 1e-6
+    d = _diagnostics_for(c, h)
+    assert d["symmetric_turns"] == "y" and d["last_alternatives"].startswith("y ")
+    strict_cut = KeypointEstimator.from_checkpoint(device="cpu").gate.for_group("").threshold
+    try:
+        _set(c, symmetric_turns=[])
+        h = stream_stamped(c, [cloud], "hyp_cam", 15.0, hyp_inbox, need=("pose_hypotheses",),
+                           lockstep=True)[0]
+        rows = hypotheses_of(hyp_inbox.get("pose_hypotheses", h))
+        assert [(r["hypothesis"], r["turn"], r["probability"]) for r in rows] == [(0, 0, 1.0)]
+        _set(c, min_pose_confidence=-1.0)
+        d = _diagnostics_for(c, stream_stamped(c, [cloud], "hyp_cam", 15.0, hyp_inbox,
+                                               need=("pose_hypotheses",), lockstep=True)[0])
+        assert d["symmetric_turns"] == "none"
+        assert float(d["min_pose_confidence_effective"]) == pytest.approx(strict_cut)
+        bad = set_parameters(c, NODE, {"symmetric_turns": ["q"]})[0]
+        assert not bad.successful and "'q' is not a turn axis" in bad.reason
+    finally:
+        _set(c, symmetric_turns=["model"], min_pose_confidence=0.0)
