@@ -30,7 +30,7 @@ eval: setup
 	$(VENV)/bin/sc3k-eval --split val --conditions deployment --out docs/results_trust_val --quiet
 	$(VENV)/bin/sc3k-eval --model test/fixtures/models/sc3k_bathtub_pca_learned.safetensors --frame-rescore 4 --split test --conditions deployment --out docs/results_deployment_pca_learned --quiet
 	if test -f runs/quick/best.safetensors; then $(VENV)/bin/sc3k-eval --model runs/quick/best.safetensors --icp-iters 0 --split test --conditions deployment --out docs/results_deployment_quick --quiet; else echo "quick-recipe row kept: train runs/quick first (docs/RESULTS.md, Commands)"; fi
-	$(PY) -m sc3k_core.report
+	$(PY) -m sc3k_core.evaluation.report
 
 bench: setup
 	$(VENV)/bin/sc3k-bench --stream --soak-minutes 10 --out docs/bench

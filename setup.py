@@ -1,7 +1,7 @@
 import sys
 from glob import glob
 
-from setuptools import setup
+from setuptools import find_packages, setup
 
 package_name = "sc3k_ros"
 
@@ -10,9 +10,9 @@ package_name = "sc3k_ros"
 #   directory setup.cfg points at lib/sc3k_ros: the `ros2 run sc3k_ros <name>` names;
 #   pip (`pip install -e .`, `make setup`) builds a wheel: the venv's bin/ gets sc3k-* names,
 #   which cannot collide with other tools on PATH (a bare `eval` or `bench` would).
-COMMANDS = {"train": "sc3k_core.cli:train_main", "eval": "sc3k_core.cli:eval_main",
-            "bench": "sc3k_ros.bench:main", "demo": "sc3k_ros.demo:main"}
-NODE = "keypoint_node = sc3k_ros.keypoint_node:main"
+COMMANDS = {"train": "sc3k_core.training.cli:main", "eval": "sc3k_core.evaluation.cli:main",
+            "bench": "sc3k_ros.tools.bench:main", "demo": "sc3k_ros.tools.demo:main"}
+NODE = "keypoint_node = sc3k_ros.node.keypoint_node:main"
 
 
 def console_scripts(argv: list) -> list:
@@ -25,7 +25,8 @@ def console_scripts(argv: list) -> list:
 setup(
     name=package_name,
     version="0.12.0",
-    packages=["sc3k_ros", "sc3k_core", "msg_tools"],
+    packages=find_packages(include=["sc3k_ros", "sc3k_ros.*", "sc3k_core", "sc3k_core.*",
+                                    "msg_tools"]),
     package_data={"sc3k_core": ["models/*.safetensors", "models/*.md"],
                   "sc3k_ros": ["samples/*.pcd", "samples/*.md"]},
     data_files=[

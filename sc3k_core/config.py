@@ -18,7 +18,7 @@ class ConfigError(ValueError):
     """A configuration file or override that cannot be used (message names the key)."""
 
 
-# The canonicalisers (sc3k_core.model.build_canonicalizer builds them by these names).
+# The canonicalisers (sc3k_core.inference.model.build_canonicalizer builds them by these names).
 CANONICALIZERS = ("none", "pca_template", "pca_learned", "grid_learned")
 
 
@@ -30,7 +30,7 @@ class ModelConfig:
     # "none": the paper's plain path; "pca_template": principal axes, 24-way choice by Chamfer
     # to an unsupervised template; "pca_learned": the choice learned from aligned training
     # data; "grid_learned": a learned distribution over a grid of frames in the principal
-    # frame, then the best frame's 180-degree turns verified (sc3k_core.frame_grid)
+    # frame, then the best frame's 180-degree turns verified (sc3k_core.inference.frame_grid)
     canonicalizer: str = "grid_learned"
     template_points: int = 256
     icp_iters: int = 3
@@ -177,7 +177,7 @@ class Config:
 
 
 def _device_name_ok(name: str) -> bool:
-    from .device import DeviceError, check_device_name
+    from sc3k_core.device import DeviceError, check_device_name
     try:
         check_device_name(name)
     except DeviceError:

@@ -22,7 +22,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .symmetry import AXIS_TURNS, DEFAULT_RATIO
+from sc3k_core.symmetry import AXIS_TURNS, DEFAULT_RATIO
 
 AXIS_NAMES = ("x", "y", "z")
 # (4, 3, 3): the identity, then the 180-degree turns about the object frame's x, y, z.

@@ -15,7 +15,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 # Every test run gets its own DDS domain and stays on this host, so parallel runs never meet.
 # Set here, before any test module imports rclpy (the harness imports it only when used).
-from sc3k_ros.harness import isolate_dds  # noqa: E402
+from sc3k_ros.tools.harness import isolate_dds  # noqa: E402
 
 isolate_dds()
 os.environ.setdefault("OMP_NUM_THREADS", "2")
@@ -23,13 +23,13 @@ os.environ.setdefault("OMP_NUM_THREADS", "2")
 
 @pytest.fixture(scope="session")
 def bathtub_records():
-    from sc3k_core.data import read_keypointnet
+    from sc3k_core.data.readers import read_keypointnet
     return read_keypointnet(KEYPOINTNET, "bathtub", "test")
 
 
 @pytest.fixture(scope="session")
 def bundled_model_path():
-    from sc3k_core.estimator import DEFAULT_MODEL
+    from sc3k_core.inference.estimator import DEFAULT_MODEL
     assert DEFAULT_MODEL.is_file(), f"bundled model missing: {DEFAULT_MODEL}"
     return DEFAULT_MODEL
 

@@ -1,5 +1,5 @@
 """Helpers for tests that talk to a live keypoint_node over real DDS: thin test-flavoured uses
-of sc3k_ros.harness (failures raise AssertionError), plus the colcon / `ros2 run` set-up."""
+of sc3k_ros.tools.harness (failures raise AssertionError), plus the colcon / `ros2 run` set-up."""
 from __future__ import annotations
 
 import os
@@ -8,8 +8,8 @@ import sys
 from pathlib import Path
 
 from conftest import ROOT
-from sc3k_ros import harness
-from sc3k_ros.harness import pose_matrix  # noqa: F401  (re-exported for the tests)
+from sc3k_ros.tools import harness
+from sc3k_ros.tools.harness import pose_matrix  # noqa: F401  (re-exported for the tests)
 
 
 def colcon_install(workspace: Path) -> dict:

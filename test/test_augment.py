@@ -1,11 +1,11 @@
-"""Camera geometry of the evaluation protocols (sc3k_core.augment) on real fixture clouds."""
+"""Camera geometry of the evaluation protocols (sc3k_core.data.views) on real fixture clouds."""
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
 from conftest import KEYPOINTNET
-from sc3k_core import augment
-from sc3k_core.data import read_keypointnet
+from sc3k_core.data import views as augment
+from sc3k_core.data.readers import read_keypointnet
 from sc3k_core.geometry import random_rotations
 from sc3k_core.preprocess import normalize
 

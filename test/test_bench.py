@@ -8,7 +8,7 @@ import sys
 import pytest
 
 from conftest import ROOT
-from sc3k_ros import bench
+from sc3k_ros.tools import bench
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -21,7 +21,7 @@ def test_core_tables_name_the_machine_and_every_row_is_measured_or_says_why():
     """The core part of a quick run: every table present and well-formed; a setting this CPU
     cannot run natively is a 'not supported here: <reason>' row, never an error."""
     from sc3k_core.device import use_torch_threads
-    from sc3k_core.estimator import KeypointEstimator
+    from sc3k_core.inference.estimator import KeypointEstimator
     args = _args("--no-node")
     use_torch_threads(1)
     est = KeypointEstimator.from_checkpoint(device="cpu")
@@ -61,15 +61,15 @@ def test_node_tables_from_a_tiny_run_over_dds(tmp_path):
     """The node part as the command runs it (its own process): round trips with their repeat
     blocks, the 30 Hz stream, multi-object messages (the bfloat16 settings reported as not
     supported where they are not), the turntable rows; bench.json and bench.md written."""
-    code = "import sys; from sc3k_ros.bench import main; sys.exit(main(sys.argv[1:]))"
+    code = "import sys; from sc3k_ros.tools.bench import main; sys.exit(main(sys.argv[1:]))"
     proc = subprocess.run([sys.executable, "-c", code, "--quick", "--no-core", "--stream",
                            "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
                           timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
     res = json.loads((tmp_path / "bench.json").read_text())
     md = (tmp_path / "bench.md").read_text()
-    from sc3k_core.estimator import DEFAULT_MODEL
-    from sc3k_core.eval_cli import sha256
+    from sc3k_core.inference.estimator import DEFAULT_MODEL
+    from sc3k_core.evaluation.cli import sha256
     assert res["model_sha256"] == sha256(DEFAULT_MODEL)  # the figures name the model bytes
     node = res["node"]
     assert node["protocol"]["repeats"] == 2 and node["rss_mb_peak"] > 0

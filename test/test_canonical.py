@@ -5,17 +5,17 @@ import numpy as np
 import pytest
 import torch
 
-from sc3k_core.canonical import (CanonicalizerError, LearnedCanonicalizer, NoCanonicalizer,
+from sc3k_core.inference.canonical import (CanonicalizerError, LearnedCanonicalizer, NoCanonicalizer,
                                  TemplateCanonicalizer, _chamfer, aligned_template,
                                  canonical_rotation, candidate_clouds, candidate_frames,
                                  fit_template, icp_refine, nearest_candidate, rescored_logits,
                                  template_choice)
-from sc3k_core.model import CANONICALIZER_TYPES, build_canonicalizer
+from sc3k_core.inference.model import CANONICALIZER_TYPES, build_canonicalizer
 from sc3k_core.checkpoint import load_checkpoint
 from sc3k_core.config import CANONICALIZERS, Config
 from sc3k_core.geometry import axis_angle_to_matrix, geodesic_angle, random_rotations
-from sc3k_core.model import KeypointModel
-from sc3k_core.model_io import load_model
+from sc3k_core.inference.model import KeypointModel
+from sc3k_core.inference.model_io import load_model
 from sc3k_core.preprocess import model_input, prepare_cloud
 
 
@@ -241,7 +241,7 @@ def test_checkpoint_layout_is_the_bundled_models(name, bundled_model_path):
 
 def test_upright_frames_put_the_canonical_up_on_gravity_and_rotate_with_the_cloud(
         bathtub_records):
-    from sc3k_core.canonical import keep_upright, upright_frames
+    from sc3k_core.inference.canonical import keep_upright, upright_frames
     rng = np.random.default_rng(5)
     pts = bathtub_records[1].points.astype(np.float32)
     x = torch.from_numpy(pts - pts.mean(0))[None]

@@ -11,8 +11,8 @@ import torch
 from conftest import ROOT
 from sc3k_core.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from sc3k_core.config import Config
-from sc3k_core.model import KeypointModel
-from sc3k_core.model_io import load_model, save_model
+from sc3k_core.inference.model import KeypointModel
+from sc3k_core.inference.model_io import load_model, save_model
 
 
 @pytest.fixture
@@ -140,13 +140,14 @@ def test_atomic_write_keeps_the_old_file_on_failure(model_file, monkeypatch):
     assert [p.name for p in model_file.parent.iterdir()] == [model_file.name]
 
 
-@pytest.mark.parametrize("command", ["sc3k_core.cli:eval_main", "sc3k_core.cli:train_main",
-                                     "sc3k_ros.bench:main"])
+@pytest.mark.parametrize("command", ["sc3k_core.evaluation.cli:main",
+                                     "sc3k_core.training.cli:main",
+                                     "sc3k_ros.tools.bench:main"])
 def test_every_command_reports_a_bad_model_in_one_line(tmp_path, command):
     bad = tmp_path / "bad.safetensors"
     bad.write_bytes(b"\x00" * 3)
     module, fn = command.split(":")
-    if fn == "train_main":
+    if module == "sc3k_core.training.cli":
         (tmp_path / "run").mkdir()
         bad = tmp_path / "run" / "last.safetensors"
         bad.write_bytes(b"\x00" * 3)
@@ -154,7 +155,7 @@ def test_every_command_reports_a_bad_model_in_one_line(tmp_path, command):
                 "data.root=test/fixtures/keypointnet", "train.max_train_samples=2"]
     else:
         args = ["--model", str(bad)] + (["--data", "test/fixtures/keypointnet"]
-                                        if fn == "eval_main" else ["--quick"])
+                                        if module == "sc3k_core.evaluation.cli" else ["--quick"])
     code = f"import sys; from {module} import {fn}; sys.exit({fn}({args!r}))"
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
                          timeout=300)

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from conftest import KEYPOINTNET
-from sc3k_core.augment import hidden_point_removal, single_view_partial
-from sc3k_core.data import DataError, read_bag, read_cloud_file, read_folder, read_keypointnet
+from sc3k_core.data.views import hidden_point_removal, single_view_partial
+from sc3k_core.data.readers import DataError, read_bag, read_cloud_file, read_folder, read_keypointnet
 from sc3k_core.preprocess import (InputError, decimate, farthest_point_sample, finite_points,
                                   normalization_of, normalize)
 
@@ -98,8 +98,8 @@ def test_training_and_inference_feed_the_network_the_same_cloud(bathtub_records)
     """One path from a raw cloud to the model's input (preprocess.model_input): the trainer's
     prepared clouds are exactly what the estimator builds with the same decimation and rng
     seed, in any frame and units the cloud comes in."""
-    from sc3k_core.estimator import KeypointEstimator
-    from sc3k_core.data import prepare_clouds
+    from sc3k_core.inference.estimator import KeypointEstimator
+    from sc3k_core.data.readers import prepare_clouds
     est = KeypointEstimator.from_checkpoint(device="cpu")
     est.configure(decimation="fps", seed=3)
     for rec in bathtub_records[:3]:

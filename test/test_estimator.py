@@ -3,7 +3,7 @@ degenerate inputs (a sensible result or a clear rejection, never NaN)."""
 import numpy as np
 import pytest
 
-from sc3k_core.estimator import KeypointEstimator
+from sc3k_core.inference.estimator import KeypointEstimator
 from sc3k_core.geometry import random_rotations
 from sc3k_core.preprocess import InputError
 
@@ -153,7 +153,7 @@ def test_a_many_object_batch_answers_as_its_clouds_one_at_a_time(bathtub_records
 
 
 def test_a_precision_name_it_does_not_know_is_a_settings_error():
-    from sc3k_core.settings import EstimatorSettings, SettingsError
+    from sc3k_core.inference.settings import EstimatorSettings, SettingsError
     est = KeypointEstimator.from_checkpoint(device="cpu")
     with pytest.raises(SettingsError, match="precision must be one of"):
         est.set_settings(EstimatorSettings(precision="float16"))
@@ -169,8 +169,8 @@ def test_frame_rescore_picks_the_candidate_rated_best_over_every_point(bathtub_r
     two choices differ often (11 of 24 fixture views measured), so the setting must reach the
     model for this to pass. Out of range is a SettingsError."""
     import torch
-    from sc3k_core.canonical import candidate_clouds, candidate_frames
-    from sc3k_core.settings import EstimatorSettings, SettingsError
+    from sc3k_core.inference.canonical import candidate_clouds, candidate_frames
+    from sc3k_core.inference.settings import EstimatorSettings, SettingsError
     est = KeypointEstimator.from_checkpoint(pca_learned_model_path, device="cpu")
     assert est.settings.frame_rescore == 0  # the default
     head = est.model.canonicalizer.frame_head

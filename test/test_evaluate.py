@@ -1,4 +1,4 @@
-"""sc3k-eval and sc3k_core.evaluate on real KeypointNet fixture clouds with the shipped
+"""sc3k-eval and sc3k_core.evaluation.evaluate on real KeypointNet fixture clouds with the shipped
 checkpoint (and one made degenerate from it)."""
 import json
 import subprocess
@@ -9,13 +9,13 @@ import pytest
 import torch
 
 from conftest import KEYPOINTNET, ROOT
-from sc3k_core import evaluate as ev
-from sc3k_core import metrics
-from sc3k_core.augment import dense_resample
-from sc3k_core.estimator import KeypointEstimator
+from sc3k_core.evaluation import evaluate as ev
+from sc3k_core.evaluation import metrics
+from sc3k_core.data.views import dense_resample
+from sc3k_core.inference.estimator import KeypointEstimator
 from sc3k_core.geometry import random_rotations
 
-EVAL = "import sys; from sc3k_core.cli import eval_main; sys.exit(eval_main(sys.argv[1:]))"
+EVAL = "import sys; from sc3k_core.evaluation.cli import main; sys.exit(main(sys.argv[1:]))"
 
 
 def _sc3k_eval(*args, timeout=300):
@@ -275,7 +275,7 @@ def test_collapsed_model_is_flagged_never_perfect(tmp_path, bundled_model_path):
     """Every keypoint the same point (final layer zeroed: uniform softmax -> the centroid):
     ME reads 0, so sc3k-eval must say on stderr and in results.json that it is degenerate."""
     from sc3k_core.config import Config
-    from sc3k_core.model_io import load_model, save_model
+    from sc3k_core.inference.model_io import load_model, save_model
     loaded = load_model(bundled_model_path)
     with torch.no_grad():
         loaded.model.network.head[-1].weight.zero_()
@@ -295,7 +295,7 @@ def test_collapsed_model_is_flagged_never_perfect(tmp_path, bundled_model_path):
 
 
 def test_eval_rejects_bad_arguments_in_one_line(tmp_path, capsys):
-    from sc3k_core.cli import eval_main
+    from sc3k_core.evaluation.cli import main as eval_main
     for args, msg in ((["--rotations", "1"], "--rotations"), (["--sweeps", "magic"], "sweep"),
                       (["--conditions", "table_sideways"], "condition"),
                       (["--conditions", "so3_whole,so3_whole"], "twice"),
@@ -322,14 +322,14 @@ def test_fit_trust_writes_a_calibrated_checkpoint_with_its_inference_choices(tmp
     its estimator's pose confidence is the calibration's probability (in [0, 1], not the raw
     frame confidence)."""
     from sc3k_core.checkpoint import load_checkpoint
-    from sc3k_core.trust import FEATURES, Signals, TrustGate
+    from sc3k_core.inference.trust import FEATURES, Signals, TrustGate
     out = tmp_path / "trusted.safetensors"
     proc = _sc3k_eval("--split", "test", "--rotations", "2", "--conditions",
                       "table_partial_n0.005,so3_partial_n0.005", "--icp-iters", "2",
                       "--fit-trust", out, timeout=600)
     assert proc.returncode == 0, proc.stderr
     tensors, meta = load_checkpoint(out)
-    from sc3k_core.estimator import DEFAULT_MODEL
+    from sc3k_core.inference.estimator import DEFAULT_MODEL
     bundled, _ = load_checkpoint(DEFAULT_MODEL)
     assert set(tensors) == set(bundled)
     assert all(torch.equal(tensors[k], bundled[k]) for k in tensors)  # weights unchanged
@@ -379,8 +379,8 @@ def test_any_viewpoint_partial_views_on_real_clouds_beat_the_principal_axes(tmp_
 
 
 def test_tracking_settings_of_the_stream_evaluation_are_the_nodes_unless_changed():
-    from sc3k_core.eval_cli import tracking_of
-    from sc3k_core.stream_eval import NODE_TRACKING
+    from sc3k_core.evaluation.cli import tracking_of
+    from sc3k_core.evaluation.stream_eval import NODE_TRACKING
     assert tracking_of([]) == NODE_TRACKING
     changed = tracking_of(["motion_check=0", "noise_deg=10", "motion_points=128"])
     assert (changed.motion_check, changed.noise_deg, changed.motion_points) == (0.0, 10.0, 128)

@@ -1,4 +1,4 @@
-"""grid_learned (sc3k_core.frame_grid): the cells' structure, exact rotation equivariance of
+"""grid_learned (sc3k_core.inference.frame_grid): the cells' structure, exact rotation equivariance of
 the whole front-end for any eigenvector signs, the gravity prior, and the training terms that
 never punish a frame the object's own symmetry makes equivalent."""
 import numpy as np
@@ -6,10 +6,10 @@ import pytest
 import torch
 
 from sc3k_core.config import Config
-from sc3k_core.frame_grid import _SIGNS, _variant_cells
+from sc3k_core.inference.frame_grid import _SIGNS, _variant_cells
 from sc3k_core.geometry import octahedral_grid, random_rotations, rotation_angle_deg
-from sc3k_core.losses import grid_frame_terms
-from sc3k_core.model import KeypointModel, ModelOutput
+from sc3k_core.training.losses import grid_frame_terms
+from sc3k_core.inference.model import KeypointModel, ModelOutput
 from sc3k_core.preprocess import model_input, prepare_cloud
 
 
@@ -76,8 +76,8 @@ def test_rescore_rates_the_four_turns_over_every_point(bundled_model_path, batht
     """The bundled grid_learned model: rescore re-rates the 4 turned frames by their mean score
     over the interleaved 256-point subsets of the network input (every point once), 0 keeps
     the first strided subset's scores, and the choice still turns with the cloud."""
-    from sc3k_core.canonical import candidate_clouds
-    from sc3k_core.model_io import load_model
+    from sc3k_core.inference.canonical import candidate_clouds
+    from sc3k_core.inference.model_io import load_model
     canon = load_model(bundled_model_path).model.canonicalizer
     n = 2 * canon.cfg.score_points
     rng = np.random.default_rng(5)

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from sc3k_core import metrics
+from sc3k_core.evaluation import metrics
 from sc3k_core.geometry import random_rotations
 
 

@@ -8,8 +8,8 @@ import pytest
 import torch
 from torch import nn
 
-from sc3k_core.precision import bfloat16_support
-from sc3k_core.network import (FrameScorer, PointwiseSequential, build_network, macs_per_cloud,
+from sc3k_core.inference.precision import bfloat16_support
+from sc3k_core.inference.network import (FrameScorer, PointwiseSequential, build_network, macs_per_cloud,
                                reduced_precision)
 
 
@@ -78,7 +78,7 @@ def test_frame_scorer_scores_each_candidate_independently():
 
 
 def test_bundled_checkpoint_loads_into_the_channel_last_networks(bundled_model_path):
-    from sc3k_core.model_io import load_model
+    from sc3k_core.inference.model_io import load_model
     model, *_ = load_model(bundled_model_path, torch.device("cpu"))
     assert isinstance(model.network.c1, PointwiseSequential)
     assert model.network.c1[0].weight.shape[-1] == 1  # Conv1d parameters, as saved
@@ -93,7 +93,7 @@ def test_macs_count_matches_the_layer_sizes():
 
 
 def _bundled_model(path):
-    from sc3k_core.model_io import load_model
+    from sc3k_core.inference.model_io import load_model
     return load_model(path, torch.device("cpu")).model.eval()
 
 
@@ -186,7 +186,7 @@ def test_blocked_float32_inference_computes_what_the_layer_by_layer_path_does(
     every layer while it is in the cache) gives the layer-by-layer path's values: FastNet on
     clouds of more points than one block (so the global max and the head span blocks) and
     fewer, the frame scorer on candidate batches that split unevenly into blocks."""
-    from sc3k_core import network
+    from sc3k_core.inference import network
     model, _, _ = _model_and_inputs(bundled_model_path, 1)
     gen = torch.Generator().manual_seed(5)
     clouds = {n: torch.randn(2, n, 3, generator=gen) / 2 for n in

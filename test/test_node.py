@@ -16,8 +16,8 @@ from conftest import KEYPOINTNET, ROOT
 from msg_tools.builders import xyz_to_cloud
 from msg_tools.cloud_decode import cloud_to_xyz
 from ros_helpers import Client, NodeProcess, colcon_install, pose_matrix, ros2_run_executable
-from sc3k_ros.harness import call_service, set_parameters
-from sc3k_core.data import read_cloud_file
+from sc3k_ros.tools.harness import call_service, set_parameters
+from sc3k_core.data.readers import read_cloud_file
 from sc3k_core.geometry import random_rotations
 
 pytestmark = pytest.mark.timeout(600)

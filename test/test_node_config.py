@@ -5,9 +5,9 @@ import pytest
 import yaml
 
 from conftest import ROOT
-from sc3k_core.settings import LIMITS, EstimatorSettings, SettingsError
-from sc3k_ros.node_config import NodeConfig
-from sc3k_ros.node_params import PARAMETERS, ParameterValueError, validate_parameter
+from sc3k_core.inference.settings import LIMITS, EstimatorSettings, SettingsError
+from sc3k_ros.node.config import NodeConfig
+from sc3k_ros.node.params import PARAMETERS, ParameterValueError, validate_parameter
 
 
 def _defaults() -> dict:
@@ -56,7 +56,7 @@ def test_the_shipped_params_file_lists_every_parameter_with_its_default():
 
 def test_the_default_node_tracks_as_the_stream_evaluation_measures():
     """sc3k-eval --streams reports the node's default tracker: the same settings."""
-    from sc3k_core.stream_eval import NODE_TRACKING
+    from sc3k_core.evaluation.stream_eval import NODE_TRACKING
     config = NodeConfig.from_parameters(_defaults())
     assert config.tracking is not None and config.tracking.settings == NODE_TRACKING
 

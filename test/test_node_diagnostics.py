@@ -14,11 +14,11 @@ import torch
 from conftest import KEYPOINTNET
 from msg_tools.builders import xyz_to_cloud
 from sc3k_core.config import Config
-from sc3k_core.data import read_cloud_file
-from sc3k_core.estimator import DEFAULT_MODEL
-from sc3k_core.model_io import load_model, save_model
-from sc3k_ros.harness import LiveNode, set_parameters
-from sc3k_ros.node_diagnostics import (ERROR, NONFINITE_ERROR_COUNT, OK, WARN, HealthWindow,
+from sc3k_core.data.readers import read_cloud_file
+from sc3k_core.inference.estimator import DEFAULT_MODEL
+from sc3k_core.inference.model_io import load_model, save_model
+from sc3k_ros.tools.harness import LiveNode, set_parameters
+from sc3k_ros.node.diagnostics import (ERROR, NONFINITE_ERROR_COUNT, OK, WARN, HealthWindow,
                                        Summary, Thresholds, assess)
 
 T = Thresholds(stale_input_sec=5.0, window_sec=10.0, reject_warn_ratio=0.5,

@@ -1,7 +1,7 @@
 """keypoint_node's frame decision along a stream, gravity prior and pose uncertainty, over real
 DDS against the real node process, fed real KeypointNet bathtubs:
 
-- a turntable stream (sc3k_core.streams, the same views the core tracking test uses) with
+- a turntable stream (sc3k_core.evaluation.streams, the same views the core tracking test uses) with
   tracking on holds the frame (no flip after lock-in, small jumps) where the same stream with
   tracking off flips front/back;
 - ~/set_reference on a frame the tracker turns (a near-symmetric view turned by 180 degrees
@@ -21,8 +21,8 @@ from std_srvs.srv import Trigger
 
 from conftest import ROOT
 from sc3k_core.geometry import random_rotations, rotation_angle_deg
-from sc3k_core.streams import stream_pose_errors, turntable_views
-from sc3k_ros.harness import (Client, LiveNode, NodeProcess, StampedInbox, call_service,
+from sc3k_core.evaluation.streams import stream_pose_errors, turntable_views
+from sc3k_ros.tools.harness import (Client, LiveNode, NodeProcess, StampedInbox, call_service,
                               pose_matrix, set_parameters, stream_stamped)
 
 pytestmark = pytest.mark.timeout(300)
@@ -368,8 +368,8 @@ def test_the_default_threshold_is_the_checkpoints_and_withholds_below_it(live,
     with its calibration, is the one in effect; a view whose calibrated pose confidence is
     below it is withheld for "confidence" (no `pose`, keypoints and pose_with_covariance
     still out, counted); at 0 the same view's pose is published."""
-    from sc3k_core.estimator import KeypointEstimator
-    from sc3k_ros.node_params import MIN_POSE_CONFIDENCE_DEFAULT
+    from sc3k_core.inference.estimator import KeypointEstimator
+    from sc3k_ros.node.params import MIN_POSE_CONFIDENCE_DEFAULT
     assert MIN_POSE_CONFIDENCE_DEFAULT == -1.0
     node, inbox = live
     c = node.client
@@ -401,7 +401,7 @@ def test_the_default_threshold_is_the_checkpoints_and_withholds_below_it(live,
 
 def _asymmetric(bathtub_records):
     """The fixture's test bathtub without any 180-degree self-symmetry (evaluation's test)."""
-    from sc3k_core.evaluate import prepare_objects
+    from sc3k_core.evaluation.evaluate import prepare_objects
     objects = prepare_objects(bathtub_records, 0)
     return next(r for r, o in zip(bathtub_records, objects) if len(o.turns) == 0)
 
@@ -412,7 +412,7 @@ def test_a_reoriented_object_keeps_its_exact_pose_over_dds(live, bathtub_records
     default): every published pose is the untracked estimate's (the cloud determines it; no
     turn towards the previous orientation), and /diagnostics reports the track's re-placement
     share near 1."""
-    from sc3k_core.estimator import KeypointEstimator
+    from sc3k_core.inference.estimator import KeypointEstimator
     node, inbox = live
     est = KeypointEstimator.from_checkpoint(device="cpu")
     rec = _asymmetric(bathtub_records)
@@ -433,7 +433,7 @@ def test_labelled_objects_with_shuffled_ids_keep_their_poses_over_dds(bathtub_re
     message and the instance ids shuffled every message (instance_field): the relative poses
     between the instances are the untracked ones (tracks follow positions, not labels)."""
     from msg_tools.builders import xyz_to_cloud
-    from sc3k_core.estimator import KeypointEstimator
+    from sc3k_core.inference.estimator import KeypointEstimator
     est = KeypointEstimator.from_checkpoint(device="cpu")
     cloud = _asymmetric(bathtub_records).points.astype(np.float64)
     rng = np.random.default_rng(12)
@@ -473,7 +473,7 @@ def test_pose_hypotheses_announce_the_declared_alternative_over_dds(live, bathtu
     of pi^2. With symmetric_turns [] (the strict promise) only the pose is announced and the
     strict calibration's threshold is the one in effect; a turn that is no axis is refused."""
     from msg_tools.hypotheses import hypotheses_of
-    from sc3k_core.estimator import KeypointEstimator
+    from sc3k_core.inference.estimator import KeypointEstimator
     node, inbox = live
     c = node.client
     hyp_inbox = StampedInbox(c, ("pose", "pose_with_covariance", "pose_hypotheses"))

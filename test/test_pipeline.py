@@ -1,13 +1,13 @@
-"""The node's message pipeline without ROS (sc3k_core.pipeline.FramePipeline) on the bundled
+"""The node's message pipeline without ROS (sc3k_core.tracking.pipeline.FramePipeline) on the bundled
 model and real clouds: the order estimate -> trust gate -> track -> teach, and what each step
 leaves in the FrameResult."""
 import numpy as np
 import pytest
 
-from sc3k_core.estimator import KeypointEstimator
+from sc3k_core.inference.estimator import KeypointEstimator
 from sc3k_core.geometry import random_rotations, rotation_angle_deg
-from sc3k_core.pipeline import FramePipeline, Job, PipelineConfig
-from sc3k_core.tracking import TURNS, PoseTracker, TrackerSettings
+from sc3k_core.tracking.pipeline import FramePipeline, Job, PipelineConfig
+from sc3k_core.tracking.filter import TURNS, PoseTracker, TrackerSettings
 
 
 @pytest.fixture(scope="module")

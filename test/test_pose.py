@@ -1,4 +1,4 @@
-"""Pose fits (sc3k_core.pose.fit_poses) on real KeypointNet keypoint layouts: a known
+"""Pose fits (sc3k_core.inference.pose.fit_poses) on real KeypointNet keypoint layouts: a known
 similarity of the reference is recovered exactly by both rotation sources, the residual is
 the RMS misfit in unit-sphere units, and a layout opposite to the reference gets no negative
 scale."""
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from sc3k_core.geometry import random_rotations
-from sc3k_core.pose import PoseReference, fit_poses
+from sc3k_core.inference.pose import PoseReference, fit_poses
 
 
 @pytest.fixture(scope="module")

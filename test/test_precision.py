@@ -6,9 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from sc3k_core import network, precision
-from sc3k_core.estimator import KeypointEstimator
-from sc3k_core.precision import DISABLE_ENV, bfloat16_support, resolve_precision
+from sc3k_core.inference import network
+
+from sc3k_core.inference import precision
+from sc3k_core.inference.estimator import KeypointEstimator
+from sc3k_core.inference.precision import DISABLE_ENV, bfloat16_support, resolve_precision
 
 NATIVE, WHY_NOT = bfloat16_support("cpu")
 
@@ -91,7 +93,7 @@ def test_node_with_bfloat16_on_a_cpu_without_it_publishes_and_says_so(bathtub_re
     import os
 
     from msg_tools.builders import xyz_to_cloud
-    from sc3k_ros.harness import LiveNode, set_parameters
+    from sc3k_ros.tools.harness import LiveNode, set_parameters
     env = dict(os.environ, **{DISABLE_ENV: "0"})
     cloud = bathtub_records[0].points
     warning = "precision bfloat16 requested, running float32"

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from conftest import KEYPOINTNET
-from sc3k_core.data import read_keypointnet
+from sc3k_core.data.readers import read_keypointnet
 from sc3k_core.geometry import random_rotations
 from sc3k_core.preprocess import normalize
 from sc3k_core.symmetry import (AXIS_TURNS, half_chamfer_ratio, self_symmetries,

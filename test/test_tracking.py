@@ -1,4 +1,4 @@
-"""Tracking along a stream (sc3k_core.tracking): the filter's rules on known rotations and
+"""Tracking along a stream (sc3k_core.tracking.filter): the filter's rules on known rotations and
 evidence (a turn the scores rule out is not applied, a choice they leave open follows the
 track, the motion bound grows with time, objects are matched by position and size, evidence
 accumulates), the cloud's change on real KeypointNet bathtubs (a re-placement keeps the raw
@@ -8,12 +8,12 @@ re-oriented object's exact pose stays exact."""
 import numpy as np
 import pytest
 
-from sc3k_core.augment import look_at
-from sc3k_core.estimator import KeypointEstimator
+from sc3k_core.data.views import look_at
+from sc3k_core.inference.estimator import KeypointEstimator
 from sc3k_core.geometry import axis_rotation, random_rotations, rotation_angle_deg
-from sc3k_core.streams import stream_pose_errors, turntable_views
+from sc3k_core.evaluation.streams import stream_pose_errors, turntable_views
 from sc3k_core.symmetry import AXIS_TURNS, turn_ratios
-from sc3k_core.tracking import (REPLACE_MAX, REPLACE_MIN, TURNS, Observation, PoseTracker,
+from sc3k_core.tracking.filter import (REPLACE_MAX, REPLACE_MIN, TURNS, Observation, PoseTracker,
                                 TrackerSettings, ball_share, motion_fit, motion_log_prior,
                                 replaced_share, track_estimates)
 
@@ -339,7 +339,7 @@ def test_turntable_streams_hold_their_frame_when_tracked(est, bathtub_records):
     """Real bathtubs, fresh noisy resampled views, the node's default smoothing: the tracked
     streams, whole and partial, have no flip after lock-in and no jump a gripper could not
     follow."""
-    from sc3k_ros.node_params import SMOOTHING_DEFAULT
+    from sc3k_ros.node.params import SMOOTHING_DEFAULT
     for rec in bathtub_records[:2]:
         for partial in (False, True):
             tracked = _stream(est, rec.points, partial, 60, True, SMOOTHING_DEFAULT)

@@ -14,12 +14,12 @@ import pytest
 import torch
 
 from conftest import KEYPOINTNET, ROOT
-from sc3k_core import trainer
+from sc3k_core.training import trainer
 from sc3k_core.checkpoint import CheckpointError
 from sc3k_core.config import ConfigError, TrainConfig, load_config
-from sc3k_core.estimator import KeypointEstimator
-from sc3k_core.model_io import load_model
-from sc3k_core.trainer import (LOSS_KEYS, TrainingError, finalise, in_low_rate_phase,
+from sc3k_core.inference.estimator import KeypointEstimator
+from sc3k_core.inference.model_io import load_model
+from sc3k_core.training.trainer import (LOSS_KEYS, TrainingError, finalise, in_low_rate_phase,
                                init_or_resume, load_data, make_loaders, save_epoch, setup_run,
                                train, train_one_epoch, validate)
 
@@ -35,7 +35,7 @@ def _read_log(folder) -> list[dict]:
 
 
 def _cli(args, **kw):
-    code = "import sys; from sc3k_core.cli import train_main; sys.exit(train_main(sys.argv[1:]))"
+    code = "import sys; from sc3k_core.training.cli import main; sys.exit(main(sys.argv[1:]))"
     return subprocess.run([sys.executable, "-c", code] + args, cwd=ROOT, capture_output=True,
                           text=True, timeout=600, **kw)
 
@@ -83,7 +83,7 @@ def test_train_resume_and_load(tmp_path):
     # the best checkpoint carries the pose reference and loads in the estimator
     est = KeypointEstimator.from_checkpoint(best, device="cpu")
     cloud = next(iter((KEYPOINTNET / "pcds" / "02808440").glob("*.pcd")))
-    from sc3k_core.data import read_cloud_file
+    from sc3k_core.data.readers import read_cloud_file
     r = est(read_cloud_file(cloud))
     assert r.keypoints.shape == (10, 3) and np.isfinite(r.pose.R).all()
     assert "reference" in est.meta
@@ -191,7 +191,7 @@ def test_two_process_ddp_on_gloo(tmp_path):
     env = dict(os.environ, OMP_NUM_THREADS="1")
     proc = subprocess.run(
         [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
-         "-m", "sc3k_core.cli", "--quiet", "train.epochs=4", "train.low_lr_share=0.5",
+         "-m", "sc3k_core.training", "--quiet", "train.epochs=4", "train.low_lr_share=0.5",
          "train.max_minutes=600", "train.device=cpu", f"train.out_dir={out}"] + TINY,
         cwd=ROOT, capture_output=True, text=True, timeout=600, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -240,8 +240,8 @@ def test_sigkill_at_random_moments_then_resume(tmp_path):
         resume = ["--resume"] if attempt else []
         before = _checkpoint_version(last)
         proc = subprocess.Popen([sys.executable, "-c",
-                                 "import sys; from sc3k_core.cli import train_main; "
-                                 "sys.exit(train_main(sys.argv[1:]))"] + resume + args,
+                                 "import sys; from sc3k_core.training.cli import main; "
+                                 "sys.exit(main(sys.argv[1:]))"] + resume + args,
                                 cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         # progress first: this attempt writes its own checkpoint (start-up may take seconds)
         _wait(lambda: _checkpoint_version(last) not in (None, before), "first checkpoint")
@@ -368,8 +368,8 @@ def test_rotation_pairs_with_table_views_and_symmetry_masks(bathtub_records):
     from scipy.spatial import cKDTree
     from sc3k_core.config import Config
     from sc3k_core.symmetry import symmetry_masks
-    from sc3k_core.data import prepare_clouds
-    from sc3k_core.trainer import RotationPairs
+    from sc3k_core.data.readers import prepare_clouds
+    from sc3k_core.training.trainer import RotationPairs
     clouds = prepare_clouds(bathtub_records[:2], 2048, 0)
     sym = symmetry_masks(clouds, 0)
     cfg = Config()

@@ -1,0 +1,87 @@
+"""The gate every model carries: the turns it declares, read from its training clouds, and the
+trust calibration of its promise, fitted on its own val split (docs/ARCHITECTURE.md, "The
+promise and the trust gate").
+
+A training run ends here (trainer.finalise), and `sc3k-eval --fit-trust` runs the same steps
+on any checkpoint (an older one gets its declaration from the training data it names). The
+result is written into the checkpoint's metadata, its weights untouched, atomically.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import NamedTuple
+
+from sc3k_core.config import Config
+from sc3k_core.data.readers import CloudRecord, prepare_clouds
+from sc3k_core.evaluation.evaluate import DEPLOYMENT, parse_condition, prepare_objects
+from sc3k_core.inference.model_io import load_model, save_model
+from sc3k_core.symmetry import symmetry_masks
+from sc3k_core.evaluation.trust_fit import TrustFit, collect, fit
+from sc3k_core.turns import DECLARE_POINTS, DeclaredSymmetry, declare, group_key
+
+GATE_VIEWS = 4  # views per val object and deployment condition
+GATE_SEED = 0
+
+
+class GateFit(NamedTuple):
+    symmetry: DeclaredSymmetry
+    trust: TrustFit | None  # None: no val clouds with a known pose to fit on
+    lines: list  # what was fitted, one line each, for the user
+
+
+def declaration(train_records: list[CloudRecord], seed: int, source: str) -> DeclaredSymmetry:
+    """The declared turns of the clouds training saw, each in its canonical frame at
+    turns.DECLARE_POINTS points (whatever the model's input size)."""
+    clouds = prepare_clouds(train_records, DECLARE_POINTS, seed)
+    return declare(symmetry_masks(clouds, seed), source)
+
+
+def fit_gate(est, val_records: list[CloudRecord], symmetry: DeclaredSymmetry,
+             max_risk: float = 1.0, n_views: int = GATE_VIEWS, seed: int = GATE_SEED,
+             how: str = "", conditions: list | None = None, weights=None) -> GateFit:
+    """The declaration set on the estimator (its promise is then modulo those turns) and
+    every group's trust calibration on the val records' views of `conditions` (default: the
+    deployment conditions). weights: a trust.TrustGate whose calibrations are kept, only the
+    thresholds chosen here (the transfer of a calibration to another model)."""
+    est.symmetry = symmetry
+    lines = [f"declared turns: {symmetry.summary()}"]
+    if not val_records:
+        return GateFit(symmetry, None, lines + ["trust gate: no val clouds, none fitted "
+                                                 "(every pose is published)"])
+    objects = prepare_objects(val_records, seed)
+    up_axis = int(est.model.cfg.up_axis)
+    conditions = conditions or [parse_condition(n) for n in DEPLOYMENT]
+    samples = collect(est, objects, conditions, n_views, seed, up_axis)
+    fitted_on = (f"{how}{len(objects)} objects x {n_views} views, conditions "
+                 f"{', '.join(c.name for c in conditions)}, seed {seed}")
+    if weights is not None:
+        fitted_on += f"; calibrations kept from {weights.fitted_on}"
+    result = fit(samples, max_risk, fitted_on, weights)
+    key = group_key(symmetry.turns)
+    chosen = result.gate.for_group(key)
+    lines.append(f"trust gate: min_pose_confidence {chosen.threshold:g} (at most "
+                 f"{max_risk:g} % of the published poses off the promise on every "
+                 f"condition of {len(objects)} val objects)")
+    for cond, rows in result.tables[key].items():
+        cells = "; ".join(f"threshold {t}: published {r['coverage']:.1f} %, risk "
+                          f"{r['risk']:.2f} %" for t, r in rows.items())
+        lines.append(f"  {cond}: {cells}")
+    return GateFit(symmetry, result, lines)
+
+
+def write_gate(source: str | Path, target: str | Path, gate: GateFit,
+               icp_iters: int | None = None) -> None:
+    """The checkpoint at `source` with the gate in its metadata, written to `target` (may be
+    the same file: the write is atomic). icp_iters: the ICP steps the gate was fitted with,
+    kept in the config (None: unchanged)."""
+    loaded = load_model(source)
+    meta = {k: v for k, v in loaded.meta.items()
+            if k not in ("format", "format_version", "tensor_sha256")}
+    if icp_iters is not None:
+        meta["config"]["model"]["icp_iters"] = int(icp_iters)
+    meta["symmetry"] = gate.symmetry.to_meta()
+    if gate.trust is not None:
+        meta["trust"] = gate.trust.gate.to_meta()
+    else:
+        meta.pop("trust", None)
+    save_model(target, loaded.model, Config.from_dict(meta["config"]), loaded.reference, meta)
