@@ -1,7 +1,8 @@
-import sys
 from glob import glob
+import sys
 
 from setuptools import find_packages, setup
+
 
 package_name = "sc3k_ros"
 

@@ -2,14 +2,15 @@
 for tests/demo."""
 from __future__ import annotations
 
-import numpy as np
 from geometry_msgs.msg import Pose, PoseArray, PoseStamped, PoseWithCovarianceStamped
+import numpy as np
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Header
 from visualization_msgs.msg import Marker, MarkerArray
 
 from .colors import keypoint_rgba
 from .rotation import matrix_to_quaternion
+
 
 KEYPOINT_DTYPE = np.dtype({"names": ["x", "y", "z", "id"], "formats": ["<f4", "<f4", "<f4", "<u4"],
                            "offsets": [0, 4, 8, 12], "itemsize": 16})
@@ -165,8 +166,8 @@ def keypoints_to_markers(keypoints: np.ndarray, header: Header, diameter: float 
     for k, p in enumerate(np.asarray(keypoints, np.float64).reshape(-1, 3)):
         r, g, b, a = keypoint_rgba(k, len(keypoints))
         sphere = Marker(header=header, ns=ns, id=k, type=Marker.SPHERE, action=Marker.ADD)
-        sphere.pose.position.x, sphere.pose.position.y, sphere.pose.position.z = (float(v)
-                                                                                 for v in p)
+        position = sphere.pose.position
+        position.x, position.y, position.z = (float(v) for v in p)
         sphere.pose.orientation.w = 1.0
         sphere.scale.x = sphere.scale.y = sphere.scale.z = float(diameter)
         sphere.color.r, sphere.color.g, sphere.color.b, sphere.color.a = r, g, b, a

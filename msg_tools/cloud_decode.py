@@ -11,6 +11,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+
 # sensor_msgs/PointField datatype constants -> numpy type codes (without byte order).
 POINTFIELD_TYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
 
@@ -30,6 +31,7 @@ class DecodedCloud(NamedTuple):
 
 class CloudLayout(NamedTuple):
     """A PointCloud2 header checked against its data: every field lies inside every point."""
+
     height: int
     width: int
     point_step: int

@@ -2,6 +2,7 @@
 markers and the evaluation pictures agree) without importing matplotlib."""
 from __future__ import annotations
 
+
 _TAB10 = ["1f77b4", "ff7f0e", "2ca02c", "d62728", "9467bd", "8c564b", "e377c2", "7f7f7f",
           "bcbd22", "17becf"]
 _TAB20 = ["1f77b4", "aec7e8", "ff7f0e", "ffbb78", "2ca02c", "98df8a", "d62728", "ff9896",

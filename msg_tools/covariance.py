@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
+
 RESIDUAL_FLOOR = 1e-3  # a perfect alignment still has sensor noise: never a zero variance
 WITHHELD_POSITION_GAIN = 100.0  # a withheld pose's position sigma: 10 x the estimate's
 

@@ -29,6 +29,7 @@ from .builders import xyz_to_cloud
 from .cloud_decode import cloud_layout, read_field
 from .rotation import matrix_to_quaternion, quaternion_to_matrix
 
+
 FIELDS = ("x", "y", "z", "qx", "qy", "qz", "qw", "probability", "confidence", "instance",
           "hypothesis", "turn", "published")
 

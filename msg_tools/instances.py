@@ -18,6 +18,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+
 UINT32_MAX = 2 ** 32 - 1
 
 

@@ -9,13 +9,14 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 from pathlib import Path
+import tempfile
 
-import torch
 from safetensors import SafetensorError
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
+import torch
+
 
 FORMAT = "sc3k-checkpoint"
 FORMAT_VERSION = 1
@@ -93,7 +94,8 @@ def load_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], dict]:
         raise CheckpointError(f"{p}: not an sc3k checkpoint (no sc3k metadata)")
     if meta.get("format_version") != FORMAT_VERSION:
         raise CheckpointError(f"{p}: unsupported checkpoint format version "
-                              f"{meta.get('format_version')!r} (this build reads {FORMAT_VERSION})")
+                              f"{meta.get('format_version')!r} (this build reads "
+                              f"{FORMAT_VERSION})")
     try:
         tensors = st_load(raw)
     except (SafetensorError, ValueError, RuntimeError) as exc:

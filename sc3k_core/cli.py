@@ -13,6 +13,7 @@ from sc3k_core.data.readers import DataError
 from sc3k_core.device import DeviceError
 from sc3k_core.preprocess import InputError
 
+
 USER_ERRORS = (CheckpointError, ConfigError, DataError, DeviceError, InputError)
 
 

@@ -6,8 +6,8 @@ saved (as plain JSON) into every checkpoint so a model always carries how it was
 from __future__ import annotations
 
 import dataclasses
-import json
 from dataclasses import dataclass, field
+import json
 from pathlib import Path
 from typing import Any
 
@@ -177,7 +177,7 @@ class Config:
 
 
 def _device_name_ok(name: str) -> bool:
-    from sc3k_core.device import DeviceError, check_device_name
+    from sc3k_core.device import check_device_name, DeviceError
     try:
         check_device_name(name)
     except DeviceError:

@@ -17,6 +17,7 @@ class SimilarityTransform(NamedTuple):
     R: (B, 3, 3) rotation, det +1.  T: (B, 3) translation.  s: (B,) scale (1 when not fitted).
     residual: (B,) RMS distance between the aligned X and Y.
     """
+
     R: torch.Tensor
     T: torch.Tensor
     s: torch.Tensor
@@ -198,11 +199,11 @@ def octahedral_grid(n: int) -> tuple[np.ndarray, np.ndarray]:
     index (g = o l -> o' o l), so a distribution over the grid can be mapped exactly between
     the sign variants of a principal frame; and O itself is in the grid (l = I), so the 24
     frames a whole cloud's principal axes give are represented exactly."""
-    O = signed_permutations()
+    octa = signed_permutations()
     F = super_fibonacci_rotations(n)
-    nearest = np.einsum("cij,fij->fc", O, F).argmax(1)  # max trace = min angle
+    nearest = np.einsum("cij,fij->fc", octa, F).argmax(1)  # max trace = min angle
     L = np.concatenate([np.eye(3)[None], F[nearest == 0]])
-    return O, L
+    return octa, L
 
 
 def rotation_log(R: torch.Tensor) -> torch.Tensor:

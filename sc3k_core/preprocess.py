@@ -14,6 +14,7 @@ from typing import NamedTuple
 import fpsample
 import numpy as np
 
+
 DECIMATION_METHODS = ("fps", "random_fps", "voxel_fps", "random")
 
 
@@ -23,6 +24,7 @@ class InputError(ValueError):
 
 class Normalization(NamedTuple):
     """points_normalised = (points - centre) / scale; keeps the inverse."""
+
     centre: np.ndarray  # (3,) float64
     scale: float
 
@@ -144,6 +146,7 @@ def normalize(points: np.ndarray, min_extent: float = 1e-9) -> tuple[np.ndarray,
 
 class PreparedCloud(NamedTuple):
     """A usable cloud: finite, enough points, not degenerate, in its unit sphere."""
+
     points: np.ndarray  # (M, 3) float32, (input - centre) / scale
     normalization: Normalization
     prepare_ms: float  # time spent in prepare_cloud
@@ -151,6 +154,7 @@ class PreparedCloud(NamedTuple):
 
 class ModelInput(NamedTuple):
     """What the network is fed for one cloud."""
+
     points: np.ndarray  # (n, 3) float32, decimated, in the cloud's unit sphere
     normalization: Normalization  # of the whole (finite) cloud, before decimation
     num_finite: int  # finite points before decimation

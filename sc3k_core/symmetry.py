@@ -18,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+
 # 180-degree turns about x, y, z: (3, 3, 3), AXIS_TURNS[k] turns about axis k.
 AXIS_TURNS = np.stack([np.diag(s).astype(np.float64) for s in
                        ((1, -1, -1), (-1, 1, -1), (-1, -1, 1))])

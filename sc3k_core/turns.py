@@ -24,6 +24,7 @@ import numpy as np
 
 from sc3k_core.symmetry import AXIS_TURNS, DEFAULT_RATIO
 
+
 AXIS_NAMES = ("x", "y", "z")
 # (4, 3, 3): the identity, then the 180-degree turns about the object frame's x, y, z.
 TURNS = np.concatenate([np.eye(3)[None], AXIS_TURNS])
@@ -79,6 +80,7 @@ def reindexed(probs: np.ndarray, turn: int) -> np.ndarray:
 
 class DeclaredSymmetry(NamedTuple):
     """The turns a model declares and the evidence for them (kept in the checkpoint)."""
+
     turns: tuple  # declared turn names, e.g. ('y',)
     shares: tuple  # (3,) share of the clouds symmetric under the turn about x, y, z
     clouds: int  # how many clouds were tested

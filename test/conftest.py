@@ -2,10 +2,11 @@
 from __future__ import annotations
 
 import os
-import sys
 from pathlib import Path
+import sys
 
 import pytest
+
 
 ROOT = Path(__file__).resolve().parent.parent
 FIXTURES = Path(__file__).resolve().parent / "fixtures"
@@ -16,6 +17,7 @@ if str(ROOT) not in sys.path:
 # Every test run gets its own DDS domain and stays on this host, so parallel runs never meet.
 # Set here, before any test module imports rclpy (the harness imports it only when used).
 from sc3k_ros.tools.harness import isolate_dds  # noqa: E402
+
 
 isolate_dds()
 os.environ.setdefault("OMP_NUM_THREADS", "2")

@@ -3,9 +3,9 @@ of sc3k_ros.tools.harness (failures raise AssertionError), plus the colcon / `ro
 from __future__ import annotations
 
 import os
+from pathlib import Path
 import subprocess
 import sys
-from pathlib import Path
 
 from conftest import ROOT
 from sc3k_ros.tools import harness

@@ -10,6 +10,7 @@ import pytest
 from conftest import ROOT
 from sc3k_ros.tools import bench
 
+
 pytestmark = pytest.mark.timeout(600)
 
 
@@ -68,8 +69,8 @@ def test_node_tables_from_a_tiny_run_over_dds(tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     res = json.loads((tmp_path / "bench.json").read_text())
     md = (tmp_path / "bench.md").read_text()
-    from sc3k_core.inference.estimator import DEFAULT_MODEL
     from sc3k_core.evaluation.cli import sha256
+    from sc3k_core.inference.estimator import DEFAULT_MODEL
     assert res["model_sha256"] == sha256(DEFAULT_MODEL)  # the figures name the model bytes
     node = res["node"]
     assert node["protocol"]["repeats"] == 2 and node["rss_mb_peak"] > 0

@@ -5,16 +5,16 @@ import numpy as np
 import pytest
 import torch
 
-from sc3k_core.inference.canonical import (CanonicalizerError, LearnedCanonicalizer, NoCanonicalizer,
-                                 TemplateCanonicalizer, _chamfer, aligned_template,
-                                 canonical_rotation, candidate_clouds, candidate_frames,
-                                 fit_template, icp_refine, nearest_candidate, rescored_logits,
-                                 template_choice)
-from sc3k_core.inference.model import CANONICALIZER_TYPES, build_canonicalizer
 from sc3k_core.checkpoint import load_checkpoint
 from sc3k_core.config import CANONICALIZERS, Config
 from sc3k_core.geometry import axis_angle_to_matrix, geodesic_angle, random_rotations
-from sc3k_core.inference.model import KeypointModel
+from sc3k_core.inference.canonical import (_chamfer, aligned_template, candidate_clouds,
+                                           candidate_frames, canonical_rotation,
+                                           CanonicalizerError, fit_template, icp_refine,
+                                           LearnedCanonicalizer, nearest_candidate,
+                                           NoCanonicalizer, rescored_logits, template_choice,
+                                           TemplateCanonicalizer)
+from sc3k_core.inference.model import build_canonicalizer, CANONICALIZER_TYPES, KeypointModel
 from sc3k_core.inference.model_io import load_model
 from sc3k_core.preprocess import model_input, prepare_cloud
 
@@ -226,8 +226,8 @@ def test_checkpoint_layout_is_the_bundled_models(name, bundled_model_path):
     model = KeypointModel(cfg)
     keys = set(model.state_dict())
     assert "template" in keys and not [k for k in keys if k.startswith("canonicalizer.")]
-    assert any(k.startswith("frame_head.") for k in keys) == (name in ("pca_learned",
-                                                                        "grid_learned"))
+    learned = name in ("pca_learned", "grid_learned")
+    assert any(k.startswith("frame_head.") for k in keys) == learned
     tensors, meta = load_checkpoint(bundled_model_path)
     if name == meta["config"]["model"]["canonicalizer"]:  # the shipped checkpoint's names
         assert {f"model/{k}" for k in keys} == set(tensors) - {"reference_keypoints"}

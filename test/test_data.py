@@ -4,9 +4,10 @@ import numpy as np
 import pytest
 
 from conftest import KEYPOINTNET
+from sc3k_core.data.readers import (DataError, read_bag, read_cloud_file, read_folder,
+                                    read_keypointnet)
 from sc3k_core.data.views import hidden_point_removal, single_view_partial
-from sc3k_core.data.readers import DataError, read_bag, read_cloud_file, read_folder, read_keypointnet
-from sc3k_core.preprocess import (InputError, decimate, farthest_point_sample, finite_points,
+from sc3k_core.preprocess import (decimate, farthest_point_sample, finite_points, InputError,
                                   normalization_of, normalize)
 
 
@@ -63,7 +64,7 @@ def test_folder_errors_name_the_file(tmp_path):
 @pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
 def test_bag_round_trip(tmp_path, storage):
     from rosbags.rosbag2 import StoragePlugin, Writer
-    from rosbags.typesys import Stores, get_typestore
+    from rosbags.typesys import get_typestore, Stores
     ts = get_typestore(Stores.ROS2_JAZZY)
     PointCloud2 = ts.types["sensor_msgs/msg/PointCloud2"]
     PointField = ts.types["sensor_msgs/msg/PointField"]
@@ -98,8 +99,8 @@ def test_training_and_inference_feed_the_network_the_same_cloud(bathtub_records)
     """One path from a raw cloud to the model's input (preprocess.model_input): the trainer's
     prepared clouds are exactly what the estimator builds with the same decimation and rng
     seed, in any frame and units the cloud comes in."""
-    from sc3k_core.inference.estimator import KeypointEstimator
     from sc3k_core.data.readers import prepare_clouds
+    from sc3k_core.inference.estimator import KeypointEstimator
     est = KeypointEstimator.from_checkpoint(device="cpu")
     est.configure(decimation="fps", seed=3)
     for rec in bathtub_records[:3]:

@@ -3,8 +3,8 @@ degenerate inputs (a sensible result or a clear rejection, never NaN)."""
 import numpy as np
 import pytest
 
-from sc3k_core.inference.estimator import KeypointEstimator
 from sc3k_core.geometry import random_rotations
+from sc3k_core.inference.estimator import KeypointEstimator
 from sc3k_core.preprocess import InputError
 
 
@@ -159,8 +159,8 @@ def test_a_precision_name_it_does_not_know_is_a_settings_error():
         est.set_settings(EstimatorSettings(precision="float16"))
 
 
-def test_frame_rescore_picks_the_candidate_rated_best_over_every_point(bathtub_records,
-                                                                      pca_learned_model_path):
+def test_frame_rescore_picks_the_candidate_rated_best_over_every_point(
+        bathtub_records, pca_learned_model_path):
     """frame_rescore (the node's parameter) on a pca_learned checkpoint (24 candidate frames;
     the bundled grid_learned family re-rates its 4 turns: test_frame_grid): with all 24
     candidates re-rated, the published
@@ -169,6 +169,7 @@ def test_frame_rescore_picks_the_candidate_rated_best_over_every_point(bathtub_r
     two choices differ often (11 of 24 fixture views measured), so the setting must reach the
     model for this to pass. Out of range is a SettingsError."""
     import torch
+
     from sc3k_core.inference.canonical import candidate_clouds, candidate_frames
     from sc3k_core.inference.settings import EstimatorSettings, SettingsError
     est = KeypointEstimator.from_checkpoint(pca_learned_model_path, device="cpu")

@@ -9,18 +9,20 @@ import pytest
 import torch
 
 from conftest import KEYPOINTNET, ROOT
+from sc3k_core.data.views import dense_resample
 from sc3k_core.evaluation import evaluate as ev
 from sc3k_core.evaluation import metrics
-from sc3k_core.data.views import dense_resample
-from sc3k_core.inference.estimator import KeypointEstimator
 from sc3k_core.geometry import random_rotations
+from sc3k_core.inference.estimator import KeypointEstimator
+
 
 EVAL = "import sys; from sc3k_core.evaluation.cli import main; sys.exit(main(sys.argv[1:]))"
 
 
 def _sc3k_eval(*args, timeout=300):
-    return subprocess.run([sys.executable, "-c", EVAL, "--data", str(KEYPOINTNET), *map(str, args)],
-                          cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+    return subprocess.run([sys.executable, "-c", EVAL, "--data", str(KEYPOINTNET),
+                           *map(str, args)], cwd=ROOT, capture_output=True, text=True,
+                          timeout=timeout)
 
 
 @pytest.fixture(scope="module")
@@ -160,7 +162,8 @@ def test_up_prior_row_sees_the_same_views_and_follows_the_given_up(est, objects)
     kp, kp_up = ev.view_keypoints(est, views), ev.view_keypoints(est, views, ups=ups)
     assert np.abs(kp_up - kp).max() > 0.05  # partial views: the prior changes the answer
     # the true up: the estimated canonical up lands on it (measured: at most 6.5 deg)
-    assert _angles_deg(est.estimate_many([est.prepare(v) for v in views], up=ups), ups, up_axis).max() < 8.0
+    estimates = est.estimate_many([est.prepare(v) for v in views], up=ups)
+    assert _angles_deg(estimates, ups, up_axis).max() < 8.0
     # a wrong up (the view's canonical x) is followed too: the prior is used, not ignored
     sideways = R[:, :, (up_axis + 1) % 3]
     fooled = est.estimate_many([est.prepare(v) for v in views], up=sideways)
@@ -356,8 +359,8 @@ def test_fit_trust_writes_a_calibrated_checkpoint_with_its_inference_choices(tmp
         float(gate.for_group("").model.of(Signals.of([strict]), "")[0]))
 
 
-def test_any_viewpoint_partial_views_on_real_clouds_beat_the_principal_axes(tmp_path,
-                                                                            pca_learned_model_path):
+def test_any_viewpoint_partial_views_on_real_clouds_beat_the_principal_axes(
+        tmp_path, pca_learned_model_path):
     """A short any-viewpoint evaluation on the 9 real test bathtubs (4 views each, sigma
     0.005, seed 0): the bundled grid_learned model puts more single views within 10 degrees
     (modulo self-symmetry) than the pca_learned checkpoint on the same views, whose principal

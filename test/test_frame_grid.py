@@ -1,4 +1,5 @@
-"""grid_learned (sc3k_core.inference.frame_grid): the cells' structure, exact rotation equivariance of
+"""grid_learned (sc3k_core.inference.frame_grid): the cells' structure, exact rotation
+equivariance of
 the whole front-end for any eigenvector signs, the gravity prior, and the training terms that
 never punish a frame the object's own symmetry makes equivalent."""
 import numpy as np
@@ -6,11 +7,11 @@ import pytest
 import torch
 
 from sc3k_core.config import Config
-from sc3k_core.inference.frame_grid import _SIGNS, _variant_cells
 from sc3k_core.geometry import octahedral_grid, random_rotations, rotation_angle_deg
-from sc3k_core.training.losses import grid_frame_terms
+from sc3k_core.inference.frame_grid import _SIGNS, _variant_cells
 from sc3k_core.inference.model import KeypointModel, ModelOutput
 from sc3k_core.preprocess import model_input, prepare_cloud
+from sc3k_core.training.losses import grid_frame_terms
 
 
 @pytest.fixture(scope="module")

@@ -4,14 +4,15 @@ CloudFormatError; nothing else, no hang, no allocation sized by unchecked header
 import struct
 import tracemalloc
 
+from hypothesis import given, HealthCheck, settings
+from hypothesis import strategies as st
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
 from sensor_msgs.msg import PointCloud2, PointField
 
-from msg_tools.cloud_decode import POINTFIELD_TYPES, CloudFormatError, cloud_to_xyz
-from msg_tools.instances import UINT32_MAX, check_labels, split_instances
+from msg_tools.cloud_decode import cloud_to_xyz, CloudFormatError, POINTFIELD_TYPES
+from msg_tools.instances import check_labels, split_instances, UINT32_MAX
+
 
 CODES = {1: "b", 2: "B", 3: "h", 4: "H", 5: "i", 6: "I", 7: "f", 8: "d"}
 SPECIAL = [0.0, -0.0, 1.0, -1.5, 1e-45, 1e-310, 3.4e38, 1e300, float("nan"), float("inf"),
@@ -152,8 +153,8 @@ def test_mutation_fuzzing_10000_messages():
 def test_all_points_equal_and_denormals_convert():
     rng = np.random.default_rng(0)
     msg = _valid_message(rng, 50)
-    arr = np.frombuffer(bytes(msg.data), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
-                                                 ("i", "<f4")]).copy()
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("i", "<f4")]
+    arr = np.frombuffer(bytes(msg.data), dtype=fields).copy()
     arr["x"], arr["y"], arr["z"] = 1e-45, 1e-45, 2.5
     msg.data = arr.tobytes()
     out = cloud_to_xyz(msg)

@@ -12,6 +12,7 @@ import pytest
 
 from conftest import ROOT
 
+
 PACKAGES = ("sc3k_core", "msg_tools", "sc3k_ros")
 # sc3k_core's few shared foundations, by name: a new top-level module is placed on purpose
 FOUNDATIONS = {f"sc3k_core.{m}" for m in ("checkpoint", "cli", "config", "device", "geometry",

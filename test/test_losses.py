@@ -3,7 +3,7 @@ import torch
 
 from sc3k_core.geometry import random_rotations
 from sc3k_core.training.losses import (consistency_loss, overlap_loss, pose_loss, separation_loss,
-                              shape_loss, volume_loss)
+                                       shape_loss, volume_loss)
 
 
 def _rot(n, seed=0):
@@ -73,8 +73,8 @@ def test_gradients_finite_on_degenerate_keypoints():
 
 def test_pair_loss_is_sc3k_plus_the_weighted_frame_cross_entropy():
     from sc3k_core.config import Config
-    from sc3k_core.training.losses import pair_loss, sc3k_loss
     from sc3k_core.inference.model import ModelOutput
+    from sc3k_core.training.losses import pair_loss, sc3k_loss
     gen = torch.Generator().manual_seed(0)
     Ra, Rb = _rot(2, 5), _rot(2, 6)
     k = torch.randn(2, 10, 3, generator=gen)

@@ -3,21 +3,21 @@ independently with struct; validation errors; message builders."""
 import math
 import struct
 
+from geometry_msgs.msg import PoseArray
 import numpy as np
 import pytest
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Header
-
-from geometry_msgs.msg import PoseArray
 from visualization_msgs.msg import Marker
 
-from msg_tools.builders import (instance_keypoints_to_cloud, instance_markers,
-                                keypoints_to_cloud, keypoints_to_markers, pose_to_msg,
-                                pose_with_covariance_to_msg, poses_to_array, xyz_to_cloud)
-from msg_tools.cloud_decode import CloudFormatError, cloud_to_xyz
-from msg_tools.covariance import RESIDUAL_FLOOR, pose_covariance
+from msg_tools.builders import (instance_keypoints_to_cloud, instance_markers, keypoints_to_cloud,
+                                keypoints_to_markers, pose_to_msg, pose_with_covariance_to_msg,
+                                poses_to_array, xyz_to_cloud)
+from msg_tools.cloud_decode import cloud_to_xyz, CloudFormatError
+from msg_tools.covariance import pose_covariance, RESIDUAL_FLOOR
 from msg_tools.instances import check_labels, split_instances
 from msg_tools.rotation import matrix_to_quaternion, quaternion_to_matrix
+
 
 STRUCT = {PointField.INT8: "b", PointField.UINT8: "B", PointField.INT16: "h",
           PointField.UINT16: "H", PointField.INT32: "i", PointField.UINT32: "I",
@@ -182,8 +182,8 @@ def test_markers_one_stable_colour_per_id():
     assert [m.id for m in spheres_a] == list(range(10))
     colours = {(m.color.r, m.color.g, m.color.b) for m in spheres_a}
     assert len(colours) == 10
-    assert [(m.color.r, m.color.g) for m in spheres_a] == [(m.color.r, m.color.g)
-                                                            for m in spheres_b]
+    colours = [[(m.color.r, m.color.g) for m in s] for s in (spheres_a, spheres_b)]
+    assert colours[0] == colours[1]
     assert len(a.markers) == 20  # spheres + text labels
     assert len(keypoints_to_markers(kp, Header(), labels=False).markers) == 10
 

@@ -8,9 +8,9 @@ import pytest
 import torch
 from torch import nn
 
+from sc3k_core.inference.network import (build_network, FrameScorer, macs_per_cloud,
+                                         PointwiseSequential, reduced_precision)
 from sc3k_core.inference.precision import bfloat16_support
-from sc3k_core.inference.network import (FrameScorer, PointwiseSequential, build_network, macs_per_cloud,
-                               reduced_precision)
 
 
 def classic(seq: nn.Sequential, x_bcn: torch.Tensor) -> torch.Tensor:

@@ -5,20 +5,20 @@ import signal
 import subprocess
 import sys
 
-import yaml
-
 import numpy as np
 import pytest
 from sensor_msgs.msg import PointField
 from std_srvs.srv import Trigger
+import yaml
 
 from conftest import KEYPOINTNET, ROOT
 from msg_tools.builders import xyz_to_cloud
 from msg_tools.cloud_decode import cloud_to_xyz
-from ros_helpers import Client, NodeProcess, colcon_install, pose_matrix, ros2_run_executable
-from sc3k_ros.tools.harness import call_service, set_parameters
+from ros_helpers import Client, colcon_install, NodeProcess, pose_matrix, ros2_run_executable
 from sc3k_core.data.readers import read_cloud_file
 from sc3k_core.geometry import random_rotations
+from sc3k_ros.tools.harness import call_service, set_parameters
+
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -58,8 +58,9 @@ def _angle_deg(R):
 
 
 def test_ros2_run_finds_the_installed_executable(install_env, node_exe):
-    from ament_index_python.packages import get_package_share_directory
     import os
+
+    from ament_index_python.packages import get_package_share_directory
     os.environ["AMENT_PREFIX_PATH"] = install_env["AMENT_PREFIX_PATH"]
     share = get_package_share_directory("sc3k_ros")
     # what `ros2 pkg executables sc3k_ros` lists: one name per command

@@ -5,7 +5,7 @@ import pytest
 import yaml
 
 from conftest import ROOT
-from sc3k_core.inference.settings import LIMITS, EstimatorSettings, SettingsError
+from sc3k_core.inference.settings import EstimatorSettings, LIMITS, SettingsError
 from sc3k_ros.node.config import NodeConfig
 from sc3k_ros.node.params import PARAMETERS, ParameterValueError, validate_parameter
 
@@ -67,6 +67,7 @@ def test_use_torch_threads_sets_the_calling_threads_count_and_zero_means_torchs_
     import threading
 
     import torch
+
     from sc3k_core import device
     before = torch.get_num_threads()
     seen = {}

@@ -17,17 +17,19 @@ from sc3k_core.config import Config
 from sc3k_core.data.readers import read_cloud_file
 from sc3k_core.inference.estimator import DEFAULT_MODEL
 from sc3k_core.inference.model_io import load_model, save_model
+from sc3k_ros.node.diagnostics import (assess, ERROR, HealthWindow, NONFINITE_ERROR_COUNT, OK,
+                                       Summary, Thresholds, WARN)
 from sc3k_ros.tools.harness import LiveNode, set_parameters
-from sc3k_ros.node.diagnostics import (ERROR, NONFINITE_ERROR_COUNT, OK, WARN, HealthWindow,
-                                       Summary, Thresholds, assess)
+
 
 T = Thresholds(stale_input_sec=5.0, window_sec=10.0, reject_warn_ratio=0.5,
                drop_warn_ratio=0.5, latency_budget_ms=100.0)
 
 
 def _summary(**changes) -> Summary:
-    base = dict(window_sec=10.0, received=30, rejected={}, dropped=0, latency_p95_ms=20.0,
-                since_input_sec=0.1, ever_received=True, last_error="")
+    base = {"window_sec": 10.0, "received": 30, "rejected": {}, "dropped": 0,
+            "latency_p95_ms": 20.0, "since_input_sec": 0.1, "ever_received": True,
+            "last_error": ""}
     return Summary(**dict(base, **changes))
 
 

@@ -1,8 +1,9 @@
 """keypoint_node's frame decision along a stream, gravity prior and pose uncertainty, over real
 DDS against the real node process, fed real KeypointNet bathtubs:
 
-- a turntable stream (sc3k_core.evaluation.streams, the same views the core tracking test uses) with
-  tracking on holds the frame (no flip after lock-in, small jumps) where the same stream with
+- a turntable stream (sc3k_core.evaluation.streams, the same views the core tracking test
+  uses) with tracking on holds the frame (no flip after lock-in, small jumps) where the same
+  stream with
   tracking off flips front/back;
 - ~/set_reference on a frame the tracker turns (a near-symmetric view turned by 180 degrees
   between two clouds): the taught cloud's pose is the identity and the poses after it follow
@@ -14,16 +15,17 @@ DDS against the real node process, fed real KeypointNet bathtubs:
 """
 import numpy as np
 import pytest
-import yaml
 from rcl_interfaces.msg import ParameterType
 from rcl_interfaces.srv import GetParameters
 from std_srvs.srv import Trigger
+import yaml
 
 from conftest import ROOT
-from sc3k_core.geometry import random_rotations, rotation_angle_deg
 from sc3k_core.evaluation.streams import stream_pose_errors, turntable_views
-from sc3k_ros.tools.harness import (Client, LiveNode, NodeProcess, StampedInbox, call_service,
-                              pose_matrix, set_parameters, stream_stamped)
+from sc3k_core.geometry import random_rotations, rotation_angle_deg
+from sc3k_ros.tools.harness import (call_service, Client, LiveNode, NodeProcess, pose_matrix,
+                                    set_parameters, StampedInbox, stream_stamped)
+
 
 pytestmark = pytest.mark.timeout(300)
 NS, NAME = "/trk", "trk_node"
@@ -328,8 +330,8 @@ def _pose_with_covariance_about_symmetry_axes(live, bathtub_records):
     assert np.all(np.diag(cov)[:3] > 0)
 
 
-def test_no_symmetry_term_when_off_and_a_withheld_pose_is_counted_and_inflated(live,
-                                                                             bathtub_records):
+def test_no_symmetry_term_when_off_and_a_withheld_pose_is_counted_and_inflated(
+        live, bathtub_records):
     """report_symmetries off and the strict promise: an isotropic rotation covariance.
     max_pose_residual beyond any
     real alignment: the pose is withheld (counted by reason, no `pose`), the keypoints still

@@ -1,13 +1,14 @@
-"""The node's message pipeline without ROS (sc3k_core.tracking.pipeline.FramePipeline) on the bundled
+"""The node's message pipeline without ROS (sc3k_core.tracking.pipeline.FramePipeline) on the
+bundled
 model and real clouds: the order estimate -> trust gate -> track -> teach, and what each step
 leaves in the FrameResult."""
 import numpy as np
 import pytest
 
-from sc3k_core.inference.estimator import KeypointEstimator
 from sc3k_core.geometry import random_rotations, rotation_angle_deg
+from sc3k_core.inference.estimator import KeypointEstimator
+from sc3k_core.tracking.filter import PoseTracker, TrackerSettings, TURNS
 from sc3k_core.tracking.pipeline import FramePipeline, Job, PipelineConfig
-from sc3k_core.tracking.filter import TURNS, PoseTracker, TrackerSettings
 
 
 @pytest.fixture(scope="module")
@@ -61,8 +62,8 @@ def test_the_trust_gate_withholds_by_residual_before_tracking_and_by_confidence_
     cut = float(np.mean(confs))
     gated = pipe.process(_job(est, clouds, 2.0, [1, 2], "c"),
                          PipelineConfig(min_pose_confidence=cut))
-    assert [o.withheld for o in gated.objects] == ["confidence" if c < cut else ""
-                                                  for c in confs]
+    expected = ["confidence" if c < cut else "" for c in confs]
+    assert [o.withheld for o in gated.objects] == expected
     everything = pipe.process(_job(est, clouds, 3.0, [1, 2], "d"), PipelineConfig())
     assert [o.withheld for o in everything.objects] == ["", ""]
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from sc3k_core.geometry import random_rotations
-from sc3k_core.inference.pose import PoseReference, fit_poses
+from sc3k_core.inference.pose import fit_poses, PoseReference
 
 
 @pytest.fixture(scope="module")

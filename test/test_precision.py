@@ -6,11 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from sc3k_core.inference import network
-
-from sc3k_core.inference import precision
+from sc3k_core.inference import network, precision
 from sc3k_core.inference.estimator import KeypointEstimator
-from sc3k_core.inference.precision import DISABLE_ENV, bfloat16_support, resolve_precision
+from sc3k_core.inference.precision import bfloat16_support, DISABLE_ENV, resolve_precision
+
 
 NATIVE, WHY_NOT = bfloat16_support("cpu")
 

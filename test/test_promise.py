@@ -5,13 +5,13 @@ import numpy as np
 import pytest
 
 from sc3k_core.data.readers import prepare_clouds
+from sc3k_core.geometry import random_rotations
 from sc3k_core.inference.estimator import KeypointEstimator
-from sc3k_core.geometry import random_rotations, rotation_angle_deg
-from sc3k_core.tracking.pipeline import FramePipeline, Job, PipelineConfig
-from sc3k_core.symmetry import symmetry_masks
 from sc3k_core.inference.trust import Signals
-from sc3k_core.turns import (GROUP_KEYS, TURNS, DeclaredSymmetry, declare, group_indices,
-                             group_key, parse_turns, reindexed, turn_index)
+from sc3k_core.symmetry import symmetry_masks
+from sc3k_core.tracking.pipeline import FramePipeline, Job, PipelineConfig
+from sc3k_core.turns import (declare, DeclaredSymmetry, group_indices, group_key, GROUP_KEYS,
+                             parse_turns, reindexed, turn_index, TURNS)
 
 
 def test_turns_form_the_klein_group_and_two_turns_imply_the_third():
@@ -113,7 +113,7 @@ def test_the_default_gate_publishes_most_views_and_keeps_the_promise(est, bathtu
     random, clean: most poses published, none of them off the promise (within 10 degrees of
     the truth modulo the object's own symmetry and the turn about up). Measured: 36 of 36."""
     from sc3k_core.evaluation.evaluate import (condition_views, parse_condition, prepare_objects,
-                                    promise_errors, view_estimates, view_turn_errors)
+                                               promise_errors, view_estimates, view_turn_errors)
     objects = prepare_objects(bathtub_records)
     views, R = condition_views(objects, parse_condition("so3_whole"), 4, 0)
     answers = view_estimates(est, views, axes=False)

@@ -1,6 +1,6 @@
-"""The figures in docs/RESULTS.md and docs/PERFORMANCE.md come from the committed result files:
-every generated block equals what sc3k_core.evaluation.report renders from its file, every block names
-a file that exists, and a block edited by hand (or a result file changed without
+"""The figures in docs/RESULTS.md and docs/PERFORMANCE.md come from the committed result
+files: every generated block equals what sc3k_core.evaluation.report renders from its file,
+every block names a file that exists, and a block edited by hand (or a result file changed without
 regenerating the documents) is caught."""
 import shutil
 
@@ -8,6 +8,7 @@ import pytest
 
 from conftest import ROOT
 from sc3k_core.evaluation import report
+
 
 DOCS = ROOT / "docs"
 

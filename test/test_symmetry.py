@@ -10,6 +10,7 @@ from sc3k_core.preprocess import normalize
 from sc3k_core.symmetry import (AXIS_TURNS, half_chamfer_ratio, self_symmetries,
                                 symmetric_nn_distance, turn_ratios)
 
+
 X_TURN, Y_TURN, Z_TURN = AXIS_TURNS
 ASYMMETRIC = "259a1fec7969d3e3501f3c19b1676682"  # train fixture: no axis turn maps it onto itself
 

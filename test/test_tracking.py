@@ -9,13 +9,14 @@ import numpy as np
 import pytest
 
 from sc3k_core.data.views import look_at
-from sc3k_core.inference.estimator import KeypointEstimator
-from sc3k_core.geometry import axis_rotation, random_rotations, rotation_angle_deg
 from sc3k_core.evaluation.streams import stream_pose_errors, turntable_views
+from sc3k_core.geometry import axis_rotation, random_rotations, rotation_angle_deg
+from sc3k_core.inference.estimator import KeypointEstimator
 from sc3k_core.symmetry import AXIS_TURNS, turn_ratios
-from sc3k_core.tracking.filter import (REPLACE_MAX, REPLACE_MIN, TURNS, Observation, PoseTracker,
-                                TrackerSettings, ball_share, motion_fit, motion_log_prior,
-                                replaced_share, track_estimates)
+from sc3k_core.tracking.filter import (ball_share, motion_fit, motion_log_prior, Observation,
+                                       PoseTracker, REPLACE_MAX, REPLACE_MIN, replaced_share,
+                                       track_estimates, TrackerSettings, TURNS)
+
 
 OPEN = np.array([0.5, 0.0, 0.5, 0.0])  # the cloud cannot tell the y-turn from the raw
 SURE = np.array([0.999, 1e-6, 1e-6, 1e-6])  # the cloud rules every turn out
@@ -87,8 +88,8 @@ def test_a_stream_of_re_placements_lets_the_cloud_decide_what_its_change_cannot_
     final = _obs(last @ axis_rotation(np.radians(20.0), 2)[0] @ TURNS[2], lean)
     smooth = PoseTracker()
     for k in range(16):  # 5 degrees a cloud about z, ending at `last`
-        _decide(smooth, "cam", k / 5, _obs(last @ axis_rotation(np.radians(5.0 * (k - 15)),
-                                                                 2)[0], SURE))
+        turn = axis_rotation(np.radians(5.0 * (k - 15)), 2)[0]
+        _decide(smooth, "cam", k / 5, _obs(last @ turn, SURE))
     replaced = PoseTracker()
     for k in range(16):  # each cloud re-placed over 60 degrees from every turn of the last
         R = last if k == 15 else random_rotations(1, "so3", rng)[0]
@@ -431,5 +432,5 @@ def test_turned_many_turns_each_estimate_as_turned_does(est, bathtub_records):
             (one.confidence, one.pose_confidence), abs=1e-9)
         assert rotation_angle_deg(many.pose.R, e.pose.R @ turn) < 1e-3
     frameless = est.poses.turned_many(estimates[3:], turns[3:])[0]
-    assert (frameless.confidence, frameless.pose_confidence) == (estimates[3].confidence,
-                                                                  estimates[3].pose_confidence)
+    expected = (estimates[3].confidence, estimates[3].pose_confidence)
+    assert (frameless.confidence, frameless.pose_confidence) == expected

@@ -14,14 +14,15 @@ import pytest
 import torch
 
 from conftest import KEYPOINTNET, ROOT
-from sc3k_core.training import trainer
 from sc3k_core.checkpoint import CheckpointError
-from sc3k_core.config import ConfigError, TrainConfig, load_config
+from sc3k_core.config import ConfigError, load_config, TrainConfig
 from sc3k_core.inference.estimator import KeypointEstimator
 from sc3k_core.inference.model_io import load_model
-from sc3k_core.training.trainer import (LOSS_KEYS, TrainingError, finalise, in_low_rate_phase,
-                               init_or_resume, load_data, make_loaders, save_epoch, setup_run,
-                               train, train_one_epoch, validate)
+from sc3k_core.training import trainer
+from sc3k_core.training.trainer import (finalise, in_low_rate_phase, init_or_resume, load_data,
+                                        LOSS_KEYS, make_loaders, save_epoch, setup_run, train,
+                                        train_one_epoch, TrainingError, validate)
+
 
 pytestmark = pytest.mark.timeout(900)
 
@@ -366,9 +367,10 @@ def test_rotation_pairs_with_table_views_and_symmetry_masks(bathtub_records):
     those of the recipe without the option). Each item carries its cloud's self-symmetry
     mask (grid_learned's training terms read it)."""
     from scipy.spatial import cKDTree
+
     from sc3k_core.config import Config
-    from sc3k_core.symmetry import symmetry_masks
     from sc3k_core.data.readers import prepare_clouds
+    from sc3k_core.symmetry import symmetry_masks
     from sc3k_core.training.trainer import RotationPairs
     clouds = prepare_clouds(bathtub_records[:2], 2048, 0)
     sym = symmetry_masks(clouds, 0)

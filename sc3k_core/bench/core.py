@@ -14,7 +14,7 @@ from sc3k_core.config import Config
 from sc3k_core.geometry import random_rotations
 from sc3k_core.inference.model import KeypointModel
 from sc3k_core.inference.network import build_network, macs_per_cloud
-from sc3k_core.preprocess import DECIMATION_METHODS, decimate
+from sc3k_core.preprocess import decimate, DECIMATION_METHODS
 
 
 def summarize(samples_s: list[float]) -> dict:
@@ -79,7 +79,8 @@ def bench_network(arch: str, sizes=(512, 1024, 2048, 4096), repeats: int = 20,
     out["macs_per_cloud_2048"] = macs_per_cloud(arch, K, 2048)
     p50 = out["forward_batch1"]["2048"]["p50_ms"] / 1e3 if "2048" in out["forward_batch1"] \
         else None
-    out["achieved_gflops_batch1_2048"] = 2 * out["macs_per_cloud_2048"] / p50 / 1e9 if p50 else None
+    out["achieved_gflops_batch1_2048"] = \
+        2 * out["macs_per_cloud_2048"] / p50 / 1e9 if p50 else None
     out["achieved_gflops_batch32_2048"] = (2 * out["macs_per_cloud_2048"] * batch /
                                            (t["p50_ms"] / 1e3) / 1e9)
     return out
@@ -170,8 +171,8 @@ def bench_model_stages(model, n: int = 2048, repeats: int = 20) -> dict:
     candidates and the frame scorer over them; for both the re-rating of frame_rescore 4
     (its cost when turned on), the ICP refinement (when the checkpoint runs it) and the
     keypoint network."""
-    from sc3k_core.inference.canonical import (LearnedCanonicalizer, candidate_clouds, candidate_frames,
-                            icp_refine, rescored_logits)
+    from sc3k_core.inference.canonical import (candidate_clouds, candidate_frames, icp_refine,
+                                               LearnedCanonicalizer, rescored_logits)
     from sc3k_core.inference.frame_grid import GridCanonicalizer, turned_frames
     from sc3k_core.inference.model import InferenceOptions
     from sc3k_core.inference.settings import EstimatorSettings
@@ -285,7 +286,7 @@ def bench_tracking(estimator, clouds: list, repeats: int = 20, blocks: int = 3,
     decisions that turned a raw estimate, expected 0 and 1 and printed beside the times, so a
     row shows that it measured what it says)."""
     from sc3k_core.evaluation.stream_eval import NODE_TRACKING
-    from sc3k_core.tracking.filter import TURNS, PoseTracker, track_estimates
+    from sc3k_core.tracking.filter import PoseTracker, track_estimates, TURNS
     prepared = [estimator.prepare(c) for c in clouds]
     estimates = estimator.estimate_many(prepared)
     turned = estimator.poses.turned_many(estimates, [TURNS[2]] * len(estimates))

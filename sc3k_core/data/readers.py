@@ -5,13 +5,14 @@ Maintained libraries do the parsing: pypcd4 (PCD), plyfile (PLY), numpy (NPY), r
 """
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
+import json
 from pathlib import Path
 
 import numpy as np
 
 from sc3k_core.preprocess import finite_points, model_input, prepare_cloud
+
 
 CLOUD_SUFFIXES = (".pcd", ".ply", ".npy")
 
@@ -116,9 +117,9 @@ def read_folder(root: str | Path, limit: int = 0) -> list[CloudRecord]:
 def read_bag(path: str | Path, topic: str = "", limit: int = 0) -> list[CloudRecord]:
     """PointCloud2 messages of one topic of a ROS 2 bag (sqlite3 or mcap) via rosbags."""
     from rosbags.highlevel import AnyReader
-    from rosbags.typesys import Stores, get_typestore
+    from rosbags.typesys import get_typestore, Stores
 
-    from msg_tools.cloud_decode import CloudFormatError, cloud_to_xyz
+    from msg_tools.cloud_decode import cloud_to_xyz, CloudFormatError
 
     path = Path(path)
     if not path.exists():

@@ -11,6 +11,7 @@ from scipy.spatial import ConvexHull, QhullError
 from sc3k_core.geometry import axis_rotation
 from sc3k_core.preprocess import decimate
 
+
 # Katz, Tal & Basri 2007 spherical-flip radius, in units of the largest point distance from the
 # viewpoint (docs/ARCHITECTURE.md, Evaluation). Larger radii call more points visible; at 100
 # a bathtub seen from 3 radii keeps ~36 % of its points, at 10^2.5 ~48 % (about the near half,

@@ -14,10 +14,11 @@ from typing import NamedTuple
 from sc3k_core.config import Config
 from sc3k_core.data.readers import CloudRecord, prepare_clouds
 from sc3k_core.evaluation.evaluate import DEPLOYMENT, parse_condition, prepare_objects
+from sc3k_core.evaluation.trust_fit import collect, fit, TrustFit
 from sc3k_core.inference.model_io import load_model, save_model
 from sc3k_core.symmetry import symmetry_masks
-from sc3k_core.evaluation.trust_fit import TrustFit, collect, fit
-from sc3k_core.turns import DECLARE_POINTS, DeclaredSymmetry, declare, group_key
+from sc3k_core.turns import declare, DECLARE_POINTS, DeclaredSymmetry, group_key
+
 
 GATE_VIEWS = 4  # views per val object and deployment condition
 GATE_SEED = 0
@@ -46,8 +47,8 @@ def fit_gate(est, val_records: list[CloudRecord], symmetry: DeclaredSymmetry,
     est.symmetry = symmetry
     lines = [f"declared turns: {symmetry.summary()}"]
     if not val_records:
-        return GateFit(symmetry, None, lines + ["trust gate: no val clouds, none fitted "
-                                                 "(every pose is published)"])
+        lines.append("trust gate: no val clouds, none fitted (every pose is published)")
+        return GateFit(symmetry, None, lines)
     objects = prepare_objects(val_records, seed)
     up_axis = int(est.model.cfg.up_axis)
     conditions = conditions or [parse_condition(n) for n in DEPLOYMENT]

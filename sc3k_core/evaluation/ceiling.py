@@ -17,11 +17,12 @@ import itertools
 import numpy as np
 import torch
 
-from sc3k_core.inference.canonical import candidate_frames, icp_refine, principal_frames
-from sc3k_core.evaluation.evaluate import EvalObject, condition_views
-from sc3k_core.geometry import octahedral_grid, quaternion_to_matrix, super_fibonacci_rotations
+from sc3k_core.evaluation.evaluate import condition_views, EvalObject
 from sc3k_core.evaluation.metrics import with_identity
+from sc3k_core.geometry import octahedral_grid, quaternion_to_matrix, super_fibonacci_rotations
+from sc3k_core.inference.canonical import candidate_frames, icp_refine, principal_frames
 from sc3k_core.preprocess import model_input, prepare_cloud
+
 
 FAMILIES = ("pca24", "pca_grid1200", "ico60", "fib288", "fib1152", "fib4608")
 ICP_MAX = 2000
@@ -108,8 +109,8 @@ def ceiling_table(ceilings: dict) -> str:
     """Markdown: one row per family, within 10 deg (raw / after ICP) per condition."""
     conds = list(ceilings)
     fams = list(next(iter(ceilings.values())))
-    lines = ["| family | hypotheses | " + " | ".join(f"{c}: within 10 raw / ICP %, median ICP deg"
-                                                  for c in conds) + " |",
+    heads = [f"{c}: within 10 raw / ICP %, median ICP deg" for c in conds]
+    lines = ["| family | hypotheses | " + " | ".join(heads) + " |",
              "|---|---|" + "---|" * len(conds)]
     sizes = {"pca24": 24, "pca_grid1200": 1200, "ico60": 60}
     for f in fams:

@@ -7,12 +7,13 @@ import argparse
 import dataclasses
 import hashlib
 import json
-import sys
 from pathlib import Path
+import sys
 
 from sc3k_core.cli import run_cli
 from sc3k_core.device import cpu_description
 from sc3k_core.preprocess import InputError
+
 
 DEFAULT_CEILING_CONDITIONS = ("so3_partial_n0.005", "table_partial_n0.005",
                               "so3_whole_n0.01_p1024")
@@ -67,7 +68,7 @@ def _condition_flags(ap) -> None:
 
 
 def _estimator_flags(ap) -> None:
-    from sc3k_core.inference.settings import POSE_ROTATIONS, EstimatorSettings
+    from sc3k_core.inference.settings import EstimatorSettings, POSE_ROTATIONS
     est = ap.add_argument_group("the node's estimator settings")
     est.add_argument("--num-points", type=int, default=0, help="points fed to the network per "
                      "cloud (the node's num_points; 0: the model's own)")
@@ -92,10 +93,12 @@ def _job_flags(ap) -> None:
     from sc3k_core.evaluation.evaluate import GATE_RISK_PCT
     job = ap.add_argument_group("other jobs and conditions")
     job.add_argument("--ceiling", action="store_true", help="measure the frame hypothesis "
-                     "families' ceilings instead (sc3k_core.evaluation.ceiling; default conditions: partial "
+                     "families' ceilings instead (sc3k_core.evaluation.ceiling; default "
+                     "conditions: partial "
                      "any viewpoint, partial table, noisy whole) and write ceiling.json")
     job.add_argument("--streams", action="store_true", help="add the stream conditions "
-                     "(sc3k_core.evaluation.stream_eval: re-oriented objects at 1, 5, 15 Hz, many objects "
+                     "(sc3k_core.evaluation.stream_eval: re-oriented objects at 1, 5, 15 Hz, "
+                     "many objects "
                      "with shuffled ids, turntables), tracked and untracked")
     job.add_argument("--tracking", action="append", default=[], metavar="NAME=VALUE",
                      help="--streams: a tracker setting of the tracked side (a field of "
@@ -118,7 +121,7 @@ def _job_flags(ap) -> None:
 
 def conditions_of(args) -> list | None:
     """The conditions asked for (None: the standard rows); InputError on a bad name."""
-    from sc3k_core.evaluation.evaluate import DEPLOYMENT, Condition, parse_condition
+    from sc3k_core.evaluation.evaluate import Condition, DEPLOYMENT, parse_condition
     names = [n for n in args.conditions.split(",") if n]
     names = [m for n in names for m in (DEPLOYMENT if n == "deployment" else (n,))]
     try:
@@ -157,6 +160,7 @@ def tracking_of(pairs: list) -> object:
     """--tracking NAME=VALUE pairs -> the stream evaluation's TrackerSettings (the node's,
     with those fields changed); InputError naming a bad pair."""
     import math
+
     from sc3k_core.evaluation.stream_eval import NODE_TRACKING
     fields = {f.name: f.type for f in dataclasses.fields(NODE_TRACKING)}
     changes = {}
@@ -277,7 +281,8 @@ def _write(args, est, records, report: dict, up_axis: int) -> None:
 
 
 def ceiling_job(args, est, objects, up_axis: int) -> int:
-    """--ceiling: the frame families' oracle (sc3k_core.evaluation.ceiling) -> OUT/ceiling.json + .md."""
+    """--ceiling: the frame families' oracle (sc3k_core.evaluation.ceiling) -> OUT/ceiling.json
+    + .md."""
     from sc3k_core.evaluation.ceiling import ceiling_table, family_ceilings
     from sc3k_core.evaluation.evaluate import parse_condition
     conds = args.condition_list or [parse_condition(n) for n in DEFAULT_CEILING_CONDITIONS]
@@ -300,9 +305,9 @@ def fit_trust_job(args, est, records) -> int:
     """--fit-trust: the gate (calibrate.py): the turns the model's training split declares
     (the same data's config train split) and every group's trust calibration on these views,
     written into a copy of the checkpoint (its weights unchanged)."""
-    from sc3k_core.evaluation.calibrate import declaration, fit_gate, write_gate
     from sc3k_core.config import Config
     from sc3k_core.data.readers import load_records
+    from sc3k_core.evaluation.calibrate import declaration, fit_gate, write_gate
     cfg = Config.from_dict(est.meta.get("config"))
     train = load_records(args.source, args.data, cfg.data.train_split, args.category, args.topic)
     symmetry = declaration(train, cfg.train.seed, f"{len(train)} {cfg.data.train_split} "
@@ -338,8 +343,8 @@ def _plots(est, records, results: dict, sweeps: tuple, out: Path, up_axis: int) 
         plot_curves(list(NOISE_LEVELS), _series(results, "so3_noise_", NOISE_LEVELS, "{:g}"),
                     "noise sigma", out / "robustness_noise.png", "so3 rotations + Gaussian noise")
     if "decimation" in sweeps:
-        plot_curves(list(DECIMATION_LEVELS), _series(results, "so3_points_", DECIMATION_LEVELS,
-                                                     "{}"), "points", out / "robustness_points.png",
+        series = _series(results, "so3_points_", DECIMATION_LEVELS, "{}")
+        plot_curves(list(DECIMATION_LEVELS), series, "points", out / "robustness_points.png",
                     "so3 rotations + FPS decimation", logx=True)
     paired = {name: r for name, r in results.items() if "flip_rate" in r}
     if paired:
@@ -363,6 +368,7 @@ def _series(results: dict, prefix: str, levels, fmt: str) -> dict:
 
 def _pictures(est, records, out: Path, plot_keypoints, up_axis: int = 1) -> None:
     import numpy as np
+
     from sc3k_core.preprocess import normalization_of
     clouds, kps, titles = [], [], []
     for rec in records:

@@ -17,23 +17,24 @@ cloud, low frame confidence) mark the pairs whose strict pose is off by a discre
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import dataclass
 import itertools
 import sys
-import zlib
-from dataclasses import dataclass
 from typing import NamedTuple
+import zlib
 
 import numpy as np
 from tqdm import tqdm
 
-from sc3k_core.evaluation import metrics
-from sc3k_core.data.views import add_noise, any_view, dense_resample, random_subset, table_view
 from sc3k_core.data.readers import CloudRecord
-from sc3k_core.inference.estimator import KeypointEstimator
+from sc3k_core.data.views import add_noise, any_view, dense_resample, random_subset, table_view
+from sc3k_core.evaluation import metrics
 from sc3k_core.geometry import random_rotations, rotation_angle_deg
-from sc3k_core.preprocess import DECIMATION_METHODS, decimate, prepare_cloud, strided_indices
+from sc3k_core.inference.estimator import KeypointEstimator
+from sc3k_core.preprocess import decimate, DECIMATION_METHODS, prepare_cloud, strided_indices
 from sc3k_core.symmetry import AXIS_TURNS, self_symmetries
-from sc3k_core.turns import TURNS, group_indices
+from sc3k_core.turns import group_indices, TURNS
+
 
 NOISE_LEVELS = (0.0, 0.02, 0.04, 0.06)
 DECIMATION_LEVELS = (2048, 1024, 512, 256, 128, 64)
@@ -73,6 +74,7 @@ class Condition:
 
     Order per view: resample -> FPS decimation -> pose (+ visibility when partial) -> random
     subset -> noise. Lengths are in object radii (the reference cloud has radius 1)."""
+
     protocol: str = "so3"  # none | upright | so3 | table
     partial: bool = False  # single view, hidden point removal from the protocol's camera
     noise: float = 0.0  # Gaussian sigma
@@ -164,6 +166,7 @@ def sweep_conditions(sweeps: tuple = ()) -> list[tuple[Condition, int]]:
 
 class EvalObject(NamedTuple):
     """One object of the evaluation set, all in its canonical unit sphere."""
+
     name: str
     cloud: np.ndarray  # (N, 3) float32 clean canonical cloud, centred, radius 1
     annotations: np.ndarray  # (A, 3) annotated keypoints, same frame (A = 0: none)
@@ -211,6 +214,7 @@ def make_view(cloud: np.ndarray, cond: Condition, rng: np.random.Generator, rota
 
 class ViewAnswers(NamedTuple):
     """The estimator's answers for V views."""
+
     keypoints: np.ndarray  # (V, K, 3) float64, each in its view's frame
     confidence: np.ndarray  # (V,) Estimate.confidence
     symmetry_axes: np.ndarray  # (V,) int, len(est.symmetry_axes(...)) (0 when not asked)
@@ -376,14 +380,13 @@ def field_metrics(answers: ViewAnswers, R: np.ndarray, objects: list[EvalObject]
                   turns: tuple, promise: np.ndarray) -> dict:
     """The field's pose metrics of the published poses (rigid: R and t against the truth's
     rotation and the object's centre, its true size), so our table reads next to the
-    category-level literature:
-    - BOP's MSSD recall (Hodan et al., ECCV 2020 challenge): the maximum distance of the
-      object's points under the two poses, the smallest over its symmetries (here the object's
-      own and the declared turns), recall averaged over MSSD_THRESHOLDS of the diameter;
-    - NOCS-style shares (Wang et al., CVPR 2019) within 5 and 10 degrees, the declared turn
-      forgiven as NOCS forgives a phone's (the promise's errors);
-    - ADD-S under 0.1 of the diameter (Hinterstoisser et al., ACCV 2012; symmetric: mean
-      closest-point distance)."""
+    category-level literature. BOP's MSSD recall (Hodan et al., ECCV 2020 challenge): the
+    maximum distance of the object's points under the two poses, the smallest over its
+    symmetries (here the object's own and the declared turns), recall averaged over
+    MSSD_THRESHOLDS of the diameter. NOCS-style shares (Wang et al., CVPR 2019) within 5 and
+    10 degrees, the declared turn forgiven as NOCS forgives a phone's (the promise's errors).
+    ADD-S under 0.1 of the diameter (Hinterstoisser et al., ACCV 2012; symmetric: the mean
+    closest-point distance)."""
     from scipy.spatial import cKDTree
     n_views = R.shape[1]
     truth = R.reshape(-1, 3, 3)
@@ -494,6 +497,7 @@ def pair_metrics(kp: np.ndarray, R: np.ndarray, objects: list[EvalObject],
         out.update({f"kp_{k}": v for k, v in
                     metrics.pose_error_summary(kp_sym, "_sym").items()})
     out.update(metrics.pose_error_summary(strict))
+
     def marking(m: np.ndarray) -> dict:  # per-view marks (O, V) -> flip_marking of the pairs
         return metrics.flip_marking(strict, m[:, a_idx].reshape(-1), m[:, b_idx].reshape(-1))
 
@@ -579,7 +583,8 @@ def markdown_table(results: dict) -> str:
         cells = []
         for key, _ in COLUMNS:
             v = r.get(key)
-            cells.append("-" if v is None else (f"{v:.3f}" if key.startswith("me") else f"{v:.2f}"))
+            digits = 3 if key.startswith("me") else 2
+            cells.append("-" if v is None else f"{v:.{digits}f}")
         flag = " **DEGENERATE**" if r.get("degenerate") else ""
         lines.append(f"| {name}{flag} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -608,7 +613,8 @@ def streams_table(streams: dict) -> str:
         shown = r["tracked"].get("published_pct")
         # a turntable's truth is relative to its first frame after lock-in: its promise is read
         # as flips beyond a declared turn, not as 10 degrees from an absolute truth
-        off = r["tracked"].get("published_flips_promise", r["tracked"].get("published_off_promise"))
+        t = r["tracked"]
+        off = t.get("published_flips_promise", t.get("published_off_promise"))
         gate = "-" if shown is None else f"{shown:.1f} / {off}"
         lines.append(f"| {name} | {cells[0]} | {cells[1]} | "
                      f"{'-' if jump is None else f'{jump:.2f}'} | {gate} |")

@@ -5,8 +5,8 @@ from __future__ import annotations
 import itertools
 
 import numpy as np
-import torch
 from scipy.spatial import cKDTree
+import torch
 
 from sc3k_core.geometry import geodesic_angle, procrustes
 

@@ -5,9 +5,11 @@ from pathlib import Path
 
 import matplotlib
 
+
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+
 
 VIEWS = ((20, -60), (20, 120))  # (elevation, azimuth) degrees: front-ish and back-ish
 

@@ -1,5 +1,5 @@
 """The figures of docs/RESULTS.md and docs/PERFORMANCE.md, generated from the committed result
-files (`python -m sc3k_core.evaluation.report`, `make docs`; `--check` fails when a document and its files
+files (`python -m sc3k_core.evaluation.report`; `--check` fails when a document and its files
 disagree, which the test suite runs).
 
 A generated block in a document reads
@@ -15,9 +15,10 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 import re
 import sys
-from pathlib import Path
+
 
 DOCS = ("RESULTS.md", "PERFORMANCE.md")
 _BLOCK = re.compile(r"(<!-- generated: (?P<name>[\w-]+) -->\n)(?P<body>.*?)(<!-- /generated -->)",
@@ -228,8 +229,8 @@ def update(text: str, docs: Path) -> tuple[str, list[str]]:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m sc3k_core.evaluation.report", description=__doc__.split(
-        "\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m sc3k_core.evaluation.report",
+                                 description=__doc__.split("\n")[0])
     ap.add_argument("--docs", default="docs", help="the docs folder")
     ap.add_argument("--check", action="store_true", help="change nothing; exit 1 when a "
                     "generated block differs from its file")

@@ -22,13 +22,14 @@ from __future__ import annotations
 import numpy as np
 
 from sc3k_core.data.views import add_noise, any_view
-from sc3k_core.evaluation.evaluate import EvalObject, condition_seed
-from sc3k_core.geometry import random_rotations, rotation_angle_deg
+from sc3k_core.evaluation.evaluate import condition_seed, EvalObject
 from sc3k_core.evaluation.metrics import with_identity
-from sc3k_core.tracking.pipeline import FramePipeline, Job, PipelineConfig
 from sc3k_core.evaluation.streams import pool_streams, stream_pose_errors, turntable_views
+from sc3k_core.geometry import random_rotations, rotation_angle_deg
 from sc3k_core.tracking.filter import PoseTracker, TrackerSettings
-from sc3k_core.turns import TURNS, group_indices
+from sc3k_core.tracking.pipeline import FramePipeline, Job, PipelineConfig
+from sc3k_core.turns import group_indices, TURNS
+
 
 RATES_HZ = (1.0, 2.0, 5.0, 15.0)
 # The tracker as the node runs it by default (keypoint_node's tracking_smoothing is 0.5)

@@ -16,10 +16,11 @@ from typing import NamedTuple
 import numpy as np
 
 from sc3k_core.evaluation import metrics
-from sc3k_core.evaluation.evaluate import (Condition, EvalObject, condition_views, view_estimates,
-                       view_turn_errors)
-from sc3k_core.inference.trust import FEATURES, Calibration, Signals, TrustGate, TrustModel
-from sc3k_core.turns import GROUP_KEYS, group_indices
+from sc3k_core.evaluation.evaluate import (Condition, condition_views, EvalObject, view_estimates,
+                                           view_turn_errors)
+from sc3k_core.inference.trust import Calibration, FEATURES, Signals, TrustGate, TrustModel
+from sc3k_core.turns import group_indices, GROUP_KEYS
+
 
 # Thresholds tried for the gate, finest where the published poses' risk is decided.
 THRESHOLDS = tuple(np.round(np.concatenate([np.arange(0.5, 0.9, 0.05),
@@ -30,6 +31,7 @@ WITHIN_DEG = metrics.PROMISE_DEG
 
 class TrustSamples(NamedTuple):
     """The raw signals and errors of V views."""
+
     signals: Signals
     turn_errors: np.ndarray  # (V, 4) evaluate.view_turn_errors
     condition: np.ndarray  # (V,) condition name of each view

@@ -26,6 +26,7 @@ from sc3k_core.geometry import procrustes, signed_permutations
 from sc3k_core.inference.network import FrameScorer
 from sc3k_core.preprocess import strided_indices
 
+
 _CANDIDATES = torch.from_numpy(signed_permutations()).float()  # (24, 3, 3)
 
 
@@ -226,6 +227,7 @@ class CanonicalizerError(ValueError):
 
 class CanonicalFrame(NamedTuple):
     """Where a canonicaliser puts a batch of clouds: ``x @ rotation`` is x in its frame."""
+
     rotation: torch.Tensor  # (B, 3, 3) Q
     logits: torch.Tensor | None  # (B, C) pca_learned: scores of the candidate frames
     target: torch.Tensor | None  # (B,) pca_learned, true rotation given: nearest candidate
@@ -240,6 +242,7 @@ class Canonicalizer(nn.Module):
     checkpoints of all canonicalisers share one layout. ``fit`` sets the fitted state up from
     the training clouds before training (the template); it is never called on resume.
     """
+
     name = ""
 
     def __init__(self, cfg: ModelConfig):
@@ -275,6 +278,7 @@ class Canonicalizer(nn.Module):
 
 class NoCanonicalizer(Canonicalizer):
     """The paper's plain path: the network sees the cloud as it comes (Q = I)."""
+
     name = "none"
 
     def forward(self, x, true_rotation=None, teacher_forcing=False, up=None, compute_dtype=None,
@@ -309,6 +313,7 @@ class _PrincipalCanonicalizer(Canonicalizer):
 
 class TemplateCanonicalizer(_PrincipalCanonicalizer):
     """pca_template: the candidate closest (Chamfer) to a template fitted without labels."""
+
     name = "pca_template"
 
     def choose(self, x, cands, true_rotation, teacher_forcing, compute_dtype=None, rescore=0):
@@ -324,6 +329,7 @@ class TemplateCanonicalizer(_PrincipalCanonicalizer):
 class LearnedCanonicalizer(_PrincipalCanonicalizer):
     """pca_learned: a FrameScorer rates the 24 candidate clouds; trained (cross-entropy) on
     clouds that share a canonical pose, so it learns which candidate that pose is."""
+
     name = "pca_learned"
 
     def __init__(self, cfg: ModelConfig):

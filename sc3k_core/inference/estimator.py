@@ -11,8 +11,8 @@ model attributes, and poses, references and the hypotheses tracking weighs are p
 """
 from __future__ import annotations
 
-import time
 from pathlib import Path
+import time
 from typing import NamedTuple
 
 import numpy as np
@@ -21,14 +21,16 @@ import torch
 from sc3k_core.device import resolve_device
 from sc3k_core.inference.model import InferenceOptions, KeypointModel
 from sc3k_core.inference.model_io import load_model
-from sc3k_core.inference.pose import Pose, PoseFitter, fit_poses, frame_confidence, frame_confidences
+from sc3k_core.inference.pose import (fit_poses, frame_confidence, frame_confidences, Pose,
+                                      PoseFitter)
 from sc3k_core.inference.precision import PrecisionChoice, resolve_precision
-from sc3k_core.preprocess import InputError, ModelInput, Normalization, PreparedCloud, model_input, \
-    prepare_cloud, strided_indices
 from sc3k_core.inference.settings import EstimatorSettings
-from sc3k_core.symmetry import AXIS_TURNS, DEFAULT_RATIO, turn_ratios
 from sc3k_core.inference.trust import Calibration, Signals, TrustGate
-from sc3k_core.turns import TURNS, DeclaredSymmetry, group_indices, group_key
+from sc3k_core.preprocess import (InputError, model_input, ModelInput, Normalization,
+                                  prepare_cloud, PreparedCloud, strided_indices)
+from sc3k_core.symmetry import AXIS_TURNS, DEFAULT_RATIO, turn_ratios
+from sc3k_core.turns import DeclaredSymmetry, group_indices, group_key, TURNS
+
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "models" / "sc3k_bathtub.safetensors"
 
@@ -67,6 +69,7 @@ class Estimate(NamedTuple):
 class _Forward(NamedTuple):
     """The model's answer for B inputs: keypoints in their normalised frames and, for a model
     with a frame scorer, its candidate frames and their probabilities."""
+
     keypoints: np.ndarray  # (B, K, 3) float64
     probs: np.ndarray | None  # (B, C)
     candidates: np.ndarray | None  # (B, C, 3, 3)

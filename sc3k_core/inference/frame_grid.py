@@ -33,13 +33,14 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from sc3k_core.inference.canonical import (CanonicalFrame, Canonicalizer, _subsample, candidate_clouds,
-                        icp_refine, keep_upright, nearest_candidate, principal_frames,
-                        rescored_logits)
 from sc3k_core.config import Config, ModelConfig
 from sc3k_core.geometry import octahedral_grid, rotation_exp
+from sc3k_core.inference.canonical import (_subsample, candidate_clouds,
+                                           Canonicalizer, icp_refine, keep_upright,
+                                           nearest_candidate, principal_frames, rescored_logits)
 from sc3k_core.inference.network import FrameProposal, FrameScorer
 from sc3k_core.symmetry import AXIS_TURNS
+
 
 # The identity, then the 180-degree turns about x, y, z (as tracking.TURNS).
 _TURNS = torch.from_numpy(np.concatenate([np.eye(3)[None], AXIS_TURNS])).float()
@@ -49,6 +50,8 @@ def turned_frames(F: torch.Tensor) -> torch.Tensor:
     """(B, 4, 3, 3) the frames F (B, 3, 3) and their 180-degree turns about their own axes
     x, y, z: the verifier's candidates."""
     return F[:, None] @ _TURNS.to(F)[None]
+
+
 # The 4 det +1 sign flips of a frame's columns: the sign choices of P's eigenvectors.
 _SIGNS = torch.from_numpy(np.stack([np.diag(s) for s in
                                     ((1, 1, 1), (1, -1, -1), (-1, 1, -1), (-1, -1, 1))])).float()
@@ -57,6 +60,7 @@ UP_CONE_COS = 0.5  # gravity prior: cells whose up axis is within 60 degrees of 
 
 class Proposal(NamedTuple):
     """The proposal's answer, in the base cell order (principal frame with eigh's signs)."""
+
     log_probs: torch.Tensor  # (B, G) log-softmax over the cells (mean over sign variants)
     residuals: torch.Tensor  # (B, G, 3) rotation vectors, in each cell's frame
     principal: torch.Tensor  # (B, 3, 3) P: cell g stands for the frame P @ grid[g]
@@ -65,6 +69,7 @@ class Proposal(NamedTuple):
 class GridFrame(NamedTuple):
     """CanonicalFrame plus the proposal (what the training losses read) and its mass near the
     chosen frame (how sure the proposal was: a trust feature)."""
+
     rotation: torch.Tensor
     logits: torch.Tensor | None
     target: torch.Tensor | None
@@ -83,14 +88,15 @@ MASS_DEG = 15.0  # the proposal's probability within this angle of its best fram
 CLASS_MASS_DEG = 45.0
 
 
-def _variant_cells(O: np.ndarray, n_local: int) -> np.ndarray:
+def _variant_cells(octa: np.ndarray, n_local: int) -> np.ndarray:
     """(4, G) long: for sign variant k, the base cell of each of the variant's cells. Input
     y D (D = _SIGNS[k]) with residual o' l means the frame P D o' l of the base cell (D o') l."""
-    index = {tuple(np.round(o).astype(int).ravel()): i for i, o in enumerate(O)}
+    index = {tuple(np.round(o).astype(int).ravel()): i for i, o in enumerate(octa)}
     out = []
     for D in _SIGNS.numpy().astype(np.float64):
-        o_base = [index[tuple(np.round(D @ o).astype(int).ravel())] for o in O]
-        out.append([o_base[c // n_local] * n_local + c % n_local for c in range(len(O) * n_local)])
+        o_base = [index[tuple(np.round(D @ o).astype(int).ravel())] for o in octa]
+        out.append([o_base[c // n_local] * n_local + c % n_local
+                    for c in range(len(octa) * n_local)])
     return np.asarray(out, np.int64)
 
 

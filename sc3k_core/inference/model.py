@@ -10,11 +10,12 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
-from sc3k_core.inference.canonical import (Canonicalizer, LearnedCanonicalizer, NoCanonicalizer,
-                        TemplateCanonicalizer)
 from sc3k_core.config import ModelConfig
+from sc3k_core.inference.canonical import (Canonicalizer, LearnedCanonicalizer, NoCanonicalizer,
+                                           TemplateCanonicalizer)
 from sc3k_core.inference.frame_grid import GridCanonicalizer
 from sc3k_core.inference.network import build_network, reduced_precision
+
 
 # The canonicaliser's state (its `template` buffer, pca_learned's `frame_head.*`) is saved
 # under these top-level names, as it was before the canonicaliser became its own module: the
@@ -37,6 +38,7 @@ def build_canonicalizer(cfg: ModelConfig) -> Canonicalizer:
 class InferenceOptions(NamedTuple):
     """How an inference forward runs; never saved, never a model attribute (the estimator
     passes its settings' snapshot with each call)."""
+
     compute_dtype: torch.dtype | None = None  # the MLPs' matmuls (network.reduced_precision)
     frame_rescore: int = 0  # candidate frames re-rated over every point (0 = off)
 
@@ -70,6 +72,8 @@ def _nest_canonicalizer_keys(module, state_dict, prefix, *_) -> None:
 
 
 class KeypointModel(nn.Module):
+    """The keypoint network behind a canonicaliser (see the module docstring)."""
+
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.cfg = cfg

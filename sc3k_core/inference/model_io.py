@@ -12,6 +12,7 @@ from sc3k_core.checkpoint import CheckpointError, load_checkpoint, save_checkpoi
 from sc3k_core.config import Config, ConfigError
 from sc3k_core.inference.model import KeypointModel
 
+
 _OPTIM_PREFIX = "optim/"
 
 

@@ -15,8 +15,8 @@ import contextlib
 from typing import NamedTuple
 
 import torch
-import torch.nn.functional as F
 from torch import nn
+import torch.nn.functional as F
 
 from sc3k_core.inference.precision import fused_bfloat16_available
 
@@ -25,6 +25,7 @@ class Folded(NamedTuple):
     """An inference layer: weight (out, in), bias (out,), and weight_t, the same weight
     transposed and contiguous (in, out): what torch.addmm(bias, x, weight_t) wants without a
     transpose per call (measured faster than F.linear on AVX2 CPUs)."""
+
     weight: torch.Tensor
     bias: torch.Tensor
     weight_t: torch.Tensor

@@ -31,6 +31,7 @@ from sc3k_core.turns import reindexed, turn_index
 
 class Pose(NamedTuple):
     """observed keypoints ~= scale * reference @ R.T + t (input frame)."""
+
     R: np.ndarray  # (3, 3)
     t: np.ndarray  # (3,)
     scale: float
@@ -44,6 +45,7 @@ class PoseReference(NamedTuple):
     frame "input": keypoints taught from a cloud (PoseFitter.teach), in the sensor frame.
     rotation: the canonical frame of the cloud they came from (the identity for the
     checkpoint's); a frame-based pose is R = Q @ rotation.T."""
+
     keypoints: np.ndarray  # (K, 3) float64
     frame: str
     rotation: np.ndarray = np.eye(3)
@@ -104,7 +106,8 @@ def frame_confidences(probs: np.ndarray, candidates: np.ndarray,
 
 
 class PoseFitter:
-    """Poses of estimates (sc3k_core.inference.estimator.Estimate) against the current reference."""
+    """Poses of estimates (sc3k_core.inference.estimator.Estimate) against the current
+    reference."""
 
     def __init__(self, checkpoint_keypoints: np.ndarray, pose_confidences=None):
         """pose_confidences: estimates (list) -> their calibrated pose confidences (B,) (the

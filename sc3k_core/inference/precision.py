@@ -19,6 +19,7 @@ from typing import NamedTuple
 
 import torch
 
+
 # Matmul precision name -> the autocast dtype of the MLPs (None: full float32).
 PRECISIONS = {"float32": None, "bfloat16": torch.bfloat16}
 DISABLE_ENV = "SC3K_NATIVE_BF16"

@@ -22,6 +22,7 @@ class SettingsError(ValueError):
 
 class Limit(NamedTuple):
     """An integer setting's range [lo, hi]; `zero`: what 0 means when 0 is also allowed."""
+
     lo: int
     hi: int
     zero: str = ""
@@ -52,6 +53,7 @@ class EstimatorSettings:
     """What a caller may change at run time. Immutable and checked when made (SettingsError):
     a change makes a new object and swaps it whole, so a call that started with one settings
     object finishes with it (no lock needed), and no invalid settings object exists."""
+
     num_points: int = 0  # points fed to the network; 0 = the model's own
     decimation: str = "random_fps"  # one of preprocess.DECIMATION_METHODS
     min_points: int = 32  # fewer finite points: InputError

@@ -33,6 +33,7 @@ import numpy as np
 
 from sc3k_core.turns import group_indices
 
+
 FEATURES = ("logit_class_confidence", "logit_class_proposal_mass", "log_residual")
 # sc3k_ros 0.11 and older calibrated the strict promise on the chosen frame alone (the frame
 # confidence and the proposal's mass within 15 degrees of the frame): such a checkpoint's
@@ -48,6 +49,7 @@ def _logit(p) -> np.ndarray:
 
 class Signals(NamedTuple):
     """The raw trust signals of V estimates (estimator.Estimate fields)."""
+
     turn_probs: np.ndarray  # (V, 4) the scorer's probability of the pose turned by TURNS[m]
     turn_mass: np.ndarray  # (V, 4) the proposal's mass within CLASS_MASS_DEG of those frames
     frame_confidence: np.ndarray  # (V,) the chosen frame's probability (strict)
@@ -128,6 +130,7 @@ class TrustModel:
 
 class Calibration(NamedTuple):
     """One group's calibration and the min_pose_confidence fitted with it."""
+
     model: TrustModel
     threshold: float
 
@@ -135,6 +138,7 @@ class Calibration(NamedTuple):
 @dataclass(frozen=True)
 class TrustGate:
     """The checkpoint's calibrations, one per group of declared turns (turns.group_key)."""
+
     calibrations: dict  # group key -> Calibration
     max_risk_pct: float = 1.0
     fitted_on: str = ""

@@ -75,6 +75,8 @@ import numpy as np
 
 from sc3k_core.geometry import rotation_angle_deg
 from sc3k_core.turns import TURNS  # the identity, then the 180-degree turns about x, y, z
+
+
 _TINY = 1e-12
 # bounds of a track's re-placement share: above 0, a hypothesis beyond the reach is never
 # impossible; below 1, a stream that starts turning smoothly is seen to (its share decays)
@@ -122,6 +124,7 @@ class TrackerSettings:
 
 class Observation(NamedTuple):
     """One object's raw estimate as the tracker sees it."""
+
     R: np.ndarray  # (3, 3) object rotation (pose against the checkpoint's reference)
     position: np.ndarray  # (3,) the object's origin in the input frame
     size: float  # its radius, same units
@@ -177,6 +180,7 @@ def _log_evidence(obs: Observation) -> np.ndarray:
 @dataclass
 class PoseTracker:
     """Tracks per stream (e.g. the camera's frame_id): a list of objects each."""
+
     settings: TrackerSettings = field(default_factory=TrackerSettings)
     tracks: OrderedDict = field(default_factory=OrderedDict)  # stream -> [_Track], newest last
 

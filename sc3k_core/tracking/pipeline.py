@@ -11,19 +11,20 @@ never on the pose latency, and it stops when a newer message waits.
 """
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
+import time
 from typing import Callable, NamedTuple
 
 import numpy as np
 
 from sc3k_core.preprocess import PreparedCloud
-from sc3k_core.tracking.filter import PoseTracker, TrackDecision, track_estimates
-from sc3k_core.turns import TURNS, group_indices
+from sc3k_core.tracking.filter import PoseTracker, track_estimates, TrackDecision
+from sc3k_core.turns import group_indices, TURNS
 
 
 class Job(NamedTuple):
     """One usable message: its objects, prepared on arrival."""
+
     header: object  # opaque here: the message header, handed to the outputs
     stream: str  # the camera stream's name (frame_id): with the instance id, a track's key
     clouds: list  # PreparedCloud per object
@@ -46,6 +47,7 @@ class Hypothesis(NamedTuple):
     about one of the object's own axes), with the probability the node gives it: the frame
     scorer's, or along a stream the tracker's, normalised over the pose and its alternatives
     (given that the promise holds, the truth is this hypothesis with this probability)."""
+
     turn: int  # index into turns.TURNS: 0 the pose itself, 1-3 turned about x, y, z
     R: np.ndarray  # (3, 3) rotation in the input frame (against the current reference)
     t: np.ndarray  # (3,)
@@ -55,6 +57,7 @@ class Hypothesis(NamedTuple):
 
 class ObjectResult(NamedTuple):
     """One object of a processed message."""
+
     instance: int | None
     cloud: PreparedCloud
     estimate: object  # estimator.Estimate, after tracking and teaching

@@ -3,4 +3,5 @@ import sys
 
 from sc3k_core.training.cli import main
 
+
 sys.exit(main())

@@ -20,8 +20,8 @@ def _train(argv) -> int:
     ap.add_argument("overrides", nargs="*", help="section.key=value")
     args = ap.parse_args(argv)
     cfg = load_config(args.config, args.overrides)
-    command = " ".join(["sc3k-train"] + [shlex.quote(a) for a in (argv if argv is not None
-                                                                    else sys.argv[1:])])
+    given = argv if argv is not None else sys.argv[1:]
+    command = " ".join(["sc3k-train"] + [shlex.quote(a) for a in given])
     best = train(cfg, resume=args.resume, show_progress=not args.quiet, command=command)
     print(f"best checkpoint: {best}")
     return 0

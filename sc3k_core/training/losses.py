@@ -112,8 +112,8 @@ def grid_frame_terms(out, R: torch.Tensor, sym: torch.Tensor, grid: torch.Tensor
     true rotations; sym: (B, 3) bool, the 180-degree turns about the canonical x, y, z that
     are self-symmetries of the object (symmetry.self_symmetries): a frame they make
     equivalent is never punished as wrong; grid: (G, 3, 3) the cells."""
-    from sc3k_core.inference.frame_grid import turned_frames
     from sc3k_core.geometry import rotation_log
+    from sc3k_core.inference.frame_grid import turned_frames
     prop = out.frame_proposal
     targets = turned_frames(R)  # (B, 4, 3, 3): the truth and its turned equivalents
     valid = torch.cat([torch.ones_like(sym[:, :1]), sym], 1)  # (B, 4)

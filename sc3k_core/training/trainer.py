@@ -13,12 +13,12 @@ train_one_epoch, validate, save_epoch -> finalise (the pose reference of the bes
 """
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 import json
 import math
 import os
-import time
-from dataclasses import dataclass, field
 from pathlib import Path
+import time
 from typing import NamedTuple
 
 import numpy as np
@@ -27,18 +27,19 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, RandomSampler
 from tqdm import tqdm
 
-from sc3k_core.data.views import augment_view, table_training_view
-from sc3k_core.inference.canonical import CanonicalizerError
 from sc3k_core.checkpoint import CheckpointError, load_checkpoint
 from sc3k_core.config import Config, TrainConfig
 from sc3k_core.data.readers import CloudRecord, load_records, prepare_clouds
+from sc3k_core.data.views import augment_view, table_training_view
 from sc3k_core.device import DeviceError, resolve_device, use_torch_threads
 from sc3k_core.geometry import random_rotations, small_rotations
-from sc3k_core.training.losses import LossTerms, pair_loss
+from sc3k_core.inference.canonical import CanonicalizerError
 from sc3k_core.inference.model import KeypointModel
 from sc3k_core.inference.model_io import load_model, save_model
 from sc3k_core.preprocess import model_input, prepare_cloud
 from sc3k_core.symmetry import symmetry_masks
+from sc3k_core.training.losses import LossTerms, pair_loss
+
 
 # The best checkpoint (train.select "val") is the one with the lowest validation SC3K loss
 # (the paper's terms). The frame head's cross-entropy is left out: it overfits early (train
@@ -108,6 +109,7 @@ class RotationPairs(Dataset):
 @dataclass
 class TrainingRun:
     """The state one training run works with, filled in step by step (see the module doc)."""
+
     cfg: Config
     device: torch.device
     rank: int = 0
@@ -232,7 +234,7 @@ def load_data(run: TrainingRun) -> None:
     (stdout with progress; always in the checkpoints' data metadata)."""
     cfg, t = run.cfg, run.cfg.train
     run.train_recs, run.val_recs, how = _split_records(cfg, t.max_train_samples,
-                                                      t.max_val_samples)
+                                                       t.max_val_samples)
     run.train_clouds = prepare_clouds(run.train_recs, cfg.model.num_points, t.seed)
     run.val_clouds = prepare_clouds(run.val_recs, cfg.model.num_points, t.seed + 1)
     run.train_sym = symmetry_masks(run.train_clouds, t.seed)

@@ -11,18 +11,18 @@ from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Mapping
 
-from sc3k_core.tracking.pipeline import PipelineConfig
 from sc3k_core.inference.settings import EstimatorSettings, SettingsError
 from sc3k_core.tracking.filter import PoseTracker, TrackerSettings
+from sc3k_core.tracking.pipeline import PipelineConfig
 from sc3k_ros.node.diagnostics import Thresholds
-from sc3k_ros.node.params import (PARAMETERS, TRACK_RESET_PARAMETERS, ParameterValueError,
-                                  turns_from_parameter, up_from_parameter,
-                                  validate_parameter)
+from sc3k_ros.node.params import (PARAMETERS, ParameterValueError, TRACK_RESET_PARAMETERS,
+                                  turns_from_parameter, up_from_parameter, validate_parameter)
 
 
 @dataclass(frozen=True)
 class TrackingConfig:
     """tracking_* parameters: how a new PoseTracker is made."""
+
     settings: TrackerSettings
 
     def new_tracker(self) -> PoseTracker:
@@ -79,8 +79,8 @@ class NodeConfig:
                    float(v["marker_diameter"]), float(v["warn_throttle_sec"]))
 
     def changed(self, changes: Mapping) -> "NodeConfig":
-        """A new checked config with these parameter values changed (unknown names are not
-        the node's and are ignored)."""
+        """The config with these parameter values, checked (names that are not the node's
+        are ignored)."""
         return NodeConfig.from_parameters({**self.values, **{
             k: val for k, val in changes.items() if k in PARAMETERS}})
 

@@ -11,13 +11,14 @@ Levels (the worst one wins; the message lists every condition found, worst first
 """
 from __future__ import annotations
 
-import threading
-import time
 from collections import deque
 from dataclasses import dataclass
+import threading
+import time
 from typing import NamedTuple
 
 import numpy as np
+
 
 OK, WARN, ERROR = 0, 1, 2
 # "Repeated" non-finite results: one can be a freak cloud, three in a window are a fault.
@@ -43,6 +44,7 @@ class Thresholds:
 
 class Summary(NamedTuple):
     """What happened in the last window_sec seconds."""
+
     window_sec: float
     received: int
     rejected: dict  # reason -> count (format, input, label, nonfinite, internal_error, ...)

@@ -8,8 +8,8 @@ from typing import NamedTuple
 
 from msg_tools.cloud_decode import cloud_to_xyz
 from msg_tools.instances import check_labels, split_instances
-from sc3k_core.tracking.pipeline import Job
 from sc3k_core.preprocess import InputError, prepare_finite
+from sc3k_core.tracking.pipeline import Job
 
 
 class LabelError(ValueError):

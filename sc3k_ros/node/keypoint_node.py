@@ -12,8 +12,8 @@ import sys
 import threading
 import time
 
-import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+import rclpy
 from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterValueException,
                               ParameterException)
 from rclpy.executors import ExternalShutdownException
@@ -26,18 +26,19 @@ from msg_tools.cloud_decode import CloudFormatError
 from sc3k_core.checkpoint import CheckpointError
 from sc3k_core.device import DeviceError, use_torch_threads
 from sc3k_core.inference.estimator import KeypointEstimator
-from sc3k_core.tracking.pipeline import FramePipeline
-from sc3k_core.preprocess import InputError
 from sc3k_core.inference.settings import SettingsError
-from sc3k_ros.node.latest_worker import LatestWorker
-from sc3k_ros.node.jobs import LabelError, decode_job, stream_time
+from sc3k_core.preprocess import InputError
+from sc3k_core.tracking.pipeline import FramePipeline
 from sc3k_ros.node.config import NodeConfig
 from sc3k_ros.node.diagnostics import HealthWindow
-from sc3k_ros.node.outputs import OutputPublishers, input_qos
-from sc3k_ros.node.params import (PARAMETERS, TRACK_RESET_PARAMETERS, ParameterValueError,
-                                  describe_changes)
-from sc3k_ros.node.stats import NodeStats, Throttle, diagnostics_message, vector_text
+from sc3k_ros.node.jobs import decode_job, LabelError, stream_time
+from sc3k_ros.node.latest_worker import LatestWorker
+from sc3k_ros.node.outputs import input_qos, OutputPublishers
+from sc3k_ros.node.params import (describe_changes, PARAMETERS, ParameterValueError,
+                                  TRACK_RESET_PARAMETERS)
+from sc3k_ros.node.stats import diagnostics_message, NodeStats, Throttle, vector_text
 from sc3k_ros.node.work import process_job
+
 
 STARTUP_ERRORS = (CheckpointError, DeviceError, ParameterValueError, SettingsError, ValueError,
                   InvalidParameterTypeException, InvalidParameterValueException,
@@ -46,6 +47,8 @@ REJECTIONS = ((CloudFormatError, "format"), (InputError, "input"), (LabelError, 
 
 
 class KeypointNode(Node):
+    """PointCloud2 in, keypoints and poses out (the module docstring)."""
+
     def __init__(self, **kwargs):
         super().__init__("keypoint_node", **kwargs)
         try:
@@ -183,7 +186,8 @@ class KeypointNode(Node):
         try:
             decoded = decode_job(msg, config.instance_field, config.max_points,
                                  config.estimator.min_points, config.max_instances, arrival,
-                                 stream_time(msg.header, 1e-9 * self.get_clock().now().nanoseconds))
+                                 stream_time(msg.header,
+                                             1e-9 * self.get_clock().now().nanoseconds))
         except Exception as exc:  # a user's message, a bug or resource exhaustion: never fatal
             reason = next((r for t, r in REJECTIONS if isinstance(exc, t)), None)
             if reason is None:

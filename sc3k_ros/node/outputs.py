@@ -13,19 +13,20 @@ still publishes empty outputs: downstream sees the frame.
 """
 from __future__ import annotations
 
-import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray, PoseStamped, PoseWithCovarianceStamped
-from rclpy.qos import (QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy,
-                       qos_profile_sensor_data)
+import numpy as np
+from rclpy.qos import (qos_profile_sensor_data, QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile,
+                       QoSReliabilityPolicy)
 from sensor_msgs.msg import PointCloud2
 from visualization_msgs.msg import MarkerArray
 
-from msg_tools.builders import (instance_keypoints_to_cloud, instance_markers,
-                                keypoints_to_cloud, keypoints_to_markers, pose_to_msg,
-                                pose_with_covariance_to_msg, poses_to_array)
+from msg_tools.builders import (instance_keypoints_to_cloud, instance_markers, keypoints_to_cloud,
+                                keypoints_to_markers, pose_to_msg, pose_with_covariance_to_msg,
+                                poses_to_array)
 from msg_tools.covariance import pose_covariance, withheld_covariance
 from msg_tools.hypotheses import hypotheses_to_cloud
+
 
 OUTPUT_QOS = QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=10,
                         reliability=QoSReliabilityPolicy.RELIABLE,
@@ -41,6 +42,8 @@ def input_qos(reliability: str, depth: int) -> QoSProfile:
 
 
 class OutputPublishers:
+    """The node's output topics, and what goes on them for a processed message."""
+
     def __init__(self, node):
         pub = node.create_publisher
         self.keypoints = pub(PointCloud2, "keypoints", OUTPUT_QOS)

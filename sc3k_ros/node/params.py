@@ -4,11 +4,12 @@ from __future__ import annotations
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterType
 
-from sc3k_core.device import DeviceError, check_device_name
-from sc3k_core.preprocess import DECIMATION_METHODS
+from sc3k_core.device import check_device_name, DeviceError
 from sc3k_core.inference.settings import LIMITS
+from sc3k_core.preprocess import DECIMATION_METHODS
 from sc3k_core.tracking.filter import TrackerSettings
 from sc3k_core.turns import parse_turns
+
 
 RELIABILITY = ("best_effort", "reliable")
 

@@ -4,12 +4,13 @@ tracking counts; and the pure formatting of all of it as diagnostic key/values. 
 machinery: the executor thread, the worker and the diagnostics timer all call in here."""
 from __future__ import annotations
 
+from collections import deque, OrderedDict
 import threading
 import time
-from collections import OrderedDict, deque
 from typing import NamedTuple
 
 import numpy as np
+
 
 COUNTERS = ("received", "processed", "dropped", "rejected", "errors", "poses_published",
             "poses_withheld", "poses_withheld_residual", "poses_withheld_confidence",
@@ -28,6 +29,7 @@ _KEPT = 300  # latencies and stage times kept for the percentiles
 
 class ObjectReport(NamedTuple):
     """The quality of one object of the last processed message."""
+
     instance: int | None
     points: int
     residual: float
@@ -44,6 +46,7 @@ class StreamCounts:
     published turned away from the raw estimate, tracks restarted because the object moved
     beyond reach of its track (re-placed, or turned faster than the rate bound), and the
     current track's re-placement share (tracking.TrackDecision.replace_share)."""
+
     __slots__ = ("tracks", "frames", "turned", "replaced", "replace_share")
 
     def __init__(self):
@@ -62,6 +65,8 @@ class Snapshot(NamedTuple):
 
 
 class NodeStats:
+    """Counters, reasons, latencies and the last message's report, behind one lock."""
+
     def __init__(self):
         self._lock = threading.Lock()
         self._counters = dict.fromkeys(COUNTERS, 0)

@@ -7,7 +7,7 @@ from __future__ import annotations
 import time
 
 from sc3k_core.device import use_torch_threads
-from sc3k_ros.node.stats import TURN_NAMES, ObjectReport
+from sc3k_ros.node.stats import ObjectReport, TURN_NAMES
 
 
 def process_job(node, job) -> None:

@@ -13,9 +13,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
+from pathlib import Path
 import platform
 import sys
-from pathlib import Path
 
 import numpy as np
 
@@ -23,10 +23,11 @@ from sc3k_core.bench import core
 from sc3k_core.bench import report as bench_report
 from sc3k_core.checkpoint import CheckpointError
 from sc3k_core.device import cpu_description, use_torch_threads
-from sc3k_ros.tools.demo import SAMPLES
 from sc3k_core.evaluation.streams import pool_streams, stream_pose_errors, turntable_views
-from sc3k_ros.tools.harness import (LiveNode, StampedInbox, pose_matrix, shutdown_ros,
-                              stream_stamped)
+from sc3k_ros.tools.demo import SAMPLES
+from sc3k_ros.tools.harness import (LiveNode, pose_matrix, shutdown_ros, StampedInbox,
+                                    stream_stamped)
+
 
 MULTI_COUNTS = (1, 4, 10, 20)
 # 10 objects in one message: the latency target, reported; it depends on the CPU kind
@@ -139,10 +140,9 @@ def bench_threads(args, pts: np.ndarray) -> dict:
             lives[str(t)] = LiveNode(node_params(args, threads=t), namespace=f"/thr{t}",
                                      client_name=f"sc3k_bench_thr{t}", depth=1)
         msgs = {t: cloud_message(pts) for t in lives}
-        rts = core.measure_blocks({t: (lambda lv=lv, m=msgs[t], tag=f"thr{t}":
-                                  latency(lv.client.round_trip(m, tag)))
-                              for t, lv in lives.items()},
-                             args.repeats, args.node_repeats, args.warmup)
+        sends = {t: (lambda lv=lv, m=msgs[t], tag=f"thr{t}":
+                     latency(lv.client.round_trip(m, tag))) for t, lv in lives.items()}
+        rts = core.measure_blocks(sends, args.repeats, args.node_repeats, args.warmup)
         out = {}
         for t, lv in lives.items():
             s = stream_at(lv, pts, 30.0, args.stream_seconds, f"thr{t}_s")
@@ -387,7 +387,8 @@ def train_steps(quick: bool, dev, ratios: dict) -> dict:
 def run(args) -> dict:
     from sc3k_core.inference.estimator import KeypointEstimator
     use_torch_threads(args.threads)
-    est = KeypointEstimator.from_checkpoint(args.model or None, device=args.device)  # fails early on a bad model
+    # fails early on a bad model
+    est = KeypointEstimator.from_checkpoint(args.model or None, device=args.device)
     from sc3k_core.evaluation.cli import sha256
     res = {"machine": machine(est), "quick": args.quick, "model": str(est.model_path),
            "model_sha256": sha256(est.model_path)}

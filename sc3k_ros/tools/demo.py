@@ -14,10 +14,11 @@ coloured by id over the cloud).
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
+import sys
 
 import numpy as np
+
 
 SAMPLES = Path(__file__).resolve().parents[1] / "samples"
 NODE = "/sc3k_demo/keypoint_node"
@@ -132,7 +133,8 @@ def play(live, records, args) -> list[dict]:
             view_norm = normalization_of(pts)
             rows.append(dict(got, name=rec.name, view=view, points=len(pts), errors=errors,
                              strict=errors[0], truth=best if errors[best] <= PROMISE_DEG else -1,
-                             cloud=view_norm.apply(pts), kp_norm=view_norm.apply(got["keypoints"])))
+                             cloud=view_norm.apply(pts),
+                             kp_norm=view_norm.apply(got["keypoints"])))
             _print_row(rows[-1], args.noise)
     return rows
 
@@ -155,7 +157,8 @@ def _print_row(r: dict, noise: float) -> None:
     if r["truth"] < 0:
         truth = f"neither ({min(r['errors']):.1f} deg off): the promise is broken"
     else:
-        truth = f"{_hypothesis_name(r['hypotheses'][r['truth']])} ({r['errors'][r['truth']]:.1f} deg)"
+        right = r["truth"]
+        truth = f"{_hypothesis_name(r['hypotheses'][right])} ({r['errors'][right]:.1f} deg)"
     print(f"\n{r['name']} ({r['view']}): {r['points']} points, noise {noise} radii; {fate}, "
           f"pose confidence {r['pose_confidence']:.2f}; round trip {r['ms']:.0f} ms")
     print(f"  promise: {promise}")
@@ -172,7 +175,7 @@ def turntable(live, rec, frames: int) -> dict:
     stream). -> {mode: stream metrics of the published poses (flips after lock-in, jump
     p95, ...), of every estimate (withheld ones included), answered, published}."""
     from sc3k_core.evaluation.streams import stream_pose_errors, turntable_views
-    from sc3k_ros.tools.harness import StampedInbox, pose_matrix, set_parameters, stream_stamped
+    from sc3k_ros.tools.harness import pose_matrix, set_parameters, StampedInbox, stream_stamped
     c = live.client
     views = turntable_views(rec.points, frames, True, np.random.default_rng(1))
     inbox = StampedInbox(c, ("pose", "pose_with_covariance"))
@@ -209,8 +212,9 @@ def _print_summary(rows: list, stream: dict | None, rec_name: str, picture: Path
     for r in rows:
         alts = ", ".join(f"{AXIS[h['turn']]} {h['probability']:.2f}"
                          for h in r["hypotheses"][1:]) or "none"
-        truth = "neither" if r["truth"] < 0 else \
-            ("the pose" if r["truth"] == 0 else f"alternative {AXIS[r['hypotheses'][r['truth']]['turn']]}")
+        right = r["truth"]
+        truth = "neither" if right < 0 else "the pose" if right == 0 else \
+            f"alternative {AXIS[r['hypotheses'][right]['turn']]}"
         print(f"| {r['name']} | {r['view']} | {r['points']} | "
               f"{'yes' if r['published'] else 'withheld'} | {r['pose_confidence']:.2f} | "
               f"{alts} | {truth} | {min(r['errors']):.1f} | {r['ms']:.0f} |")

@@ -15,19 +15,20 @@ test suite all use it, so there is one publish-and-wait loop and one DDS set-up.
 """
 from __future__ import annotations
 
+from collections import deque
+from dataclasses import dataclass, field
+from itertools import count
 import os
+from pathlib import Path
 import random
 import signal
 import subprocess
 import sys
 import threading
 import time
-from collections import deque
-from dataclasses import dataclass, field
-from itertools import count
-from pathlib import Path
 
 import numpy as np
+
 
 class NodeExited(RuntimeError):
     """The watched keypoint_node process ended while the client was waiting for it."""
@@ -72,7 +73,8 @@ def node_command(executable: str | Path | None = None, params: dict | None = Non
     """argv that starts keypoint_node: the installed executable or this interpreter's module.
     args: further ROS arguments (e.g. "--params-file", path), placed before the -p values,
     which take precedence over params files whatever the order."""
-    cmd = [str(executable)] if executable else [sys.executable, "-m", "sc3k_ros.node.keypoint_node"]
+    cmd = [str(executable)] if executable else \
+        [sys.executable, "-m", "sc3k_ros.node.keypoint_node"]
     cmd.append("--ros-args")
     cmd += [str(a) for a in args]
     for key, value in (params or {}).items():
@@ -146,6 +148,7 @@ class NodeProcess:
 class Answer:
     """What came back for one published cloud: topic -> message, and the time from the (last)
     publish to the last needed message's arrival."""
+
     messages: dict
     latency_s: float
 
@@ -153,6 +156,7 @@ class Answer:
 @dataclass
 class StreamResult:
     """One stream(): when each frame was sent, and the answers on the awaited topic."""
+
     sent_at: dict = field(default_factory=dict)      # frame_id -> perf_counter at publish
     answers: dict = field(default_factory=dict)      # frame_id -> message
     arrived_at: dict = field(default_factory=dict)   # frame_id -> perf_counter at arrival
@@ -207,7 +211,7 @@ class Client:
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.node import Node
-        from rclpy.qos import QoSProfile, QoSReliabilityPolicy, qos_profile_sensor_data
+        from rclpy.qos import qos_profile_sensor_data, QoSProfile, QoSReliabilityPolicy
         from sensor_msgs.msg import PointCloud2
         self.node = Node(name, namespace=namespace or None)
         # An own executor: spinning never touches rclpy's global one (or other tests' nodes).
