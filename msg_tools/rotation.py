@@ -1,16 +1,27 @@
-"""Rotation matrix -> quaternion for geometry_msgs (numpy only)."""
+"""Rotations in numpy alone: the nearest rotation to a matrix, and rotation <-> quaternion for
+geometry_msgs. The one nearest-rotation projection of the project: sc3k_core's estimator and
+tracking use it too (numpy only, so every layer may)."""
 from __future__ import annotations
 
 import numpy as np
 
 
+def nearest_rotations(M: np.ndarray) -> np.ndarray:
+    """The proper rotations (..., 3, 3) nearest (Frobenius) to the matrices M (..., 3, 3): U
+    diag(1, 1, d) V^T of M's SVD, d the sign of det(U V^T). d is taken as +1 where the
+    determinant is not negative (0 for a rank-deficient or NaN-free degenerate input), so
+    the result is always a rotation, never a reflection or a zero column."""
+    U, _, Vt = np.linalg.svd(np.asarray(M, np.float64))
+    d = np.where(np.linalg.det(U @ Vt) < 0.0, -1.0, 1.0)
+    return U @ (Vt * np.stack([np.ones_like(d), np.ones_like(d), d], -1)[..., :, None])
+
+
 def matrix_to_quaternion(R: np.ndarray) -> np.ndarray:
     """(3, 3) rotation -> unit quaternion (w, x, y, z), w >= 0 (Shepperd's method).
 
-    The input is re-orthonormalised first (SVD), so a slightly non-orthogonal matrix still
-    gives a valid, normalised quaternion."""
-    U, _, Vt = np.linalg.svd(np.asarray(R, dtype=np.float64))
-    R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0]) @ Vt
+    The input is re-orthonormalised first (nearest_rotations), so a slightly non-orthogonal
+    matrix still gives a valid, normalised quaternion."""
+    R = nearest_rotations(R)
     tr = np.trace(R)
     if tr > 0:
         s = 2.0 * np.sqrt(tr + 1.0)

@@ -69,8 +69,8 @@ def farthest_point_sample(points: np.ndarray, n: int, rng: np.random.Generator |
     if n >= len(points):
         return np.arange(len(points))
     # The bucket tree's height only changes the speed (the sample is exact FPS either way):
-    # 4 below 4,096 points was 15-35 % faster than 3 for 2,048 or 1,024 of 1,500-4,095 points
-    # (one core, AMD EPYC; e.g. 3,000 -> 2,048: 2.27 -> 1.88 ms), 5 above.
+    # 4 below 4,096 points, 5 above, 7 for very large clouds (docs/PERFORMANCE.md, "What was
+    # tried, kept or dropped": FPS tree height).
     height = 4 if len(points) < 4096 else (5 if len(points) < 65536 else 7)
     # fpsample works in float32/float64 and cannot handle huge magnitudes well; points here
     # are already finite.

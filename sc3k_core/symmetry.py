@@ -66,12 +66,6 @@ def turn_ratios(points: np.ndarray, turns: np.ndarray, rng: np.random.Generator)
     return d[1:] / d[0]
 
 
-def half_chamfer_ratio(points: np.ndarray, turn: np.ndarray, rng: np.random.Generator
-                       ) -> float:
-    """d(a, S b) / d(a, b) for one turn S (3, 3) about the centroid of points (N, 3)."""
-    return float(turn_ratios(points, np.asarray(turn)[None], rng)[0])
-
-
 def self_symmetry_mask(points: np.ndarray, rng: np.random.Generator,
                        ratio: float = DEFAULT_RATIO) -> np.ndarray:
     """(3,) bool: which of AXIS_TURNS (180 degrees about x, y, z) are self-symmetries of the

@@ -59,7 +59,7 @@ def test_an_objects_symmetries_do_not_depend_on_the_others(bathtub_records, monk
 
 
 def test_evaluation_keypoints_are_the_nodes_answer(est, objects):
-    """view_keypoints (what every condition uses) gives exactly est(cloud).keypoints, the node's
+    """view_estimates (what every condition uses) gives exactly est(cloud).keypoints, the node's
     answer, for raw views of any size and frame: sensor-frame units, partial, dense, sparse."""
     rng = np.random.default_rng(0)
     R = random_rotations(4, "so3", rng)
@@ -70,14 +70,14 @@ def test_evaluation_keypoints_are_the_nodes_answer(est, objects):
              ev.make_view(objects[3].cloud, ev.parse_condition("so3_whole_n0.01_p300"), rng,
                           R[3])[0]]  # < n: padded
     assert sorted(len(v) for v in views)[0] == 300 and max(len(v) for v in views) == 20_000
-    kp = ev.view_keypoints(est, views)
+    kp = ev.view_estimates(est, views, axes=False).keypoints
     node = np.stack([est(v).keypoints for v in views])
     assert kp.shape == (4, est.num_keypoints, 3)
     np.testing.assert_allclose(kp, node, rtol=0, atol=1e-6)
     # the comparison can fail: another decimation (not the node's) moves the dense view's
     # keypoints; the estimator's own settings are back afterwards
     settings = est.settings
-    other = ev.view_keypoints(est, views, decimation="random")
+    other = ev.view_estimates(est, views, decimation="random", axes=False).keypoints
     assert np.abs(other[2] - node[2]).max() > 1e-3 and est.settings is settings
 
 
@@ -159,7 +159,8 @@ def test_up_prior_row_sees_the_same_views_and_follows_the_given_up(est, objects)
     assert np.array_equal(R, R_up) and all(np.array_equal(a, b) for a, b in zip(views, views_up))
     up_axis = est.model.cfg.up_axis
     ups = R[:, :, up_axis]  # table_view: the view's gravity up
-    kp, kp_up = ev.view_keypoints(est, views), ev.view_keypoints(est, views, ups=ups)
+    kp = ev.view_estimates(est, views, axes=False).keypoints
+    kp_up = ev.view_estimates(est, views, ups=ups, axes=False).keypoints
     assert np.abs(kp_up - kp).max() > 0.05  # partial views: the prior changes the answer
     # the true up: the estimated canonical up lands on it (measured: at most 6.5 deg)
     estimates = est.estimate_many([est.prepare(v) for v in views], up=ups)
@@ -311,7 +312,8 @@ def test_eval_rejects_bad_arguments_in_one_line(tmp_path, capsys):
                       (["--streams", "--tracking", "magic=1"], "NAME one of"),
                       (["--streams", "--tracking", "noise_deg=lots"], "not a number"),
                       (["--streams", "--tracking", "motion_check=-1"], ">= 0"),
-                      (["--data", str(tmp_path), "--category", "bathtub"], "annotation")):
+                      (["--data", str(tmp_path), "--source", "keypointnet"], "annotation"),
+                      (["--data", str(tmp_path)], "no .pcd, .ply, .npy files")):
         code = eval_main(["--data", str(KEYPOINTNET), "--limit", "2", "--out", str(tmp_path / "o"),
                           "--pictures", "0", "--quiet", *args])
         err = capsys.readouterr().err

@@ -31,9 +31,10 @@ ALLOWED = {
     "tools": {"foundations", "inference", "tracking", "training", "evaluation", "bench",
               "messages", "node", "tools"},
 }
-# msg_tools' decoder reads any object with PointCloud2's fields with numpy alone: the bag
-# reader (sc3k_core.data.readers) decodes rosbags' messages with it, so every layer may
-SHARED = {"msg_tools.cloud_decode"}
+# msg_tools' numpy-only modules every layer may use: the decoder reads any object with
+# PointCloud2's fields (the bag reader, sc3k_core.data.readers, decodes rosbags' messages with
+# it) and the one nearest-rotation projection (the estimator's frames, tracking's smoothing)
+SHARED = {"msg_tools.cloud_decode", "msg_tools.rotation"}
 # the node's parts that must run without rclpy's node machinery (testable on their own)
 NODE_PARTS = {f"sc3k_ros.node.{m}" for m in ("config", "diagnostics", "jobs", "latest_worker",
                                              "params", "stats", "work")}

@@ -404,3 +404,20 @@ def test_pose_hypotheses_cloud_round_trip():
             pytest.approx(row[6]) and got["published"] == bool(row[7])
     empty = hypotheses_to_cloud([], Header(frame_id="cam"))
     assert empty.width == 0 and hypotheses_of(empty) == []
+
+
+def test_nearest_rotation_is_a_rotation_for_any_matrix():
+    """The one nearest-rotation projection (the estimator's frames, tracking's averaged
+    frames, quaternions): a proper rotation for a reflection, a rank-deficient matrix and the
+    zero matrix, batched or not; a rotation stays itself."""
+    from msg_tools.rotation import nearest_rotations
+    from sc3k_core.geometry import random_rotations
+    R = random_rotations(4, "so3", np.random.default_rng(1))
+    np.testing.assert_allclose(nearest_rotations(R), R, atol=1e-12)
+    odd = [np.diag([1.0, 1.0, -1.0]), np.diag([1.0, 0.0, 0.0]), np.zeros((3, 3)),
+           np.outer([1.0, 2.0, 3.0], [0.5, -1.0, 2.0])]
+    for M in odd + [np.stack(odd)]:
+        out = nearest_rotations(M).reshape(-1, 3, 3)
+        np.testing.assert_allclose(out @ out.transpose(0, 2, 1), np.broadcast_to(np.eye(3),
+                                   out.shape), atol=1e-9)
+        np.testing.assert_allclose(np.linalg.det(out), 1.0, atol=1e-9)

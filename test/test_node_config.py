@@ -19,7 +19,7 @@ def test_descriptor_ranges_are_the_estimators_limits():
     estimator's limit (0 included where it means something), and a value the descriptor lets
     through but the limit refuses gets the estimator's reason."""
     for name, limit in LIMITS.items():
-        rng = PARAMETERS[name][2]["integer_range"][0]
+        rng = PARAMETERS[name].extra["integer_range"][0]
         assert (rng.from_value, rng.to_value) == limit.descriptor_range, name
     validate_parameter("num_points", 5)  # inside the descriptor's 0..65536
     with pytest.raises(SettingsError, match=r"num_points must be 0 \(model default\) or in "
@@ -50,7 +50,7 @@ def test_the_shipped_params_file_lists_every_parameter_with_its_default():
     values = shipped["/**"]["ros__parameters"]
     assert set(values) == set(PARAMETERS)
     for name, value in values.items():
-        default = PARAMETERS[name][0]
+        default = PARAMETERS[name].default
         assert value == default or (value == [] and default == []), (name, value, default)
 
 
@@ -86,3 +86,27 @@ def test_use_torch_threads_sets_the_calling_threads_count_and_zero_means_torchs_
         assert seen["zero"] == seen["zero_now"] == device._TORCH_DEFAULT_THREADS >= 1
     finally:
         torch.set_num_threads(before)
+
+
+def test_the_nodes_defaults_are_the_estimators_and_the_trackers():
+    """One source each: the node's estimator parameters default to EstimatorSettings', as
+    sc3k-eval's flags do; its tracking parameters to the node's tracker (NODE_TRACKING), which
+    the stream evaluation measures."""
+    from sc3k_core.evaluation.cli import parser
+    from sc3k_core.evaluation.stream_eval import NODE_TRACKING as MEASURED
+    from sc3k_core.inference.settings import EstimatorSettings
+    from sc3k_core.tracking.filter import NODE_TRACKING
+    s = EstimatorSettings()
+    for name in ("num_points", "decimation", "precision", "frame_rescore", "pose_rotation",
+                 "min_points"):
+        assert PARAMETERS[name].default == getattr(s, name), name
+    args = parser().parse_args([])
+    assert (args.num_points, args.decimation, args.precision, args.frame_rescore,
+            args.pose_rotation) == (s.num_points, s.decimation, s.precision, s.frame_rescore,
+                                    s.pose_rotation)
+    assert MEASURED is NODE_TRACKING
+    assert (PARAMETERS["tracking_smoothing"].default, PARAMETERS["tracking_rate_deg_s"].default,
+            PARAMETERS["tracking_noise_deg"].default,
+            PARAMETERS["tracking_motion_check"].default) == (
+        NODE_TRACKING.smoothing, NODE_TRACKING.rate_deg_s, NODE_TRACKING.noise_deg,
+        NODE_TRACKING.motion_check)

@@ -130,6 +130,14 @@ def test_health_window_forgets_old_events():
     assert s.since_input_sec == 15.0 and s.ever_received
 
 
+def _statuses_since(client, count: int) -> list:
+    """The node's DiagnosticStatus entries of its /diagnostics messages received after the
+    first `count` (a diagnostics_count taken earlier), oldest first."""
+    new = client.diagnostics_count - count
+    arrays = list(client.diagnostics)[-new:] if new > 0 else []
+    return [s for arr in arrays for s in arr.status if s.name.startswith(client.node_name + ":")]
+
+
 # --- over DDS ------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def cloud():
@@ -153,7 +161,7 @@ def _wait_level(client, level: bytes, text: str, timeout: float = 20.0, feed=Non
         if feed is not None:
             feed()
         client.wait_for(lambda: client.diagnostics_count > start + len(found), 0.2)
-        found[:] = client.statuses_since(start)
+        found[:] = _statuses_since(client, start)
         return any(match(s) for s in found)
 
     if client.wait_for(reported, timeout):

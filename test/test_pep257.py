@@ -17,5 +17,5 @@ def test_pep257(monkeypatch):
     cfg = configparser.ConfigParser()
     cfg.read(ROOT / "setup.cfg")
     ignored = cfg.get("pydocstyle", "add_ignore")
-    rc = main(argv=["--add-ignore", *ignored.split(","), *PATHS])
+    rc = main(argv=[*PATHS, "--add-ignore", *ignored.split(",")])
     assert rc == 0, "Found code style errors / warnings"

@@ -7,7 +7,7 @@ from conftest import KEYPOINTNET
 from sc3k_core.data.readers import read_keypointnet
 from sc3k_core.geometry import random_rotations
 from sc3k_core.preprocess import normalize
-from sc3k_core.symmetry import (AXIS_TURNS, half_chamfer_ratio, self_symmetries,
+from sc3k_core.symmetry import (AXIS_TURNS, self_symmetries,
                                 symmetric_nn_distance, turn_ratios)
 
 
@@ -29,6 +29,11 @@ def _made_symmetric(points: np.ndarray, turn: np.ndarray, rng) -> np.ndarray:
     perm = rng.permutation(len(half))
     side_a, side_b = half[perm[: len(half) // 2]], half[perm[len(half) // 2:]]
     return np.concatenate([side_a, side_b @ turn.T])
+
+
+def _ratio(points, turn, rng) -> float:
+    """d(a, S b) / d(a, b) for one turn S (symmetry.turn_ratios of one)."""
+    return float(turn_ratios(points, np.asarray(turn)[None], rng)[0])
 
 
 def test_axis_turns_are_the_180_degree_turns_about_x_y_z():
@@ -66,7 +71,7 @@ def test_real_bathtubs_near_symmetric_and_asymmetric():
     # a real asymmetric one, and half a bathtub: no axis turn at all
     assert len(self_symmetries(_cloud(ASYMMETRIC, "train"))) == 0
     half = tub[tub[:, 0] > 0]
-    assert half_chamfer_ratio(half, Y_TURN, np.random.default_rng(0)) > 1.5
+    assert _ratio(half, Y_TURN, np.random.default_rng(0)) > 1.5
     assert len(self_symmetries(half)) == 0
 
 
@@ -74,20 +79,20 @@ def test_ratio_is_about_the_centroid_and_frame_independent():
     """The turn acts about the centroid (points @ S.T after centring): shifting the cloud, or
     rotating the cloud by Q together with the turn (Q S Q^T), leaves the ratio unchanged."""
     tub = _cloud(ASYMMETRIC, "train")
-    r0 = half_chamfer_ratio(tub, Y_TURN, np.random.default_rng(5))
-    assert half_chamfer_ratio(tub + [3.0, -2.0, 7.0], Y_TURN, np.random.default_rng(5)) \
+    r0 = _ratio(tub, Y_TURN, np.random.default_rng(5))
+    assert _ratio(tub + [3.0, -2.0, 7.0], Y_TURN, np.random.default_rng(5)) \
         == pytest.approx(r0, rel=1e-6)
     Q = random_rotations(1, "so3", np.random.default_rng(6))[0]
-    assert half_chamfer_ratio(tub @ Q.T, Q @ Y_TURN @ Q.T, np.random.default_rng(5)) \
+    assert _ratio(tub @ Q.T, Q @ Y_TURN @ Q.T, np.random.default_rng(5)) \
         == pytest.approx(r0, rel=1e-6)
-    assert half_chamfer_ratio(tub, np.eye(3), np.random.default_rng(5)) == pytest.approx(1.0)
+    assert _ratio(tub, np.eye(3), np.random.default_rng(5)) == pytest.approx(1.0)
 
 
 def test_bad_clouds_are_refused():
     with pytest.raises(ValueError):
-        half_chamfer_ratio(np.zeros((3, 3)), Y_TURN, np.random.default_rng(0))
+        _ratio(np.zeros((3, 3)), Y_TURN, np.random.default_rng(0))
     with pytest.raises(ValueError):
-        half_chamfer_ratio(np.ones((100, 3)), Y_TURN, np.random.default_rng(0))
+        _ratio(np.ones((100, 3)), Y_TURN, np.random.default_rng(0))
 
 
 def test_turn_ratios_equal_one_distance_per_turn():

@@ -253,13 +253,6 @@ def view_estimates(est: KeypointEstimator, views: list[np.ndarray], decimation: 
                        np.stack([p.t for p in poses]))
 
 
-def view_keypoints(est: KeypointEstimator, views: list[np.ndarray], decimation: str = "",
-                   ups: np.ndarray | None = None) -> np.ndarray:
-    """Keypoints (V, K, 3) of raw views [(M_v, 3)], each in its view's frame: exactly the node's
-    answer (view_estimates without the symmetry test)."""
-    return view_estimates(est, views, decimation, ups, axes=False).keypoints
-
-
 def condition_seed(seed: int, name: str) -> np.random.Generator:
     """A condition's random stream depends on its name, not on which other conditions run."""
     return np.random.default_rng([seed, zlib.crc32(name.encode())])
@@ -348,11 +341,11 @@ def view_pose_metrics(answers: ViewAnswers, R: np.ndarray, objects: list[EvalObj
     errors, strict = promise_errors(turn_errors, turns), turn_errors[:, 0]
     out = {"promise_turns": "".join(turns),
            "view_error_median_deg_sym": float(np.median(strict)),
-           "view_within_10_sym": 100.0 * float(np.mean(strict <= 10.0)),
-           "view_flip_rate_sym": 100.0 * float(np.mean(strict > 90.0)),
+           "view_within_10_sym": 100.0 * float(np.mean(strict <= metrics.PROMISE_DEG)),
+           "view_flip_rate_sym": 100.0 * float(np.mean(strict > metrics.FLIP_DEG)),
            "view_error_median_deg_promise": float(np.median(errors)),
-           "view_within_10_promise": 100.0 * float(np.mean(errors <= 10.0)),
-           "view_flip_rate_promise": 100.0 * float(np.mean(errors > 90.0)),
+           "view_within_10_promise": 100.0 * float(np.mean(errors <= metrics.PROMISE_DEG)),
+           "view_flip_rate_promise": 100.0 * float(np.mean(errors > metrics.FLIP_DEG)),
            "pose_confidence_median": float(np.median(answers.pose_confidence))}
     out["trust_sweep"] = {f"{th:g}": metrics.risk_coverage(errors, answers.pose_confidence, th)
                           for th in TRUST_SWEEP}
@@ -362,8 +355,8 @@ def view_pose_metrics(answers: ViewAnswers, R: np.ndarray, objects: list[EvalObj
             errors, answers.pose_confidence, default_threshold),
             "strict_risk": metrics.risk_coverage(strict, answers.pose_confidence,
                                                  default_threshold)["risk"],
-            "turned_only": 100.0 * float(np.mean((strict > 10.0)[published] &
-                                                 (errors <= 10.0)[published]))
+            "turned_only": 100.0 * float(np.mean((strict > metrics.PROMISE_DEG)[published] &
+                                                 (errors <= metrics.PROMISE_DEG)[published]))
             if published.any() else 0.0}
     out["trust_best"] = best_gate_coverage(errors, answers, turns)
     out.update(field_metrics(answers, R, objects, turns, errors))

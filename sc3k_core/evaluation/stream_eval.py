@@ -26,14 +26,14 @@ from sc3k_core.evaluation.evaluate import condition_seed, EvalObject
 from sc3k_core.evaluation.metrics import with_identity
 from sc3k_core.evaluation.streams import pool_streams, stream_pose_errors, turntable_views
 from sc3k_core.geometry import random_rotations, rotation_angle_deg
+from sc3k_core.tracking import filter as filter_defaults
 from sc3k_core.tracking.filter import PoseTracker, TrackerSettings
 from sc3k_core.tracking.pipeline import FramePipeline, Job, PipelineConfig
 from sc3k_core.turns import group_indices, TURNS
 
 
 RATES_HZ = (1.0, 2.0, 5.0, 15.0)
-# The tracker as the node runs it by default (keypoint_node's tracking_smoothing is 0.5)
-NODE_TRACKING = TrackerSettings(smoothing=0.5)
+NODE_TRACKING = filter_defaults.NODE_TRACKING  # the tracker as the node runs it by default
 FRAMES = 12  # clouds per reoriented stream
 NOISE = 0.005  # object radii, the deployment rows' partial-view noise
 

@@ -18,6 +18,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from msg_tools.rotation import nearest_rotations
 from sc3k_core.device import resolve_device
 from sc3k_core.inference.model import InferenceOptions, KeypointModel
 from sc3k_core.inference.model_io import load_model
@@ -78,21 +79,12 @@ class _Forward(NamedTuple):
     turn_mass: np.ndarray | None = None  # (B, 4) grid_learned proposal mass per turn
 
 
-def _orthonormal(R: np.ndarray) -> np.ndarray:
-    """The nearest rotations (B, 3, 3) to R (float32 frames are orthonormal only to ~1e-7,
-    which a pose composed of two of them would carry)."""
-    U, _, Vt = np.linalg.svd(R)
-    d = np.sign(np.linalg.det(U @ Vt))
-    return U @ (Vt * np.stack([np.ones_like(d), np.ones_like(d), d], -1)[:, :, None])
-
-
 class KeypointEstimator:
     # On a CPU a many-object batch runs in chunks of at most this many points. In float32
     # the per-point layers already work in blocks that stay in the caches
-    # (network.mlp_max_blocked), so a larger batch only saves per-call work: 10 objects x
-    # 2,048 points in one forward took 116 against 139 ms in chunks of 4,096 (one thread,
-    # AVX2 EPYC; pca_learned 129 against 147). bfloat16 has no blocked path, and there
-    # 4,096 points per chunk measured best (Intel host, AMX).
+    # (network.mlp_max_blocked), so a larger batch only saves per-call work; bfloat16 has no
+    # blocked path, and there smaller chunks measured best (docs/PERFORMANCE.md, "What was
+    # tried, kept or dropped": chunked batches).
     CHUNK_POINTS = 32768
     CHUNK_POINTS_BFLOAT16 = 4096
 
@@ -109,38 +101,52 @@ class KeypointEstimator:
         self.settings = settings or EstimatorSettings()
 
     # --- the promise ----------------------------------------------------------------------
-    @property
-    def symmetric_turns(self) -> tuple:
+    # Every method that reads settings takes a snapshot (EstimatorSettings) and falls back
+    # to self.settings: a caller such as the node passes the one snapshot a message runs on.
+    def turns_for(self, settings: EstimatorSettings | None = None) -> tuple:
         """The turns the published pose's promise is modulo: the settings' override, else the
         checkpoint's declaration (none for a checkpoint without one)."""
-        if self.settings.symmetric_turns is not None:
-            return self.settings.symmetric_turns
+        s = settings or self.settings
+        if s.symmetric_turns is not None:
+            return s.symmetric_turns
         return self.symmetry.turns if self.symmetry is not None else ()
 
-    @property
-    def calibration(self) -> Calibration | None:
+    def calibration_for(self, settings: EstimatorSettings | None = None) -> Calibration | None:
         """The trust calibration of the promise in effect (None: the checkpoint has none for
         these turns)."""
-        return None if self.gate is None else self.gate.for_group(group_key(self.symmetric_turns))
+        key = group_key(self.turns_for(settings))
+        return None if self.gate is None else self.gate.for_group(key)
 
-    @property
-    def calibrated_threshold(self) -> float:
+    def threshold_for(self, settings: EstimatorSettings | None = None) -> float:
         """The min_pose_confidence fitted with the calibration in effect (the lowest meeting
         the checkpoint's risk on every deployment condition of its val split); 0.0 (publish
         every pose) without a calibration."""
-        calibration = self.calibration
+        calibration = self.calibration_for(settings)
         return 0.0 if calibration is None else calibration.threshold
 
-    def pose_confidences(self, estimates: list) -> np.ndarray:
+    @property
+    def symmetric_turns(self) -> tuple:
+        return self.turns_for()
+
+    @property
+    def calibration(self) -> Calibration | None:
+        return self.calibration_for()
+
+    @property
+    def calibrated_threshold(self) -> float:
+        return self.threshold_for()
+
+    def pose_confidences(self, estimates: list, settings: EstimatorSettings | None = None
+                         ) -> np.ndarray:
         """The estimates' calibrated pose confidences (Estimate.pose_confidence) -> (B,), in
         one evaluation of the trust model (a call's numpy overhead on three scalars is most of
         its cost); without a calibration, the frame scorer's probability of each estimate's
         class under the promise's turns (the pose and its declared alternatives)."""
-        signals = Signals.of(estimates)
-        calibration = self.calibration
+        signals, turns = Signals.of(estimates), self.turns_for(settings)
+        calibration = self.calibration_for(settings)
         if calibration is None:
-            return signals.turn_probs[:, list(group_indices(self.symmetric_turns))].sum(1)
-        return calibration.model.of(signals, self.symmetric_turns)
+            return signals.turn_probs[:, list(group_indices(turns))].sum(1)
+        return calibration.model.of(signals, turns)
 
     @classmethod
     def from_checkpoint(cls, path: str | Path | None = None, device: str = "auto",
@@ -162,15 +168,22 @@ class KeypointEstimator:
         """Apply setting changes (EstimatorSettings field names) at once; SettingsError."""
         return self.set_settings(self.settings.replace(**changes))
 
+    def precision_for(self, settings: EstimatorSettings | None = None) -> PrecisionChoice:
+        """The precision the settings ask for and the one that runs on this device (bfloat16
+        only where it is native: precision.resolve_precision)."""
+        return resolve_precision((settings or self.settings).precision, self.device)
+
+    def points_for(self, settings: EstimatorSettings | None = None) -> int:
+        """Points fed to the network per cloud under these settings."""
+        return int((settings or self.settings).num_points or self.model.cfg.num_points)
+
     @property
     def precision(self) -> PrecisionChoice:
-        """The precision the current settings ask for and the one that runs on this device
-        (bfloat16 only where it is native: precision.resolve_precision)."""
-        return resolve_precision(self.settings.precision, self.device)
+        return self.precision_for()
 
     @property
     def num_points(self) -> int:
-        return int(self.settings.num_points or self.model.cfg.num_points)
+        return self.points_for()
 
     @property
     def num_keypoints(self) -> int:
@@ -194,13 +207,14 @@ class KeypointEstimator:
         return self.estimate_many([self.prepare(points)])[0]
 
     def estimate_many(self, clouds: list[PreparedCloud], up: np.ndarray | None = None,
-                      skip_nonfinite: bool = False) -> list[Estimate | None]:
+                      skip_nonfinite: bool = False, settings: EstimatorSettings | None = None
+                      ) -> list[Estimate | None]:
         """Keypoints and poses of several prepared clouds (e.g. the objects of one camera
         frame) through one batched forward. A cloud whose result is not finite raises
         InputError, or with skip_nonfinite is None in the list. up: gravity direction, (3,)
         for all clouds or (B, 3) per cloud, in the clouds' frames; default: settings.up
-        (None = unknown)."""
-        s, reference = self.settings, self.poses.reference
+        (None = unknown). settings: the snapshot to run on (default: self.settings)."""
+        s, reference = settings or self.settings, self.poses.reference
         if up is None and s.up is not None:
             up = np.asarray(s.up, np.float64)
         t1 = time.perf_counter()
@@ -223,7 +237,7 @@ class KeypointEstimator:
             estimates = [None if e is None else e._replace(rotation=frames[i].copy())
                          for i, e in enumerate(estimates)]
         scored = [i for i, e in enumerate(estimates) if e is not None]
-        for i, c in zip(scored, self.pose_confidences([estimates[i] for i in scored])):
+        for i, c in zip(scored, self.pose_confidences([estimates[i] for i in scored], s)):
             estimates[i] = estimates[i]._replace(pose_confidence=float(c))
         t4 = time.perf_counter()
         timings = {"decimate": 1e3 * (t2 - t1), "network": 1e3 * (t3 - t2),
@@ -291,7 +305,9 @@ class KeypointEstimator:
                                                            device=self.device)
             out = self.model(x, up=up_t, options=options)
             kp = out.keypoints.double().cpu().numpy()
-            Q = _orthonormal(out.rotation.double().cpu().numpy())
+            # float32 frames are orthonormal only to ~1e-7, which a pose composed of two of
+            # them would carry
+            Q = nearest_rotations(out.rotation.double().cpu().numpy())
             if out.frame_logits is None:
                 return _Forward(kp, None, None, None, Q)
             prob = torch.softmax(out.frame_logits.double(), 1).cpu().numpy()  # (b, C)
@@ -304,7 +320,8 @@ class KeypointEstimator:
 
     # --- what the observed cloud says about the pose -----------------------------------------
     def symmetry_axes(self, estimate: Estimate, cloud: PreparedCloud,
-                      ratio: float = DEFAULT_RATIO, max_points: int = 512) -> np.ndarray:
+                      ratio: float = DEFAULT_RATIO, max_points: int = 512,
+                      settings: EstimatorSettings | None = None) -> np.ndarray:
         """The observed cloud's near-symmetries: unit axes (M, 3), 0 <= M <= 3, in the input
         frame, of the 180-degree turns about the object's own axes (through the cloud's
         centroid) under which the cloud looks the same at its own sampling resolution
@@ -317,7 +334,7 @@ class KeypointEstimator:
         R = self.poses.object_pose(estimate).R
         try:
             ratios = turn_ratios(pts.astype(np.float64) @ R, AXIS_TURNS,
-                                 np.random.default_rng(self.settings.seed))
+                                 np.random.default_rng((settings or self.settings).seed))
         except ValueError:  # every point duplicated: no evidence either way
             return np.zeros((0, 3))
         return R[:, ratios <= ratio].T.copy()

@@ -72,10 +72,9 @@ def _fold_bn(conv: nn.Conv1d, bn: nn.BatchNorm1d) -> tuple[torch.Tensor, torch.T
 # --- float32 CPU inference in blocks of rows ---------------------------------------------------
 # The per-point layers of one block of clouds run one after the other while the block's
 # activations stay in the core's cache, instead of each layer over every point of the batch
-# (whose activations, e.g. 24 candidate clouds x 256 points x 256 channels = 6 MB, leave it).
-# Measured on a 2-core AMD EPYC (AVX2), the frame scorer's 24 candidates: 15.1 -> 9.9 ms on
-# one thread, 7.3 -> 4.8 ms on two (sc3k-bench, model stages). The same sums per point, in
-# the same order within each GEMM row.
+# (whose activations, e.g. 24 candidate clouds x 256 points x 256 channels = 6 MB, leave it):
+# faster for the frame scorer's candidates (docs/PERFORMANCE.md, "What was tried, kept or
+# dropped"), and the same sums per point, in the same order within each GEMM row.
 BLOCK_ROWS = 1024
 
 
@@ -134,8 +133,8 @@ def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None,
 
     In bfloat16 on a CPU (reduced_precision) the bias and the ReLU run as the GEMM's oneDNN
     post-ops (the op PyTorch's own compiler emits for linear + ReLU): a separate bfloat16
-    ReLU pass over the activations costs more than the AMX GEMM itself (measured 8.5 ms
-    against 6.1 ms for a 61,440 x 128 -> 256 layer on one core)."""
+    ReLU pass over the activations costs more than the AMX GEMM itself
+    (docs/PERFORMANCE.md, "What was tried, kept or dropped")."""
     dtype = _fused_dtype(x)
     if dtype is not None:
         return torch.ops.mkldnn._linear_pointwise(

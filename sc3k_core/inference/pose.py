@@ -110,12 +110,13 @@ class PoseFitter:
     reference."""
 
     def __init__(self, checkpoint_keypoints: np.ndarray, pose_confidences=None):
-        """pose_confidences: estimates (list) -> their calibrated pose confidences (B,) (the
-        estimator's), so a turned hypothesis carries its own; None: the frame confidence."""
+        """pose_confidences: (estimates (list), settings or None) -> their calibrated pose
+        confidences (B,) (the estimator's), so a turned hypothesis carries its own; None: the
+        frame confidence."""
         self.checkpoint = PoseReference(np.asarray(checkpoint_keypoints, np.float64), "object")
         self.reference = self.checkpoint  # one assignment swaps it (read by one worker)
         self._pose_confidences = pose_confidences or (
-            lambda es: np.array([e.confidence for e in es], np.float64))
+            lambda es, settings=None: np.array([e.confidence for e in es], np.float64))
 
     @property
     def num_keypoints(self) -> int:
@@ -156,14 +157,16 @@ class PoseFitter:
             return estimate.pose
         return self.poses([estimate], self.checkpoint)[0]
 
-    def turned(self, estimate, turn: np.ndarray):
+    def turned(self, estimate, turn: np.ndarray, settings=None):
         """The estimate turned by `turn` (3, 3), a rotation in the object's frame, about the
         object's origin: the keypoints move on the object and the pose becomes R @ turn
         (against the checkpoint's reference). The other hypothesis of a discrete frame error
-        (tracking.py); its frame confidence is the scorer's belief in the turned frame."""
-        return self.turned_many([estimate], [turn])[0]
+        (tracking.py); its frame confidence is the scorer's belief in the turned frame, its
+        pose confidence the calibration's under settings (the estimator's snapshot; None: its
+        own)."""
+        return self.turned_many([estimate], [turn], settings)[0]
 
-    def turned_many(self, estimates: list, turns: list) -> list:
+    def turned_many(self, estimates: list, turns: list, settings=None) -> list:
         """turned() of each estimate by its turn (3, 3), without a refit.
 
         Why no refit is needed: the turn moves the keypoints rigidly, k -> o + M (k - o)
@@ -196,6 +199,6 @@ class PoseFitter:
                 m = m._replace(proposal_turn_mass=reindexed(estimate.proposal_turn_mass, k))
             out.append(m)
         framed = [k for k, e in enumerate(estimates) if e.frame is not None]
-        for k, c in zip(framed, self._pose_confidences([out[k] for k in framed])):
+        for k, c in zip(framed, self._pose_confidences([out[k] for k in framed], settings)):
             out[k] = out[k]._replace(pose_confidence=float(c))
         return out

@@ -73,6 +73,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from msg_tools.rotation import nearest_rotations
 from sc3k_core.geometry import rotation_angle_deg
 from sc3k_core.turns import TURNS  # the identity, then the 180-degree turns about x, y, z
 
@@ -120,6 +121,11 @@ class TrackerSettings:
     # streams, docs/RESULTS.md, "Choices made on the val split")
     replace_rate: float = 0.9
     replace_memory: float = 3.0
+
+
+# The tracker as keypoint_node runs it by default: smoothing 0.5, a lag of one frame (chosen
+# on the val split's streams, docs/RESULTS.md, Streams); the library's own default is off.
+NODE_TRACKING = TrackerSettings(smoothing=0.5)
 
 
 class Observation(NamedTuple):
@@ -338,7 +344,7 @@ class PoseTracker:
             if rms <= self.settings.smoothing_gate * size:
                 out = w * prev + (1.0 - w) * keypoints
                 if rotation is not None and track.rotation is not None:
-                    rot = _nearest_rotation(w * track.rotation + (1.0 - w) * rotation)
+                    rot = nearest_rotations(w * track.rotation + (1.0 - w) * rotation)
         track.keypoints = np.array(out, np.float64)
         track.rotation = None if rot is None else np.array(rot, np.float64)
         return out, rot
@@ -408,13 +414,6 @@ def motion_fit(previous: np.ndarray, current: np.ndarray, moves: np.ndarray,
     return 0.5 * (trimmed(there) + trimmed(back)).astype(np.float64)
 
 
-def _nearest_rotation(M: np.ndarray) -> np.ndarray:
-    """The rotation nearest a 3 x 3 matrix (the chordal mean of averaged rotations)."""
-    U, _, Vt = np.linalg.svd(M)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    return U @ D @ Vt
-
-
 def observation(estimate, poses, cloud=None, max_points: int = 256) -> Observation:
     """The tracker's view of an estimator.Estimate: its object pose (poses: the pose
     interface, pose.PoseFitter), position, radius, the cloud's evidence for each turn (the
@@ -441,11 +440,12 @@ def observation(estimate, poses, cloud=None, max_points: int = 256) -> Observati
 
 
 def track_estimates(tracker: PoseTracker, poses, stream, stamp: float, estimates: list,
-                    clouds: list | None = None) -> tuple[list, list]:
+                    clouds: list | None = None, settings=None) -> tuple[list, list]:
     """The estimates (estimator.Estimate) of one message's objects on `stream` at `stamp` (s)
     through the tracker -> (the estimates to publish, TrackDecisions). poses: the pose
     interface (pose.PoseFitter: object_pose, turned_many, refit); clouds: each estimate's
-    PreparedCloud (the motion check; None: no check). With smoothing the published
+    PreparedCloud (the motion check; None: no check); settings: the estimator settings the
+    message runs on (a turned hypothesis' pose confidence). With smoothing the published
     keypoints are each track's average and the poses are refitted to them in one call."""
     n = tracker.settings.motion_points if tracker.settings.motion_check > 0 else 0
     clouds = clouds if clouds is not None else [None] * len(estimates)
@@ -454,7 +454,8 @@ def track_estimates(tracker: PoseTracker, poses, stream, stamp: float, estimates
     outs, refit = list(estimates), []
     turned = [k for k, (d, _) in enumerate(steps) if d.turn != 0]
     for k, moved in zip(turned, poses.turned_many([estimates[k] for k in turned],
-                                                  [TURNS[steps[k][0].turn] for k in turned])):
+                                                  [TURNS[steps[k][0].turn] for k in turned],
+                                                  settings)):
         outs[k] = moved
     for k, (estimate, (_, track)) in enumerate(zip(estimates, steps)):
         out = outs[k]

@@ -17,6 +17,7 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
+from sc3k_core.inference.settings import EstimatorSettings
 from sc3k_core.preprocess import PreparedCloud
 from sc3k_core.tracking.filter import PoseTracker, track_estimates, TrackDecision
 from sc3k_core.turns import group_indices, TURNS
@@ -35,6 +36,13 @@ class Job(NamedTuple):
 
 @dataclass(frozen=True)
 class PipelineConfig:
+    """What one message runs on, one immutable snapshot: the estimator's settings and the
+    message steps' own (a change swaps the whole object, so a message that started with one
+    finishes with it)."""
+
+    # the estimator settings of every step (None: the estimator's own, for callers that
+    # configure the estimator instead)
+    estimator: EstimatorSettings | None = None
     max_pose_residual: float = 0.0  # trust gate on the raw alignment residual; 0 = off
     # trust gate on the published pose's calibrated confidence; 0 = off; negative = the
     # checkpoint's own threshold (KeypointEstimator.calibrated_threshold)
@@ -104,8 +112,9 @@ class FramePipeline:
         """Estimate, gate, track and (teach) every object of the job in one batched forward.
         A non-finite result rejects a single-object message (no objects) and skips that
         object of a multi-object one."""
-        raw = self.estimator.estimate_many(job.clouds, skip_nonfinite=True) if job.clouds \
-            else []
+        s = config.estimator
+        raw = self.estimator.estimate_many(job.clouds, skip_nonfinite=True, settings=s) \
+            if job.clouds else []
         keep = [k for k, r in enumerate(raw) if r is not None]
         nonfinite = len(raw) - len(keep)
         if job.instances is None and nonfinite:
@@ -117,7 +126,7 @@ class FramePipeline:
         tracker = self.tracker
         t0 = time.perf_counter()
         if tracker is not None:
-            objects = self._track(tracker, job, objects)
+            objects = self._track(tracker, job, objects, s)
         track_ms = 1e3 * (time.perf_counter() - t0) if tracker is not None else None
         cut = self.confidence_threshold(config)
         objects = [o._replace(withheld="confidence") if not o.withheld and
@@ -125,18 +134,20 @@ class FramePipeline:
         taught = teach and bool(objects)
         if taught:
             objects = self._teach(objects)
-        turns = self.estimator.symmetric_turns
-        objects = [o._replace(hypotheses=self.hypotheses(o.estimate, turns)) for o in objects]
+        turns = self.estimator.turns_for(s)
+        objects = [o._replace(hypotheses=self.hypotheses(o.estimate, turns, s))
+                   for o in objects]
         return FrameResult(job, objects, nonfinite, taught, track_ms, turns)
 
-    def hypotheses(self, estimate, turns: tuple) -> tuple:
-        """The estimate's pose and its declared alternatives (Hypothesis), in group order."""
+    def hypotheses(self, estimate, turns: tuple, settings=None) -> tuple:
+        """The estimate's pose and its declared alternatives (Hypothesis), in group order
+        (settings: the message's estimator settings)."""
         group = group_indices(turns)
         probs = np.asarray(estimate.turn_probs if estimate.turn_probs is not None
                            else np.eye(4)[0], np.float64)[list(group)]
         probs = probs / probs.sum() if probs.sum() > 0 else np.eye(len(group))[0]
         turned = self.estimator.poses.turned_many([estimate] * (len(group) - 1),
-                                                  [TURNS[k] for k in group[1:]])
+                                                  [TURNS[k] for k in group[1:]], settings)
         poses = [estimate.pose] + [e.pose for e in turned]
         axes = self.estimator.poses.object_pose(estimate).R.T  # rows: the object's axes
         return tuple(Hypothesis(k, p.R, p.t, float(q), None if k == 0 else axes[k - 1].copy())
@@ -147,7 +158,7 @@ class FramePipeline:
         checkpoint's calibrated threshold (0 when the checkpoint has no calibration)."""
         if config.min_pose_confidence >= 0:
             return config.min_pose_confidence
-        return self.estimator.calibrated_threshold
+        return self.estimator.threshold_for(config.estimator)
 
     @staticmethod
     def _misaligned(estimate, config: PipelineConfig) -> bool:
@@ -157,14 +168,14 @@ class FramePipeline:
         gate = config.max_pose_residual
         return gate > 0 and estimate.pose.residual > gate
 
-    def _track(self, tracker: PoseTracker, job: Job, objects: list) -> list:
+    def _track(self, tracker: PoseTracker, job: Job, objects: list, settings) -> list:
         """The ungated objects through their stream's tracks (matched by position and size,
         not instance id). Gated estimates stay out: a poor alignment is no evidence about the
         frame, and they publish no pose anyway."""
         tracked = [k for k, o in enumerate(objects) if not o.withheld]
         outs, decisions = track_estimates(tracker, self.estimator.poses, job.stream, job.stamp_s,
                                           [objects[k].estimate for k in tracked],
-                                          [objects[k].cloud for k in tracked])
+                                          [objects[k].cloud for k in tracked], settings)
         objects = list(objects)
         for k, out, d in zip(tracked, outs, decisions):
             objects[k] = objects[k]._replace(estimate=out, decision=d)
@@ -190,5 +201,6 @@ class FramePipeline:
         for k, o in enumerate(objects):
             if stop():
                 return result._replace(objects=objects), len(objects) - k
-            objects[k] = o._replace(axes=self.estimator.symmetry_axes(o.estimate, o.cloud))
+            objects[k] = o._replace(axes=self.estimator.symmetry_axes(
+                o.estimate, o.cloud, settings=config.estimator))
         return result._replace(objects=objects), 0

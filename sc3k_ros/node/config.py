@@ -71,7 +71,8 @@ class NodeConfig:
             latency_budget_ms=v["diag_latency_budget_ms"],
             confidence_warn=v["diag_confidence_warn"])
         return cls(MappingProxyType(v), settings,
-                   PipelineConfig(max_pose_residual=float(v["max_pose_residual"]),
+                   PipelineConfig(estimator=settings,
+                                  max_pose_residual=float(v["max_pose_residual"]),
                                   min_pose_confidence=float(v["min_pose_confidence"]),
                                   report_symmetries=bool(v["report_symmetries"])),
                    tracking, health, str(v["instance_field"]), int(v["max_points"]),

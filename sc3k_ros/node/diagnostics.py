@@ -59,6 +59,8 @@ class Summary(NamedTuple):
     # Non-finite results: single-object messages rejected for it plus instances of
     # multi-object messages skipped for it (their message is still published).
     nonfinite: int = 0
+    # Internal errors after a message's poses were out (it stays processed, not rejected)
+    late_errors: int = 0
 
 
 def _pct(part: int, whole: int) -> str:
@@ -68,7 +70,7 @@ def _pct(part: int, whole: int) -> str:
 def assess(s: Summary, t: Thresholds) -> tuple[int, str]:
     """(level, message) for a window summary; pure, so every branch is unit-tested."""
     found = []  # (level, text)
-    errors = s.rejected.get("internal_error", 0)
+    errors = s.rejected.get("internal_error", 0) + s.late_errors
     if errors:
         found.append((ERROR, f"{errors} internal error{'s' * (errors > 1)} over the last "
                              f"{s.window_sec:g} s (last: {s.last_error})"))
@@ -132,6 +134,12 @@ class HealthWindow:
         with self._lock:
             self._events.append((self._clock(), "nonfinite", int(count)))
 
+    def error(self, detail: str) -> None:
+        """An internal error after a message's poses were published (the message is not
+        rejected: it counts as processed)."""
+        with self._lock:
+            self._events.append((self._clock(), "error", detail))
+
     def processed(self, latency_ms: float, confidences=()) -> None:
         """One message published; confidences: the frame confidence of each of its objects."""
         with self._lock:
@@ -148,10 +156,13 @@ class HealthWindow:
             last_input = self._last_input
         received, dropped, rejected, latencies, last_error = 0, 0, {}, [], ""
         confidences: list = []
-        nonfinite = 0
+        nonfinite = late_errors = 0
         for _, kind, detail in events:
             if kind == "received":
                 received += 1
+            elif kind == "error":
+                late_errors += 1
+                last_error = detail
             elif kind == "dropped":
                 dropped += 1
             elif kind == "nonfinite":
@@ -169,4 +180,4 @@ class HealthWindow:
         median = float(np.median(confidences)) if confidences else None
         nonfinite += rejected.get("nonfinite", 0)
         return Summary(window_sec, received, rejected, dropped, p95, since,
-                       last_input is not None, last_error, median, nonfinite)
+                       last_input is not None, last_error, median, nonfinite, late_errors)

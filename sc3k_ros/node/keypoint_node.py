@@ -59,9 +59,10 @@ class KeypointNode(Node):
             raise
 
     def _start(self) -> None:
-        for name, (default, description, extra, read_only) in PARAMETERS.items():
-            self.declare_parameter(name, default, ParameterDescriptor(
-                description=description, read_only=read_only, **extra))
+        for name, p in PARAMETERS.items():
+            self.declare_parameter(name, p.default, ParameterDescriptor(
+                description=p.description, read_only=p.read_only,
+                additional_constraints=p.values, **p.extra))
         # Every check, the estimator's included, before the model is loaded: a bad value is
         # the one error line, whatever the model file.
         self.config = NodeConfig.from_parameters(
@@ -70,8 +71,9 @@ class KeypointNode(Node):
         # The node is the process: it owns torch's threads. The inference thread sets its own
         # count per message (threads, or batch_threads for several objects: node_work).
         self.torch_threads = use_torch_threads(v["threads"])
-        self.estimator = KeypointEstimator.from_checkpoint(v["model_path"] or None, v["device"],
-                                                           self.config.estimator)
+        # The estimator's settings are never read on the node's path: every message runs on
+        # the one snapshot of its config (config.pipeline.estimator), swapped whole.
+        self.estimator = KeypointEstimator.from_checkpoint(v["model_path"] or None, v["device"])
         self.pipeline = FramePipeline(self.estimator, self.config.new_tracker())
         self.stats, self.health, self.warn_throttle = NodeStats(), HealthWindow(), Throttle()
         self._lock = threading.Lock()  # guards the config swap and the teach request only
@@ -87,24 +89,24 @@ class KeypointNode(Node):
         self.worker = LatestWorker(lambda job: process_job(self, job), self._on_worker_error,
                                    "sc3k_inference")
         self._warn_precision()
-        est = self.estimator
+        est, s = self.estimator, self.config.estimator
         self.get_logger().info(
             f"keypoint_node ready: model {est.model_path} ({est.model.cfg.arch}, "
-            f"K={est.num_keypoints}, {est.num_points} points, device {est.device}, "
-            f"precision {est.precision.effective}); a published pose is within 10 degrees "
+            f"K={est.num_keypoints}, {est.points_for(s)} points, device {est.device}, "
+            f"precision {est.precision_for(s).effective}); a published pose is within 10 degrees "
             f"of the truth modulo {self._promise_text()}, min_pose_confidence "
             f"{self.pipeline.confidence_threshold(self.config.pipeline):g}")
 
     def _promise_text(self) -> str:
         """The turns the promise forgives, in words (start-up line)."""
-        turns = self.estimator.symmetric_turns
+        turns = self.estimator.turns_for(self.config.estimator)
         named = ", ".join(f"the turn about {a}" for a in turns)
         return f"the object's own symmetry and {named}" if turns else "the object's own symmetry"
 
     def _warn_precision(self) -> None:
         """One WARN line when the precision asked for does not run natively here (bfloat16 on
         a CPU without AMX / AVX-512 BF16): float32 runs instead, and /diagnostics says so."""
-        note = self.estimator.precision.message()
+        note = self.estimator.precision_for(self.config.estimator).message()
         if note:
             self.get_logger().warning(note)
 
@@ -118,9 +120,10 @@ class KeypointNode(Node):
         old = self.config
         for line in describe_changes(dict(old.values), changes):
             self.get_logger().info(line)
-        # Settings first, tracks second: a message that starts after the reset is estimated
-        # with the new settings, one that started before it feeds the dropped tracker.
-        self.estimator.set_settings(new.estimator)
+        # One object swapped at once (the estimator's settings are the config's): a message
+        # runs on the config it started with; the tracks are reset after the swap, so a
+        # message that starts after it is estimated with the new settings, one that started
+        # before it feeds the dropped tracker.
         with self._lock:
             self.config = new
         if new.estimator.precision != old.estimator.precision:
@@ -217,21 +220,22 @@ class KeypointNode(Node):
 
     # --- diagnostics ----------------------------------------------------------------------
     def _publish_diagnostics(self) -> None:
-        config, precision, tracker = self.config, self.estimator.precision, self.pipeline.tracker
+        config, tracker, est = self.config, self.pipeline.tracker, self.estimator
+        precision = est.precision_for(config.estimator)
         up = config.estimator.up
         msg = diagnostics_message(
             f"{self.get_name()}: keypoints", self.stats.snapshot(),
             self.health.summary(config.health.window_sec), config.health, {
-                "num_points": self.estimator.num_points,
+                "num_points": est.points_for(config.estimator),
                 "precision_requested": precision.requested,
                 "precision_effective": precision.effective,
                 "torch_threads": str(self.torch_threads),
                 "min_pose_confidence_effective":
                     f"{self.pipeline.confidence_threshold(config.pipeline):g}",
-                "symmetric_turns": ",".join(self.estimator.symmetric_turns) or "none",
+                "symmetric_turns": ",".join(est.turns_for(config.estimator)) or "none",
                 "symmetric_turns_declared": "none (the model declares nothing)"
-                    if self.estimator.symmetry is None else self.estimator.symmetry.summary(),
-                "trust_calibrated": str(self.estimator.calibration is not None).lower(),
+                    if est.symmetry is None else est.symmetry.summary(),
+                "trust_calibrated": str(est.calibration_for(config.estimator) is not None).lower(),
                 "up_axis": "none" if up is None else vector_text(up)},
             {"tracking": "off"} if tracker is None else
             {"tracking": "on", "tracks_active": sum(map(len, tracker.tracks.values()))})

@@ -31,10 +31,6 @@ class LatestWorker:
         with self._wake:
             return self._pending is not None
 
-    @property
-    def running(self) -> bool:
-        return self._running
-
     def stop(self, timeout: float = 5.0) -> None:
         with self._wake:
             self._running = False

@@ -11,6 +11,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from sc3k_core.tracking.filter import TrackerSettings
+
 
 COUNTERS = ("received", "processed", "dropped", "rejected", "errors", "poses_published",
             "poses_withheld", "poses_withheld_residual", "poses_withheld_confidence",
@@ -21,7 +23,7 @@ COUNTERS = ("received", "processed", "dropped", "rejected", "errors", "poses_pub
             "symmetry_tests_preempted")
 # Streams whose counters are kept: the least recently seen beyond this are dropped, so a
 # publisher that gives every cloud its own frame_id cannot grow the node without bound.
-MAX_STREAMS = 256
+MAX_STREAMS = TrackerSettings.max_tracks  # as many streams as the tracker keeps tracks of
 DIAG_STREAMS = 8  # streams listed one by one in /diagnostics (the most recently seen)
 TURN_NAMES = {0: "none", 1: "x", 2: "y", 3: "z"}  # tracking.TURNS: 180 degrees about that axis
 _KEPT = 300  # latencies and stage times kept for the percentiles

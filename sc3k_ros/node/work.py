@@ -64,19 +64,20 @@ def _report_nonfinite(node, result) -> bool:
 def _symmetry(node, result, config):
     """The symmetry axes, after the poses are out. A single object waits for them (they go in
     its covariance); with instances they only reach /diagnostics, so a newer message waiting
-    stops the test, and a failure costs only the axes (an error, warned; the message stays
-    processed). -> (result, preempted, ms or None when not run)."""
+    stops the test. Either way a failure costs only the axes: the poses are already out, so
+    it is an error (counted, warned), not a rejected message, and the covariance and the
+    processed count still follow. -> (result, preempted, ms or None when not run)."""
     t0 = time.perf_counter()
-    if result.single:
-        result, preempted = node.pipeline.symmetry_axes(result, config.pipeline)
-    else:
-        try:
-            result, preempted = node.pipeline.symmetry_axes(result, config.pipeline,
-                                                            stop=node.worker.waiting)
-        except Exception as exc:
-            node.stats.count(errors=1)
-            node.warn(f"symmetry test failed after publishing: {type(exc).__name__}: {exc}")
-            return result, 0, None
+    try:
+        result, preempted = node.pipeline.symmetry_axes(
+            result, config.pipeline, stop=(lambda: False) if result.single
+            else node.worker.waiting)
+    except Exception as exc:  # a bug in the test must not take back what was published
+        text = f"symmetry test failed after publishing: {type(exc).__name__}: {exc}"
+        node.stats.count(errors=1)
+        node.health.error(text)
+        node.warn(text)
+        return result, 0, None
     ran = config.pipeline.report_symmetries and any(o.axes is not None for o in result.objects)
     return result, preempted, 1e3 * (time.perf_counter() - t0) if ran else None
 

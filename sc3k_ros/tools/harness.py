@@ -380,15 +380,6 @@ class Client:
                     return {kv.key: kv.value for kv in status.values}
         return {}
 
-    def statuses_since(self, count: int) -> list:
-        """The node's DiagnosticStatus entries (level, message, values) of its /diagnostics
-        messages received after the first `count` (a diagnostics_count taken earlier), oldest
-        first; at most the diagnostics_kept newest messages."""
-        new = self.diagnostics_count - count
-        arrays = list(self.diagnostics)[-new:] if new > 0 else []
-        return [s for arr in arrays for s in arr.status
-                if s.name.startswith(self.node_name + ":")]
-
     def diagnostics_when(self, predicate, timeout: float = 10.0) -> dict:
         """Spin until the latest diagnostics satisfy predicate(dict) (or timeout); -> them."""
         self.wait_for(lambda: predicate(self.latest_diagnostics()), timeout)
