@@ -18,7 +18,10 @@ class ConfigError(ValueError):
     """A configuration file or override that cannot be used (message names the key)."""
 
 
-# The canonicalisers (sc3k_core.inference.model.build_canonicalizer builds them by these names).
+# train.select -> the name of the selection rule kept in every checkpoint's metadata: "val",
+# the epoch with the lowest val SC3K loss; "last", the run's last epoch (training/trainer.py)
+SELECTIONS = {"val": "val_sc3k_loss", "last": "last_epoch"}
+# The canonicalisers (sc3k_core.inference.model.build_canonicalizer makes them by name).
 CANONICALIZERS = ("none", "pca_template", "pca_learned", "grid_learned")
 
 
@@ -92,8 +95,23 @@ class DataConfig:
     val_split: str = "val"
     bag_topic: str = ""
     val_fraction: float = 0.1  # for folder / bag data that has no split files
-    aligned: bool = True  # clouds share a canonical pose (KeypointNet / ShapeNet do)
+    # Whether the clouds share a canonical pose: "auto" = KeypointNet's do (ShapeNet's
+    # alignment), a folder's or a bag's do not (a robot's recording holds each part as it
+    # lay); "true" / "false" say so. Unaligned clouds get a shared frame by consensus before a
+    # learned frame family trains (training/consensus.py).
+    aligned: str = "auto"
+    # ... and of such a recording, the views are partial already and say nothing of gravity:
+    # its training views are not cut again (augment.partial_prob) nor drawn as table views or
+    # with a gravity prior (augment.table_prob, up_prior_prob), whatever those are set to
+    recording_views: bool = True
     reference_cloud: str = ""  # optional: the cloud (path or model id) defining the pose reference
+
+    def is_aligned(self) -> bool:
+        """The clouds share a canonical pose (data.aligned resolved)."""
+        value = str(self.aligned).strip().lower()
+        if value == "auto":
+            return self.source == "keypointnet"
+        return value in ("true", "1", "yes")
 
 
 @dataclass
@@ -166,10 +184,14 @@ class Config:
             (t.lr > 0, "train.lr must be > 0"),
             (0 <= t.low_lr_share < 1, "train.low_lr_share must be in [0, 1)"),
             (0 < t.low_lr_factor <= 1, "train.low_lr_factor must be in (0, 1]"),
-            (t.select in ("val", "last"), "train.select must be 'val' or 'last'"),
+            (t.select in SELECTIONS,
+             f"train.select must be one of {', '.join(repr(k) for k in SELECTIONS)}"),
             (_device_name_ok(t.device), "train.device must be auto, cpu, cuda or cuda:N"),
             (self.data.source in ("keypointnet", "folder", "bag"),
              "data.source must be keypointnet, folder or bag"),
+            (str(self.data.aligned).strip().lower() in ("auto", "true", "false", "1", "0",
+                                                        "yes", "no"),
+             "data.aligned must be auto, true or false"),
         ]
         for ok, message in checks:
             if not ok:

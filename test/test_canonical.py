@@ -211,9 +211,10 @@ def test_fit_sets_the_template_and_refuses_what_it_cannot_learn(clouds):
     # pca_learned on aligned data: the template is drawn from the clouds' union
     union = torch.from_numpy(clouds.reshape(-1, 3))
     assert (learned.template[:, None] == union[None]).all(2).any(1).all()
-    cfg.data.aligned = False
-    with pytest.raises(CanonicalizerError, match="data.aligned=false use pca_template"):
+    cfg.data.aligned = "false"
+    with pytest.raises(CanonicalizerError, match="the trainer's consensus frame first"):
         learned.fit(clouds, cfg)
+    learned.fit(clouds, cfg, shared_pose=True)  # what the trainer says of pseudo-aligned clouds
     template = TemplateCanonicalizer(cfg.model)
     template.fit(clouds, cfg)  # needs no alignment
     assert float(template.template.norm(dim=1).max()) > 0.5

@@ -170,7 +170,7 @@ def test_cli_progress_and_one_line_errors(tmp_path):
     assert out.returncode == 2 and "train.epochs must be >= 1" in out.stderr
     assert "Traceback" not in out.stderr
     out = _cli(["--quiet", "train.select=best", f"train.out_dir={tmp_path}"])
-    assert out.returncode == 2 and "train.select must be 'val' or 'last'" in out.stderr
+    assert out.returncode == 2 and "train.select must be one of 'val', 'last'" in out.stderr
     out = _cli(["data.root=/nonexistent", f"train.out_dir={tmp_path}"])
     assert out.returncode == 2 and "annotation file not found" in out.stderr
     out = _cli(["model.arch=resnet"])
@@ -181,10 +181,19 @@ def test_cli_progress_and_one_line_errors(tmp_path):
     assert out.returncode == 2 and "train.bogus" in out.stderr
 
 
-def test_pca_learned_needs_aligned_data(tmp_path):
-    cfg = load_config(None, TINY + ["data.aligned=false", f"train.out_dir={tmp_path}"])
-    with pytest.raises(TrainingError, match="pca_template"):
-        train(cfg, show_progress=False)
+def test_unaligned_clouds_train_in_a_consensus_frame(tmp_path, capsys):
+    """data.aligned=false with the learned frame family: the clouds get a shared frame by
+    consensus first (said on stdout, kept in the checkpoint), and the recorded views are
+    neither cut again nor drawn as table views."""
+    cfg = load_config(None, TINY + ["data.aligned=false", "train.epochs=1",
+                                    f"train.out_dir={tmp_path}"])
+    best = train(cfg, show_progress=True)
+    out = capsys.readouterr().out
+    assert "a shared frame by consensus over 8 training clouds" in out
+    meta = load_model(best).meta
+    assert meta["data"]["frame"].startswith("a consensus frame over 8 unaligned training")
+    aug = meta["config"]["augment"]
+    assert (aug["partial_prob"], aug["table_prob"], aug["up_prior_prob"]) == (0.0, 0.0, 0.0)
 
 
 def test_two_process_ddp_on_gloo(tmp_path):

@@ -137,7 +137,10 @@ def read_bag(path: str | Path, topic: str = "", limit: int = 0) -> list[CloudRec
                     pts = cloud_to_xyz(msg).xyz
                 except CloudFormatError as exc:
                     raise DataError(f"{path}: message {i} on {conn.topic}: {exc}") from None
-                records.append(CloudRecord(f"{conn.topic}@{i}", pts))
+                stamp = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+                records.append(CloudRecord(f"{conn.topic}@{i}", pts,
+                                           meta={"stamp": stamp,
+                                                 "frame_id": msg.header.frame_id}))
                 if limit and len(records) >= limit:
                     break
     except DataError:
@@ -145,6 +148,28 @@ def read_bag(path: str | Path, topic: str = "", limit: int = 0) -> list[CloudRec
     except Exception as exc:
         raise DataError(f"{path}: cannot read bag: {exc}") from None
     return records
+
+
+def held_out(records: list[CloudRecord], val_fraction: float
+             ) -> tuple[list[CloudRecord], list[CloudRecord], str]:
+    """A folder's or a bag's clouds, which have no split files: the first val_fraction of them
+    (in their order: a recording's earliest messages) held out -> (train, val, how)."""
+    n_val = max(1, int(round(len(records) * val_fraction))) if len(records) > 1 else 0
+    if not n_val:
+        return records, records, "a single cloud, used for both training and validation"
+    return records[n_val:], records[:n_val], \
+        f"the first {n_val} of {len(records)} held out, data.val_fraction={val_fraction}"
+
+
+def source_of(root: str | Path) -> str:
+    """What kind of data a path holds: "keypointnet" (annotations/ and splits/), "bag" (a
+    rosbag2 folder with metadata.yaml, or an .mcap / .db3 file) or "folder" (of clouds)."""
+    p = Path(root).expanduser()
+    if p.is_dir() and (p / "splits").is_dir() and (p / "pcds").is_dir():
+        return "keypointnet"
+    if p.suffix in (".mcap", ".db3") or (p.is_dir() and (p / "metadata.yaml").is_file()):
+        return "bag"
+    return "folder"
 
 
 def load_records(source: str, root: str, split: str = "train", category: str = "bathtub",

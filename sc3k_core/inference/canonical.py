@@ -261,17 +261,20 @@ class Canonicalizer(nn.Module):
         the others ignore them."""
         raise NotImplementedError
 
-    def fit(self, clouds: np.ndarray, cfg: Config) -> None:
-        """Fit to the training clouds (R, N, 3) (centred, unit scale); default: nothing."""
+    def fit(self, clouds: np.ndarray, cfg: Config, shared_pose: bool | None = None) -> None:
+        """Fit to the training clouds (R, N, 3) (centred, unit scale); default: nothing.
+        shared_pose: whether they share a canonical pose (None: cfg.data.is_aligned(); the
+        trainer says True for clouds it pseudo-aligned)."""
 
-    def fit_aligned_template(self, clouds: np.ndarray, cfg: Config) -> None:
+    def fit_aligned_template(self, clouds: np.ndarray, cfg: Config,
+                             shared_pose: bool | None = None) -> None:
         """fit() of a canonicaliser that learns the training set's canonical pose: refuses
-        unaligned data, and takes the ICP target, the training set's mean shape already in the
-        canonical frame, as its template."""
-        if not cfg.data.aligned:
+        clouds without one, and takes the ICP target, the training set's mean shape already
+        in the canonical frame, as its template."""
+        if not (cfg.data.is_aligned() if shared_pose is None else shared_pose):
             raise CanonicalizerError(f"model.canonicalizer={self.name} learns the training "
-                                     "set's canonical pose; with data.aligned=false use "
-                                     "pca_template")
+                                     "set's canonical pose; unaligned clouds need the "
+                                     "trainer's consensus frame first (or use pca_template)")
         self.template.copy_(torch.from_numpy(
             aligned_template(clouds, cfg.model.template_points, cfg.train.seed)))
 
@@ -319,7 +322,7 @@ class TemplateCanonicalizer(_PrincipalCanonicalizer):
     def choose(self, x, cands, true_rotation, teacher_forcing, compute_dtype=None, rescore=0):
         return template_choice(x, cands, self.template, self.cfg.score_points), None, None
 
-    def fit(self, clouds: np.ndarray, cfg: Config) -> None:
+    def fit(self, clouds: np.ndarray, cfg: Config, shared_pose: bool | None = None) -> None:
         m = cfg.model
         template = fit_template(list(clouds), m.template_points, score_points=m.score_points,
                                 icp_iters=m.icp_iters, seed=cfg.train.seed)
@@ -352,5 +355,5 @@ class LearnedCanonicalizer(_PrincipalCanonicalizer):
                 choice = target
         return choice, logits, target
 
-    def fit(self, clouds: np.ndarray, cfg: Config) -> None:
-        self.fit_aligned_template(clouds, cfg)
+    def fit(self, clouds: np.ndarray, cfg: Config, shared_pose: bool | None = None) -> None:
+        self.fit_aligned_template(clouds, cfg, shared_pose)

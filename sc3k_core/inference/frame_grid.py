@@ -203,5 +203,5 @@ class GridCanonicalizer(Canonicalizer):
             self.cfg.verify_jitter_deg)
         return rotation_exp(axis * angle)
 
-    def fit(self, clouds: np.ndarray, cfg: Config) -> None:
-        self.fit_aligned_template(clouds, cfg)
+    def fit(self, clouds: np.ndarray, cfg: Config, shared_pose: bool | None = None) -> None:
+        self.fit_aligned_template(clouds, cfg, shared_pose)

@@ -28,8 +28,8 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, RandomSamp
 from tqdm import tqdm
 
 from sc3k_core.checkpoint import CheckpointError, load_checkpoint
-from sc3k_core.config import Config, TrainConfig
-from sc3k_core.data.readers import CloudRecord, load_records, prepare_clouds
+from sc3k_core.config import Config, SELECTIONS, TrainConfig
+from sc3k_core.data.readers import CloudRecord, held_out, load_records, prepare_clouds
 from sc3k_core.data.views import augment_view, table_training_view
 from sc3k_core.device import DeviceError, resolve_device, use_torch_threads
 from sc3k_core.geometry import random_rotations, small_rotations
@@ -41,12 +41,11 @@ from sc3k_core.symmetry import symmetry_masks
 from sc3k_core.training.losses import LossTerms, pair_loss
 
 
-# The best checkpoint (train.select "val") is the one with the lowest validation SC3K loss
-# (the paper's terms). The frame head's cross-entropy is left out: it overfits early (train
-# 0.2 vs val 1.1 on the bathtubs) and would otherwise pick an early epoch whose keypoints are
+# The best checkpoint: config.SELECTIONS (train.select "val": the lowest validation SC3K loss,
+# the paper's terms; the frame head's cross-entropy is left out: it overfits early (train 0.2
+# vs val 1.1 on the bathtubs) and would otherwise pick an early epoch whose keypoints are
 # worse. The score starts afresh when the low-rate phase begins (set_epoch_rate), so a run
-# that reaches it keeps one of its epochs. train.select "last" takes the run's last epoch.
-SELECTIONS = {"val": "val_sc3k_loss", "last": "last_epoch"}
+# that reaches it keeps one of its epochs. train.select "last" takes the run's last epoch.)
 
 
 def _selection(cfg: Config) -> str:
@@ -125,6 +124,11 @@ class TrainingRun:
     data_summary: str = ""
     reference_clouds: np.ndarray | None = None  # (C, N, 3) that define the pose reference
     reference_note: str = ""
+    # whether the clouds share a canonical pose: the dataset's, or a consensus frame given to
+    # unaligned clouds (pseudo_align); consensus: that frame's Consensus, None otherwise
+    shared_pose: bool = True
+    consensus: object = None
+    frame_note: str = "the dataset's canonical pose"
     # init_or_resume
     model: KeypointModel | None = None
     optimizer: torch.optim.Optimizer | None = None
@@ -242,7 +246,47 @@ def load_data(run: TrainingRun) -> None:
     run.data_summary = (f"data: {len(run.train_recs)} train clouds, {len(run.val_recs)} val "
                         f"clouds ({how})")
     run.say(run.data_summary)
+    run.shared_pose = cfg.data.is_aligned()
+    if not run.shared_pose and cfg.model.canonicalizer in LEARNED_FRAMES:
+        pseudo_align(run)
     # Read now rather than after training, so a bad data.reference_cloud fails at once.
+    run.reference_clouds, run.reference_note = _reference_clouds(cfg, run.train_recs,
+                                                                 run.train_clouds)
+
+
+# The frame families that learn the training clouds' shared pose: unaligned clouds get one by
+# consensus first (pseudo_align)
+LEARNED_FRAMES = ("grid_learned", "pca_learned")
+
+
+def pseudo_align(run: TrainingRun) -> None:
+    """Unaligned clouds (data.aligned false, or auto for a folder or a bag) of a learned
+    frame family: a shared frame by consensus over instances (training/consensus.py), the
+    train clouds turned into it and the val clouds aligned to its template; the rest of the
+    run is the aligned recipe on those clouds. A recording's views are partial and carry no
+    gravity (data.recording_views): they are not cut again, nor drawn as table views or with
+    a gravity prior."""
+    from sc3k_core.training.consensus import aligned_to, consensus_frames
+    cfg, t = run.cfg, run.cfg.train
+    run.say(f"unaligned clouds: a shared frame by consensus over {len(run.train_clouds)} "
+            "training clouds")
+    found = consensus_frames(run.train_clouds, t.seed, progress=run.say)
+    run.train_clouds = np.einsum("vnj,vjk->vnk", run.train_clouds,
+                                 found.rotations).astype(np.float32)
+    if len(run.val_clouds):
+        val_rotations, _ = aligned_to(run.val_clouds, found, t.seed + 1)
+        run.val_clouds = np.einsum("vnj,vjk->vnk", run.val_clouds,
+                                   val_rotations).astype(np.float32)
+    run.train_sym = symmetry_masks(run.train_clouds, t.seed)
+    run.val_sym = symmetry_masks(run.val_clouds, t.seed + 1)
+    run.shared_pose, run.consensus = True, found
+    run.frame_note = (f"a consensus frame over {len(run.train_clouds)} unaligned training "
+                      f"clouds ({found.rounds} rounds, median fit {np.median(found.fit):.4f})")
+    if cfg.data.recording_views:
+        a = cfg.augment
+        a.partial_prob, a.table_prob, a.up_prior_prob = 0.0, 0.0, 0.0
+        run.say("recorded views: partial already, no gravity in the shared frame "
+                "(augment.partial_prob, table_prob and up_prior_prob set to 0)")
     run.reference_clouds, run.reference_note = _reference_clouds(cfg, run.train_recs,
                                                                  run.train_clouds)
 
@@ -258,7 +302,7 @@ def init_or_resume(run: TrainingRun, resume: bool) -> None:
         run.model = KeypointModel(cfg.model)  # its initial weights: the seed set by setup_run
         run.optimizer = torch.optim.Adam(run.model.parameters(), lr=cfg.train.lr)
         try:
-            run.model.canonicalizer.fit(run.train_clouds, cfg)
+            run.model.canonicalizer.fit(run.train_clouds, cfg, run.shared_pose)
         except CanonicalizerError as exc:
             raise TrainingError(str(exc)) from None
     run.model.to(run.device)
@@ -549,20 +593,29 @@ def finalise(run: TrainingRun) -> Path:
 def fit_run_gate(run: TrainingRun) -> None:
     """Rank 0, after finalise: the best checkpoint's declared turns (from the training clouds'
     own symmetry masks) and trust gate (its val split's deployment views), written into it.
-    Clouds without a shared canonical pose (data.aligned=false) declare nothing and give the
-    gate no truth to fit on."""
-    from sc3k_core.evaluation.calibrate import declaration, fit_gate, write_gate
+    Pseudo-aligned clouds declare from their consensus template and fit the gate on the val
+    clouds in the consensus frame; clouds without any shared pose (pca_template, none) declare
+    nothing and give the gate no truth to fit on."""
+    from sc3k_core.evaluation.calibrate import (declaration, fit_gate, template_declaration,
+                                                write_gate)
     from sc3k_core.inference.estimator import KeypointEstimator
     from sc3k_core.turns import declare
     cfg = run.cfg
-    aligned = cfg.data.aligned
-    symmetry = declaration(run.train_recs, cfg.train.seed,
-                           f"the training clouds of {run.data_summary.removeprefix('data: ')}") \
-        if aligned else declare(np.zeros((0, 3), bool), "none: data.aligned=false, the clouds "
-                                "share no pose")
+    data = run.data_summary.removeprefix("data: ")
+    val = run.val_recs
+    if run.consensus is not None:
+        # the clouds in the consensus frame: the template's own symmetry declares, the val
+        # clouds as aligned to it are the gate's truth (the frame the model learned)
+        symmetry = template_declaration(run.consensus.template, cfg.train.seed,
+                                        f"the consensus template of {data}")
+        val = [CloudRecord(r.name, c) for r, c in zip(run.val_recs, run.val_clouds)]
+    elif run.shared_pose:
+        symmetry = declaration(run.train_recs, cfg.train.seed, f"the training clouds of {data}")
+    else:
+        symmetry = declare(np.zeros((0, 3), bool), "none: the clouds share no pose")
+        val = []
     est = KeypointEstimator.from_checkpoint(run.best_path, str(run.device))
-    gate = fit_gate(est, run.val_recs if aligned else [], symmetry,
-                    how=f"the val clouds of {run.data_summary.removeprefix('data: ')}: ")
+    gate = fit_gate(est, val, symmetry, how=f"the val clouds of {data}: ")
     write_gate(run.best_path, run.best_path, gate)
     for line in gate.lines:
         run.say(line)
@@ -608,13 +661,8 @@ def _split_records(cfg: Config, limit_train: int, limit_val: int):
         val = load_records(d.source, d.root, d.val_split, d.category, limit=limit_val)
         return train, val, f"keypointnet {d.category}, splits {d.train_split}/{d.val_split}" \
             f"{limits}"
-    records = load_records(d.source, d.root, topic=d.bag_topic)
-    n_val = max(1, int(round(len(records) * d.val_fraction))) if len(records) > 1 else 0
-    if n_val:
-        how = f"the first {n_val} of {len(records)} held out, data.val_fraction={d.val_fraction}"
-    else:
-        how = "a single cloud, used for both training and validation"
-    train, val = records[n_val:] or records, records[:n_val] or records
+    train, val, how = held_out(load_records(d.source, d.root, topic=d.bag_topic),
+                               d.val_fraction)
     return train[:limit_train or None], val[:limit_val or None], \
         f"{d.source} {d.root}: {how}{limits}"
 
@@ -622,5 +670,6 @@ def _split_records(cfg: Config, limit_train: int, limit_val: int):
 def _data_meta(run: TrainingRun) -> dict:
     d = run.cfg.data
     return {"source": d.source, "root": str(d.root), "category": d.category,
+            "frame": run.frame_note,
             "train_clouds": len(run.train_recs), "val_clouds": len(run.val_recs),
             "summary": run.data_summary}
