@@ -12,7 +12,7 @@ from conftest import KEYPOINTNET, ROOT
 from sc3k_core.data.views import dense_resample
 from sc3k_core.evaluation import evaluate as ev
 from sc3k_core.evaluation import metrics
-from sc3k_core.geometry import random_rotations
+from sc3k_core.geometry import random_rotations, rotation_angle_deg
 from sc3k_core.inference.estimator import KeypointEstimator
 
 
@@ -390,3 +390,25 @@ def test_tracking_settings_of_the_stream_evaluation_are_the_nodes_unless_changed
     changed = tracking_of(["motion_check=0", "noise_deg=10", "motion_points=128"])
     assert (changed.motion_check, changed.noise_deg, changed.motion_points) == (0.0, 10.0, 128)
     assert isinstance(changed.motion_points, int) and changed.smoothing == 0.5
+
+
+def test_frame_offset_finds_the_rotation_between_a_models_frame_and_the_datasets(
+        est, bathtub_records):
+    """A dataset whose canonical frame is the model's turned by a known Q (every cloud and
+    keypoint turned by it): frame_offset finds G = Q (modulo the model's declared turns), and
+    the per-view errors read in it match those of the model's own frame."""
+    import dataclasses
+    from sc3k_core.turns import TURNS, group_indices
+    Q = random_rotations(1, rng=np.random.default_rng(5))[0].astype(np.float64)
+    turned = [dataclasses.replace(r, points=(r.points @ Q.T).astype(np.float32),
+                                  keypoints=r.keypoints @ Q.T) for r in bathtub_records[:4]]
+    objects, moved = ev.prepare_objects(bathtub_records[:4]), ev.prepare_objects(turned)
+    G, share = ev.frame_offset(est, moved, seed=1)
+    group = TURNS[list(group_indices(est.symmetric_turns))]
+    assert min(float(rotation_angle_deg(G, Q @ T)) for T in group) < 10.0
+    assert share >= 0.5
+    own = ev.run_condition(est, objects, ev.parse_condition("so3_whole"), 4, 2)
+    read = ev.run_condition(est, moved, ev.parse_condition("so3_whole"), 4, 2, offset=G)
+    blind = ev.run_condition(est, moved, ev.parse_condition("so3_whole"), 4, 2)
+    key = "view_within_10_promise"
+    assert abs(read[key] - own[key]) <= 25.0 and blind[key] < read[key] - 25.0

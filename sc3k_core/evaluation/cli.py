@@ -26,10 +26,13 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--model", default=None, help="checkpoint (default: bundled model)")
     ap.add_argument("--data", default="../shared/data/keypointnet", help="dataset root, folder "
                     "of clouds or bag")
-    ap.add_argument("--source", default="keypointnet", choices=["keypointnet", "folder", "bag"])
+    ap.add_argument("--source", default="auto", choices=["auto", "keypointnet", "folder", "bag"],
+                    help="auto: a KeypointNet root (annotations/, splits/), a ROS 2 bag (a "
+                    "folder with metadata.yaml, or an .mcap / .db3 file) or a folder of clouds")
     ap.add_argument("--category", default="bathtub")
     ap.add_argument("--split", default="test", help="train, val, test or all")
-    ap.add_argument("--topic", default="", help="bag topic")
+    ap.add_argument("--topic", "--data-topic", dest="topic", default="",
+                    help="bag topic (PointCloud2); default: the bag's only one")
     ap.add_argument("--limit", type=int, default=0, help="evaluate the first N clouds only")
     ap.add_argument("--rotations", type=int, default=4, help="views per object and condition")
     ap.add_argument("--sweeps", default="",
@@ -70,12 +73,13 @@ def _condition_flags(ap) -> None:
 def _estimator_flags(ap) -> None:
     from sc3k_core.inference.settings import EstimatorSettings, POSE_ROTATIONS
     est = ap.add_argument_group("the node's estimator settings")
-    est.add_argument("--num-points", type=int, default=0, help="points fed to the network per "
-                     "cloud (the node's num_points; 0: the model's own)")
-    est.add_argument("--precision", default="float32", help="float32 or bfloat16 (the node's "
-                     "precision parameter)")
-    est.add_argument("--decimation", default="random_fps", help="the node's decimation "
-                     "parameter: fps, random_fps, voxel_fps or random")
+    est.add_argument("--num-points", type=int, default=EstimatorSettings.num_points,
+                     help="points fed to the network per cloud (the node's num_points; 0: the "
+                     "model's own)")
+    est.add_argument("--precision", default=EstimatorSettings.precision,
+                     help="float32 or bfloat16 (the node's precision parameter)")
+    est.add_argument("--decimation", default=EstimatorSettings.decimation,
+                     help="the node's decimation parameter: fps, random_fps, voxel_fps or random")
     est.add_argument("--frame-rescore", type=int, default=EstimatorSettings.frame_rescore,
                      help="best candidate frames re-rated over interleaved subsets of all the "
                      "points (the node's frame_rescore; 0: off)")
@@ -110,6 +114,11 @@ def _job_flags(ap) -> None:
                      "for each group of turns, the calibrated pose confidence and the "
                      "min_pose_confidence meeting --max-risk on every condition (default "
                      "conditions: deployment); what every training run does at its end")
+    job.add_argument("--frame-offset", default="", metavar="SPLIT",
+                     help="a model trained on unaligned clouds learns a frame of its own: fit "
+                     "its rotation against the dataset's canonical frame on this split's whole "
+                     "clean views (e.g. val) and read each view's truth in it (the pairs of "
+                     "views need none)")
     job.add_argument("--trust-weights", default="", metavar="CKPT",
                      help="--fit-trust: keep this checkpoint's calibrations and choose only "
                      "the thresholds on these views (how a calibration transfers to another "
@@ -152,6 +161,9 @@ def _checked_args(argv):
     if unknown:
         raise InputError(f"unknown sweep(s): {', '.join(sorted(unknown))}")
     args.condition_list = conditions_of(args)
+    if args.source == "auto":
+        from sc3k_core.data.readers import source_of
+        args.source = source_of(args.data)
     args.tracking_settings = tracking_of(args.tracking)
     return args
 
@@ -212,18 +224,68 @@ def run_eval(argv) -> int:
     up_axis = int(est.meta.get("config", {}).get("augment", {}).get("up_axis", 1))
     if args.fit_trust:
         return fit_trust_job(args, est, records)
+    if args.source in ("folder", "bag") and not args.ceiling:
+        return recording_job(args, est, records)
     objects = prepare_objects(records, args.seed)
     if args.ceiling:
         return ceiling_job(args, est, objects, up_axis)
     return evaluation_job(args, est, records, objects, up_axis)
 
 
+def _frame_offset(args, est):
+    """(G, share explained) fitted on --frame-offset's split of the same data."""
+    from sc3k_core.data.readers import load_records
+    from sc3k_core.evaluation.evaluate import frame_offset, prepare_objects
+    fit_on = prepare_objects(load_records(args.source, args.data, args.frame_offset,
+                                          args.category, args.topic), args.seed)
+    G, share = frame_offset(est, fit_on, args.seed)
+    if not args.quiet:
+        print(f"sc3k-eval: the model's frame against the dataset's, fitted on the "
+              f"{args.frame_offset} split: explains {100 * share:.1f} % of its whole views "
+              "within 15 degrees", file=sys.stderr)
+    return G, share
+
+
+def recording_job(args, est, records) -> int:
+    """A folder or a bag (a user's own recording): the label-free check of the held-out part
+    (evaluation/recording.py), and with --streams the recording played as a stream."""
+    from sc3k_core.config import Config
+    from sc3k_core.evaluation import recording
+    cfg = Config.from_dict(est.meta.get("config"))
+    held, how = recording.part(records, args.split, cfg.data.val_fraction)
+    if not args.quiet:
+        print(f"sc3k-eval: {len(held)} recorded clouds ({how}); every figure below needs no "
+              "annotation or true pose", file=sys.stderr)
+    results = recording.check(est, held, args.condition_list, args.rotations, args.seed,
+                              args.sweep_list, progress=not args.quiet)
+    stream = recording.stream_stability(est, held, args.tracking_settings) if args.streams \
+        else None
+    report = {"model": str(est.model_path), "model_sha256": sha256(est.model_path),
+              "dataset": {"source": args.source, "root": args.data, "topic": args.topic,
+                          "split": args.split, "clouds": len(held), "how": how},
+              "rotations_per_object": args.rotations, "seed": args.seed,
+              "machine": cpu_description(), "label_free": True,
+              "not_measured": recording.MISSING, "results": results}
+    if stream is not None:
+        report["stream"] = stream
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps(report, indent=2))
+    text = recording.table(results, stream)
+    (out / "results.md").write_text(text + "\n")
+    print(text)
+    print(f"wrote {out / 'results.json'} and {out / 'results.md'}")
+    return 0
+
+
 def evaluation_job(args, est, records, objects, up_axis: int) -> int:
     from sc3k_core.evaluation.evaluate import evaluate, warn_degenerate
+    offset = _frame_offset(args, est) if args.frame_offset else None
     try:
         results = evaluate(est, objects, args.rotations, args.sweep_list, args.seed, up_axis,
                            progress=not args.quiet, conditions=args.condition_list,
-                           confidence_threshold=args.confidence_threshold)
+                           confidence_threshold=args.confidence_threshold,
+                           offset=None if offset is None else offset[0])
     except ValueError as exc:  # a condition listed twice
         raise InputError(str(exc)) from None
     warnings = warn_degenerate(results)
@@ -235,6 +297,10 @@ def evaluation_job(args, est, records, objects, up_axis: int) -> int:
                                                           file=sys.stderr),
                                     tracking=args.tracking_settings)
     report = _report(args, est, records, objects, up_axis, results, warnings, streams)
+    if offset is not None:
+        report["frame_offset"] = {"split": args.frame_offset,
+                                  "rotation": offset[0].round(6).tolist(),
+                                  "views_explained": offset[1]}
     _write(args, est, records, report, up_axis)
     return 0
 

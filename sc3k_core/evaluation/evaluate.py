@@ -275,9 +275,12 @@ def condition_views(objects: list[EvalObject], cond: Condition, n_views: int, se
 
 def run_condition(est: KeypointEstimator, objects: list[EvalObject], cond: Condition,
                   n_views: int, seed: int, up_axis: int = 1,
-                  confidence_threshold: float = CONFIDENCE_THRESHOLD) -> dict:
+                  confidence_threshold: float = CONFIDENCE_THRESHOLD,
+                  offset: np.ndarray | None = None) -> dict:
     """Metrics of one condition over n_views views per object (see the module docstring).
-    With cond.up_prior each view's true up, R[:, up_axis], goes to the estimator."""
+    With cond.up_prior each view's true up, R[:, up_axis], goes to the estimator. offset
+    (3, 3): the model's frame against the dataset's (frame_offset; a model trained on
+    unaligned clouds learns a frame of its own): the per-view errors read the truth in it."""
     n_obj = len(objects)
     views, R = condition_views(objects, cond, n_views, seed, up_axis)
     answers = view_estimates(est, views, cond.decimation,
@@ -296,13 +299,13 @@ def run_condition(est: KeypointEstimator, objects: list[EvalObject], cond: Condi
         out.update(pair_metrics(kp, R, objects, marked.reshape(n_obj, n_views), sweep,
                                 answers.rotations.reshape(n_obj, n_views, 3, 3)))
     out.update(view_pose_metrics(answers, R, objects, est.calibrated_threshold,
-                                 est.symmetric_turns))
+                                 est.symmetric_turns, offset))
     out.update(degeneracy(back, out))
     return out
 
 
-def view_turn_errors(answers: ViewAnswers, R: np.ndarray, objects: list[EvalObject]
-                     ) -> np.ndarray:
+def view_turn_errors(answers: ViewAnswers, R: np.ndarray, objects: list[EvalObject],
+                     offset: np.ndarray | None = None) -> np.ndarray:
     """(V, 4) each view's absolute pose error (degrees) modulo its object's self-symmetry,
     against the truth turned by turns.TURNS[m]: column 0 is the error itself, column m the
     error were the object turned 180 degrees about its axis m. The promise of a group of
@@ -311,8 +314,9 @@ def view_turn_errors(answers: ViewAnswers, R: np.ndarray, objects: list[EvalObje
     n_views = R.shape[1]
     sym = metrics.with_identity([o.turns for o in objects for _ in range(n_views)])
     truth = R.reshape(-1, 3, 3)
-    return np.array([[min(float(rotation_angle_deg(p, t @ S @ T)) for S in ts) for T in TURNS]
-                     for p, t, ts in zip(answers.rotations, truth, sym)])
+    G = np.eye(3) if offset is None else np.asarray(offset, np.float64)
+    return np.array([[min(float(rotation_angle_deg(p, t @ S @ G @ T)) for S in ts)
+                      for T in TURNS] for p, t, ts in zip(answers.rotations, truth, sym)])
 
 
 def view_errors_sym(answers: ViewAnswers, R: np.ndarray, objects: list[EvalObject]
@@ -330,14 +334,15 @@ def promise_errors(turn_errors: np.ndarray, turns: tuple) -> np.ndarray:
 
 
 def view_pose_metrics(answers: ViewAnswers, R: np.ndarray, objects: list[EvalObject],
-                      default_threshold: float | None = None, turns: tuple = ()) -> dict:
+                      default_threshold: float | None = None, turns: tuple = (),
+                      offset: np.ndarray | None = None) -> dict:
     """Per-view pose errors, strict front / back (modulo the object's own symmetry: `_sym`)
     and modulo the promise's turns too (`_promise`), the trust gate's risk and coverage
     (metrics.risk_coverage, on the promise) over TRUST_SWEEP thresholds of the pose
     confidence and at default_threshold (the checkpoint's own, what the node's default gate
     applies) as "trust_default" when given, the share of its published poses off by a
     declared turn only, and the field's metrics (field_metrics)."""
-    turn_errors = view_turn_errors(answers, R, objects)
+    turn_errors = view_turn_errors(answers, R, objects, offset)
     errors, strict = promise_errors(turn_errors, turns), turn_errors[:, 0]
     out = {"promise_turns": "".join(turns),
            "view_error_median_deg_sym": float(np.median(strict)),
@@ -359,7 +364,7 @@ def view_pose_metrics(answers: ViewAnswers, R: np.ndarray, objects: list[EvalObj
                                                  (errors <= metrics.PROMISE_DEG)[published]))
             if published.any() else 0.0}
     out["trust_best"] = best_gate_coverage(errors, answers, turns)
-    out.update(field_metrics(answers, R, objects, turns, errors))
+    out.update(field_metrics(answers, R, objects, turns, errors, offset))
     return out
 
 
@@ -370,7 +375,7 @@ FIELD_POINTS = 256  # object points the distance metrics use
 
 
 def field_metrics(answers: ViewAnswers, R: np.ndarray, objects: list[EvalObject],
-                  turns: tuple, promise: np.ndarray) -> dict:
+                  turns: tuple, promise: np.ndarray, offset: np.ndarray | None = None) -> dict:
     """The field's pose metrics of the published poses (rigid: R and t against the truth's
     rotation and the object's centre, its true size), so our table reads next to the
     category-level literature. BOP's MSSD recall (Hodan et al., ECCV 2020 challenge): the
@@ -384,15 +389,17 @@ def field_metrics(answers: ViewAnswers, R: np.ndarray, objects: list[EvalObject]
     n_views = R.shape[1]
     truth = R.reshape(-1, 3, 3)
     group = TURNS[list(group_indices(turns))]
+    G = np.eye(3) if offset is None else np.asarray(offset, np.float64)
     mssd, adds = [], []
     for o, obj in enumerate(objects):
         pts = obj.cloud[strided_indices(len(obj.cloud), FIELD_POINTS)].astype(np.float64)
         diameter = max(metrics.diameter(obj.cloud), 1e-9)
         tree = cKDTree(pts)
-        syms = [S @ T for S in metrics.with_identity([obj.turns])[0] for T in group]
+        # the object's points in the model's frame are pts @ G (G: the frame offset)
+        syms = [S @ G @ T for S in metrics.with_identity([obj.turns])[0] for T in group]
         for v in range(o * n_views, (o + 1) * n_views):
-            est_pts = pts @ answers.rotations[v].T + answers.translations[v]
-            mssd.append(min(float(np.linalg.norm(est_pts - pts @ (truth[v] @ S).T,
+            est_pts = pts @ G @ answers.rotations[v].T + answers.translations[v]
+            mssd.append(min(float(np.linalg.norm(est_pts - pts @ G @ (truth[v] @ S).T,
                                                  axis=1).max()) for S in syms) / diameter)
             # the estimated points in the object's frame, nearest true point
             adds.append(float(tree.query(est_pts @ truth[v])[0].mean()) / diameter)
@@ -524,7 +531,8 @@ def degeneracy(back: np.ndarray, summary: dict) -> dict:
 def evaluate(est: KeypointEstimator, objects: list[EvalObject], rotations: int = 4,
              sweeps: tuple = (), seed: int = 0, up_axis: int = 1, progress: bool = True,
              conditions: list[Condition] | None = None,
-             confidence_threshold: float = CONFIDENCE_THRESHOLD) -> dict:
+             confidence_threshold: float = CONFIDENCE_THRESHOLD,
+             offset: np.ndarray | None = None) -> dict:
     """name -> metrics for each condition: the standard ones (+ sweeps) when `conditions` is
     None, else those conditions (+ sweeps). objects: prepare_objects(records); rotations:
     views per object (canonical: 1); confidence_threshold: below it a view is marked
@@ -537,7 +545,7 @@ def evaluate(est: KeypointEstimator, objects: list[EvalObject], rotations: int =
     results = {}
     for cond, n_views in tqdm(jobs, desc="evaluating", disable=not progress):
         results[cond.name] = run_condition(est, objects, cond, n_views or rotations, seed,
-                                           up_axis, confidence_threshold)
+                                           up_axis, confidence_threshold, offset)
     return results
 
 
@@ -612,3 +620,33 @@ def streams_table(streams: dict) -> str:
         lines.append(f"| {name} | {cells[0]} | {cells[1]} | "
                      f"{'-' if jump is None else f'{jump:.2f}'} | {gate} |")
     return "\n".join(lines)
+
+
+def frame_offset(est: KeypointEstimator, objects: list[EvalObject], seed: int = 0,
+                 n_views: int = 4, inlier_deg: float = 15.0) -> tuple[np.ndarray, float]:
+    """The rotation G between the dataset's canonical frame and the frame a model learned
+    (a model trained on unaligned clouds has a frame of its own): its poses read R S G T for
+    a view turned by R, S one of the object's own symmetries, T a declared turn. Fitted on
+    these objects' whole clean views (another split than the one evaluated): the candidate
+    R^T P with the most views within inlier_deg, then the mean of its inliers brought back to
+    a rotation -> (G (3, 3), the share of views it explains)."""
+    from msg_tools.rotation import nearest_rotations
+    cond = parse_condition("so3_whole")
+    views, R = condition_views(objects, cond, n_views, seed)
+    answers = view_estimates(est, views, axes=False)
+    group = TURNS[list(group_indices(est.symmetric_turns))]
+    sym = metrics.with_identity([o.turns for o in objects for _ in range(n_views)])
+    P = answers.rotations
+
+    def explained(G):  # per view: (error, the S and T that give it)
+        out = []
+        for p, r, ss in zip(P, R, sym):
+            out.append(min(((float(rotation_angle_deg(p, r @ S @ G @ T)), S, T)
+                            for S in ss for T in group), key=lambda e: e[0]))
+        return out
+    candidates = [r.T @ p for r, p in zip(R, P)][:: max(1, len(P) // 64)]
+    best = max(candidates, key=lambda G: sum(e <= inlier_deg for e, _, _ in explained(G)))
+    fits = explained(best)
+    inliers = [S.T @ r.T @ p @ T.T for (e, S, T), r, p in zip(fits, R, P) if e <= inlier_deg]
+    G = nearest_rotations(np.mean(inliers, 0)) if inliers else best
+    return G, float(np.mean([e <= inlier_deg for e, _, _ in explained(G)]))

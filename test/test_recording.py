@@ -1,0 +1,129 @@
+"""Your own objects, end to end on a real recording: the generator writes a real rosbag2
+(mcap) as a robot records it; sc3k-train trains from the bag through the real bag reader with
+no alignment given (the clouds get a consensus frame); the model's frame is consistent between
+two views of one object; and sc3k-eval's label-free check runs on the recording and says what
+it cannot measure. The fixture: test/fixtures/recording (made by the generator from the real
+KeypointNet bathtubs of test/fixtures/keypointnet)."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import FIXTURES, KEYPOINTNET, ROOT
+from sc3k_core.data.readers import read_bag, read_keypointnet, source_of
+from sc3k_core.data.recording import read_truth, record_views, write_bag
+from sc3k_core.geometry import rotation_angle_deg
+from sc3k_core.preprocess import normalization_of
+
+pytestmark = pytest.mark.timeout(900)
+BAG = FIXTURES / "recording" / "bathtubs"
+TOPIC = "/segmentation/object_cloud"
+
+
+def test_the_generator_writes_a_bag_a_robot_would_record(tmp_path):
+    """Partial views in random camera frames at metric scale, one PointCloud2 topic in an
+    mcap bag; each cloud is its object turned by the recorded truth, scaled and moved."""
+    recs = read_keypointnet(KEYPOINTNET, "bathtub", "val")
+    clouds = [(r.name, normalization_of(r.points).apply(r.points)) for r in recs]
+    views = record_views(clouds, np.random.default_rng(3), views_per_object=2, track=3)
+    bag = write_bag(tmp_path / "rec", views, TOPIC)
+    assert (bag / "rec.mcap").is_file() and source_of(bag) == "bag"
+    back = read_bag(bag, TOPIC)
+    assert len(back) == len(views) == len(recs) * 2 * 3
+    truth = read_truth(bag)
+    by_name = dict(clouds)
+    for rec, v, t in zip(back, views, truth):
+        np.testing.assert_allclose(rec.points, v.points)
+        canonical = (rec.points - t["offset"]) @ t["rotation"] / t["radius"]
+        # on the object's surface (noise 0.005 radii), and partial: under its whole cloud
+        from scipy.spatial import cKDTree
+        d, _ = cKDTree(by_name[t["source"]]).query(canonical)
+        assert np.median(d) < 0.03 and len(rec.points) <= 1500
+        assert 0.15 <= t["radius"] <= 0.5 and 1.0 < np.linalg.norm(t["offset"]) < 3.5
+    # a track's frames share their camera and turn 2 degrees a frame about the object's up
+    a, b = truth[0], truth[1]
+    assert a["track"] == b["track"]
+    step = a["rotation"].T @ b["rotation"]
+    assert rotation_angle_deg(step) == pytest.approx(2.0, abs=1e-6)
+
+
+def _train(out, *extra):
+    args = ["--quiet", "data.source=bag", f"data.root={BAG}", f"data.bag_topic={TOPIC}",
+            "model.num_points=256", "train.batch_size=8", "train.threads=1",
+            f"train.out_dir={out}", *extra]
+    code = "import sys; from sc3k_core.training.cli import main; sys.exit(main(sys.argv[1:]))"
+    return subprocess.run([sys.executable, "-c", code] + args, cwd=ROOT, capture_output=True,
+                          text=True, timeout=800)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    out = tmp_path_factory.mktemp("rec_run")
+    proc = _train(out, "train.epochs=30")
+    assert proc.returncode == 0, proc.stderr
+    return out / "best.safetensors"
+
+
+def _relative_errors(est, truth, views) -> np.ndarray:
+    """For each object seen by two cameras: the angle between the model's relative rotation
+    of the two views and the true one, modulo the turns the model declares (degrees). A view
+    turned by R gets the pose R G T, G the model's frame, T a declared turn; the relative
+    pose Pb T Pa^T is then the true Rb Ra^T for T = Tb Ta."""
+    from sc3k_core.turns import TURNS, group_indices
+    group = TURNS[list(group_indices(est.symmetric_turns))]
+    by_object: dict = {}
+    for k, t in enumerate(truth):
+        by_object.setdefault(t["source"], {}).setdefault(t["track"], k)
+    errors = []
+    for tracks in by_object.values():
+        if len(tracks) < 2:
+            continue
+        a, b = list(tracks.values())[:2]
+        Pa = est.poses.object_pose(est(views[a].points)).R
+        Pb = est.poses.object_pose(est(views[b].points)).R
+        true = truth[b]["rotation"] @ truth[a]["rotation"].T
+        errors.append(min(float(rotation_angle_deg(Pb @ T @ Pa.T, true)) for T in group))
+    return np.array(errors)
+
+
+def test_a_model_trained_from_the_bag_keeps_one_frame_across_views(trained):
+    """Trained from the bag alone (no alignment, no labels): its checkpoint says its frame
+    is a consensus over the unaligned clouds and which turns its promise is modulo, and the
+    relative pose it gives two views of one object from two cameras is the true one (modulo
+    those turns) far more often than chance: at least two thirds of the objects within 45
+    degrees, where a frame that knew nothing would put under a third (the share of SO(3)
+    within 45 degrees of a rotation is (t - sin t) / pi = 7.4 %, of any of four turns of it
+    under 4 x 7.4 %)."""
+    from sc3k_core.inference.estimator import KeypointEstimator
+    est = KeypointEstimator.from_checkpoint(trained, device="cpu")
+    assert est.meta["data"]["frame"].startswith("a consensus frame over")
+    assert est.meta["data"]["source"] == "bag"
+    assert est.meta["symmetry"]["source"].startswith("the consensus template of")
+    truth, views = read_truth(BAG), read_bag(BAG, TOPIC)
+    errors = _relative_errors(est, truth, views)
+    assert len(errors) == 12
+    assert np.mean(errors <= 45.0) >= 2 / 3, np.round(errors, 1)
+
+
+def test_the_label_free_check_runs_on_the_recording_and_says_what_it_cannot_measure(
+        trained, tmp_path):
+    code = "import sys; from sc3k_core.evaluation.cli import main; sys.exit(main(sys.argv[1:]))"
+    proc = subprocess.run([sys.executable, "-c", code, "--model", str(trained), "--data",
+                           str(BAG), "--data-topic", TOPIC, "--split", "all", "--rotations",
+                           "2", "--streams", "--out", str(tmp_path), "--quiet"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads((tmp_path / "results.json").read_text())
+    assert report["label_free"] and report["dataset"]["clouds"] == 48
+    whole = report["results"]["so3_whole"]
+    # the recorded clouds turned at random: the keypoints follow (the learned frame is
+    # chosen from a grid about the cloud's principal frame, so nearly equivariant on a given
+    # point set) and stay on the clouds
+    assert whole["me_mean"] < 0.1 and whole["within_10_sym"] > 80
+    assert whole["inclusivity_0.1"] > 80
+    assert not any(k.startswith(("view_", "trust_", "das_")) for k in whole)
+    assert report["stream"]["answered"] == 48
+    assert "das" in report["not_measured"]
+    assert "Not measured" in proc.stdout and "needs annotated keypoints" in proc.stdout
