@@ -194,6 +194,11 @@ def test_unaligned_clouds_train_in_a_consensus_frame(tmp_path, capsys):
     assert meta["data"]["frame"].startswith("a consensus frame over 8 unaligned training")
     aug = meta["config"]["augment"]
     assert (aug["partial_prob"], aug["table_prob"], aug["up_prior_prob"]) == (0.0, 0.0, 0.0)
+    # the val clouds' consensus alignments are no truth: no gate is fitted on them, so the
+    # model's node publishes every pose (with its alternatives) rather than none
+    assert "trust gate: no val views with a true pose, none fitted" in out
+    est = KeypointEstimator.from_checkpoint(best, device="cpu")
+    assert est.calibration is None and est.calibrated_threshold == 0.0
 
 
 def test_two_process_ddp_on_gloo(tmp_path):

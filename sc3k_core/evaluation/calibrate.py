@@ -55,7 +55,8 @@ def fit_gate(est, val_records: list[CloudRecord], symmetry: DeclaredSymmetry,
     est.symmetry = symmetry
     lines = [f"declared turns: {symmetry.summary()}"]
     if not val_records:
-        lines.append("trust gate: no val clouds, none fitted (every pose is published)")
+        lines.append("trust gate: no val views with a true pose, none fitted (every pose is "
+                     "published with its alternatives)")
         return GateFit(symmetry, None, lines)
     objects = prepare_objects(val_records, seed)
     up_axis = int(est.model.cfg.up_axis)

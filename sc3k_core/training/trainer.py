@@ -593,9 +593,12 @@ def finalise(run: TrainingRun) -> Path:
 def fit_run_gate(run: TrainingRun) -> None:
     """Rank 0, after finalise: the best checkpoint's declared turns (from the training clouds'
     own symmetry masks) and trust gate (its val split's deployment views), written into it.
-    Pseudo-aligned clouds declare from their consensus template and fit the gate on the val
-    clouds in the consensus frame; clouds without any shared pose (pca_template, none) declare
-    nothing and give the gate no truth to fit on."""
+    Pseudo-aligned clouds declare from their consensus template; clouds without any shared
+    pose (pca_template, none) declare nothing. Neither gives the gate a truth to fit on, so no
+    gate is fitted and every pose is published with its alternatives: the val clouds' own
+    consensus alignments are no truth (on a generated recording most are off by more than the
+    promise, and a gate fitted on them withholds every pose). A gate for such a model is
+    fitted on labelled views with sc3k-eval --fit-trust."""
     from sc3k_core.evaluation.calibrate import (declaration, fit_gate, template_declaration,
                                                 write_gate)
     from sc3k_core.inference.estimator import KeypointEstimator
@@ -604,11 +607,10 @@ def fit_run_gate(run: TrainingRun) -> None:
     data = run.data_summary.removeprefix("data: ")
     val = run.val_recs
     if run.consensus is not None:
-        # the clouds in the consensus frame: the template's own symmetry declares, the val
-        # clouds as aligned to it are the gate's truth (the frame the model learned)
+        # the clouds in the consensus frame: the template's own symmetry declares
         symmetry = template_declaration(run.consensus.template, cfg.train.seed,
                                         f"the consensus template of {data}")
-        val = [CloudRecord(r.name, c) for r, c in zip(run.val_recs, run.val_clouds)]
+        val = []
     elif run.shared_pose:
         symmetry = declaration(run.train_recs, cfg.train.seed, f"the training clouds of {data}")
     else:
