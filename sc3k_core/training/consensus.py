@@ -24,7 +24,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from sc3k_core.geometry import octahedral_grid
+from sc3k_core.geometry import octahedral_grid, procrustes
 from sc3k_core.inference.canonical import principal_frames
 from sc3k_core.preprocess import decimate
 
@@ -45,6 +45,11 @@ class Consensus(NamedTuple):
     template: np.ndarray  # (M, 3) the category template in that frame
     fit: np.ndarray  # (V,) each cloud's trimmed distance to the template (radii)
     rounds: int
+
+
+def _decimated(clouds: np.ndarray, rng: np.random.Generator) -> torch.Tensor:
+    """(V, POINTS, 3) float64: each cloud (V, N, 3) farthest-point sampled to POINTS."""
+    return torch.from_numpy(np.stack([decimate(c, POINTS, "fps", rng) for c in clouds])).double()
 
 
 def _grid() -> torch.Tensor:
@@ -74,17 +79,10 @@ def _icp(q: torch.Tensor, template: torch.Tensor, iters: int = 5, keep: float = 
     for _ in range(iters):
         moved = q @ R.transpose(1, 2) + t[:, None]
         dist, idx = torch.cdist(moved, template[None].expand(k, -1, -1)).min(2)  # (k, n)
-        cut = dist.kthvalue(m, dim=1).values[:, None]
-        w = (dist <= cut).to(q.dtype)[..., None]  # (k, n, 1) the nearest share counts
-        b = template[idx]  # (k, n, 3)
-        am = (w * q).sum(1) / w.sum(1)
-        bm = (w * b).sum(1) / w.sum(1)
-        H = ((q - am[:, None]) * w).transpose(1, 2) @ (b - bm[:, None])
-        U, _, Vt = torch.linalg.svd(H)
-        d = torch.sign(torch.det(Vt.transpose(1, 2) @ U.transpose(1, 2)))
-        D = torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), d], -1))
-        R = Vt.transpose(1, 2) @ D @ U.transpose(1, 2)
-        t = bm - (am[:, None] @ R.transpose(1, 2))[:, 0]
+        near = dist.topk(m, dim=1, largest=False).indices  # (k, m) the nearest share counts
+        fit = procrustes(torch.gather(q, 1, near[..., None].expand(-1, -1, 3)),
+                         template[torch.gather(idx, 1, near)])
+        R, t = fit.R, fit.T
     return R, t
 
 
@@ -120,8 +118,7 @@ def _named_axes(template: torch.Tensor) -> torch.Tensor:
     """(3, 3) F: template @ F has its principal axes, by decreasing extent, on x, y, z, each
     axis' sign set by its third moment (a proper rotation)."""
     c = template - template.mean(0)
-    vals, vecs = torch.linalg.eigh(c.T @ c)
-    F = vecs[:, torch.argsort(vals, descending=True)]
+    F = principal_frames(c[None])[0]
     skew = ((c @ F) ** 3).mean(0)
     F = F * torch.where(skew < 0, -1.0, 1.0).to(F)
     if torch.det(F) < 0:
@@ -134,7 +131,7 @@ def consensus_frames(clouds: np.ndarray, seed: int = 0, rounds: int = ROUNDS,
     """The shared frame of clouds (V, N, 3), each centred in its unit sphere (the model's
     input path) -> Consensus. Deterministic for a seed."""
     rng = np.random.default_rng(seed)
-    x = torch.from_numpy(np.stack([decimate(c, POINTS, "fps", rng) for c in clouds])).double()
+    x = _decimated(clouds, rng)
     grid = _grid().double()
     # the first template: a spread of clouds, each in its principal frame, signs by moments
     start = torch.cat([c @ _named_axes(c) for c in x[:: max(1, len(x) // 40)]])
@@ -159,7 +156,6 @@ def aligned_to(clouds: np.ndarray, consensus: Consensus, seed: int = 0
                ) -> tuple[np.ndarray, np.ndarray]:
     """Other clouds (V, N, 3) aligned to a consensus' template (the val split's) ->
     (rotations (V, 3, 3), fit (V,))."""
-    rng = np.random.default_rng(seed)
-    x = torch.from_numpy(np.stack([decimate(c, POINTS, "fps", rng) for c in clouds])).double()
+    x = _decimated(clouds, np.random.default_rng(seed))
     R, _, fit = align(x, torch.from_numpy(consensus.template).double(), _grid().double())
     return R.numpy(), fit

@@ -124,9 +124,7 @@ class TrainingRun:
     data_summary: str = ""
     reference_clouds: np.ndarray | None = None  # (C, N, 3) that define the pose reference
     reference_note: str = ""
-    # whether the clouds share a canonical pose: the dataset's, or a consensus frame given to
-    # unaligned clouds (pseudo_align); consensus: that frame's Consensus, None otherwise
-    shared_pose: bool = True
+    # the consensus frame given to unaligned clouds (pseudo_align): its Consensus, or None
     consensus: object = None
     frame_note: str = "the dataset's canonical pose"
     # init_or_resume
@@ -173,6 +171,11 @@ class TrainingRun:
         """A progress line on stdout (rank 0, when progress is shown)."""
         if self.show_progress and self.rank == 0:
             print(text, flush=True)
+
+    @property
+    def shared_pose(self) -> bool:
+        """The clouds share a canonical pose: the dataset's, or the consensus frame."""
+        return self.cfg.data.is_aligned() or self.consensus is not None
 
 
 class EpochResult(NamedTuple):
@@ -241,14 +244,14 @@ def load_data(run: TrainingRun) -> None:
                                                        t.max_val_samples)
     run.train_clouds = prepare_clouds(run.train_recs, cfg.model.num_points, t.seed)
     run.val_clouds = prepare_clouds(run.val_recs, cfg.model.num_points, t.seed + 1)
-    run.train_sym = symmetry_masks(run.train_clouds, t.seed)
-    run.val_sym = symmetry_masks(run.val_clouds, t.seed + 1)
     run.data_summary = (f"data: {len(run.train_recs)} train clouds, {len(run.val_recs)} val "
                         f"clouds ({how})")
     run.say(run.data_summary)
-    run.shared_pose = cfg.data.is_aligned()
-    if not run.shared_pose and cfg.model.canonicalizer in LEARNED_FRAMES:
+    if not cfg.data.is_aligned() and cfg.model.canonicalizer in LEARNED_FRAMES:
         pseudo_align(run)
+    # the self-symmetry turns about the canonical axes: of the clouds in their shared frame
+    run.train_sym = symmetry_masks(run.train_clouds, t.seed)
+    run.val_sym = symmetry_masks(run.val_clouds, t.seed + 1)
     # Read now rather than after training, so a bad data.reference_cloud fails at once.
     run.reference_clouds, run.reference_note = _reference_clouds(cfg, run.train_recs,
                                                                  run.train_clouds)
@@ -277,9 +280,7 @@ def pseudo_align(run: TrainingRun) -> None:
         val_rotations, _ = aligned_to(run.val_clouds, found, t.seed + 1)
         run.val_clouds = np.einsum("vnj,vjk->vnk", run.val_clouds,
                                    val_rotations).astype(np.float32)
-    run.train_sym = symmetry_masks(run.train_clouds, t.seed)
-    run.val_sym = symmetry_masks(run.val_clouds, t.seed + 1)
-    run.shared_pose, run.consensus = True, found
+    run.consensus = found
     run.frame_note = (f"a consensus frame over {len(run.train_clouds)} unaligned training "
                       f"clouds ({found.rounds} rounds, median fit {np.median(found.fit):.4f})")
     if cfg.data.recording_views:
@@ -287,8 +288,6 @@ def pseudo_align(run: TrainingRun) -> None:
         a.partial_prob, a.table_prob, a.up_prior_prob = 0.0, 0.0, 0.0
         run.say("recorded views: partial already, no gravity in the shared frame "
                 "(augment.partial_prob, table_prob and up_prior_prob set to 0)")
-    run.reference_clouds, run.reference_note = _reference_clouds(cfg, run.train_recs,
-                                                                 run.train_clouds)
 
 
 def init_or_resume(run: TrainingRun, resume: bool) -> None:
@@ -605,17 +604,16 @@ def fit_run_gate(run: TrainingRun) -> None:
     from sc3k_core.turns import declare
     cfg = run.cfg
     data = run.data_summary.removeprefix("data: ")
-    val = run.val_recs
     if run.consensus is not None:
         # the clouds in the consensus frame: the template's own symmetry declares
         symmetry = template_declaration(run.consensus.template, cfg.train.seed,
                                         f"the consensus template of {data}")
-        val = []
     elif run.shared_pose:
         symmetry = declaration(run.train_recs, cfg.train.seed, f"the training clouds of {data}")
     else:
         symmetry = declare(np.zeros((0, 3), bool), "none: the clouds share no pose")
-        val = []
+    # only a dataset's own shared pose is a truth for the gate
+    val = run.val_recs if run.shared_pose and run.consensus is None else []
     est = KeypointEstimator.from_checkpoint(run.best_path, str(run.device))
     gate = fit_gate(est, val, symmetry, how=f"the val clouds of {data}: ")
     write_gate(run.best_path, run.best_path, gate)
