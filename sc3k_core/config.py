@@ -104,6 +104,11 @@ class DataConfig:
     # its training views are not cut again (augment.partial_prob) nor drawn as table views or
     # with a gravity prior (augment.table_prob, up_prior_prob), whatever those are set to
     recording_views: bool = True
+    # Where the camera was for each unaligned cloud: "sensor" = the clouds are in the sensor's
+    # frame (the camera at the origin), as a segmentation pipeline publishes them, and the
+    # consensus compares surface normals turned toward it; "none" = unknown (another frame):
+    # positions only
+    viewpoint: str = "sensor"
     reference_cloud: str = ""  # optional: the cloud (path or model id) defining the pose reference
 
     def is_aligned(self) -> bool:
@@ -192,6 +197,7 @@ class Config:
             (str(self.data.aligned).strip().lower() in ("auto", "true", "false", "1", "0",
                                                         "yes", "no"),
              "data.aligned must be auto, true or false"),
+            (self.data.viewpoint in ("sensor", "none"), "data.viewpoint must be sensor or none"),
         ]
         for ok, message in checks:
             if not ok:

@@ -171,6 +171,8 @@ def test_cli_progress_and_one_line_errors(tmp_path):
     assert "Traceback" not in out.stderr
     out = _cli(["--quiet", "train.select=best", f"train.out_dir={tmp_path}"])
     assert out.returncode == 2 and "train.select must be one of 'val', 'last'" in out.stderr
+    out = _cli(["--quiet", "data.viewpoint=camera", f"train.out_dir={tmp_path}"])
+    assert out.returncode == 2 and "data.viewpoint must be sensor or none" in out.stderr
     out = _cli(["data.root=/nonexistent", f"train.out_dir={tmp_path}"])
     assert out.returncode == 2 and "annotation file not found" in out.stderr
     out = _cli(["model.arch=resnet"])
@@ -189,7 +191,7 @@ def test_unaligned_clouds_train_in_a_consensus_frame(tmp_path, capsys):
                                     f"train.out_dir={tmp_path}"])
     best = train(cfg, show_progress=True)
     out = capsys.readouterr().out
-    assert "a shared frame by consensus over 8 training clouds" in out
+    assert "a shared frame by consensus over 8 training clouds (normals toward the camera" in out
     meta = load_model(best).meta
     assert meta["data"]["frame"].startswith("a consensus frame over 8 unaligned training")
     aug = meta["config"]["augment"]

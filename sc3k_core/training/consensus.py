@@ -12,6 +12,13 @@ axes (sorted by extent, signs by the third moment) then name the frame's x, y, z
 frame does not depend on which cloud started it. The aligned route is the special case
 where every rotation is the identity.
 
+A single-view cloud is a surface seen from one side: where the camera is known (the clouds in
+the sensor's frame, as a segmentation pipeline publishes them: the camera at the origin), each
+point's surface normal is turned toward it, and the Chamfer runs on positions and normals
+(NORMAL_WEIGHT). A view of a tub's inside and the same points turned over onto its outside
+then differ, which positions alone cannot tell apart (docs/RESULTS.md: the frame against the
+generator's truth).
+
 Frames the clouds' shapes make equivalent (a near-symmetric part's front and back) are
 pooled by the training losses, which count a self-symmetric turn as right.
 
@@ -26,13 +33,15 @@ import torch
 
 from sc3k_core.geometry import octahedral_grid, procrustes
 from sc3k_core.inference.canonical import principal_frames
-from sc3k_core.preprocess import decimate
+from sc3k_core.preprocess import farthest_point_sample
 
 ROUNDS = 4
 POINTS = 128  # points of each cloud the scores and ICP use
 TEMPLATE_POINTS = 1024
 TOP_K = 4  # hypotheses refined by ICP
 COARSE_POINTS, COARSE_TEMPLATE = 32, 256  # the first pass over all 1,200 hypotheses
+NORMAL_WEIGHT = 0.3  # radii per unit of normal difference (0.3 against 1.0 on bathtub views)
+NORMAL_NEIGHBOURS = 16
 COARSE_KEEP = 16  # hypotheses the two-way score rates after it
 KEEP = 0.8  # the template is rebuilt from the clouds that fit it best
 ROUND_CLOUDS = 256  # clouds (spread over the set) the template's rounds use; all are aligned last
@@ -45,11 +54,61 @@ class Consensus(NamedTuple):
     template: np.ndarray  # (M, 3) the category template in that frame
     fit: np.ndarray  # (V,) each cloud's trimmed distance to the template (radii)
     rounds: int
+    normals: np.ndarray  # (M, 3) the template's unit normals (toward the cameras; 0: none)
 
 
-def _decimated(clouds: np.ndarray, rng: np.random.Generator) -> torch.Tensor:
-    """(V, POINTS, 3) float64: each cloud (V, N, 3) farthest-point sampled to POINTS."""
-    return torch.from_numpy(np.stack([decimate(c, POINTS, "fps", rng) for c in clouds])).double()
+def viewpoints(normalizations) -> np.ndarray:
+    """(V, 3): where the camera of each cloud is in its unit sphere, for clouds in the
+    sensor's frame (the camera at the origin), from their Normalization (centre, scale)."""
+    return np.stack([-np.asarray(n.centre, np.float64) / n.scale for n in normalizations])
+
+
+def oriented_normals(points: torch.Tensor, cloud: torch.Tensor, camera: torch.Tensor
+                     ) -> torch.Tensor:
+    """(n, 3) unit normals at points (n, 3) of a cloud (N, 3), each the least-variance axis of
+    its NORMAL_NEIGHBOURS nearest cloud points, turned toward the camera (3,)."""
+    k = min(NORMAL_NEIGHBOURS, len(cloud))
+    near = cloud[torch.cdist(points, cloud).topk(k, largest=False).indices]  # (n, k, 3)
+    near = near - near.mean(1, keepdim=True)
+    normal = torch.linalg.eigh(near.transpose(1, 2) @ near)[1][:, :, 0]
+    facing = ((camera[None] - points) * normal).sum(1)
+    return normal * torch.where(facing < 0, -1.0, 1.0).to(normal)[:, None]
+
+
+def _decimated(clouds: np.ndarray, rng: np.random.Generator,
+               cameras: np.ndarray | None = None) -> torch.Tensor:
+    """(V, POINTS, 6) float64: each cloud (V, N, 3) farthest-point sampled to POINTS, each
+    point with its normal toward the cloud's camera (cameras (V, 3); None: zero normals)."""
+    rows = []
+    for i, c in enumerate(clouds):
+        full = torch.from_numpy(np.asarray(c, np.float64))
+        pick = np.asarray(farthest_point_sample(c, POINTS, rng))
+        if len(pick) < POINTS:  # a small cloud: repeat points (every row needs POINTS)
+            pick = np.concatenate([pick, rng.integers(0, len(c), POINTS - len(pick))])
+        pts = full[torch.from_numpy(pick)]
+        normal = torch.zeros_like(pts) if cameras is None else \
+            oriented_normals(pts, full, torch.from_numpy(cameras[i]).double())
+        rows.append(torch.cat([pts, normal], 1))
+    return torch.stack(rows)
+
+
+def _features(q: torch.Tensor) -> torch.Tensor:
+    """Rows (..., 6) of positions and normals -> what the Chamfer compares: the positions and
+    NORMAL_WEIGHT times the normals."""
+    return torch.cat([q[..., :3], NORMAL_WEIGHT * q[..., 3:]], -1)
+
+
+def _turned(q: torch.Tensor, R: torch.Tensor, t: torch.Tensor | None = None) -> torch.Tensor:
+    """Rows q (B, n, 6) turned by R (B, 3, 3) as q @ R (normals too), positions moved by t."""
+    pts, normal = q[..., :3] @ R, q[..., 3:] @ R
+    return torch.cat([pts if t is None else pts + t[:, None], normal], -1)
+
+
+def _template_of(rows: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
+    """(TEMPLATE_POINTS, 6): a farthest point sample of placed rows (K, 6), centred."""
+    pick = rows[torch.from_numpy(np.asarray(farthest_point_sample(
+        rows[:, :3].float().numpy(), TEMPLATE_POINTS, rng)))]
+    return torch.cat([pick[:, :3] - pick[:, :3].mean(0), pick[:, 3:]], 1)
 
 
 def _grid() -> torch.Tensor:
@@ -59,54 +118,61 @@ def _grid() -> torch.Tensor:
 
 def _score(q: torch.Tensor, template: torch.Tensor, keep: float = 0.8,
            back: float = 0.5) -> torch.Tensor:
-    """(B,) trimmed two-way Chamfer of placements q (B, n, 3) against the template (m, 3):
-    the nearest `keep` of the cloud's points to the template (a partial view lies on it), and
-    half the weight on the nearest `back` of the template's points to the cloud (it must not
-    squeeze into one corner of it)."""
-    d = torch.cdist(q, template[None].expand(len(q), -1, -1))
+    """(B,) trimmed two-way Chamfer of placements q (B, n, 6) against the template (m, 6), on
+    positions and weighted normals: the nearest `keep` of the cloud's points to the template
+    (a partial view lies on it), and half the weight on the nearest `back` of the template's
+    points to the cloud (it must not squeeze into one corner of it)."""
+    d = torch.cdist(_features(q), _features(template)[None].expand(len(q), -1, -1))
     there = d.min(2).values.sort(1).values[:, : max(1, int(keep * q.shape[1]))].mean(1)
     near = d.min(1).values.sort(1).values[:, : max(1, int(back * template.shape[0]))].mean(1)
     return there + 0.5 * near
 
 
 def _icp(q: torch.Tensor, template: torch.Tensor, iters: int = 5, keep: float = 0.8):
-    """Rigid trimmed ICP of placements q (k, n, 3) onto the template, all k at once ->
-    (R (k, 3, 3), t (k, 3)): q @ R^T + t lies on the template."""
+    """Rigid trimmed ICP of placements q (k, n, 6) onto the template (m, 6), all k at once,
+    matched on positions and normals, solved on positions -> (R (k, 3, 3), t (k, 3)):
+    q's points @ R^T + t lie on the template."""
     k, n, _ = q.shape
     R = torch.eye(3, dtype=q.dtype).expand(k, 3, 3).clone()
     t = torch.zeros(k, 3, dtype=q.dtype)
     m = max(1, int(keep * n))
+    target = _features(template)[None].expand(k, -1, -1)
     for _ in range(iters):
-        moved = q @ R.transpose(1, 2) + t[:, None]
-        dist, idx = torch.cdist(moved, template[None].expand(k, -1, -1)).min(2)  # (k, n)
+        moved = _turned(q, R.transpose(1, 2), t)
+        dist, idx = torch.cdist(_features(moved), target).min(2)  # (k, n)
         near = dist.topk(m, dim=1, largest=False).indices  # (k, m) the nearest share counts
-        fit = procrustes(torch.gather(q, 1, near[..., None].expand(-1, -1, 3)),
-                         template[torch.gather(idx, 1, near)])
+        fit = procrustes(torch.gather(q[..., :3], 1, near[..., None].expand(-1, -1, 3)),
+                         template[:, :3][torch.gather(idx, 1, near)])
         R, t = fit.R, fit.T
     return R, t
 
 
 def _coarse(q: torch.Tensor, template: torch.Tensor) -> torch.Tensor:
-    """(G,) a cheaper first score of placements q (G, n, 3): the two-way score on half the
-    cloud's points, in float32."""
-    return _score(q[:, ::2].float(), template.float()).double()
+    """(G,) a cheaper first score of placements q (G, n, 6): the two-way score of
+    COARSE_POINTS of the cloud's points against COARSE_TEMPLATE of the template's, in
+    float32."""
+    few = q[:, :: max(1, q.shape[1] // COARSE_POINTS)]
+    rows = torch.from_numpy(np.linspace(0, len(template) - 1, COARSE_TEMPLATE).round()
+                            .astype(np.int64))
+    return _score(few.float(), template[rows].float()).double()
 
 
 def align(clouds: torch.Tensor, template: torch.Tensor, grid: torch.Tensor
           ) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
-    """Each cloud (V, n, 3) aligned to the template -> (R (V, 3, 3): cloud @ R in the
-    template's frame, t (V, 3), fit (V,)). Every hypothesis is rated cheaply (_coarse), the
-    best COARSE_KEEP by the two-way score, the best TOP_K of those refined by ICP."""
-    frames = principal_frames(clouds.float()).double()
+    """Each cloud's rows (V, n, 6) aligned to the template (m, 6) -> (R (V, 3, 3): cloud @ R
+    in the template's frame, t (V, 3), fit (V,)). Every hypothesis is rated cheaply
+    (_coarse), the best COARSE_KEEP by the two-way score, the best TOP_K of those refined by
+    ICP."""
+    frames = principal_frames(clouds[..., :3].float()).double()
     out_R, out_t, out_fit = [], [], []
     for x, P in zip(clouds, frames):
         hyps = P[None] @ grid  # (G, 3, 3): x @ H is x in that hypothesis' frame
-        q = torch.einsum("nj,gjk->gnk", x, hyps)
+        q = _turned(x[None].expand(len(hyps), -1, -1), hyps)
         keep = _coarse(q, template).topk(COARSE_KEEP, largest=False).indices
         rated = _score(q[keep], template)
         top = keep[rated.topk(TOP_K, largest=False).indices]
         R, t = _icp(q[top], template)
-        fits = _score(q[top] @ R.transpose(1, 2) + t[:, None], template)
+        fits = _score(_turned(q[top], R.transpose(1, 2), t), template)
         j = int(fits.argmin())
         out_R.append(hyps[top[j]] @ R[j].T)
         out_t.append(t[j])
@@ -127,35 +193,36 @@ def _named_axes(template: torch.Tensor) -> torch.Tensor:
 
 
 def consensus_frames(clouds: np.ndarray, seed: int = 0, rounds: int = ROUNDS,
-                     progress=lambda text: None) -> Consensus:
+                     progress=lambda text: None, cameras: np.ndarray | None = None
+                     ) -> Consensus:
     """The shared frame of clouds (V, N, 3), each centred in its unit sphere (the model's
-    input path) -> Consensus. Deterministic for a seed."""
+    input path) -> Consensus. cameras (V, 3): each cloud's camera in its unit sphere
+    (viewpoints), for normals toward it; None: positions only. Deterministic for a seed."""
     rng = np.random.default_rng(seed)
-    x = _decimated(clouds, rng)
+    x = _decimated(clouds, rng, cameras)
     grid = _grid().double()
     # the first template: a spread of clouds, each in its principal frame, signs by moments
-    start = torch.cat([c @ _named_axes(c) for c in x[:: max(1, len(x) // 40)]])
-    template = torch.from_numpy(decimate(start.float().numpy(), TEMPLATE_POINTS, "fps", rng))
-    template = template.double()
+    start = torch.cat([_turned(c[None], _named_axes(c[:, :3])[None])[0]
+                       for c in x[:: max(1, len(x) // 40)]])
+    template = _template_of(start, rng)
     sample = x[:: max(1, -(-len(x) // ROUND_CLOUDS))]
     for r in range(rounds):
         R, t, fit = align(sample, template, grid)
-        placed = torch.einsum("vnj,vjk->vnk", sample, R) + t[:, None]
+        placed = _turned(sample, R, t)
         good = torch.from_numpy(fit <= np.quantile(fit, KEEP))
-        union = placed[good].reshape(-1, 3).float().numpy()
-        template = torch.from_numpy(decimate(union, TEMPLATE_POINTS, "fps", rng)).double()
-        template = template - template.mean(0)
+        template = _template_of(placed[good].reshape(-1, 6), rng)
         progress(f"consensus round {r + 1}/{rounds}: median fit {np.median(fit):.4f}")
-    F = _named_axes(template)
-    template = template @ F
+    template = _turned(template[None], _named_axes(template[:, :3])[None])[0]
     R, _, fit = align(x, template, grid)
-    return Consensus(R.numpy(), template.float().numpy(), fit, rounds)
+    return Consensus(R.numpy(), template[:, :3].float().numpy(), fit, rounds,
+                     template[:, 3:].float().numpy())
 
 
-def aligned_to(clouds: np.ndarray, consensus: Consensus, seed: int = 0
-               ) -> tuple[np.ndarray, np.ndarray]:
-    """Other clouds (V, N, 3) aligned to a consensus' template (the val split's) ->
-    (rotations (V, 3, 3), fit (V,))."""
-    x = _decimated(clouds, np.random.default_rng(seed))
-    R, _, fit = align(x, torch.from_numpy(consensus.template).double(), _grid().double())
+def aligned_to(clouds: np.ndarray, consensus: Consensus, seed: int = 0,
+               cameras: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Other clouds (V, N, 3) aligned to a consensus' template (the val split's), cameras as
+    for consensus_frames -> (rotations (V, 3, 3), fit (V,))."""
+    x = _decimated(clouds, np.random.default_rng(seed), cameras)
+    template = torch.from_numpy(np.concatenate([consensus.template, consensus.normals], 1))
+    R, _, fit = align(x, template.double(), _grid().double())
     return R.numpy(), fit

@@ -271,13 +271,17 @@ def pseudo_align(run: TrainingRun) -> None:
     a gravity prior."""
     from sc3k_core.training.consensus import aligned_to, consensus_frames
     cfg, t = run.cfg, run.cfg.train
+    sensor = cfg.data.viewpoint == "sensor"
     run.say(f"unaligned clouds: a shared frame by consensus over {len(run.train_clouds)} "
-            "training clouds")
-    found = consensus_frames(run.train_clouds, t.seed, progress=run.say)
+            "training clouds (" + ("normals toward the camera at the sensor frame's origin"
+                                   if sensor else "positions only: data.viewpoint none") + ")")
+    found = consensus_frames(run.train_clouds, t.seed, progress=run.say,
+                             cameras=_cameras(run.train_recs) if sensor else None)
     run.train_clouds = np.einsum("vnj,vjk->vnk", run.train_clouds,
                                  found.rotations).astype(np.float32)
     if len(run.val_clouds):
-        val_rotations, _ = aligned_to(run.val_clouds, found, t.seed + 1)
+        val_rotations, _ = aligned_to(run.val_clouds, found, t.seed + 1,
+                                      _cameras(run.val_recs) if sensor else None)
         run.val_clouds = np.einsum("vnj,vjk->vnk", run.val_clouds,
                                    val_rotations).astype(np.float32)
     run.consensus = found
@@ -288,6 +292,13 @@ def pseudo_align(run: TrainingRun) -> None:
         a.partial_prob, a.table_prob, a.up_prior_prob = 0.0, 0.0, 0.0
         run.say("recorded views: partial already, no gravity in the shared frame "
                 "(augment.partial_prob, table_prob and up_prior_prob set to 0)")
+
+
+def _cameras(records) -> np.ndarray:
+    """(V, 3): each record's camera (the sensor frame's origin) in the unit sphere its
+    training cloud is normalised to (prepare_clouds)."""
+    from sc3k_core.training.consensus import viewpoints
+    return viewpoints([prepare_cloud(r.points).normalization for r in records])
 
 
 def init_or_resume(run: TrainingRun, resume: bool) -> None:
