@@ -39,7 +39,11 @@ ROUNDS = 4
 POINTS = 128  # points of each cloud the scores and ICP use
 TEMPLATE_POINTS = 1024
 TOP_K = 4  # hypotheses refined by ICP
-COARSE_POINTS, COARSE_TEMPLATE = 32, 256  # the first pass over all 1,200 hypotheses
+# The first pass over all 1,200 hypotheses: with normals 32 cloud points against 256 template
+# points rank as well as 64 against all 1,024 and 5x faster (786 bathtub views: 73.7 against
+# 73.8 % within 10 degrees modulo the turns); positions alone need the finer pass (23.4 % at
+# 32 / 256 against 34.0 % at 64 / 1,024), which they get
+COARSE_POINTS, COARSE_TEMPLATE = 32, 256
 NORMAL_WEIGHT = 0.3  # radii per unit of normal difference (0.3 against 1.0 on bathtub views)
 NORMAL_NEIGHBOURS = 16
 COARSE_KEEP = 16  # hypotheses the two-way score rates after it
@@ -149,12 +153,14 @@ def _icp(q: torch.Tensor, template: torch.Tensor, iters: int = 5, keep: float = 
 
 def _coarse(q: torch.Tensor, template: torch.Tensor) -> torch.Tensor:
     """(G,) a cheaper first score of placements q (G, n, 6): the two-way score of
-    COARSE_POINTS of the cloud's points against COARSE_TEMPLATE of the template's, in
-    float32."""
-    few = q[:, :: max(1, q.shape[1] // COARSE_POINTS)]
-    rows = torch.from_numpy(np.linspace(0, len(template) - 1, COARSE_TEMPLATE).round()
-                            .astype(np.int64))
-    return _score(few.float(), template[rows].float()).double()
+    COARSE_POINTS of the cloud's points against COARSE_TEMPLATE of the template's (with
+    normals; twice the cloud's points against the whole template without), in float32."""
+    normals = bool(template[:, 3:].any())
+    few = q[:, :: max(1, q.shape[1] // (COARSE_POINTS if normals else 2 * COARSE_POINTS))]
+    if normals:
+        template = template[torch.from_numpy(np.linspace(0, len(template) - 1, COARSE_TEMPLATE)
+                                             .round().astype(np.int64))]
+    return _score(few.float(), template.float()).double()
 
 
 def align(clouds: torch.Tensor, template: torch.Tensor, grid: torch.Tensor
