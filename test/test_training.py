@@ -192,6 +192,8 @@ def test_unaligned_clouds_train_in_a_consensus_frame(tmp_path, capsys):
     best = train(cfg, show_progress=True)
     out = capsys.readouterr().out
     assert "a shared frame by consensus over 8 training clouds (normals toward the camera" in out
+    # KeypointNet's clouds are centred on the origin: no camera's frame, and the trainer says so
+    assert "likely not in the sensor's frame (set data.viewpoint=none if so)" in out
     meta = load_model(best).meta
     assert meta["data"]["frame"].startswith("a consensus frame over 8 unaligned training")
     aug = meta["config"]["augment"]

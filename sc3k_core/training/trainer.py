@@ -275,8 +275,12 @@ def pseudo_align(run: TrainingRun) -> None:
     run.say(f"unaligned clouds: a shared frame by consensus over {len(run.train_clouds)} "
             "training clouds (" + ("normals toward the camera at the sensor frame's origin"
                                    if sensor else "positions only: data.viewpoint none") + ")")
-    found = consensus_frames(run.train_clouds, t.seed, progress=run.say,
-                             cameras=_cameras(run.train_recs) if sensor else None)
+    cameras = _cameras(run.train_recs) if sensor else None
+    if sensor and np.median(np.linalg.norm(cameras, axis=1)) < 1.5:
+        # a camera sees a part from outside it: an origin within the clouds is no camera
+        run.say("data.viewpoint sensor: the origin lies within 1.5 radii of most clouds, so "
+                "they are likely not in the sensor's frame (set data.viewpoint=none if so)")
+    found = consensus_frames(run.train_clouds, t.seed, progress=run.say, cameras=cameras)
     run.train_clouds = np.einsum("vnj,vjk->vnk", run.train_clouds,
                                  found.rotations).astype(np.float32)
     if len(run.val_clouds):
