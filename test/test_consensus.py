@@ -56,9 +56,9 @@ def test_viewpoints_put_the_sensor_origin_in_each_clouds_unit_sphere():
 def test_the_consensus_frame_of_the_recording_matches_the_truth_modulo_turns():
     """The 48 views of the fixture bag (12 bathtubs, table and any-direction views, random
     camera frames) get one frame: each view's consensus rotation against its true rotation
-    agrees with the commonest one, modulo a 180-degree turn about a canonical axis, within 20
-    degrees for at least 3/4 of the views (normals toward the camera: 87.5 %; positions only,
-    data.viewpoint none: 66.7 %)."""
+    agrees with the commonest one, modulo a 180-degree turn about one of the frame's axes,
+    within 20 degrees for at least 3/4 of the views (normals toward the camera: 87.5 %;
+    positions only, data.viewpoint none: 66.7 %)."""
     records, truth = read_bag(BAG, TOPIC), read_truth(BAG)
     clouds = prepare_clouds(records, 2048, 0)
     cams = viewpoints([prepare_cloud(r.points).normalization for r in records])

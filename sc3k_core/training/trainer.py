@@ -277,7 +277,8 @@ def pseudo_align(run: TrainingRun) -> None:
                                    if sensor else "positions only: data.viewpoint none") + ")")
     cameras = _cameras(run.train_recs) if sensor else None
     if sensor and np.median(np.linalg.norm(cameras, axis=1)) < 1.5:
-        # a camera sees a part from outside it: an origin within the clouds is no camera
+        # a camera sees a part from outside it and from further than half its size: an
+        # origin within 1.5 radii of most clouds is no camera
         run.say("data.viewpoint sensor: the origin lies within 1.5 radii of most clouds, so "
                 "they are likely not in the sensor's frame (set data.viewpoint=none if so)")
     found = consensus_frames(run.train_clouds, t.seed, progress=run.say, cameras=cameras)
