@@ -33,7 +33,7 @@ import torch
 
 from sc3k_core.geometry import octahedral_grid, procrustes
 from sc3k_core.inference.canonical import principal_frames
-from sc3k_core.preprocess import farthest_point_sample
+from sc3k_core.preprocess import decimate, farthest_point_sample
 
 ROUNDS = 4
 POINTS = 128  # points of each cloud the scores and ICP use
@@ -85,13 +85,10 @@ def _decimated(clouds: np.ndarray, rng: np.random.Generator,
     point with its normal toward the cloud's camera (cameras (V, 3); None: zero normals)."""
     rows = []
     for i, c in enumerate(clouds):
-        full = torch.from_numpy(np.asarray(c, np.float64))
-        pick = np.asarray(farthest_point_sample(c, POINTS, rng))
-        if len(pick) < POINTS:  # a small cloud: repeat points (every row needs POINTS)
-            pick = np.concatenate([pick, rng.integers(0, len(c), POINTS - len(pick))])
-        pts = full[torch.from_numpy(pick)]
-        normal = torch.zeros_like(pts) if cameras is None else \
-            oriented_normals(pts, full, torch.from_numpy(cameras[i]).double())
+        pts = torch.from_numpy(decimate(c, POINTS, "fps", rng)).double()
+        normal = torch.zeros_like(pts) if cameras is None else oriented_normals(
+            pts, torch.from_numpy(np.asarray(c, np.float64)),
+            torch.from_numpy(cameras[i]).double())
         rows.append(torch.cat([pts, normal], 1))
     return torch.stack(rows)
 

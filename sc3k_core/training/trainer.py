@@ -629,7 +629,7 @@ def fit_run_gate(run: TrainingRun) -> None:
     else:
         symmetry = declare(np.zeros((0, 3), bool), "none: the clouds share no pose")
     # only a dataset's own shared pose is a truth for the gate
-    val = run.val_recs if run.shared_pose and run.consensus is None else []
+    val = run.val_recs if cfg.data.is_aligned() else []
     est = KeypointEstimator.from_checkpoint(run.best_path, str(run.device))
     gate = fit_gate(est, val, symmetry, how=f"the val clouds of {data}: ")
     write_gate(run.best_path, run.best_path, gate)
