@@ -141,6 +141,12 @@ class TrainConfig:
     # The run ends by fitting its gate into best.safetensors (calibrate.py): the turns the
     # training clouds declare and the trust calibration on the val split's deployment views.
     fit_gate: bool = True
+    # Unaligned clouds of a learned frame family: the share of the run's budget (train.epochs
+    # and train.max_minutes) each of two models trained on one half of the recording gets;
+    # each tells the other half's views which declared turn of their consensus frame they are
+    # in (training/crossfit.py), and training then continues the first one on all the views.
+    # 0: train on the consensus frames as found.
+    crossfit_share: float = 0.25
     max_train_samples: int = 0  # 0: all (small values make CI runs short)
     max_val_samples: int = 0
 
@@ -189,6 +195,7 @@ class Config:
             (t.lr > 0, "train.lr must be > 0"),
             (0 <= t.low_lr_share < 1, "train.low_lr_share must be in [0, 1)"),
             (0 < t.low_lr_factor <= 1, "train.low_lr_factor must be in (0, 1]"),
+            (0 <= t.crossfit_share < 0.5, "train.crossfit_share must be in [0, 0.5)"),
             (t.select in SELECTIONS,
              f"train.select must be one of {', '.join(repr(k) for k in SELECTIONS)}"),
             (_device_name_ok(t.device), "train.device must be auto, cpu, cuda or cuda:N"),

@@ -111,7 +111,9 @@ def test_low_rate_phase_ends_the_budget_of_epochs_or_minutes():
     short = TrainConfig(epochs=3)  # a quarter of 3 epochs is no whole epoch: no phase
     assert not any(in_low_rate_phase(short, e, 0.0) for e in (1, 2, 3))
     for bad, message in (("train.low_lr_share=1", "train.low_lr_share must be in [0, 1)"),
-                         ("train.low_lr_factor=0", "train.low_lr_factor must be in (0, 1]")):
+                         ("train.low_lr_factor=0", "train.low_lr_factor must be in (0, 1]"),
+                         ("train.crossfit_share=0.5",
+                          "train.crossfit_share must be in [0, 0.5)")):
         with pytest.raises(ConfigError, match=re.escape(message)):
             load_config(None, [bad])
 
@@ -186,12 +188,18 @@ def test_cli_progress_and_one_line_errors(tmp_path):
 def test_unaligned_clouds_train_in_a_consensus_frame(tmp_path, capsys):
     """data.aligned=false with the learned frame family: the clouds get a shared frame by
     consensus first (said on stdout, kept in the checkpoint), and the recorded views are
-    neither cut again nor drawn as table views."""
-    cfg = load_config(None, TINY + ["data.aligned=false", "train.epochs=1",
+    neither cut again nor drawn as table views. Its turns are cross-fitted: a model on each
+    half for a quarter of the epochs (1 of 4), then the first one continues (epochs 2 to 4);
+    a run too short to share trains on the consensus frames as found."""
+    cfg = load_config(None, TINY + ["data.aligned=false", "train.epochs=4",
                                     f"train.out_dir={tmp_path}"])
     best = train(cfg, show_progress=True)
     out = capsys.readouterr().out
     assert "a shared frame by consensus over 8 training clouds (normals toward the camera" in out
+    assert "cross-fit: a model on each half of the 8 training clouds (4 and 4; 1 epochs" in out
+    epochs = [json.loads(line)["epoch"] for line in (tmp_path / "log.jsonl").read_text()
+              .splitlines()]
+    assert epochs == [2, 3, 4] and (tmp_path / "crossfit_b" / "best.safetensors").is_file()
     # KeypointNet's clouds are centred on the origin: no camera's frame, and the trainer says so
     assert "likely not in the sensor's frame (set data.viewpoint=none if so)" in out
     meta = load_model(best).meta
@@ -203,6 +211,11 @@ def test_unaligned_clouds_train_in_a_consensus_frame(tmp_path, capsys):
     assert "trust gate: no val views with a true pose, none fitted" in out
     est = KeypointEstimator.from_checkpoint(best, device="cpu")
     assert est.calibration is None and est.calibrated_threshold == 0.0
+    assert "turns cross-fitted" in meta["data"]["frame"]
+    assert meta["symmetry"]["source"].startswith("the consensus views of")
+    cfg.train.epochs, cfg.train.out_dir = 1, str(tmp_path / "short")
+    train(cfg, show_progress=True)
+    assert "1 epochs leave the halves none" in capsys.readouterr().out
 
 
 def test_two_process_ddp_on_gloo(tmp_path):

@@ -11,8 +11,6 @@ from __future__ import annotations
 from pathlib import Path
 from typing import NamedTuple
 
-import numpy as np
-
 from sc3k_core.config import Config
 from sc3k_core.data.readers import CloudRecord, prepare_clouds
 from sc3k_core.evaluation.evaluate import DEPLOYMENT, parse_condition, prepare_objects
@@ -37,12 +35,6 @@ def declaration(train_records: list[CloudRecord], seed: int, source: str) -> Dec
     turns.DECLARE_POINTS points (whatever the model's input size)."""
     clouds = prepare_clouds(train_records, DECLARE_POINTS, seed)
     return declare(symmetry_masks(clouds, seed), source)
-
-
-def template_declaration(template: np.ndarray, seed: int, source: str) -> DeclaredSymmetry:
-    """The declared turns of a consensus template (M, 3): the turns under which the one
-    category shape the clouds were aligned to is symmetric (share 0 or 1 of one shape)."""
-    return declare(symmetry_masks([np.asarray(template, np.float64)], seed), source)
 
 
 def fit_gate(est, val_records: list[CloudRecord], symmetry: DeclaredSymmetry,

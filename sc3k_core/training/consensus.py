@@ -49,6 +49,12 @@ NORMAL_NEIGHBOURS = 16
 COARSE_KEEP = 16  # hypotheses the two-way score rates after it
 KEEP = 0.8  # the template is rebuilt from the clouds that fit it best
 ROUND_CLOUDS = 256  # clouds (spread over the set) the template's rounds use; all are aligned last
+# A view fits its template as well turned by 180 degrees about an axis (its ICP fit there at
+# most this times its fit where it is) when the category looks the same under that turn; the
+# turn is declared when half the views do (turns.DECLARE_LEVEL). In the true frames of the
+# generated recordings: bathtubs' turn about up 1.01 at the median (97.6 % of the views
+# within 1.1), about the other axes 1.5 (16 %); airplanes 1.45 and more (13 % at most)
+TURN_FIT_RATIO = 1.1
 
 
 class Consensus(NamedTuple):
@@ -59,6 +65,8 @@ class Consensus(NamedTuple):
     fit: np.ndarray  # (V,) each cloud's trimmed distance to the template (radii)
     rounds: int
     normals: np.ndarray  # (M, 3) the template's unit normals (toward the cameras; 0: none)
+    # (V, 3) bool: each cloud fits the template as well turned about x, y, z (turn_masks)
+    turn_masks: np.ndarray | None = None
 
 
 def viewpoints(normalizations) -> np.ndarray:
@@ -216,9 +224,26 @@ def consensus_frames(clouds: np.ndarray, seed: int = 0, rounds: int = ROUNDS,
         template = _template_of(placed[good].reshape(-1, 6), rng)
         progress(f"consensus round {r + 1}/{rounds}: median fit {np.median(fit):.4f}")
     template = _turned(template[None], _named_axes(template[:, :3])[None])[0]
-    R, _, fit = align(x, template, grid)
+    R, t, fit = align(x, template, grid)
     return Consensus(R.numpy(), template[:, :3].float().numpy(), fit, rounds,
-                     template[:, 3:].float().numpy())
+                     template[:, 3:].float().numpy(), turn_masks(_turned(x, R, t), template))
+
+
+def turn_masks(placed: torch.Tensor, template: torch.Tensor, chunk: int = 64) -> np.ndarray:
+    """(V, 3) bool: whether each placed cloud's rows (V, n, 6) fit the template (m, 6) as well
+    turned by 180 degrees about x, y, z (turns.TURNS[1:], about the template's centre) as
+    where they are: the score after ICP from the turned placement at most TURN_FIT_RATIO
+    times the score after ICP from the placement itself."""
+    from sc3k_core.turns import TURNS
+    turns = torch.from_numpy(TURNS).to(placed)
+    fits = np.zeros((len(placed), len(turns)))
+    for i in range(0, len(placed), chunk):  # ICP's distances are (chunk, n, m)
+        q = placed[i:i + chunk]
+        for k, T in enumerate(turns):
+            start = _turned(q, T.expand(len(q), 3, 3))
+            R, t = _icp(start, template)
+            fits[i:i + chunk, k] = _score(_turned(start, R.transpose(1, 2), t), template).numpy()
+    return fits[:, 1:] <= TURN_FIT_RATIO * np.maximum(fits[:, :1], 1e-12)
 
 
 def aligned_to(clouds: np.ndarray, consensus: Consensus, seed: int = 0,
@@ -229,3 +254,30 @@ def aligned_to(clouds: np.ndarray, consensus: Consensus, seed: int = 0,
     template = torch.from_numpy(np.concatenate([consensus.template, consensus.normals], 1))
     R, _, fit = align(x, template.double(), _grid().double())
     return R.numpy(), fit
+
+
+def rebuilt(clouds: np.ndarray, consensus: Consensus, turns: np.ndarray, seed: int = 0,
+            cameras: np.ndarray | None = None, chunk: int = 64) -> Consensus:
+    """The consensus with each cloud (V, N, 3, in its own frame as given to consensus_frames)
+    turned further by turns (V, 3, 3) in the shared frame, and the template rebuilt from the
+    turned clouds: each placed by ICP onto the old template from its turned pose (the old
+    template holds both sides of every turn it declares, so a turned cloud fits it where it
+    is), the best KEEP of them sampled; the turn masks are the clouds' against it. The frame
+    is kept, not named again."""
+    rng = np.random.default_rng(seed)
+    x = _decimated(clouds, rng, cameras)
+    old = torch.from_numpy(np.concatenate([consensus.template, consensus.normals], 1)).double()
+    R = torch.from_numpy(np.asarray(consensus.rotations, np.float64)
+                         @ np.asarray(turns, np.float64))
+    placed, fit = [], []
+    for i in range(0, len(x), chunk):  # ICP's distances are (chunk, n, M): bounded memory
+        q = _turned(x[i:i + chunk], R[i:i + chunk])
+        dR, t = _icp(q, old)
+        moved = _turned(q, dR.transpose(1, 2), t)
+        placed.append(moved)
+        fit.append(_score(moved, old).numpy())
+    placed, fit = torch.cat(placed), np.concatenate(fit)
+    good = torch.from_numpy(fit <= np.quantile(fit, KEEP))
+    template = _template_of(placed[good].reshape(-1, 6), rng)
+    return Consensus(R.numpy(), template[:, :3].float().numpy(), fit, consensus.rounds,
+                     template[:, 3:].float().numpy(), turn_masks(placed, template))

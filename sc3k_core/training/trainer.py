@@ -192,23 +192,38 @@ def train(cfg: Config, resume: bool = False, show_progress: bool = True,
     try:
         load_data(run)
         init_or_resume(run, resume)
+        started = time.monotonic()  # the budget counts the cross-fitted halves too
+        if run.consensus is not None and cfg.train.crossfit_share > 0:
+            if run.distributed:
+                run.say("cross-fit: runs in one process; skipped under torchrun (the "
+                        "consensus frames train as found)")
+            else:
+                from sc3k_core.training.crossfit import crossfit
+                crossfit(run, started)
         make_loaders(run)
-        started = time.monotonic()
-        for epoch in range(run.start_epoch + 1, cfg.train.epochs + 1):
-            set_epoch_rate(run, epoch, time.monotonic() - started)
-            result = train_one_epoch(run, epoch)
-            val_terms = validate(run)
-            elapsed = time.monotonic() - started
-            save_epoch(run, epoch, result, val_terms, elapsed)
-            # Every rank stops after the same epoch (the clocks differ a little, and a rank
-            # that stopped alone would leave the others waiting in a collective).
-            if _all_ranks(run, cfg.train.max_minutes > 0 and
-                          elapsed > 60 * cfg.train.max_minutes):
-                break
+        run_epochs(run, started)
         return finalise(run)
     finally:
         if run.distributed and dist.is_initialized():
             dist.destroy_process_group()
+
+
+def run_epochs(run: TrainingRun, started: float) -> int:
+    """The epochs after run.start_epoch up to train.epochs, or until the first one that ends
+    more than train.max_minutes after `started` (time.monotonic()) -> the last epoch done."""
+    t = run.cfg.train
+    epoch = run.start_epoch
+    for epoch in range(run.start_epoch + 1, t.epochs + 1):
+        set_epoch_rate(run, epoch, time.monotonic() - started)
+        result = train_one_epoch(run, epoch)
+        val_terms = validate(run)
+        elapsed = time.monotonic() - started
+        save_epoch(run, epoch, result, val_terms, elapsed)
+        # Every rank stops after the same epoch (the clocks differ a little, and a rank
+        # that stopped alone would leave the others waiting in a collective).
+        if _all_ranks(run, t.max_minutes > 0 and elapsed > 60 * t.max_minutes):
+            break
+    return epoch
 
 
 def setup_run(cfg: Config, show_progress: bool = True) -> TrainingRun:
@@ -608,22 +623,24 @@ def finalise(run: TrainingRun) -> Path:
 def fit_run_gate(run: TrainingRun) -> None:
     """Rank 0, after finalise: the best checkpoint's declared turns (from the training clouds'
     own symmetry masks) and trust gate (its val split's deployment views), written into it.
-    Pseudo-aligned clouds declare from their consensus template; clouds without any shared
+    Pseudo-aligned clouds declare the turns under which most of them fit their consensus
+    template as well turned (consensus.turn_masks); clouds without any shared
     pose (pca_template, none) declare nothing. Neither gives the gate a truth to fit on, so no
     gate is fitted and every pose is published with its alternatives: the val clouds' own
     consensus alignments are no truth (on a generated recording most are off by more than the
     promise, and a gate fitted on them withholds every pose). A gate for such a model is
     fitted on labelled views with sc3k-eval --fit-trust."""
-    from sc3k_core.evaluation.calibrate import (declaration, fit_gate, template_declaration,
-                                                write_gate)
+    from sc3k_core.evaluation.calibrate import declaration, fit_gate, write_gate
     from sc3k_core.inference.estimator import KeypointEstimator
+    from sc3k_core.training.consensus import TURN_FIT_RATIO
     from sc3k_core.turns import declare
     cfg = run.cfg
     data = run.data_summary.removeprefix("data: ")
     if run.consensus is not None:
-        # the clouds in the consensus frame: the template's own symmetry declares
-        symmetry = template_declaration(run.consensus.template, cfg.train.seed,
-                                        f"the consensus template of {data}")
+        # the clouds in the consensus frame: a turn is declared when most of them fit its
+        # template as well turned
+        symmetry = declare(run.consensus.turn_masks, f"the consensus views of {data}, each "
+                           "turned against the template", ratio=TURN_FIT_RATIO)
     elif run.shared_pose:
         symmetry = declaration(run.train_recs, cfg.train.seed, f"the training clouds of {data}")
     else:
