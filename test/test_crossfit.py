@@ -111,3 +111,23 @@ def test_a_view_fits_as_well_turned_only_where_the_shape_is_symmetric(bathtub_re
     masks = turn_masks(rows(8), template)
     assert masks.shape == (16, 3)
     assert masks[:, 1].all() and masks[:, [0, 2]].mean() < 0.25, masks  # measured: 0
+
+
+def test_turns_the_halves_chose_differently_are_declared_with_the_shapes():
+    """The halves' choices differ by the turn about x on 2 of 10 views (after their frames
+    are joined) and by z on none: x is declared beside the shape's own y, and said."""
+    from sc3k_core.training.crossfit import declaration_with_halves, disagreement_by_turn
+    from sc3k_core.turns import declare
+    first = np.array([0, 0, 1, 2, 3, 0, 1, 2, 3, 0])
+    second = np.bitwise_xor(first, 2)  # the second model's frame is off by the y turn
+    second[[1, 4]] ^= 1  # ... and it chose the x-turned pose of two views
+    offset, share = frame_offset(first, second)
+    assert offset == 2 and share == pytest.approx(0.8)
+    split = disagreement_by_turn(first, second, offset)
+    np.testing.assert_allclose(split, [0.2, 0.0, 0.0])
+    shape = declare(np.array([[False, True, False]] * 4), "the views")
+    both = declaration_with_halves(shape, split)
+    assert both.turns == ("x", "y") and both.shares == shape.shares
+    assert "chose differently by x 20.0 %, y 0.0 %, z 0.0 %" in both.source
+    assert declaration_with_halves(shape, None) == shape
+    assert declaration_with_halves(shape, np.array([0.04, 0.0, 0.0])).turns == ("y",)

@@ -109,6 +109,9 @@ def test_a_model_trained_from_the_bag_keeps_one_frame_across_views(trained):
         assert len(f["train"]) == 43 and len(f["val"]) == 5
         assert set(f["train"].tolist()) <= {0, 1, 2, 3}
         np.testing.assert_allclose(np.linalg.det(f["rotations"]), 1.0, atol=1e-6)
+        assert f["disagreement"].shape == (3,) and 0 <= f["disagreement"].sum() <= 1
+    assert "the cross-fitted halves' models chose differently" in \
+        est.meta["symmetry"]["source"]
     truth, views = read_truth(BAG), read_bag(BAG, TOPIC)
     errors = _relative_errors(est, truth, views)
     assert len(errors) == 12

@@ -37,6 +37,10 @@ from sc3k_core.symmetry import symmetry_masks
 from sc3k_core.turns import TURNS
 
 TURNS_FILE = "crossfit_turns.npz"
+# A turn the two halves' models choose differently on at least this share of the val views
+# (which neither saw) is one the model cannot yet tell apart at this amount of data: it is
+# declared with the shape's own (declaration_with_halves), so the promise does not hide it
+CONFUSED_LEVEL = 0.05
 
 
 def fold_budget(cfg) -> tuple[int, float]:
@@ -71,6 +75,28 @@ def frame_offset(first: np.ndarray, second: np.ndarray) -> tuple[int, float]:
     return best, float(counts[best] / max(1, len(offsets)))
 
 
+def disagreement_by_turn(first: np.ndarray, second: np.ndarray, offset: int) -> np.ndarray:
+    """(3,): the share of the views (V,) on which the first model's turn choice and the
+    second's, put into the first one's frame by offset, differ by the turn about x, y, z."""
+    diff = np.bitwise_xor(np.asarray(first), np.bitwise_xor(np.asarray(second), offset))
+    return np.bincount(diff, minlength=len(TURNS))[1:] / max(1, len(diff))
+
+
+def declaration_with_halves(symmetry, split: np.ndarray | None):
+    """A turns.DeclaredSymmetry with the turns the halves' models chose differently on at
+    least CONFUSED_LEVEL of the val views (split (3,), disagreement_by_turn) added, and said
+    in its source; unchanged without a split."""
+    from sc3k_core.turns import AXIS_NAMES, parse_turns
+    if split is None:
+        return symmetry
+    confused = [a for a, d in zip(AXIS_NAMES, split) if d >= CONFUSED_LEVEL]
+    said = ", ".join(f"{a} {100 * d:.1f} %" for a, d in zip(AXIS_NAMES, split))
+    source = (f"{symmetry.source}; the cross-fitted halves' models chose differently by "
+              f"{said} of the val views (declared from {100 * CONFUSED_LEVEL:.0f} %)")
+    return symmetry._replace(turns=parse_turns(tuple(symmetry.turns) + tuple(confused)),
+                             source=source)
+
+
 def crossfit(run, started: float) -> None:
     """Resolve the turns of a pseudo-aligned run's clouds by cross-fitted models
     (module doc), or apply the turns a resumed run already chose. Leaves the run with its
@@ -85,17 +111,22 @@ def crossfit(run, started: float) -> None:
                     "consensus frames as found")
             return
         with np.load(saved) as f:
-            train_turns, val_turns = f["train"], f["val"]
-            agreement = float(f["agreement"]) if "agreement" in f else math.nan
+            train_turns, val_turns, rotations = f["train"], f["val"], f["rotations"]
+            split = f["disagreement"] if "disagreement" in f else None
+        if split is None:  # saved without the halves' disagreement: from their checkpoints
+            split = _disagreement_of(run)
+            _save_turns(saved, train_turns, val_turns, rotations, split)
         run.say(f"cross-fit: the turns chosen before ({saved})")
     elif fold_budget(cfg)[0] < 1:
         run.say(f"cross-fit: {cfg.train.epochs} epochs leave the halves none "
                 "(train.crossfit_share x train.epochs < 1); the consensus frames as found")
         return
     else:
-        train_turns, val_turns, agreement = _train_halves(run, started)
-        _save_turns(saved, train_turns, val_turns, run.consensus.rotations, agreement)
-    _apply(run, train_turns, val_turns, agreement)
+        train_turns, val_turns, split = _train_halves(run, started)
+        _save_turns(saved, train_turns, val_turns, run.consensus.rotations @ TURNS[train_turns],
+                    split)
+    run.crossfit_disagreement = split
+    _apply(run, train_turns, val_turns, split)
     run.reference_clouds, run.reference_note = _reference_clouds(cfg, run.train_recs,
                                                                  run.train_clouds)
 
@@ -104,8 +135,8 @@ def _train_halves(run, started: float) -> tuple[np.ndarray, np.ndarray]:
     """Train a model on each half, choose every view's turn (any of the four: which ones
     the category's shape cannot tell apart is not known until the views agree) with the model
     that did not see it -> (train turns (R,), val turns (V,)) as indices into TURNS, in the
-    first model's frame, and the share of the val views the two models agree on once their
-    frames are one (nan without val views); run.model, optimizer and start_epoch become the
+    first model's frame, and disagreement_by_turn of the two models on the val views (None
+    without val views); run.model, optimizer and start_epoch become the
     first model's."""
     a, b = halves(len(run.train_clouds))
     group = tuple(range(len(TURNS)))
@@ -122,11 +153,12 @@ def _train_halves(run, started: float) -> tuple[np.ndarray, np.ndarray]:
         val_a = nearest_turns(_poses(est_a, run.val_clouds), group)
         val_b = nearest_turns(_poses(est_b, run.val_clouds), group)
         offset, share = frame_offset(val_a, val_b)
+        split = disagreement_by_turn(val_a, val_b, offset)
         run.say(f"cross-fit: the two models' frames differ by turn {offset} "
                 f"(index into turns.TURNS; {100 * share:.1f} % of {len(val_a)} val views)")
     else:  # no val view: the models' choices on the views both had labels for cannot
         # compare (each saw its own); take their frames as the same
-        val_a, offset, share = np.zeros(0, np.int64), 0, math.nan
+        val_a, offset, split = np.zeros(0, np.int64), 0, None
     train_turns = np.zeros(len(run.train_clouds), np.int64)
     train_turns[b] = on_b
     train_turns[a] = np.bitwise_xor(on_a, offset)
@@ -136,7 +168,20 @@ def _train_halves(run, started: float) -> tuple[np.ndarray, np.ndarray]:
             f"({time.monotonic() - started:.0f}s)")
     run.model, run.optimizer = first.model, first.optimizer
     run.start_epoch, run.low_rate_since, run.best_val = first.start_epoch, 0, math.inf
-    return train_turns, val_a, share
+    return train_turns, val_a, split
+
+
+def _disagreement_of(run) -> np.ndarray | None:
+    """disagreement_by_turn of the halves' checkpoints in the run's folder on its val clouds
+    (in the consensus frame); None without them or without val clouds."""
+    from sc3k_core.inference.estimator import KeypointEstimator
+    paths = [run.out_dir / f"crossfit_{n}" / "best.safetensors" for n in ("a", "b")]
+    if not len(run.val_clouds) or not all(p.is_file() for p in paths):
+        return None
+    group = tuple(range(len(TURNS)))
+    first, second = (nearest_turns(_poses(KeypointEstimator.from_checkpoint(
+        p, str(run.device)), run.val_clouds), group) for p in paths)
+    return disagreement_by_turn(first, second, frame_offset(first, second)[0])
 
 
 def _half_model(run, index: np.ndarray, name: str):
@@ -178,7 +223,8 @@ def _poses(est, clouds: np.ndarray, batch: int = 32) -> np.ndarray:
     return np.stack(out)
 
 
-def _apply(run, train_turns: np.ndarray, val_turns: np.ndarray, agreement: float) -> None:
+def _apply(run, train_turns: np.ndarray, val_turns: np.ndarray,
+           split: np.ndarray | None) -> None:
     """Turn the run's clouds by the chosen turns, rebuild the consensus template from them
     and recompute the clouds' symmetry masks."""
     from sc3k_core.training.consensus import rebuilt
@@ -197,20 +243,20 @@ def _apply(run, train_turns: np.ndarray, val_turns: np.ndarray, agreement: float
         run.val_clouds = turn(run.val_clouds, val_turns)
     run.train_sym = symmetry_masks(run.train_clouds, t.seed)
     run.val_sym = symmetry_masks(run.val_clouds, t.seed + 1)
-    agree = "" if math.isnan(agreement) else \
-        f"; the halves' models agree on {100 * agreement:.1f} % of the val views"
+    agree = "" if split is None else \
+        f"; the halves' models agree on {100 * (1 - split.sum()):.1f} % of the val views"
     run.frame_note += (f"; turns cross-fitted ({100 * np.mean(train_turns != 0):.1f} % "
                        f"turned{agree})")
     run.model.canonicalizer.fit(run.train_clouds, run.cfg, True)
 
 
 def _save_turns(path: Path, train: np.ndarray, val: np.ndarray, rotations: np.ndarray,
-                agreement: float) -> None:
-    """The chosen turns and each training view's resulting rotation (cloud @ R in the shared
-    frame), written atomically."""
+                split: np.ndarray | None) -> None:
+    """The chosen turns, each training view's resulting rotation (rotations (R, 3, 3): cloud
+    @ R in the shared frame) and the halves' disagreement by turn, written atomically."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp")
+    extra = {} if split is None else {"disagreement": np.asarray(split, np.float64)}
     with open(tmp, "wb") as f:
-        np.savez(f, train=train, val=val, rotations=rotations @ TURNS[train],
-                 agreement=agreement)
+        np.savez(f, train=train, val=val, rotations=rotations, **extra)
     os.replace(tmp, path)

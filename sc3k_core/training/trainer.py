@@ -126,6 +126,9 @@ class TrainingRun:
     reference_note: str = ""
     # the consensus frame given to unaligned clouds (pseudo_align): its Consensus, or None
     consensus: object = None
+    # (3,) the share of the val views the cross-fitted halves' models turned differently
+    # about x, y, z (crossfit.disagreement_by_turn), or None
+    crossfit_disagreement: np.ndarray | None = None
     frame_note: str = "the dataset's canonical pose"
     # init_or_resume
     model: KeypointModel | None = None
@@ -624,7 +627,8 @@ def fit_run_gate(run: TrainingRun) -> None:
     """Rank 0, after finalise: the best checkpoint's declared turns (from the training clouds'
     own symmetry masks) and trust gate (its val split's deployment views), written into it.
     Pseudo-aligned clouds declare the turns under which most of them fit their consensus
-    template as well turned (consensus.turn_masks); clouds without any shared
+    template as well turned (consensus.turn_masks), and the turns their cross-fitted halves'
+    models could not tell apart (crossfit.declaration_with_halves); clouds without any shared
     pose (pca_template, none) declare nothing. Neither gives the gate a truth to fit on, so no
     gate is fitted and every pose is published with its alternatives: the val clouds' own
     consensus alignments are no truth (on a generated recording most are off by more than the
@@ -633,14 +637,16 @@ def fit_run_gate(run: TrainingRun) -> None:
     from sc3k_core.evaluation.calibrate import declaration, fit_gate, write_gate
     from sc3k_core.inference.estimator import KeypointEstimator
     from sc3k_core.training.consensus import TURN_FIT_RATIO
+    from sc3k_core.training.crossfit import declaration_with_halves
     from sc3k_core.turns import declare
     cfg = run.cfg
     data = run.data_summary.removeprefix("data: ")
     if run.consensus is not None:
         # the clouds in the consensus frame: a turn is declared when most of them fit its
         # template as well turned
-        symmetry = declare(run.consensus.turn_masks, f"the consensus views of {data}, each "
-                           "turned against the template", ratio=TURN_FIT_RATIO)
+        symmetry = declaration_with_halves(declare(
+            run.consensus.turn_masks, f"the consensus views of {data}, each turned against "
+            "the template", ratio=TURN_FIT_RATIO), run.crossfit_disagreement)
     elif run.shared_pose:
         symmetry = declaration(run.train_recs, cfg.train.seed, f"the training clouds of {data}")
     else:
