@@ -68,11 +68,11 @@ def trained(tmp_path_factory):
 
 def _relative_errors(est, truth, views) -> np.ndarray:
     """For each object seen by two cameras: the angle between the model's relative rotation
-    of the two views and the true one, modulo the 180-degree turns (degrees). A view turned
-    by R gets the pose R G T, G the model's frame, T a turn; the relative pose Pb T Pa^T is
-    then the true Rb Ra^T for T = Tb Ta."""
-    from sc3k_core.turns import TURNS
-    group = TURNS
+    of the two views and the true one, modulo the turns the model declares (degrees). A view
+    turned by R gets the pose R G T, G the model's frame, T a declared turn; the relative
+    pose Pb T Pa^T is then the true Rb Ra^T for T = Tb Ta."""
+    from sc3k_core.turns import TURNS, group_indices
+    group = TURNS[list(group_indices(est.symmetric_turns))]
     by_object: dict = {}
     for k, t in enumerate(truth):
         by_object.setdefault(t["source"], {}).setdefault(t["track"], k)
@@ -91,10 +91,10 @@ def _relative_errors(est, truth, views) -> np.ndarray:
 def test_a_model_trained_from_the_bag_keeps_one_frame_across_views(trained):
     """Trained from the bag alone (no alignment, no labels): its checkpoint says its frame
     is a consensus over the unaligned clouds, its turns cross-fitted, and which turns its
-    promise is modulo, and the relative pose it gives two views of one object from two
-    cameras is the true one modulo the 180-degree turns (a few epochs on 12 objects do not
-    settle which way round a tub lies; the declared turns are the shape's, from the views)
-    far more often than chance: at least two thirds of the objects within 45 degrees, where
+    promise is modulo (a few epochs on 12 objects do not settle which way round a tub lies:
+    its halves' models disagree on it, so it says so), and the relative pose it gives two
+    views of one object from two cameras is the true one modulo those turns far more often
+    than chance: at least two thirds of the objects within 45 degrees, where
     a frame that knew nothing would put under a third (the share of SO(3) within 45 degrees
     of a rotation is (t - sin t) / pi = 7.4 %, of any of four turns of it under 4 x 7.4 %)."""
     from sc3k_core.inference.estimator import KeypointEstimator
@@ -106,11 +106,11 @@ def test_a_model_trained_from_the_bag_keeps_one_frame_across_views(trained):
     # every training view, kept beside the checkpoint
     assert "turns cross-fitted" in est.meta["data"]["frame"]
     with np.load(trained.parent / "crossfit_turns.npz") as f:
-        assert len(f["train"]) == 43 and len(f["val"]) == 5
-        assert set(f["train"].tolist()) <= {0, 1, 2, 3}
-        np.testing.assert_allclose(np.linalg.det(f["rotations"]), 1.0, atol=1e-6)
-        assert f["disagreement"].shape == (3,) and 0 <= f["disagreement"].sum() <= 1
-    assert "the cross-fitted halves' models chose differently" in \
+        assert len(f["train"]) == 43 and len(f["val"]) == 5 and f["rotations"].shape == \
+            (43, 3, 3)
+        said = ", ".join(f"{a} {100 * d:.1f} %" for a, d in zip("xyz", f["disagreement"]))
+    # the declaration says what the halves' models chose differently, as saved
+    assert f"the cross-fitted halves' models chose differently by {said} of the val" in \
         est.meta["symmetry"]["source"]
     truth, views = read_truth(BAG), read_bag(BAG, TOPIC)
     errors = _relative_errors(est, truth, views)
@@ -119,19 +119,29 @@ def test_a_model_trained_from_the_bag_keeps_one_frame_across_views(trained):
 
 
 def test_a_resumed_run_applies_the_turns_it_chose(trained, tmp_path):
-    """--resume of a cross-fitted run trains no halves again: it applies the saved turns."""
+    """--resume of a cross-fitted run trains no halves again: it applies the saved turns,
+    even with train.crossfit_share=0 now, and declares as the run did."""
     import shutil
     out = tmp_path / "run"
     shutil.copytree(trained.parent, out)
     half = out / "crossfit_a" / "last.safetensors"
     before = half.stat().st_mtime_ns
-    proc = _train(out, "train.epochs=31", "--resume")
+    # a turns file without the halves' disagreement: it is measured again from their
+    # checkpoints, to the same declaration
+    saved = dict(np.load(out / "crossfit_turns.npz"))
+    np.savez(out / "crossfit_turns.npz", **{k: v for k, v in saved.items()
+                                            if k != "disagreement"})
+    proc = _train(out, "train.epochs=31", "train.crossfit_share=0", "--resume")
     assert proc.returncode == 0, proc.stderr
     assert half.stat().st_mtime_ns == before  # no half trained again
     from sc3k_core.inference.model_io import load_model
     frame = load_model(out / "last.safetensors").meta["data"]["frame"]
     assert frame == load_model(trained).meta["data"]["frame"]
     assert "turns cross-fitted" in frame
+    np.testing.assert_allclose(np.load(out / "crossfit_turns.npz")["disagreement"],
+                               saved["disagreement"])
+    assert load_model(out / "best.safetensors").meta["symmetry"] == \
+        load_model(trained).meta["symmetry"]
     assert json.loads((out / "log.jsonl").read_text().splitlines()[-1])["epoch"] == 31
 
 

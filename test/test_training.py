@@ -215,7 +215,8 @@ def test_unaligned_clouds_train_in_a_consensus_frame(tmp_path, capsys):
     assert meta["symmetry"]["source"].startswith("the consensus views of")
     cfg.train.epochs, cfg.train.out_dir = 1, str(tmp_path / "short")
     train(cfg, show_progress=True)
-    assert "1 epochs leave the halves none" in capsys.readouterr().out
+    assert "train.epochs=1 leaves the halves no epoch" in capsys.readouterr().out
+    assert not (tmp_path / "short" / "crossfit_turns.npz").exists()
 
 
 def test_two_process_ddp_on_gloo(tmp_path):

@@ -263,7 +263,9 @@ def rebuilt(clouds: np.ndarray, consensus: Consensus, turns: np.ndarray, seed: i
     turned clouds: each placed by ICP onto the old template from its turned pose (the old
     template holds both sides of every turn it declares, so a turned cloud fits it where it
     is), the best KEEP of them sampled; the turn masks are the clouds' against it. The frame
-    is kept, not named again."""
+    is kept, not named again. The rotations are the consensus' times the turns (ICP's small
+    correction only places the clouds for the template), and fit is each cloud's score
+    against the old template, which chose the best KEEP."""
     rng = np.random.default_rng(seed)
     x = _decimated(clouds, rng, cameras)
     old = torch.from_numpy(np.concatenate([consensus.template, consensus.normals], 1)).double()

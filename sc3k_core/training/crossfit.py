@@ -1,26 +1,34 @@
-"""Cross-fitted turns: which 180-degree turn of its consensus frame each recorded view is in.
+"""Cross-fitted halves: which 180-degree turn of its consensus frame each recorded view is in,
+and how often the model family turns a view it did not see.
 
 The consensus (consensus.py) aligns each view to a category template by shape alone. Where
 the shape is nearly the same under a 180-degree turn (a tub's front and back; its inside seen
 from above and its outside seen from below), many views enter the frame turned: on the
-generated bathtub recording two fifths of them. The template then averages both sides,
-declares the turn, and the model's promise is modulo it. A network trained on those frames
-still learns one frame that generalises (strictly right on about 9 in 10 unseen views), but
-on its own training views it keeps their turned labels. A model that has not seen a view can
-tell which turn it is in; one that has cannot.
+generated bathtub recording two fifths of them. A network trained on those frames learns one
+frame that generalises to whole views of new objects, but keeps the turned labels of its
+training views. The hypothesis here: a model that has not seen a view chooses its turn by
+what it learned from the others.
 
 So the recording is cut in two halves in message order (a robot records one part after
-another, so the halves share few parts). A model trained on each half for
+another, so the halves share few parts; the val split is the first messages, so at most the
+part recorded across that boundary is in both). A model trained on each half for
 train.crossfit_share of the run's budget chooses, for each view of the other half and of
 the val split, which of the four (the identity or a 180-degree turn about x, y or z) its
 pose is nearest to. The two models' frames can differ by a turn: the one they differ by on
-most val views (which neither saw) puts both into the first model's frame. Every cloud is
-turned accordingly, the template is rebuilt from the turned clouds and the turns are
-declared again against it (consensus.turn_masks: a turn is declared when most views fit the
-template as well turned; once the views agree, only the shape's own near-symmetries are),
-and training continues the first model on all the clouds, within the same budget. The turns
-chosen are kept in the run's folder (TURNS_FILE), so a resumed run applies them again.
+most val views (which neither saw) puts both into the first model's frame, and the share of
+the val views on which they still choose differently, per turn, is kept: a turn they
+disagree on for at least CONFUSED_LEVEL of them is one the model cannot yet tell apart on
+this much data, and is declared with the shape's own (declaration_with_halves). Every cloud
+is turned by its chosen turn, the template is rebuilt from the turned clouds and the turns
+are declared again against it (consensus.turn_masks), and training continues the first
+model on all the clouds, within the same budget (its log starts at the halves' epoch count
+plus one). The turns are kept in the run's folder (TURNS_FILE), so a resumed run applies
+them again, under torchrun too (where no halves are trained).
 
+Measured on the generated bathtub recording, the hypothesis failed: the halves repeat the
+consensus' turn choice on views they never saw (a consensus label is a function of the
+view), so the frames are hardly more consistent; the halves' disagreement is what the
+declaration uses.
 What it measures on a generated recording is in docs/RESULTS.md ("Your own objects").
 """
 from __future__ import annotations
@@ -41,6 +49,7 @@ TURNS_FILE = "crossfit_turns.npz"
 # (which neither saw) is one the model cannot yet tell apart at this amount of data: it is
 # declared with the shape's own (declaration_with_halves), so the promise does not hide it
 CONFUSED_LEVEL = 0.05
+MIN_HALF = 2  # training clouds each half needs at the least
 
 
 def fold_budget(cfg) -> tuple[int, float]:
@@ -98,45 +107,70 @@ def declaration_with_halves(symmetry, split: np.ndarray | None):
 
 
 def crossfit(run, started: float) -> None:
-    """Resolve the turns of a pseudo-aligned run's clouds by cross-fitted models
-    (module doc), or apply the turns a resumed run already chose. Leaves the run with its
-    clouds, symmetry masks, reference clouds and consensus turned and rebuilt, and, when it
-    trained the halves, with the first half's model, optimiser and epoch to continue from."""
+    """Train the halves of a pseudo-aligned run and apply their turns (module doc), or, in a
+    resumed run, apply the turns it chose (whatever train.crossfit_share and the number of
+    processes are now). Leaves the run with its clouds, symmetry masks, reference clouds and
+    consensus turned and rebuilt, and, when it trained the halves, with the first half's
+    model, optimiser and epoch to continue from. A fresh run that does not cross-fit removes
+    a turns file an earlier run left in its folder."""
     from sc3k_core.training.trainer import _reference_clouds
     cfg = run.cfg
     saved = run.out_dir / TURNS_FILE
-    if run.start_epoch:  # a resumed run: its own turns, or the frames it trained on as found
+    resumed = bool(run.start_epoch)
+    if resumed:  # its own turns, or the frames it trained on as found
         if not saved.is_file():
-            run.say(f"cross-fit: the resumed run chose no turns ({saved} is absent); its "
-                    "consensus frames as found")
+            if cfg.train.crossfit_share > 0:
+                run.say(f"cross-fit: the resumed run chose no turns ({saved} is absent); its "
+                        "consensus frames as found")
             return
         with np.load(saved) as f:
             train_turns, val_turns, rotations = f["train"], f["val"], f["rotations"]
             split = f["disagreement"] if "disagreement" in f else None
         if split is None:  # saved without the halves' disagreement: from their checkpoints
             split = _disagreement_of(run)
-            _save_turns(saved, train_turns, val_turns, rotations, split)
+            if split is not None and run.rank == 0:
+                _save_turns(saved, train_turns, val_turns, rotations, split)
         run.say(f"cross-fit: the turns chosen before ({saved})")
-    elif fold_budget(cfg)[0] < 1:
-        run.say(f"cross-fit: {cfg.train.epochs} epochs leave the halves none "
-                "(train.crossfit_share x train.epochs < 1); the consensus frames as found")
-        return
     else:
+        skip = _why_not(run)
+        if skip:
+            if run.rank == 0:
+                saved.unlink(missing_ok=True)
+            if skip != "off":
+                run.say(f"cross-fit: {skip}; the consensus frames as found")
+            return
         train_turns, val_turns, split = _train_halves(run, started)
         _save_turns(saved, train_turns, val_turns, run.consensus.rotations @ TURNS[train_turns],
                     split)
     run.crossfit_disagreement = split
-    _apply(run, train_turns, val_turns, split)
+    _apply(run, train_turns, val_turns, split, refit=not resumed)
     run.reference_clouds, run.reference_note = _reference_clouds(cfg, run.train_recs,
                                                                  run.train_clouds)
 
 
-def _train_halves(run, started: float) -> tuple[np.ndarray, np.ndarray]:
+def _why_not(run) -> str:
+    """Why a fresh run does not train the halves ("off": train.crossfit_share 0), or ""."""
+    cfg = run.cfg
+    if cfg.train.crossfit_share <= 0:
+        return "off"
+    if run.distributed:
+        return "the halves train in one process, not under torchrun"
+    if fold_budget(cfg)[0] < 1:
+        return (f"train.epochs={cfg.train.epochs} leaves the halves no epoch "
+                "(train.crossfit_share x train.epochs < 1)")
+    if len(run.train_clouds) < 2 * MIN_HALF:
+        return f"{len(run.train_clouds)} training clouds are too few to halve"
+    if not len(run.val_clouds):
+        return "no val clouds to join the two halves' frames on"
+    return ""
+
+
+def _train_halves(run, started: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Train a model on each half, choose every view's turn (any of the four: which ones
     the category's shape cannot tell apart is not known until the views agree) with the model
     that did not see it -> (train turns (R,), val turns (V,)) as indices into TURNS, in the
-    first model's frame, and disagreement_by_turn of the two models on the val views (None
-    without val views); run.model, optimizer and start_epoch become the
+    first model's frame, and disagreement_by_turn (3,) of the two models on the val views;
+    run.model, optimizer and start_epoch become the
     first model's."""
     a, b = halves(len(run.train_clouds))
     group = tuple(range(len(TURNS)))
@@ -149,22 +183,18 @@ def _train_halves(run, started: float) -> tuple[np.ndarray, np.ndarray]:
     _, est_b = _half_model(run, b, "b")
     on_b = nearest_turns(_poses(est_a, run.train_clouds[b]), group)
     on_a = nearest_turns(_poses(est_b, run.train_clouds[a]), group)
-    if len(run.val_clouds):
-        val_a = nearest_turns(_poses(est_a, run.val_clouds), group)
-        val_b = nearest_turns(_poses(est_b, run.val_clouds), group)
-        offset, share = frame_offset(val_a, val_b)
-        split = disagreement_by_turn(val_a, val_b, offset)
-        run.say(f"cross-fit: the two models' frames differ by turn {offset} "
-                f"(index into turns.TURNS; {100 * share:.1f} % of {len(val_a)} val views)")
-    else:  # no val view: the models' choices on the views both had labels for cannot
-        # compare (each saw its own); take their frames as the same
-        val_a, offset, split = np.zeros(0, np.int64), 0, None
+    val_a = nearest_turns(_poses(est_a, run.val_clouds), group)
+    val_b = nearest_turns(_poses(est_b, run.val_clouds), group)
+    offset, share = frame_offset(val_a, val_b)
+    split = disagreement_by_turn(val_a, val_b, offset)
+    run.say(f"cross-fit: the two models' frames differ by turn {offset} "
+            f"(index into turns.TURNS; {100 * share:.1f} % of {len(val_a)} val views)")
     train_turns = np.zeros(len(run.train_clouds), np.int64)
     train_turns[b] = on_b
     train_turns[a] = np.bitwise_xor(on_a, offset)
     turned = 100 * np.mean(train_turns != 0)
     run.say(f"cross-fit: {turned:.1f} % of the training views and "
-            f"{100 * np.mean(val_a != 0) if len(val_a) else 0:.1f} % of the val views turned "
+            f"{100 * np.mean(val_a != 0):.1f} % of the val views turned "
             f"({time.monotonic() - started:.0f}s)")
     run.model, run.optimizer = first.model, first.optimizer
     run.start_epoch, run.low_rate_since, run.best_val = first.start_epoch, 0, math.inf
@@ -204,6 +234,9 @@ def _half_model(run, index: np.ndarray, name: str):
     half.reference_clouds = half.train_clouds
     half.reference_note = f"mean keypoints over {len(index)} canonical training clouds"
     half.command = f"{run.command} (cross-fit half {name})".strip()
+    # a half always trains afresh: what an interrupted run left of it goes
+    for stale in [half.log_path, *half.out_dir.glob(".*.tmp")]:
+        stale.unlink(missing_ok=True)
     init_or_resume(half, False)
     make_loaders(half)
     half.start_epoch = run_epochs(half, time.monotonic())
@@ -223,15 +256,18 @@ def _poses(est, clouds: np.ndarray, batch: int = 32) -> np.ndarray:
     return np.stack(out)
 
 
-def _apply(run, train_turns: np.ndarray, val_turns: np.ndarray,
-           split: np.ndarray | None) -> None:
+def _apply(run, train_turns: np.ndarray, val_turns: np.ndarray, split: np.ndarray | None,
+           refit: bool = True) -> None:
     """Turn the run's clouds by the chosen turns, rebuild the consensus template from them
     and recompute the clouds' symmetry masks."""
     from sc3k_core.training.consensus import rebuilt
     from sc3k_core.training.trainer import _cameras
     t = run.cfg.train
     if len(train_turns) != len(run.train_clouds) or len(val_turns) != len(run.val_clouds):
-        raise ValueError("the saved cross-fit turns are of other data")
+        from sc3k_core.training.trainer import TrainingError
+        raise TrainingError(f"{run.out_dir / TURNS_FILE} holds the turns of other data "
+                            f"({len(train_turns)} train / {len(val_turns)} val views, the run "
+                            f"has {len(run.train_clouds)} / {len(run.val_clouds)})")
     turn = lambda clouds, k: np.einsum("vnj,vjk->vnk", clouds, TURNS[k]).astype(np.float32)  # noqa: E731,E501
     sensor = run.cfg.data.viewpoint == "sensor"
     # the clouds as the consensus saw them (each in its own frame): cloud @ R^T
@@ -247,7 +283,8 @@ def _apply(run, train_turns: np.ndarray, val_turns: np.ndarray,
         f"; the halves' models agree on {100 * (1 - split.sum()):.1f} % of the val views"
     run.frame_note += (f"; turns cross-fitted ({100 * np.mean(train_turns != 0):.1f} % "
                        f"turned{agree})")
-    run.model.canonicalizer.fit(run.train_clouds, run.cfg, True)
+    if refit:  # a resumed model's template was fitted to these turned clouds already
+        run.model.canonicalizer.fit(run.train_clouds, run.cfg, True)
 
 
 def _save_turns(path: Path, train: np.ndarray, val: np.ndarray, rotations: np.ndarray,

@@ -196,13 +196,9 @@ def train(cfg: Config, resume: bool = False, show_progress: bool = True,
         load_data(run)
         init_or_resume(run, resume)
         started = time.monotonic()  # the budget counts the cross-fitted halves too
-        if run.consensus is not None and cfg.train.crossfit_share > 0:
-            if run.distributed:
-                run.say("cross-fit: runs in one process; skipped under torchrun (the "
-                        "consensus frames train as found)")
-            else:
-                from sc3k_core.training.crossfit import crossfit
-                crossfit(run, started)
+        if run.consensus is not None:  # trains the halves, or reapplies their turns
+            from sc3k_core.training.crossfit import crossfit
+            crossfit(run, started)
         make_loaders(run)
         run_epochs(run, started)
         return finalise(run)
