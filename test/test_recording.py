@@ -142,6 +142,11 @@ def test_a_resumed_run_applies_the_turns_it_chose(trained, tmp_path):
                                saved["disagreement"])
     assert load_model(out / "best.safetensors").meta["symmetry"] == \
         load_model(trained).meta["symmetry"]
+    # a resume that trains no epoch only finalises: its command is kept with the others
+    proc = _train(out, "train.epochs=31", "--resume")
+    assert proc.returncode == 0, proc.stderr
+    commands = load_model(out / "best.safetensors").meta["commands"]
+    assert len(commands) == 3 and "train.crossfit_share=0" in commands[1], commands
     assert json.loads((out / "log.jsonl").read_text().splitlines()[-1])["epoch"] == 31
 
 

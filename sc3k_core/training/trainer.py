@@ -611,6 +611,9 @@ def finalise(run: TrainingRun) -> Path:
         last = load_checkpoint(run.last_path)[1]
         meta["commands"], meta["run_train_seconds"] = last.get("commands", []), \
             last.get("train_seconds")
+    if run.command and meta.get("commands", [])[-1:] != [run.command]:
+        # an invocation that trained no epoch (a resume that only finalises) is provenance too
+        meta["commands"] = list(meta.get("commands", [])) + [run.command]
     for key in ("format", "format_version", "tensor_sha256"):  # save_model writes them anew
         meta.pop(key, None)
     save_model(run.best_path, model, Config.from_dict(meta["config"]), ref, meta)
