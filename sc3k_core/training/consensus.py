@@ -65,8 +65,19 @@ class Consensus(NamedTuple):
     fit: np.ndarray  # (V,) each cloud's trimmed distance to the template (radii)
     rounds: int
     normals: np.ndarray  # (M, 3) the template's unit normals (toward the cameras; 0: none)
-    # (V, 3) bool: each cloud fits the template as well turned about x, y, z (turn_masks)
-    turn_masks: np.ndarray | None = None
+    # (V, n, 6) float64: each cloud's decimated rows (positions, normals) placed in the
+    # shared frame, as the template was fitted to them (view_turn_masks reads them)
+    placed: torch.Tensor | None = None
+
+
+def rotated(clouds: np.ndarray, rotations: np.ndarray) -> np.ndarray:
+    """(V, N, 3) float32: each cloud (V, N, 3) @ its rotation (V, 3, 3)."""
+    return np.einsum("vnj,vjk->vnk", clouds, rotations).astype(np.float32)
+
+
+def _template_rows(consensus: Consensus) -> torch.Tensor:
+    """(M, 6) float64: the consensus template's positions and normals."""
+    return torch.from_numpy(np.concatenate([consensus.template, consensus.normals], 1)).double()
 
 
 def viewpoints(normalizations) -> np.ndarray:
@@ -226,7 +237,7 @@ def consensus_frames(clouds: np.ndarray, seed: int = 0, rounds: int = ROUNDS,
     template = _turned(template[None], _named_axes(template[:, :3])[None])[0]
     R, t, fit = align(x, template, grid)
     return Consensus(R.numpy(), template[:, :3].float().numpy(), fit, rounds,
-                     template[:, 3:].float().numpy(), turn_masks(_turned(x, R, t), template))
+                     template[:, 3:].float().numpy(), _turned(x, R, t))
 
 
 def turn_masks(placed: torch.Tensor, template: torch.Tensor, chunk: int = 64) -> np.ndarray:
@@ -246,13 +257,18 @@ def turn_masks(placed: torch.Tensor, template: torch.Tensor, chunk: int = 64) ->
     return fits[:, 1:] <= TURN_FIT_RATIO * np.maximum(fits[:, :1], 1e-12)
 
 
+def view_turn_masks(consensus: Consensus) -> np.ndarray:
+    """(V, 3) bool: turn_masks of the consensus' placed clouds against its template (the
+    declaration reads them once, at the end of a run)."""
+    return turn_masks(consensus.placed, _template_rows(consensus))
+
+
 def aligned_to(clouds: np.ndarray, consensus: Consensus, seed: int = 0,
                cameras: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Other clouds (V, N, 3) aligned to a consensus' template (the val split's), cameras as
     for consensus_frames -> (rotations (V, 3, 3), fit (V,))."""
     x = _decimated(clouds, np.random.default_rng(seed), cameras)
-    template = torch.from_numpy(np.concatenate([consensus.template, consensus.normals], 1))
-    R, _, fit = align(x, template.double(), _grid().double())
+    R, _, fit = align(x, _template_rows(consensus), _grid().double())
     return R.numpy(), fit
 
 
@@ -262,13 +278,13 @@ def rebuilt(clouds: np.ndarray, consensus: Consensus, turns: np.ndarray, seed: i
     turned further by turns (V, 3, 3) in the shared frame, and the template rebuilt from the
     turned clouds: each placed by ICP onto the old template from its turned pose (the old
     template holds both sides of every turn it declares, so a turned cloud fits it where it
-    is), the best KEEP of them sampled; the turn masks are the clouds' against it. The frame
-    is kept, not named again. The rotations are the consensus' times the turns (ICP's small
+    is), the best KEEP of them sampled (placed: those placements). The frame is kept, not
+    named again. The rotations are the consensus' times the turns (ICP's small
     correction only places the clouds for the template), and fit is each cloud's score
     against the old template, which chose the best KEEP."""
     rng = np.random.default_rng(seed)
     x = _decimated(clouds, rng, cameras)
-    old = torch.from_numpy(np.concatenate([consensus.template, consensus.normals], 1)).double()
+    old = _template_rows(consensus)
     R = torch.from_numpy(np.asarray(consensus.rotations, np.float64)
                          @ np.asarray(turns, np.float64))
     placed, fit = [], []
@@ -282,4 +298,4 @@ def rebuilt(clouds: np.ndarray, consensus: Consensus, turns: np.ndarray, seed: i
     good = torch.from_numpy(fit <= np.quantile(fit, KEEP))
     template = _template_of(placed[good].reshape(-1, 6), rng)
     return Consensus(R.numpy(), template[:, :3].float().numpy(), fit, consensus.rounds,
-                     template[:, 3:].float().numpy(), turn_masks(placed, template))
+                     template[:, 3:].float().numpy(), placed)

@@ -20,7 +20,7 @@ the val views on which they still choose differently, per turn, is kept: a turn 
 disagree on for at least CONFUSED_LEVEL of them is one the model cannot yet tell apart on
 this much data, and is declared with the shape's own (declaration_with_halves). Every cloud
 is turned by its chosen turn, the template is rebuilt from the turned clouds and the turns
-are declared again against it (consensus.turn_masks), and training continues the first
+are declared again against it (consensus.view_turn_masks), and training continues the first
 model on all the clouds, within the same budget (its log starts at the halves' epoch count
 plus one). The turns are kept in the run's folder (TURNS_FILE), so a resumed run applies
 them again, under torchrun too (where no halves are trained).
@@ -65,10 +65,10 @@ def halves(count: int) -> tuple[np.ndarray, np.ndarray]:
     return np.arange(cut), np.arange(cut, count)
 
 
-def nearest_turns(poses: np.ndarray, group: tuple) -> np.ndarray:
+def nearest_turns(poses: np.ndarray, group: tuple = (0, 1, 2, 3)) -> np.ndarray:
     """(V,) for poses (V, 3, 3): the index into TURNS of the group member (indices into
-    TURNS) each pose is nearest to by rotation angle. A turn is its own inverse, so the pose's
-    direction of composition does not matter."""
+    TURNS; default all four) each pose is nearest to by rotation angle. A turn is its own
+    inverse, so the pose's direction of composition does not matter."""
     members = TURNS[list(group)]  # (G, 3, 3)
     cos = np.einsum("vij,gij->vg", np.asarray(poses, np.float64), members)  # trace(P^T T)
     return np.asarray(group)[cos.argmax(1)]
@@ -173,7 +173,6 @@ def _train_halves(run, started: float) -> tuple[np.ndarray, np.ndarray, np.ndarr
     run.model, optimizer and start_epoch become the
     first model's."""
     a, b = halves(len(run.train_clouds))
-    group = tuple(range(len(TURNS)))
     epochs, minutes = fold_budget(run.cfg)
     run.say(f"cross-fit: a model on each half of the {len(run.train_clouds)} training clouds "
             f"({len(a)} and {len(b)}; {epochs} epochs" +
@@ -181,12 +180,9 @@ def _train_halves(run, started: float) -> tuple[np.ndarray, np.ndarray, np.ndarr
             "180-degree turns")
     first, est_a = _half_model(run, a, "a")
     _, est_b = _half_model(run, b, "b")
-    on_b = nearest_turns(_poses(est_a, run.train_clouds[b]), group)
-    on_a = nearest_turns(_poses(est_b, run.train_clouds[a]), group)
-    val_a = nearest_turns(_poses(est_a, run.val_clouds), group)
-    val_b = nearest_turns(_poses(est_b, run.val_clouds), group)
-    offset, share = frame_offset(val_a, val_b)
-    split = disagreement_by_turn(val_a, val_b, offset)
+    on_b = nearest_turns(_poses(est_a, run.train_clouds[b]))
+    on_a = nearest_turns(_poses(est_b, run.train_clouds[a]))
+    val_a, offset, share, split = _compared(est_a, est_b, run.val_clouds)
     run.say(f"cross-fit: the two models' frames differ by turn {offset} "
             f"(index into turns.TURNS; {100 * share:.1f} % of {len(val_a)} val views)")
     train_turns = np.zeros(len(run.train_clouds), np.int64)
@@ -201,6 +197,15 @@ def _train_halves(run, started: float) -> tuple[np.ndarray, np.ndarray, np.ndarr
     return train_turns, val_a, split
 
 
+def _compared(first, second, clouds: np.ndarray):
+    """Two estimators' turn choices on the same clouds (V, N, 3, which neither saw) ->
+    (the first's choices (V,), the turn their frames differ by, the share of the clouds it
+    explains, disagreement_by_turn (3,))."""
+    mine, theirs = nearest_turns(_poses(first, clouds)), nearest_turns(_poses(second, clouds))
+    offset, share = frame_offset(mine, theirs)
+    return mine, offset, share, disagreement_by_turn(mine, theirs, offset)
+
+
 def _disagreement_of(run) -> np.ndarray | None:
     """disagreement_by_turn of the halves' checkpoints in the run's folder on its val clouds
     (in the consensus frame); None without them or without val clouds."""
@@ -208,18 +213,16 @@ def _disagreement_of(run) -> np.ndarray | None:
     paths = [run.out_dir / f"crossfit_{n}" / "best.safetensors" for n in ("a", "b")]
     if not len(run.val_clouds) or not all(p.is_file() for p in paths):
         return None
-    group = tuple(range(len(TURNS)))
-    first, second = (nearest_turns(_poses(KeypointEstimator.from_checkpoint(
-        p, str(run.device)), run.val_clouds), group) for p in paths)
-    return disagreement_by_turn(first, second, frame_offset(first, second)[0])
+    first, second = (KeypointEstimator.from_checkpoint(p, str(run.device)) for p in paths)
+    return _compared(first, second, run.val_clouds)[3]
 
 
 def _half_model(run, index: np.ndarray, name: str):
     """A run on the training clouds at index (the val split as the parent's), trained for
     the fold budget in out_dir/crossfit_<name> -> (its finished run, its estimator)."""
     from sc3k_core.inference.estimator import KeypointEstimator
-    from sc3k_core.training.trainer import TrainingRun, finalise, init_or_resume, \
-        make_loaders, run_epochs
+    from sc3k_core.training.trainer import _reference_clouds, finalise, init_or_resume, \
+        make_loaders, run_epochs, TrainingRun
     cfg = copy.deepcopy(run.cfg)
     cfg.train.epochs, cfg.train.max_minutes = fold_budget(run.cfg)
     cfg.train.out_dir = str(run.out_dir / f"crossfit_{name}")
@@ -231,8 +234,8 @@ def _half_model(run, index: np.ndarray, name: str):
     half.train_sym, half.val_sym = run.train_sym[index], run.val_sym
     half.data_summary, half.consensus, half.frame_note = \
         run.data_summary, run.consensus, run.frame_note
-    half.reference_clouds = half.train_clouds
-    half.reference_note = f"mean keypoints over {len(index)} canonical training clouds"
+    half.reference_clouds, half.reference_note = _reference_clouds(cfg, half.train_recs,
+                                                                   half.train_clouds)
     half.command = f"{run.command} (cross-fit half {name})".strip()
     # a half always trains afresh: what an interrupted run left of it goes
     for stale in [half.log_path, *half.out_dir.glob(".*.tmp")]:
@@ -260,7 +263,7 @@ def _apply(run, train_turns: np.ndarray, val_turns: np.ndarray, split: np.ndarra
            refit: bool = True) -> None:
     """Turn the run's clouds by the chosen turns, rebuild the consensus template from them
     and recompute the clouds' symmetry masks."""
-    from sc3k_core.training.consensus import rebuilt
+    from sc3k_core.training.consensus import rebuilt, rotated
     from sc3k_core.training.trainer import _cameras
     t = run.cfg.train
     if len(train_turns) != len(run.train_clouds) or len(val_turns) != len(run.val_clouds):
@@ -268,15 +271,14 @@ def _apply(run, train_turns: np.ndarray, val_turns: np.ndarray, split: np.ndarra
         raise TrainingError(f"{run.out_dir / TURNS_FILE} holds the turns of other data "
                             f"({len(train_turns)} train / {len(val_turns)} val views, the run "
                             f"has {len(run.train_clouds)} / {len(run.val_clouds)})")
-    turn = lambda clouds, k: np.einsum("vnj,vjk->vnk", clouds, TURNS[k]).astype(np.float32)  # noqa: E731,E501
     sensor = run.cfg.data.viewpoint == "sensor"
     # the clouds as the consensus saw them (each in its own frame): cloud @ R^T
     own = np.einsum("vnk,vjk->vnj", run.train_clouds, run.consensus.rotations)
     run.consensus = rebuilt(own, run.consensus, TURNS[train_turns], t.seed,
                             _cameras(run.train_recs) if sensor else None)
-    run.train_clouds = turn(run.train_clouds, train_turns)
+    run.train_clouds = rotated(run.train_clouds, TURNS[train_turns])
     if len(val_turns):
-        run.val_clouds = turn(run.val_clouds, val_turns)
+        run.val_clouds = rotated(run.val_clouds, TURNS[val_turns])
     run.train_sym = symmetry_masks(run.train_clouds, t.seed)
     run.val_sym = symmetry_masks(run.val_clouds, t.seed + 1)
     agree = "" if split is None else \

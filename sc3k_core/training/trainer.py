@@ -283,7 +283,7 @@ def pseudo_align(run: TrainingRun) -> None:
     run is the aligned recipe on those clouds. A recording's views are partial and carry no
     gravity (data.recording_views): they are not cut again, nor drawn as table views or with
     a gravity prior."""
-    from sc3k_core.training.consensus import aligned_to, consensus_frames
+    from sc3k_core.training.consensus import aligned_to, consensus_frames, rotated
     cfg, t = run.cfg, run.cfg.train
     sensor = cfg.data.viewpoint == "sensor"
     run.say(f"unaligned clouds: a shared frame by consensus over {len(run.train_clouds)} "
@@ -296,13 +296,11 @@ def pseudo_align(run: TrainingRun) -> None:
         run.say("data.viewpoint sensor: the origin lies within 1.5 radii of most clouds, so "
                 "they are likely not in the sensor's frame (set data.viewpoint=none if so)")
     found = consensus_frames(run.train_clouds, t.seed, progress=run.say, cameras=cameras)
-    run.train_clouds = np.einsum("vnj,vjk->vnk", run.train_clouds,
-                                 found.rotations).astype(np.float32)
+    run.train_clouds = rotated(run.train_clouds, found.rotations)
     if len(run.val_clouds):
         val_rotations, _ = aligned_to(run.val_clouds, found, t.seed + 1,
                                       _cameras(run.val_recs) if sensor else None)
-        run.val_clouds = np.einsum("vnj,vjk->vnk", run.val_clouds,
-                                   val_rotations).astype(np.float32)
+        run.val_clouds = rotated(run.val_clouds, val_rotations)
     run.consensus = found
     run.frame_note = (f"a consensus frame over {len(run.train_clouds)} unaligned training "
                       f"clouds ({found.rounds} rounds, median fit {np.median(found.fit):.4f})")
@@ -626,7 +624,7 @@ def fit_run_gate(run: TrainingRun) -> None:
     """Rank 0, after finalise: the best checkpoint's declared turns (from the training clouds'
     own symmetry masks) and trust gate (its val split's deployment views), written into it.
     Pseudo-aligned clouds declare the turns under which most of them fit their consensus
-    template as well turned (consensus.turn_masks), and the turns their cross-fitted halves'
+    template as well turned (consensus.view_turn_masks), and the turns their cross-fitted halves'
     models could not tell apart (crossfit.declaration_with_halves); clouds without any shared
     pose (pca_template, none) declare nothing. Neither gives the gate a truth to fit on, so no
     gate is fitted and every pose is published with its alternatives: the val clouds' own
@@ -635,7 +633,7 @@ def fit_run_gate(run: TrainingRun) -> None:
     fitted on labelled views with sc3k-eval --fit-trust."""
     from sc3k_core.evaluation.calibrate import declaration, fit_gate, write_gate
     from sc3k_core.inference.estimator import KeypointEstimator
-    from sc3k_core.training.consensus import TURN_FIT_RATIO
+    from sc3k_core.training.consensus import TURN_FIT_RATIO, view_turn_masks
     from sc3k_core.training.crossfit import declaration_with_halves
     from sc3k_core.turns import declare
     cfg = run.cfg
@@ -644,7 +642,7 @@ def fit_run_gate(run: TrainingRun) -> None:
         # the clouds in the consensus frame: a turn is declared when most of them fit its
         # template as well turned
         symmetry = declaration_with_halves(declare(
-            run.consensus.turn_masks, f"the consensus views of {data}, each turned against "
+            view_turn_masks(run.consensus), f"the consensus views of {data}, each turned against "
             "the template", ratio=TURN_FIT_RATIO), run.crossfit_disagreement)
     elif run.shared_pose:
         symmetry = declaration(run.train_recs, cfg.train.seed, f"the training clouds of {data}")
