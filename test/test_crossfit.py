@@ -4,6 +4,7 @@ the real recording fixture (test/fixtures/recording, made by the generator from 
 KeypointNet bathtubs of test/fixtures/keypointnet)."""
 import numpy as np
 import pytest
+import torch
 
 from conftest import FIXTURES
 from sc3k_core.data.readers import prepare_clouds, read_bag
@@ -84,33 +85,67 @@ def test_the_template_rebuilt_from_turned_clouds_turns_with_them():
         assert symmetric_nn_distance(turned.template, other) > 2 * near
 
 
-def test_a_view_fits_as_well_turned_only_where_the_shape_is_symmetric(bathtub_records):
-    """A real bathtub made exactly symmetric under the turn about y (its cloud and that
-    cloud turned), seen by cameras around it and by each one's twin turned about y: every
-    view fits the template of other such views as well turned about y, and few fit it
-    turned about x or z (a tub is open on one side only)."""
+def _twin_views(records, rng, count: int):
+    """Decimated rows (2 count, n, 6) of a real bathtub made exactly symmetric about y (its
+    points and their y-turned copies), seen from `count` cameras and each one's twin turned
+    about y."""
     from sc3k_core.data.views import hidden_point_removal
-    from sc3k_core.training.consensus import _decimated, _template_of, turn_masks
-    pts = bathtub_records[0].points
+    from sc3k_core.training.consensus import _decimated
+    pts = records[0].points
     pts = (pts - pts.mean(0)) / np.linalg.norm(pts - pts.mean(0), axis=1).max()
     shape = np.concatenate([pts, pts @ TURNS[2]])
+    cams = rng.normal(size=(count, 3))
+    cams = 3.0 * cams / np.linalg.norm(cams, axis=1, keepdims=True)
+    cams = np.concatenate([cams, cams @ TURNS[2]])
+    views = np.stack([rng.permutation(shape[hidden_point_removal(shape, c)])[:512]
+                      for c in cams])
+    return _decimated(views, rng, cams)
+
+
+def test_a_view_fits_as_well_turned_only_where_the_shape_is_symmetric(bathtub_records):
+    """A real bathtub made exactly symmetric about y, seen by cameras around it and by each
+    one's twin turned about y (_twin_views): every view fits the template of other such views
+    as well turned about y, and few fit it turned about x or z (a tub is open on one side
+    only)."""
+    from sc3k_core.training.consensus import _template_of, turn_masks
     rng = np.random.default_rng(3)
-
-    def rows(count):
-        """Views of the shape from `count` cameras and their twins turned about y."""
-        cams = rng.normal(size=(count, 3))
-        cams = 3.0 * cams / np.linalg.norm(cams, axis=1, keepdims=True)
-        cams = np.concatenate([cams, cams @ TURNS[2]])
-        views = np.stack([rng.permutation(shape[hidden_point_removal(shape, c)])[:512]
-                          for c in cams])
-        return _decimated(views, rng, cams)
-
     # the template from other views than those tested: a view's own points in it would fit
     # it better where it is than turned
-    template = _template_of(rows(32).reshape(-1, 6), rng)
-    masks = turn_masks(rows(8), template)
+    template = _template_of(_twin_views(bathtub_records, rng, 32).reshape(-1, 6), rng)
+    masks = turn_masks(_twin_views(bathtub_records, rng, 8), template)
     assert masks.shape == (16, 3)
     assert masks[:, 1].all() and masks[:, [0, 2]].mean() < 0.25, masks  # measured: 0
+
+
+@pytest.mark.parametrize("tolerate", [True, False])
+def test_the_turns_a_view_fits_as_well_are_left_open_in_the_losses(bathtub_records, tmp_path,
+                                                                   tolerate):
+    """train.tolerate_view_turns=true joins each view's turn masks against the consensus
+    template to its own symmetry masks (the frame losses accept a frame those make
+    equivalent); off (the default), the losses keep the views' own and nothing is measured
+    before the declaration."""
+    from sc3k_core.config import load_config
+    from sc3k_core.training.consensus import _template_of
+    from sc3k_core.training.trainer import tolerate_view_turns, TrainingRun
+    rng = np.random.default_rng(3)
+    template = _template_of(_twin_views(bathtub_records, rng, 32).reshape(-1, 6), rng)
+    placed = _twin_views(bathtub_records, rng, 8)
+    found = Consensus(np.repeat(np.eye(3)[None], 16, 0), template[:, :3].numpy(),
+                      np.zeros(16), 1, template[:, 3:].numpy(), placed)
+    cfg = load_config(None, [f"train.out_dir={tmp_path}"] +
+                      (["train.tolerate_view_turns=true"] if tolerate else []))
+    run = TrainingRun(cfg, torch.device("cpu"), show_progress=False, consensus=found)
+    own = np.zeros((16, 3), bool)
+    own[0, 2] = True  # a view's own symmetry stays whatever the masks say
+    run.train_sym = own.copy()
+    tolerate_view_turns(run)
+    if tolerate:
+        assert run.view_masks[:, 1].all() and run.view_masks[:, [0, 2]].mean() < 0.25
+        np.testing.assert_array_equal(run.train_sym, own | run.view_masks)
+        assert run.train_sym[:, 1].all() and run.train_sym[0, 2]
+    else:
+        assert run.view_masks is None
+        np.testing.assert_array_equal(run.train_sym, own)
 
 
 def test_turns_the_halves_chose_differently_are_declared_with_the_shapes():

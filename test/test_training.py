@@ -197,6 +197,7 @@ def test_unaligned_clouds_train_in_a_consensus_frame(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "a shared frame by consensus over 8 training clouds (normals toward the camera" in out
     assert "cross-fit: a model on each half of the 8 training clouds (4 and 4; 1 epochs" in out
+    assert "view turns tolerated" not in out  # train.tolerate_view_turns is off by default
     epochs = [json.loads(line)["epoch"] for line in (tmp_path / "log.jsonl").read_text()
               .splitlines()]
     assert epochs == [2, 3, 4] and (tmp_path / "crossfit_b" / "best.safetensors").is_file()
@@ -217,6 +218,13 @@ def test_unaligned_clouds_train_in_a_consensus_frame(tmp_path, capsys):
     train(cfg, show_progress=True)
     assert "train.epochs=1 leaves the halves no epoch" in capsys.readouterr().out
     assert not (tmp_path / "short" / "crossfit_turns.npz").exists()
+    # tolerated view turns: measured after the consensus and again against the template the
+    # cross-fit rebuilt
+    cfg.train.epochs, cfg.train.out_dir = 4, str(tmp_path / "tolerant")
+    cfg.train.tolerate_view_turns = True
+    train(cfg, show_progress=True)
+    assert capsys.readouterr().out.count("view turns tolerated: a turn is left open in the "
+                                         "frame losses for x") == 2
 
 
 def test_two_process_ddp_on_gloo(tmp_path):

@@ -264,7 +264,7 @@ def _apply(run, train_turns: np.ndarray, val_turns: np.ndarray, split: np.ndarra
     """Turn the run's clouds by the chosen turns, rebuild the consensus template from them
     and recompute the clouds' symmetry masks."""
     from sc3k_core.training.consensus import rebuilt, rotated
-    from sc3k_core.training.trainer import _cameras
+    from sc3k_core.training.trainer import _cameras, tolerate_view_turns
     t = run.cfg.train
     if len(train_turns) != len(run.train_clouds) or len(val_turns) != len(run.val_clouds):
         from sc3k_core.training.trainer import TrainingError
@@ -281,6 +281,7 @@ def _apply(run, train_turns: np.ndarray, val_turns: np.ndarray, split: np.ndarra
         run.val_clouds = rotated(run.val_clouds, TURNS[val_turns])
     run.train_sym = symmetry_masks(run.train_clouds, t.seed)
     run.val_sym = symmetry_masks(run.val_clouds, t.seed + 1)
+    tolerate_view_turns(run)  # against the rebuilt template
     agree = "" if split is None else \
         f"; the halves' models agree on {100 * (1 - split.sum()):.1f} % of the val views"
     run.frame_note += (f"; turns cross-fitted ({100 * np.mean(train_turns != 0):.1f} % "

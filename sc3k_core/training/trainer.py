@@ -126,6 +126,7 @@ class TrainingRun:
     reference_note: str = ""
     # the consensus frame given to unaligned clouds (pseudo_align): its Consensus, or None
     consensus: object = None
+    view_masks: np.ndarray | None = None  # (R, 3) bool: consensus.view_turn_masks of train
     # (3,) the share of the val views the cross-fitted halves' models turned differently
     # about x, y, z (crossfit.disagreement_by_turn), or None
     crossfit_disagreement: np.ndarray | None = None
@@ -266,6 +267,8 @@ def load_data(run: TrainingRun) -> None:
     # the self-symmetry turns about the canonical axes: of the clouds in their shared frame
     run.train_sym = symmetry_masks(run.train_clouds, t.seed)
     run.val_sym = symmetry_masks(run.val_clouds, t.seed + 1)
+    if run.consensus is not None:
+        tolerate_view_turns(run)
     # Read now rather than after training, so a bad data.reference_cloud fails at once.
     run.reference_clouds, run.reference_note = _reference_clouds(cfg, run.train_recs,
                                                                  run.train_clouds)
@@ -309,6 +312,25 @@ def pseudo_align(run: TrainingRun) -> None:
         a.partial_prob, a.table_prob, a.up_prior_prob = 0.0, 0.0, 0.0
         run.say("recorded views: partial already, no gravity in the shared frame "
                 "(augment.partial_prob, table_prob and up_prior_prob set to 0)")
+
+
+def tolerate_view_turns(run: TrainingRun) -> None:
+    """With train.tolerate_view_turns, in a pseudo-aligned run: each training view's turns
+    under which it fits the consensus template as well turned (consensus.view_turn_masks,
+    kept in run.view_masks, which the declaration then reads) joined to its own symmetry
+    masks, so the frame losses accept either frame for it. The idea: where a partial view's
+    shape cannot tell a turn apart, the consensus picks one by a small margin of fit, and
+    left open the turn is decided by what the network learned from the views that can tell
+    it. Measured on the generated bathtub recording, it turned more whole views of unseen
+    objects than it righted partial ones (docs/RESULTS.md), so it is off by default."""
+    if not run.cfg.train.tolerate_view_turns:
+        return
+    from sc3k_core.training.consensus import view_turn_masks
+    run.view_masks = view_turn_masks(run.consensus)
+    run.train_sym = run.train_sym | run.view_masks
+    run.say("view turns tolerated: a turn is left open in the frame losses for "
+            + ", ".join(f"{a} {100 * m:.1f} %" for a, m in zip("xyz", run.view_masks.mean(0)))
+            + " of the training views (train.tolerate_view_turns)")
 
 
 def _cameras(records) -> np.ndarray:
@@ -642,7 +664,8 @@ def fit_run_gate(run: TrainingRun) -> None:
         # the clouds in the consensus frame: a turn is declared when most of them fit its
         # template as well turned
         symmetry = declaration_with_halves(declare(
-            view_turn_masks(run.consensus), f"the consensus views of {data}, each turned against "
+            run.view_masks if run.view_masks is not None else view_turn_masks(run.consensus),
+            f"the consensus views of {data}, each turned against "
             "the template", ratio=TURN_FIT_RATIO), run.crossfit_disagreement)
     elif run.shared_pose:
         symmetry = declaration(run.train_recs, cfg.train.seed, f"the training clouds of {data}")
