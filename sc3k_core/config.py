@@ -147,9 +147,10 @@ class TrainConfig:
     # in (training/crossfit.py), and training then continues the first one on all the views.
     # 0: train on the consensus frames as found.
     crossfit_share: float = 0.25
-    # Unaligned clouds of a learned frame family: true counts each view's turns under which it
-    # fits the consensus template as well turned (consensus.turn_masks) as self-symmetries in
-    # the frame losses, so its label is not forced either way. Off by default: on the
+    # Unaligned clouds, grid_learned (whose frame losses read each view's symmetry masks):
+    # true counts each view's turns under which it fits the consensus template as well turned
+    # (consensus.turn_masks) as self-symmetries in the frame losses, so its label is not
+    # forced either way. Off by default: on the
     # generated bathtub recording it turned more whole views than it righted partial ones
     # (docs/RESULTS.md, "Your own objects").
     tolerate_view_turns: bool = False

@@ -122,8 +122,8 @@ def test_the_turns_a_view_fits_as_well_are_left_open_in_the_losses(bathtub_recor
                                                                    tolerate):
     """train.tolerate_view_turns=true joins each view's turn masks against the consensus
     template to its own symmetry masks (the frame losses accept a frame those make
-    equivalent); off (the default), the losses keep the views' own and nothing is measured
-    before the declaration."""
+    equivalent); off (the default), or for pca_learned, whose frame head reads no masks, the
+    losses keep the views' own and nothing is measured before the declaration."""
     from sc3k_core.config import load_config
     from sc3k_core.training.consensus import _template_of
     from sc3k_core.training.trainer import tolerate_view_turns, TrainingRun
@@ -132,13 +132,17 @@ def test_the_turns_a_view_fits_as_well_are_left_open_in_the_losses(bathtub_recor
     placed = _twin_views(bathtub_records, rng, 8)
     found = Consensus(np.repeat(np.eye(3)[None], 16, 0), template[:, :3].numpy(),
                       np.zeros(16), 1, template[:, 3:].numpy(), placed)
-    cfg = load_config(None, [f"train.out_dir={tmp_path}"] +
-                      (["train.tolerate_view_turns=true"] if tolerate else []))
-    run = TrainingRun(cfg, torch.device("cpu"), show_progress=False, consensus=found)
     own = np.zeros((16, 3), bool)
     own[0, 2] = True  # a view's own symmetry stays whatever the masks say
-    run.train_sym = own.copy()
-    tolerate_view_turns(run)
+
+    def tolerated(options):
+        cfg = load_config(None, [f"train.out_dir={tmp_path}"] + options)
+        run = TrainingRun(cfg, torch.device("cpu"), show_progress=False, consensus=found)
+        run.train_sym = own.copy()
+        tolerate_view_turns(run)
+        return run
+
+    run = tolerated(["train.tolerate_view_turns=true"] if tolerate else [])
     if tolerate:
         assert run.view_masks[:, 1].all() and run.view_masks[:, [0, 2]].mean() < 0.25
         np.testing.assert_array_equal(run.train_sym, own | run.view_masks)
@@ -146,6 +150,10 @@ def test_the_turns_a_view_fits_as_well_are_left_open_in_the_losses(bathtub_recor
     else:
         assert run.view_masks is None
         np.testing.assert_array_equal(run.train_sym, own)
+    # pca_learned's frame head reads no symmetry masks: the option leaves it as it was
+    run = tolerated(["train.tolerate_view_turns=true", "model.canonicalizer=pca_learned"])
+    assert run.view_masks is None
+    np.testing.assert_array_equal(run.train_sym, own)
 
 
 def test_turns_the_halves_chose_differently_are_declared_with_the_shapes():

@@ -322,8 +322,14 @@ def tolerate_view_turns(run: TrainingRun) -> None:
     shape cannot tell a turn apart, the consensus picks one by a small margin of fit, and
     left open the turn is decided by what the network learned from the views that can tell
     it. Measured on the generated bathtub recording, it turned more whole views of unseen
-    objects than it righted partial ones (docs/RESULTS.md), so it is off by default."""
+    objects than it righted partial ones (docs/RESULTS.md), so it is off by default. Only
+    grid_learned's frame losses read the masks (pca_learned's frame head does not); the val
+    loss that selects best.safetensors keeps the val views' consensus turns."""
     if not run.cfg.train.tolerate_view_turns:
+        return
+    if run.cfg.model.canonicalizer != "grid_learned":
+        run.say("train.tolerate_view_turns: only grid_learned's frame losses read the views' "
+                f"turns; {run.cfg.model.canonicalizer} trains as without it")
         return
     from sc3k_core.training.consensus import view_turn_masks
     run.view_masks = view_turn_masks(run.consensus)
@@ -643,16 +649,17 @@ def finalise(run: TrainingRun) -> Path:
 
 
 def fit_run_gate(run: TrainingRun) -> None:
-    """Rank 0, after finalise: the best checkpoint's declared turns (from the training clouds'
-    own symmetry masks) and trust gate (its val split's deployment views), written into it.
+    """Rank 0, after finalise: the best checkpoint's declared turns (from the training clouds' own
+    symmetry masks) and trust gate (its val split's deployment views), written into it.
     Pseudo-aligned clouds declare the turns under which most of them fit their consensus
-    template as well turned (consensus.view_turn_masks), and the turns their cross-fitted halves'
-    models could not tell apart (crossfit.declaration_with_halves); clouds without any shared
-    pose (pca_template, none) declare nothing. Neither gives the gate a truth to fit on, so no
-    gate is fitted and every pose is published with its alternatives: the val clouds' own
-    consensus alignments are no truth (on a generated recording most are off by more than the
-    promise, and a gate fitted on them withholds every pose). A gate for such a model is
-    fitted on labelled views with sc3k-eval --fit-trust."""
+    template as well turned (consensus.view_turn_masks; run.view_masks where
+    tolerate_view_turns measured them against the final template already), and the turns their
+    cross-fitted halves' models could not tell apart (crossfit.declaration_with_halves); clouds
+    without any shared pose (pca_template, none) declare nothing. Neither gives the gate a
+    truth to fit on, so no gate is fitted and every pose is published with its alternatives:
+    the val clouds' own consensus alignments are no truth (on a generated recording most are
+    off by more than the promise, and a gate fitted on them withholds every pose). A gate for
+    such a model is fitted on labelled views with sc3k-eval --fit-trust."""
     from sc3k_core.evaluation.calibrate import declaration, fit_gate, write_gate
     from sc3k_core.inference.estimator import KeypointEstimator
     from sc3k_core.training.consensus import TURN_FIT_RATIO, view_turn_masks
