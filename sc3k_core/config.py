@@ -150,9 +150,8 @@ class TrainConfig:
     # Unaligned clouds, grid_learned (whose frame losses read each view's symmetry masks):
     # true counts each view's turns under which it fits the consensus template as well turned
     # (consensus.turn_masks) as self-symmetries in the frame losses, so its label is not
-    # forced either way. Off by default: on the
-    # generated bathtub recording it turned more whole views than it righted partial ones
-    # (docs/RESULTS.md, "Your own objects").
+    # forced either way. Off by default: on the generated bathtub recording it turned more
+    # whole views than it righted partial ones (docs/RESULTS.md, "Your own objects").
     tolerate_view_turns: bool = False
     max_train_samples: int = 0  # 0: all (small values make CI runs short)
     max_val_samples: int = 0

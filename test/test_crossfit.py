@@ -102,17 +102,24 @@ def _twin_views(records, rng, count: int):
     return _decimated(views, rng, cams)
 
 
+def _twin_template_and_views(records):
+    """(template rows (m, 6) from 32 cameras' _twin_views, rows (16, n, 6) of 8 others): the
+    template from other views than those tested, since a view's own points in it would fit
+    it better where it is than turned."""
+    from sc3k_core.training.consensus import _template_of
+    rng = np.random.default_rng(3)
+    template = _template_of(_twin_views(records, rng, 32).reshape(-1, 6), rng)
+    return template, _twin_views(records, rng, 8)
+
+
 def test_a_view_fits_as_well_turned_only_where_the_shape_is_symmetric(bathtub_records):
     """A real bathtub made exactly symmetric about y, seen by cameras around it and by each
     one's twin turned about y (_twin_views): every view fits the template of other such views
     as well turned about y, and few fit it turned about x or z (a tub is open on one side
     only)."""
-    from sc3k_core.training.consensus import _template_of, turn_masks
-    rng = np.random.default_rng(3)
-    # the template from other views than those tested: a view's own points in it would fit
-    # it better where it is than turned
-    template = _template_of(_twin_views(bathtub_records, rng, 32).reshape(-1, 6), rng)
-    masks = turn_masks(_twin_views(bathtub_records, rng, 8), template)
+    from sc3k_core.training.consensus import turn_masks
+    template, views = _twin_template_and_views(bathtub_records)
+    masks = turn_masks(views, template)
     assert masks.shape == (16, 3)
     assert masks[:, 1].all() and masks[:, [0, 2]].mean() < 0.25, masks  # measured: 0
 
@@ -125,11 +132,8 @@ def test_the_turns_a_view_fits_as_well_are_left_open_in_the_losses(bathtub_recor
     equivalent); off (the default), or for pca_learned, whose frame head reads no masks, the
     losses keep the views' own and nothing is measured before the declaration."""
     from sc3k_core.config import load_config
-    from sc3k_core.training.consensus import _template_of
     from sc3k_core.training.trainer import tolerate_view_turns, TrainingRun
-    rng = np.random.default_rng(3)
-    template = _template_of(_twin_views(bathtub_records, rng, 32).reshape(-1, 6), rng)
-    placed = _twin_views(bathtub_records, rng, 8)
+    template, placed = _twin_template_and_views(bathtub_records)
     found = Consensus(np.repeat(np.eye(3)[None], 16, 0), template[:, :3].numpy(),
                       np.zeros(16), 1, template[:, 3:].numpy(), placed)
     own = np.zeros((16, 3), bool)

@@ -41,7 +41,6 @@ import time
 
 import numpy as np
 
-from sc3k_core.symmetry import symmetry_masks
 from sc3k_core.turns import TURNS
 
 TURNS_FILE = "crossfit_turns.npz"
@@ -170,8 +169,7 @@ def _train_halves(run, started: float) -> tuple[np.ndarray, np.ndarray, np.ndarr
     the category's shape cannot tell apart is not known until the views agree) with the model
     that did not see it -> (train turns (R,), val turns (V,)) as indices into TURNS, in the
     first model's frame, and disagreement_by_turn (3,) of the two models on the val views;
-    run.model, optimizer and start_epoch become the
-    first model's."""
+    run.model, optimizer and start_epoch become the first model's."""
     a, b = halves(len(run.train_clouds))
     epochs, minutes = fold_budget(run.cfg)
     run.say(f"cross-fit: a model on each half of the {len(run.train_clouds)} training clouds "
@@ -264,10 +262,9 @@ def _apply(run, train_turns: np.ndarray, val_turns: np.ndarray, split: np.ndarra
     """Turn the run's clouds by the chosen turns, rebuild the consensus template from them
     and recompute the clouds' symmetry masks."""
     from sc3k_core.training.consensus import rebuilt, rotated
-    from sc3k_core.training.trainer import _cameras, tolerate_view_turns
+    from sc3k_core.training.trainer import _cameras, symmetry_of_clouds, TrainingError
     t = run.cfg.train
     if len(train_turns) != len(run.train_clouds) or len(val_turns) != len(run.val_clouds):
-        from sc3k_core.training.trainer import TrainingError
         raise TrainingError(f"{run.out_dir / TURNS_FILE} holds the turns of other data "
                             f"({len(train_turns)} train / {len(val_turns)} val views, the run "
                             f"has {len(run.train_clouds)} / {len(run.val_clouds)})")
@@ -279,9 +276,7 @@ def _apply(run, train_turns: np.ndarray, val_turns: np.ndarray, split: np.ndarra
     run.train_clouds = rotated(run.train_clouds, TURNS[train_turns])
     if len(val_turns):
         run.val_clouds = rotated(run.val_clouds, TURNS[val_turns])
-    run.train_sym = symmetry_masks(run.train_clouds, t.seed)
-    run.val_sym = symmetry_masks(run.val_clouds, t.seed + 1)
-    tolerate_view_turns(run)  # against the rebuilt template
+    symmetry_of_clouds(run)  # of the turned clouds, against the rebuilt template
     agree = "" if split is None else \
         f"; the halves' models agree on {100 * (1 - split.sum()):.1f} % of the val views"
     run.frame_note += (f"; turns cross-fitted ({100 * np.mean(train_turns != 0):.1f} % "

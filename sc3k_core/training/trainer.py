@@ -264,11 +264,7 @@ def load_data(run: TrainingRun) -> None:
     run.say(run.data_summary)
     if not cfg.data.is_aligned() and cfg.model.canonicalizer in LEARNED_FRAMES:
         pseudo_align(run)
-    # the self-symmetry turns about the canonical axes: of the clouds in their shared frame
-    run.train_sym = symmetry_masks(run.train_clouds, t.seed)
-    run.val_sym = symmetry_masks(run.val_clouds, t.seed + 1)
-    if run.consensus is not None:
-        tolerate_view_turns(run)
+    symmetry_of_clouds(run)
     # Read now rather than after training, so a bad data.reference_cloud fails at once.
     run.reference_clouds, run.reference_note = _reference_clouds(cfg, run.train_recs,
                                                                  run.train_clouds)
@@ -312,6 +308,17 @@ def pseudo_align(run: TrainingRun) -> None:
         a.partial_prob, a.table_prob, a.up_prior_prob = 0.0, 0.0, 0.0
         run.say("recorded views: partial already, no gravity in the shared frame "
                 "(augment.partial_prob, table_prob and up_prior_prob set to 0)")
+
+
+def symmetry_of_clouds(run: TrainingRun) -> None:
+    """run.train_sym, run.val_sym: the self-symmetry turns about the canonical axes of the
+    clouds in their shared frame, and in a pseudo-aligned run the training views' tolerated
+    turns (tolerate_view_turns). Again whenever the clouds or the consensus change."""
+    t = run.cfg.train
+    run.train_sym = symmetry_masks(run.train_clouds, t.seed)
+    run.val_sym = symmetry_masks(run.val_clouds, t.seed + 1)
+    if run.consensus is not None:
+        tolerate_view_turns(run)
 
 
 def tolerate_view_turns(run: TrainingRun) -> None:
@@ -649,8 +656,9 @@ def finalise(run: TrainingRun) -> Path:
 
 
 def fit_run_gate(run: TrainingRun) -> None:
-    """Rank 0, after finalise: the best checkpoint's declared turns (from the training clouds' own
-    symmetry masks) and trust gate (its val split's deployment views), written into it.
+    """Rank 0, after finalise: the best checkpoint's declared turns (from the training
+    clouds' own symmetry masks) and trust gate (its val split's deployment views), written
+    into it.
     Pseudo-aligned clouds declare the turns under which most of them fit their consensus
     template as well turned (consensus.view_turn_masks; run.view_masks where
     tolerate_view_turns measured them against the final template already), and the turns their
@@ -672,8 +680,8 @@ def fit_run_gate(run: TrainingRun) -> None:
         # template as well turned
         symmetry = declaration_with_halves(declare(
             run.view_masks if run.view_masks is not None else view_turn_masks(run.consensus),
-            f"the consensus views of {data}, each turned against "
-            "the template", ratio=TURN_FIT_RATIO), run.crossfit_disagreement)
+            f"the consensus views of {data}, each turned against the template",
+            ratio=TURN_FIT_RATIO), run.crossfit_disagreement)
     elif run.shared_pose:
         symmetry = declaration(run.train_recs, cfg.train.seed, f"the training clouds of {data}")
     else:
