@@ -153,6 +153,10 @@ class TrainConfig:
     # forced either way. Off by default: on the generated bathtub recording it turned more
     # whole views than it righted partial ones (docs/RESULTS.md, "Your own objects").
     tolerate_view_turns: bool = False
+    # Unaligned clouds of a learned frame family: once this share of the run's budget is
+    # spent, every training and val view's frame becomes the model's own frame of it, and
+    # training continues on those (training/relabel.py). 0: the consensus frames throughout.
+    relabel_at: float = 0.0
     max_train_samples: int = 0  # 0: all (small values make CI runs short)
     max_val_samples: int = 0
 
@@ -202,6 +206,7 @@ class Config:
             (0 <= t.low_lr_share < 1, "train.low_lr_share must be in [0, 1)"),
             (0 < t.low_lr_factor <= 1, "train.low_lr_factor must be in (0, 1]"),
             (0 <= t.crossfit_share < 0.5, "train.crossfit_share must be in [0, 0.5)"),
+            (0 <= t.relabel_at < 1, "train.relabel_at must be in [0, 1)"),
             (t.select in SELECTIONS,
              f"train.select must be one of {', '.join(repr(k) for k in SELECTIONS)}"),
             (_device_name_ok(t.device), "train.device must be auto, cpu, cuda or cuda:N"),

@@ -143,8 +143,6 @@ def crossfit(run, started: float) -> None:
                     split)
     run.crossfit_disagreement = split
     _apply(run, train_turns, val_turns, split, refit=not resumed)
-    run.reference_clouds, run.reference_note = _reference_clouds(cfg, run.train_recs,
-                                                                 run.train_clouds)
 
 
 def _why_not(run) -> str:
@@ -225,6 +223,7 @@ def _half_model(run, index: np.ndarray, name: str):
     cfg.train.epochs, cfg.train.max_minutes = fold_budget(run.cfg)
     cfg.train.out_dir = str(run.out_dir / f"crossfit_{name}")
     cfg.train.select, cfg.train.fit_gate = "last", False  # the model to continue from
+    cfg.train.relabel_at = 0.0  # the halves choose turns from the consensus frames
     half = TrainingRun(cfg, run.device, run.rank, run.world, run.show_progress)
     half.train_recs = [run.train_recs[i] for i in index]
     half.val_recs = run.val_recs
@@ -259,24 +258,14 @@ def _poses(est, clouds: np.ndarray, batch: int = 32) -> np.ndarray:
 
 def _apply(run, train_turns: np.ndarray, val_turns: np.ndarray, split: np.ndarray | None,
            refit: bool = True) -> None:
-    """Turn the run's clouds by the chosen turns, rebuild the consensus template from them
-    and recompute the clouds' symmetry masks."""
-    from sc3k_core.training.consensus import rebuilt, rotated
-    from sc3k_core.training.trainer import _cameras, symmetry_of_clouds, TrainingError
-    t = run.cfg.train
+    """Turn the run's clouds by the chosen turns (trainer.reframe_views: the consensus
+    template rebuilt, the symmetry masks and reference clouds taken again)."""
+    from sc3k_core.training.trainer import reframe_views, TrainingError
     if len(train_turns) != len(run.train_clouds) or len(val_turns) != len(run.val_clouds):
         raise TrainingError(f"{run.out_dir / TURNS_FILE} holds the turns of other data "
                             f"({len(train_turns)} train / {len(val_turns)} val views, the run "
                             f"has {len(run.train_clouds)} / {len(run.val_clouds)})")
-    sensor = run.cfg.data.viewpoint == "sensor"
-    # the clouds as the consensus saw them (each in its own frame): cloud @ R^T
-    own = np.einsum("vnk,vjk->vnj", run.train_clouds, run.consensus.rotations)
-    run.consensus = rebuilt(own, run.consensus, TURNS[train_turns], t.seed,
-                            _cameras(run.train_recs) if sensor else None)
-    run.train_clouds = rotated(run.train_clouds, TURNS[train_turns])
-    if len(val_turns):
-        run.val_clouds = rotated(run.val_clouds, TURNS[val_turns])
-    symmetry_of_clouds(run)  # of the turned clouds, against the rebuilt template
+    reframe_views(run, TURNS[train_turns], TURNS[val_turns])
     agree = "" if split is None else \
         f"; the halves' models agree on {100 * (1 - split.sum()):.1f} % of the val views"
     run.frame_note += (f"; turns cross-fitted ({100 * np.mean(train_turns != 0):.1f} % "

@@ -130,6 +130,7 @@ class TrainingRun:
     # (3,) the share of the val views the cross-fitted halves' models turned differently
     # about x, y, z (crossfit.disagreement_by_turn), or None
     crossfit_disagreement: np.ndarray | None = None
+    relabelled: bool = False  # the views' frames are the model's own (relabel.py)
     frame_note: str = "the dataset's canonical pose"
     # init_or_resume
     model: KeypointModel | None = None
@@ -200,6 +201,8 @@ def train(cfg: Config, resume: bool = False, show_progress: bool = True,
         if run.consensus is not None:  # trains the halves, or reapplies their turns
             from sc3k_core.training.crossfit import crossfit
             crossfit(run, started)
+            from sc3k_core.training.relabel import reapply
+            run.relabelled = reapply(run)
         make_loaders(run)
         run_epochs(run, started)
         return finalise(run)
@@ -214,6 +217,7 @@ def run_epochs(run: TrainingRun, started: float) -> int:
     t = run.cfg.train
     epoch = run.start_epoch
     for epoch in range(run.start_epoch + 1, t.epochs + 1):
+        _relabel_if_due(run, epoch, time.monotonic() - started)
         set_epoch_rate(run, epoch, time.monotonic() - started)
         result = train_one_epoch(run, epoch)
         val_terms = validate(run)
@@ -224,6 +228,19 @@ def run_epochs(run: TrainingRun, started: float) -> int:
         if _all_ranks(run, t.max_minutes > 0 and elapsed > 60 * t.max_minutes):
             break
     return epoch
+
+
+def _relabel_if_due(run: TrainingRun, epoch: int, elapsed: float) -> None:
+    """A pseudo-aligned run's views relabelled by the model's own frames before the first
+    epoch past train.relabel_at of the budget (relabel.py); once per run."""
+    from sc3k_core.training.relabel import due, relabel
+    if run.relabelled or not _all_ranks(run, due(run.cfg.train, epoch, elapsed)):
+        return
+    run.relabelled = True
+    if run.consensus is None:
+        run.say("train.relabel_at: the clouds' frames are the dataset's own; not relabelled")
+        return
+    relabel(run, epoch)
 
 
 def setup_run(cfg: Config, show_progress: bool = True) -> TrainingRun:
@@ -319,6 +336,27 @@ def symmetry_of_clouds(run: TrainingRun) -> None:
     run.val_sym = symmetry_masks(run.val_clouds, t.seed + 1)
     if run.consensus is not None:
         tolerate_view_turns(run)
+
+
+def reframe_views(run: TrainingRun, train_rotations: np.ndarray,
+                  val_rotations: np.ndarray) -> None:
+    """A pseudo-aligned run's training and val clouds each turned further by its rotation
+    (R, 3, 3) and (V, 3, 3) in the shared frame (cloud @ rotation), the consensus template
+    rebuilt from the turned training clouds (consensus.rebuilt), their symmetry masks and the
+    reference clouds taken again: the cross-fit's turns and the relabel's frames."""
+    from sc3k_core.training.consensus import rebuilt, rotated
+    cfg = run.cfg
+    sensor = cfg.data.viewpoint == "sensor"
+    # the clouds as the consensus saw them (each in its own frame): cloud @ R^T
+    own = np.einsum("vnk,vjk->vnj", run.train_clouds, run.consensus.rotations)
+    run.consensus = rebuilt(own, run.consensus, train_rotations, cfg.train.seed,
+                            _cameras(run.train_recs) if sensor else None)
+    run.train_clouds = rotated(run.train_clouds, train_rotations)
+    if len(val_rotations):
+        run.val_clouds = rotated(run.val_clouds, val_rotations)
+    symmetry_of_clouds(run)  # of the turned clouds, against the rebuilt template
+    run.reference_clouds, run.reference_note = _reference_clouds(cfg, run.train_recs,
+                                                                 run.train_clouds)
 
 
 def tolerate_view_turns(run: TrainingRun) -> None:
