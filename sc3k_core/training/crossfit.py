@@ -112,7 +112,6 @@ def crossfit(run, started: float) -> None:
     consensus turned and rebuilt, and, when it trained the halves, with the first half's
     model, optimiser and epoch to continue from. A fresh run that does not cross-fit removes
     a turns file an earlier run left in its folder."""
-    from sc3k_core.training.trainer import _reference_clouds
     cfg = run.cfg
     saved = run.out_dir / TURNS_FILE
     resumed = bool(run.start_epoch)

@@ -33,7 +33,8 @@ def due(t, epoch: int, elapsed: float) -> bool:
     train.max_minutes (whichever the run reaches first, as the low-rate phase)."""
     if t.relabel_at <= 0:
         return False
-    by_epochs = epoch > math.floor(t.relabel_at * t.epochs + 1e-9)
+    before = math.floor(t.relabel_at * t.epochs + 1e-9)  # 0: the epochs give no share
+    by_epochs = before > 0 and epoch > before
     by_time = t.max_minutes > 0 and elapsed >= t.relabel_at * 60.0 * t.max_minutes
     return by_epochs or by_time
 
@@ -57,22 +58,34 @@ def model_frames(model, clouds: np.ndarray, device, batch: int = 32) -> np.ndarr
 
 def relabel(run, epoch: int) -> None:
     """Before `epoch`: the run's training and val views turned into the model's own frames
-    (module doc); rank 0 writes them to RELABEL_FILE. Every rank computes the same frames
-    (the same weights, the same clouds)."""
-    train_frames = model_frames(run.model, run.train_clouds, run.device)
-    val_frames = model_frames(run.model, run.val_clouds, run.device)
+    (module doc); rank 0 writes them to RELABEL_FILE. Under torchrun every rank takes rank
+    0's frames (two devices need not agree to the bit, and the template rebuilt from the
+    frames would differ)."""
+    train_frames = _from_rank0(run, model_frames(run.model, run.train_clouds, run.device))
+    val_frames = _from_rank0(run, model_frames(run.model, run.val_clouds, run.device))
     if run.rank == 0:
         _save(run.out_dir / RELABEL_FILE, epoch - 1, train_frames, val_frames)
     _apply(run, train_frames, val_frames, epoch - 1)
 
 
-def reapply(run) -> bool:
-    """In a resumed run: the frames an earlier invocation took (RELABEL_FILE), applied again
-    when the run resumes after the epoch they were taken at -> whether it did. A fresh run
-    removes a file an earlier run left."""
+def _from_rank0(run, frames: np.ndarray) -> np.ndarray:
+    """frames as rank 0 has them (one process: as given)."""
+    if not run.distributed:
+        return frames
+    import torch.distributed as dist
+    shared = torch.as_tensor(frames, dtype=torch.float64, device=run.device)
+    dist.broadcast(shared, 0)
+    return shared.cpu().numpy()
+
+
+def reapply(run, resumed: bool) -> bool:
+    """In a resumed run (resumed: the run started from a checkpoint, before the cross-fit
+    set its epoch): the frames an earlier invocation took (RELABEL_FILE), applied again when
+    the run resumes after the epoch they were taken at -> whether it did. A fresh run removes
+    a file an earlier run left."""
     from sc3k_core.training.trainer import TrainingError
     path = run.out_dir / RELABEL_FILE
-    if not run.start_epoch:
+    if not resumed:
         if run.rank == 0:
             path.unlink(missing_ok=True)
         return False

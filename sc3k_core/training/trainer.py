@@ -200,9 +200,10 @@ def train(cfg: Config, resume: bool = False, show_progress: bool = True,
         started = time.monotonic()  # the budget counts the cross-fitted halves too
         if run.consensus is not None:  # trains the halves, or reapplies their turns
             from sc3k_core.training.crossfit import crossfit
-            crossfit(run, started)
             from sc3k_core.training.relabel import reapply
-            run.relabelled = reapply(run)
+            resumed = bool(run.start_epoch)  # the halves set it in a fresh run
+            crossfit(run, started)
+            run.relabelled = reapply(run, resumed)
         make_loaders(run)
         run_epochs(run, started)
         return finalise(run)
@@ -232,9 +233,12 @@ def run_epochs(run: TrainingRun, started: float) -> int:
 
 def _relabel_if_due(run: TrainingRun, epoch: int, elapsed: float) -> None:
     """A pseudo-aligned run's views relabelled by the model's own frames before the first
-    epoch past train.relabel_at of the budget (relabel.py); once per run."""
+    epoch past train.relabel_at of the budget (relabel.py); once per run, and not before
+    this invocation has trained an epoch on all the views (the cross-fit's first model saw
+    only its half)."""
     from sc3k_core.training.relabel import due, relabel
-    if run.relabelled or not _all_ranks(run, due(run.cfg.train, epoch, elapsed)):
+    if run.relabelled or epoch <= run.start_epoch + 1 or \
+            not _all_ranks(run, due(run.cfg.train, epoch, elapsed)):
         return
     run.relabelled = True
     if run.consensus is None:
