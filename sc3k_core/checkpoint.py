@@ -7,10 +7,13 @@ message names the file and what is wrong.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
 from pathlib import Path
 import tempfile
+
+import numpy as np
 
 from safetensors import SafetensorError
 from safetensors.torch import load as st_load
@@ -60,6 +63,14 @@ def atomic_write_bytes(path: Path, payload: bytes) -> None:
         os.fsync(dir_fd)
     finally:
         os.close(dir_fd)
+
+
+def atomic_write_npz(path: Path, **arrays) -> None:
+    """numpy's npz of the arrays, written by atomic_write_bytes (a run's side files: the
+    cross-fit's turns, the relabel's frames)."""
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    atomic_write_bytes(path, buffer.getvalue())
 
 
 def save_checkpoint(path: str | Path, tensors: dict[str, torch.Tensor], meta: dict) -> None:

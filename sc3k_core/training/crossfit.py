@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import copy
 import math
-import os
 from pathlib import Path
 import time
 
@@ -259,12 +258,9 @@ def _apply(run, train_turns: np.ndarray, val_turns: np.ndarray, split: np.ndarra
            refit: bool = True) -> None:
     """Turn the run's clouds by the chosen turns (trainer.reframe_views: the consensus
     template rebuilt, the symmetry masks and reference clouds taken again)."""
-    from sc3k_core.training.trainer import reframe_views, TrainingError
-    if len(train_turns) != len(run.train_clouds) or len(val_turns) != len(run.val_clouds):
-        raise TrainingError(f"{run.out_dir / TURNS_FILE} holds the turns of other data "
-                            f"({len(train_turns)} train / {len(val_turns)} val views, the run "
-                            f"has {len(run.train_clouds)} / {len(run.val_clouds)})")
-    reframe_views(run, TURNS[train_turns], TURNS[val_turns])
+    from sc3k_core.training.trainer import reframe_views
+    reframe_views(run, TURNS[train_turns], TURNS[val_turns],
+                  f"{run.out_dir / TURNS_FILE} holds the turns")
     agree = "" if split is None else \
         f"; the halves' models agree on {100 * (1 - split.sum()):.1f} % of the val views"
     run.frame_note += (f"; turns cross-fitted ({100 * np.mean(train_turns != 0):.1f} % "
@@ -277,9 +273,6 @@ def _save_turns(path: Path, train: np.ndarray, val: np.ndarray, rotations: np.nd
                 split: np.ndarray | None) -> None:
     """The chosen turns, each training view's resulting rotation (rotations (R, 3, 3): cloud
     @ R in the shared frame) and the halves' disagreement by turn, written atomically."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
+    from sc3k_core.checkpoint import atomic_write_npz
     extra = {} if split is None else {"disagreement": np.asarray(split, np.float64)}
-    with open(tmp, "wb") as f:
-        np.savez(f, train=train, val=val, rotations=rotations, **extra)
-    os.replace(tmp, path)
+    atomic_write_npz(path, train=train, val=val, rotations=rotations, **extra)

@@ -18,7 +18,6 @@ has since learned from them.
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 
 import numpy as np
@@ -83,7 +82,6 @@ def reapply(run, resumed: bool) -> bool:
     set its epoch): the frames an earlier invocation took (RELABEL_FILE), applied again when
     the run resumes after the epoch they were taken at -> whether it did. A fresh run removes
     a file an earlier run left."""
-    from sc3k_core.training.trainer import TrainingError
     path = run.out_dir / RELABEL_FILE
     if not resumed:
         if run.rank == 0:
@@ -95,25 +93,22 @@ def reapply(run, resumed: bool) -> bool:
         after, train_frames, val_frames = int(f["after_epoch"]), f["train"], f["val"]
     if run.start_epoch < after:
         return False
-    if len(train_frames) != len(run.train_clouds) or len(val_frames) != len(run.val_clouds):
-        raise TrainingError(f"{path} holds the frames of other data ({len(train_frames)} "
-                            f"train / {len(val_frames)} val views, the run has "
-                            f"{len(run.train_clouds)} / {len(run.val_clouds)})")
     run.say(f"relabel: the views' own frames taken after epoch {after} ({path})")
     # resumed from that very epoch, the checkpoint's template and best score predate them
-    _apply(run, train_frames, val_frames, after, fresh=run.start_epoch == after)
+    _apply(run, train_frames, val_frames, after, fresh=run.start_epoch == after,
+           source=f"{path} holds the frames")
     return True
 
 
 def _apply(run, train_frames: np.ndarray, val_frames: np.ndarray, after: int,
-           fresh: bool = True) -> None:
-    """Turn the clouds by the frames (V, 3, 3) (trainer.reframe_views) and feed them to the
-    datasets; a fresh relabel also refits the canonicaliser's template and starts the best
-    score afresh."""
+           fresh: bool = True, source: str = "the model's frames") -> None:
+    """Turn the clouds by the frames (V, 3, 3) (trainer.reframe_views; source: what holds
+    them, for its error on frames of other data) and feed them to the datasets; a fresh
+    relabel also refits the canonicaliser's template and starts the best score afresh."""
     from sc3k_core.geometry import rotation_angle_deg
     from sc3k_core.training.trainer import reframe_views
     moved = rotation_angle_deg(train_frames)
-    reframe_views(run, train_frames, val_frames)
+    reframe_views(run, train_frames, val_frames, source)
     run.frame_note += (f"; relabelled by the model's own frames after epoch {after} "
                        f"(median change {np.median(moved):.1f} deg)")
     if run.train_set is not None:
@@ -130,8 +125,5 @@ def _apply(run, train_frames: np.ndarray, val_frames: np.ndarray, after: int,
 
 def _save(path: Path, after: int, train: np.ndarray, val: np.ndarray) -> None:
     """The frames and the epoch after which they were taken, written atomically."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
-        np.savez(f, after_epoch=np.int64(after), train=train, val=val)
-    os.replace(tmp, path)
+    from sc3k_core.checkpoint import atomic_write_npz
+    atomic_write_npz(path, after_epoch=np.int64(after), train=train, val=val)

@@ -342,13 +342,20 @@ def symmetry_of_clouds(run: TrainingRun) -> None:
         tolerate_view_turns(run)
 
 
-def reframe_views(run: TrainingRun, train_rotations: np.ndarray,
-                  val_rotations: np.ndarray) -> None:
+def reframe_views(run: TrainingRun, train_rotations: np.ndarray, val_rotations: np.ndarray,
+                  source: str) -> None:
     """A pseudo-aligned run's training and val clouds each turned further by its rotation
     (R, 3, 3) and (V, 3, 3) in the shared frame (cloud @ rotation), the consensus template
     rebuilt from the turned training clouds (consensus.rebuilt), their symmetry masks and the
-    reference clouds taken again: the cross-fit's turns and the relabel's frames."""
+    reference clouds taken again: the cross-fit's turns and the relabel's frames. Rotations
+    of other data (a saved file of another run) raise TrainingError "<source> of other
+    data"."""
     from sc3k_core.training.consensus import rebuilt, rotated
+    if len(train_rotations) != len(run.train_clouds) or \
+            len(val_rotations) != len(run.val_clouds):
+        raise TrainingError(f"{source} of other data ({len(train_rotations)} train / "
+                            f"{len(val_rotations)} val views, the run has "
+                            f"{len(run.train_clouds)} / {len(run.val_clouds)})")
     cfg = run.cfg
     sensor = cfg.data.viewpoint == "sensor"
     # the clouds as the consensus saw them (each in its own frame): cloud @ R^T
