@@ -84,6 +84,11 @@ class AugmentConfig:
     up_prior_prob: float = 0.5
     decimate_min_points: int = 256
     canon_jitter_deg: float = 8.0
+    # Shape augmentation: each training cloud stretched along its canonical axes by a factor
+    # in [1 / (1 + axis_scale), 1 + axis_scale] per axis (log-uniform, one draw for both views
+    # of a pair), then put back in the unit sphere; 0 = off. More shapes than a category's
+    # few instances, with the same canonical frame and self-symmetries.
+    axis_scale: float = 0.0
 
 
 @dataclass
@@ -207,6 +212,7 @@ class Config:
             (0 < t.low_lr_factor <= 1, "train.low_lr_factor must be in (0, 1]"),
             (0 <= t.crossfit_share < 0.5, "train.crossfit_share must be in [0, 0.5)"),
             (0 <= t.relabel_at < 1, "train.relabel_at must be in [0, 1)"),
+            (0 <= a.axis_scale <= 1, "augment.axis_scale must be in [0, 1]"),
             (t.select in SELECTIONS,
              f"train.select must be one of {', '.join(repr(k) for k in SELECTIONS)}"),
             (_device_name_ok(t.device), "train.device must be auto, cpu, cuda or cuda:N"),

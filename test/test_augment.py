@@ -100,3 +100,54 @@ def test_table_training_view_is_the_table_protocol_resampled(tub):
     noisy, R = augment.table_training_view(tub, np.random.default_rng(4), 2048, noise_sigma=0.01)
     d = cKDTree(tub @ R.T).query(noisy)[0]
     assert 0.005 < np.median(d) < 0.03  # sigma 0.01 per coordinate: ~0.015 off the surface
+
+
+def _axis_slopes(out, points):
+    """Per axis: the slope of out[:, k] ~ a + b points[:, k]; the worst residual."""
+    slopes, worst = [], 0.0
+    for k in range(3):
+        A = np.c_[np.ones(len(points)), points[:, k]]
+        coef, *_ = np.linalg.lstsq(A, out[:, k], rcond=None)
+        slopes.append(coef[1])
+        worst = max(worst, np.abs(A @ coef - out[:, k]).max())
+    return np.array(slopes), worst
+
+
+def test_axis_scaled_stretches_along_the_axes_and_stays_in_the_unit_sphere(tub):
+    for seed in range(5):
+        out = augment.axis_scaled(tub, 0.25, np.random.default_rng(seed))
+        assert out.shape == tub.shape and out.dtype == np.float32
+        assert np.allclose(out.mean(axis=0), 0.0, atol=1e-5)
+        assert np.linalg.norm(out, axis=1).max() == pytest.approx(1.0, abs=1e-5)
+        slopes, worst = _axis_slopes(out, tub)
+        assert worst < 1e-4  # each axis affine in its own coordinate: no turn, no mixing
+        ratio = slopes.max() / slopes.min()
+        assert 1.001 < ratio <= 1.25 ** 2 + 1e-4  # stretched, within the bounds
+    same = augment.axis_scaled(tub, 0.0, np.random.default_rng(0))
+    assert np.allclose(same, tub, atol=1e-5)  # already centred in the unit sphere
+
+
+def test_training_pairs_share_one_stretched_cloud_and_val_is_not_stretched():
+    """augment.axis_scale: both views of a training pair come from one stretched cloud, drawn
+    from its own stream (the rotations are those of the recipe without it); val is unchanged."""
+    import torch
+
+    from sc3k_core.config import Config
+    from sc3k_core.data.readers import prepare_clouds
+    from sc3k_core.training.trainer import RotationPairs
+    clouds = prepare_clouds(read_keypointnet(KEYPOINTNET, "bathtub", "test")[:2], 2048, 0)
+    off, on = Config(), Config()
+    for cfg in (off, on):
+        cfg.augment.table_prob = cfg.augment.partial_prob = cfg.augment.noise_prob = 0.0
+        cfg.augment.decimate_prob = 0.0
+    on.augment.axis_scale = 0.25
+    plain, stretched = RotationPairs(clouds, off, 0)[1], RotationPairs(clouds, on, 0)[1]
+    expected = augment.axis_scaled(clouds[1], 0.25, np.random.default_rng([0, 0, 1, 1]))
+    for k in (0, 1):
+        R = stretched[2 + k].double().numpy()
+        assert torch.equal(stretched[2 + k], plain[2 + k])
+        assert _rows_of(stretched[k].numpy() @ R, expected, tol=1e-4)
+        assert not _rows_of(stretched[k].numpy() @ R, clouds[1], tol=1e-3)
+    val_off, val_on = RotationPairs(clouds, off, 7, jitter=False)[0], \
+        RotationPairs(clouds, on, 7, jitter=False)[0]
+    assert all(torch.equal(a, b) for a, b in zip(val_off, val_on))

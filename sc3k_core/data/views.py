@@ -128,6 +128,18 @@ def any_view(points: np.ndarray, rotation: np.ndarray, rng: np.random.Generator,
     return view.astype(np.float32)
 
 
+def axis_scaled(points: np.ndarray, axis_scale: float, rng: np.random.Generator) -> np.ndarray:
+    """A unit-sphere cloud (N, 3) stretched along x, y and z by factors log-uniform in
+    [1 / (1 + axis_scale), 1 + axis_scale], re-centred on its mean and scaled back into the
+    unit sphere. Returns (N, 3) float32. Axis-aligned, so the canonical frame and any
+    180-degree self-symmetry about the axes are kept."""
+    bound = np.log1p(axis_scale)
+    factors = np.exp(rng.uniform(-bound, bound, 3))
+    pts = points.astype(np.float64) * factors
+    pts -= pts.mean(axis=0)
+    return (pts / np.linalg.norm(pts, axis=1).max()).astype(np.float32)
+
+
 def augment_view(points: np.ndarray, rotation: np.ndarray, rng: np.random.Generator,
                  num_points: int, noise_sigma: float = 0.0, partial: bool = False,
                  decimate_to: int = 0) -> np.ndarray:

@@ -30,7 +30,7 @@ from tqdm import tqdm
 from sc3k_core.checkpoint import CheckpointError, load_checkpoint
 from sc3k_core.config import Config, SELECTIONS, TrainConfig
 from sc3k_core.data.readers import CloudRecord, held_out, load_records, prepare_clouds
-from sc3k_core.data.views import augment_view, table_training_view
+from sc3k_core.data.views import augment_view, axis_scaled, table_training_view
 from sc3k_core.device import DeviceError, resolve_device, use_torch_threads
 from sc3k_core.geometry import random_rotations, small_rotations
 from sc3k_core.inference.canonical import CanonicalizerError
@@ -69,6 +69,8 @@ class RotationPairs(Dataset):
 
     def __init__(self, clouds: np.ndarray, cfg: Config, seed: int, jitter: bool = True,
                  sym: np.ndarray | None = None):
+        """jitter: the training set's augmentations that val does without (canonical-frame
+        jitter, augment.axis_scale)."""
         self.clouds, self.cfg, self.seed, self.epoch = clouds, cfg, seed, 0
         self.jitter = jitter
         self.sym = np.zeros((len(clouds), 3), bool) if sym is None else np.asarray(sym, bool)
@@ -88,15 +90,19 @@ class RotationPairs(Dataset):
         a = self.cfg.augment
         rng = np.random.default_rng([self.seed, self.epoch, i])
         R = random_rotations(2, a.rotation, rng, a.up_axis, a.elevation_deg)
+        cloud = self.clouds[i]
+        if self.jitter and a.axis_scale > 0:  # its own stream: the views' draws are unchanged
+            cloud = axis_scaled(cloud, a.axis_scale,
+                                np.random.default_rng([self.seed, self.epoch, i, 1]))
         views = []
         for k in range(2):
             noise = a.noise_sigma if rng.random() < a.noise_prob else 0.0
             # (table_prob 0 draws nothing: the default recipe's random stream is unchanged)
             if a.table_prob > 0 and rng.random() < a.table_prob:  # its own rotation
-                view, R[k] = table_training_view(self.clouds[i], rng, self.cfg.model.num_points,
+                view, R[k] = table_training_view(cloud, rng, self.cfg.model.num_points,
                                                  noise, self._decimation_target(rng), a.up_axis)
             else:
-                view = augment_view(self.clouds[i], R[k], rng, self.cfg.model.num_points,
+                view = augment_view(cloud, R[k], rng, self.cfg.model.num_points,
                                     noise_sigma=noise, partial=rng.random() < a.partial_prob,
                                     decimate_to=self._decimation_target(rng))
             views.append(view)
