@@ -128,26 +128,30 @@ def test_axis_scaled_stretches_along_the_axes_and_stays_in_the_unit_sphere(tub):
 
 
 def test_training_pairs_share_one_stretched_cloud_and_val_is_not_stretched():
-    """augment.axis_scale: both views of a training pair come from one stretched cloud, drawn
-    from its own stream (the rotations are those of the recipe without it); val is unchanged."""
+    """augment.axis_scale: both views of a training pair (the recipe's table, partial and
+    decimated views) come from one stretched cloud, drawn from its own stream; the first
+    rotation is the recipe's; val is never stretched."""
     import torch
 
     from sc3k_core.config import Config
     from sc3k_core.data.readers import prepare_clouds
     from sc3k_core.training.trainer import RotationPairs
-    clouds = prepare_clouds(read_keypointnet(KEYPOINTNET, "bathtub", "test")[:2], 2048, 0)
+    clouds = prepare_clouds(read_keypointnet(KEYPOINTNET, "bathtub", "test")[:4], 2048, 0)
     off, on = Config(), Config()
-    for cfg in (off, on):
-        cfg.augment.table_prob = cfg.augment.partial_prob = cfg.augment.noise_prob = 0.0
-        cfg.augment.decimate_prob = 0.0
+    off.augment.noise_prob = on.augment.noise_prob = 0.0  # views are rows of their cloud
     on.augment.axis_scale = 0.25
-    plain, stretched = RotationPairs(clouds, off, 0)[1], RotationPairs(clouds, on, 0)[1]
-    expected = augment.axis_scaled(clouds[1], 0.25, np.random.default_rng([0, 0, 1, 1]))
-    for k in (0, 1):
-        R = stretched[2 + k].double().numpy()
-        assert torch.equal(stretched[2 + k], plain[2 + k])
-        assert _rows_of(stretched[k].numpy() @ R, expected, tol=1e-4)
-        assert not _rows_of(stretched[k].numpy() @ R, clouds[1], tol=1e-3)
+    plain_set, stretched_set = RotationPairs(clouds, off, 0), RotationPairs(clouds, on, 0)
+    for epoch in (0, 1):
+        plain_set.epoch = stretched_set.epoch = epoch
+        for i in range(len(clouds)):
+            plain, stretched = plain_set[i], stretched_set[i]
+            expected = augment.axis_scaled(clouds[i], 0.25,
+                                           np.random.default_rng([0, epoch, i, 1]))
+            assert torch.equal(stretched[2], plain[2])  # drawn first, before the stretch
+            for k in (0, 1):
+                view = stretched[k].numpy() @ stretched[2 + k].double().numpy()
+                assert _rows_of(view, expected, tol=1e-4)
+                assert not _rows_of(view, clouds[i], tol=1e-3)
     val_off, val_on = RotationPairs(clouds, off, 7, jitter=False)[0], \
         RotationPairs(clouds, on, 7, jitter=False)[0]
     assert all(torch.equal(a, b) for a, b in zip(val_off, val_on))

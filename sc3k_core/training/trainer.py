@@ -91,7 +91,7 @@ class RotationPairs(Dataset):
         rng = np.random.default_rng([self.seed, self.epoch, i])
         R = random_rotations(2, a.rotation, rng, a.up_axis, a.elevation_deg)
         cloud = self.clouds[i]
-        if self.jitter and a.axis_scale > 0:  # its own stream: the views' draws are unchanged
+        if self.jitter and a.axis_scale > 0:  # its own stream; 0 draws nothing
             cloud = axis_scaled(cloud, a.axis_scale,
                                 np.random.default_rng([self.seed, self.epoch, i, 1]))
         views = []
