@@ -46,6 +46,11 @@ class ModelConfig:
     grid_points: int = 1152
     proposal_points: int = 512
     verify_jitter_deg: float = 15.0
+    # grid_learned: the looks of the cloud's principal frame the proposal averages at inference
+    # (training draws one per cloud): 4 = the sign choices of its axes; 24 = every signed
+    # order of them as well, so that two extents close enough to swap their axes between
+    # instances change nothing (6x the proposal's cost)
+    proposal_variants: int = 4
 
 
 @dataclass
@@ -199,6 +204,7 @@ class Config:
             (m.grid_points >= 24 and m.proposal_points >= 16,
              "model.grid_points must be >= 24 and model.proposal_points >= 16"),
             (1 <= m.num_keypoints <= 256, "model.num_keypoints must be in [1, 256]"),
+            (m.proposal_variants in (4, 24), "model.proposal_variants must be 4 or 24"),
             (16 <= m.num_points <= 65536, "model.num_points must be in [16, 65536]"),
             (a.rotation in ("so3", "upright", "none"),
              "augment.rotation must be 'so3', 'upright' or 'none'"),

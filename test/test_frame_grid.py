@@ -8,7 +8,8 @@ import torch
 
 from sc3k_core.config import Config
 from sc3k_core.geometry import octahedral_grid, random_rotations, rotation_angle_deg
-from sc3k_core.inference.frame_grid import _SIGNS, _variant_cells
+from sc3k_core.inference.canonical import principal_frames
+from sc3k_core.inference.frame_grid import _SIGNS, _variant_cells, proposal_looks
 from sc3k_core.inference.model import KeypointModel, ModelOutput
 from sc3k_core.preprocess import model_input, prepare_cloud
 from sc3k_core.training.losses import grid_frame_terms
@@ -41,6 +42,48 @@ def test_the_grid_holds_the_24_axis_permutations_and_sign_flips_permute_its_cell
         assert sorted(cells[k]) == list(range(len(grid)))  # a permutation of the cells
         # variant k's cell c' is the frame D @ grid[c'], which is the base cell cells[k][c']
         np.testing.assert_allclose(D @ grid, grid[cells[k]], atol=1e-12)
+
+
+def test_the_24_looks_are_the_axis_permutations_and_permute_the_cells_too():
+    O, L = octahedral_grid(1152)
+    grid = (O[:, None] @ L[None]).reshape(-1, 3, 3)
+    looks = proposal_looks(24)
+    np.testing.assert_array_equal(looks[:4], _SIGNS.numpy())  # the sign flips first
+    keys = {tuple(np.round(D).astype(int).ravel()) for D in looks}
+    assert keys == {tuple(np.round(o).astype(int).ravel()) for o in O}  # all of O, once each
+    cells = _variant_cells(O, len(L), looks)
+    for k, D in enumerate(looks):
+        assert sorted(cells[k]) == list(range(len(grid)))
+        np.testing.assert_allclose(D @ grid, grid[cells[k]], atol=1e-12)
+    with pytest.raises(ValueError):
+        proposal_looks(8)
+
+
+@pytest.mark.parametrize("looks", [4, 24])
+def test_24_looks_make_the_proposal_independent_of_the_order_of_the_axes(looks, bathtub_records):
+    """The proposal from the principal frame P and from P with two axes swapped (P g, g in O:
+    what near-equal extents can give another instance): the cells stand for the same frames
+    (cell c of P g is base cell m(c) of P), and with 24 looks they get the same probabilities
+    and residuals, to float32 rounding; with the 4 sign looks they do not (an untrained
+    network: structure, not learning)."""
+    cfg = Config()
+    cfg.model.canonicalizer, cfg.model.proposal_variants = "grid_learned", looks
+    torch.manual_seed(0)
+    canon = KeypointModel(cfg.model).canonicalizer.eval()
+    x = _unit(bathtub_records[0].points)[None]
+    P = principal_frames(x)
+    O, L = octahedral_grid(cfg.model.grid_points)
+    g = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # x <-> y, in O
+    m = torch.from_numpy(_variant_cells(O, len(L), g[None])[0])
+    with torch.inference_mode():
+        base = canon.propose(x, principal=P)
+        swapped = canon.propose(x, principal=P @ torch.from_numpy(g).float())
+    gap = (swapped.log_probs[0] - base.log_probs[0, m]).abs().max().item()
+    if looks == 24:
+        assert gap < 1e-4
+        torch.testing.assert_close(swapped.residuals[0], base.residuals[0, m], atol=1e-5, rtol=0)
+    else:
+        assert gap > 1e-2
 
 
 def test_the_frame_turns_with_the_cloud_exactly(model, bathtub_records):

@@ -13,7 +13,9 @@ principal frame P as an exactly rotation-equivariant reference and learns the re
    4 sign choices of P's eigenvectors only permute the cells' O index: at inference the
    proposal runs on all 4 and their log-probabilities are averaged cell by cell, so the answer
    does not depend on which signs the eigensolver returned (exact equivariance on a given
-   point set) and the 4 looks vote.
+   point set) and the 4 looks vote. With model.proposal_variants 24 the looks are all of O
+   (the axes' order as well as their signs), so neither does it depend on the order of
+   near-equal extents, which can swap between instances of a category.
 2. Verification. The best cell's frame F and its three 180-degree turns about F's own axes
    (the discrete errors a near-symmetric object invites, and the hypotheses tracking weighs)
    are rated by a shared PointNet on the cloud seen in each (network.FrameScorer); the best
@@ -34,7 +36,7 @@ import numpy as np
 import torch
 
 from sc3k_core.config import Config, ModelConfig
-from sc3k_core.geometry import octahedral_grid, rotation_exp
+from sc3k_core.geometry import octahedral_grid, rotation_exp, signed_permutations
 from sc3k_core.inference.canonical import (_subsample, candidate_clouds,
                                            Canonicalizer, icp_refine, keep_upright,
                                            nearest_candidate, principal_frames, rescored_logits)
@@ -55,6 +57,23 @@ def turned_frames(F: torch.Tensor) -> torch.Tensor:
 # The 4 det +1 sign flips of a frame's columns: the sign choices of P's eigenvectors.
 _SIGNS = torch.from_numpy(np.stack([np.diag(s) for s in
                                     ((1, 1, 1), (1, -1, -1), (-1, 1, -1), (-1, -1, 1))])).float()
+
+
+def proposal_looks(n: int) -> np.ndarray:
+    """(n, 3, 3) the looks D of a principal frame P the proposal rates (the input x @ P @ D):
+    n = 4, the sign flips of its axes; n = 24, every signed permutation of them (the sign
+    flips first)."""
+    signs = _SIGNS.numpy().astype(np.float64)
+    if n == len(signs):
+        return signs
+    key = lambda D: tuple(np.round(D).astype(int).ravel())  # noqa: E731
+    rest = [D for D in signed_permutations() if key(D) not in {key(S) for S in signs}]
+    looks = np.concatenate([signs, np.stack(rest)])
+    if n != len(looks):
+        raise ValueError(f"a principal frame has 4 or 24 looks, not {n}")
+    return looks
+
+
 UP_CONE_COS = 0.5  # gravity prior: cells whose up axis is within 60 degrees of the given up
 
 
@@ -88,12 +107,14 @@ MASS_DEG = 15.0  # the proposal's probability within this angle of its best fram
 CLASS_MASS_DEG = 45.0
 
 
-def _variant_cells(octa: np.ndarray, n_local: int) -> np.ndarray:
-    """(4, G) long: for sign variant k, the base cell of each of the variant's cells. Input
-    y D (D = _SIGNS[k]) with residual o' l means the frame P D o' l of the base cell (D o') l."""
+def _variant_cells(octa: np.ndarray, n_local: int, looks: np.ndarray | None = None
+                   ) -> np.ndarray:
+    """(K, G) long: for look k (looks (K, 3, 3) in O; default the 4 sign flips), the base cell
+    of each of the look's cells. Input y D (D = looks[k]) with residual o' l means the frame
+    P D o' l of the base cell (D o') l."""
     index = {tuple(np.round(o).astype(int).ravel()): i for i, o in enumerate(octa)}
     out = []
-    for D in _SIGNS.numpy().astype(np.float64):
+    for D in (proposal_looks(4) if looks is None else looks):
         o_base = [index[tuple(np.round(D @ o).astype(int).ravel())] for o in octa]
         out.append([o_base[c // n_local] * n_local + c % n_local
                     for c in range(len(octa) * n_local)])
@@ -108,23 +129,28 @@ class GridCanonicalizer(Canonicalizer):
         O, L = octahedral_grid(cfg.grid_points)
         grid = (O[:, None] @ L[None]).reshape(-1, 3, 3)
         self.register_buffer("grid", torch.from_numpy(grid).float())  # (G, 3, 3)
-        # For variant k: the variant's cell that stands for each base cell (inverse map).
-        cells = _variant_cells(O, len(L))
+        looks = proposal_looks(cfg.proposal_variants)
+        self.register_buffer("looks", torch.from_numpy(looks).float(), persistent=False)
+        # For look k: the look's cell that stands for each base cell (inverse map).
+        cells = _variant_cells(O, len(L), looks)
         self.register_buffer("variant_of_base", torch.from_numpy(np.argsort(cells, 1)))
         self.proposal = FrameProposal(len(grid))
         self.frame_head = FrameScorer()
 
-    def propose(self, x: torch.Tensor, compute_dtype=None) -> Proposal:
-        """The proposal of centred unit clouds x (B, N, 3): in training one random sign variant
-        per cloud (augmentation), in eval all 4, averaged cell by cell."""
-        B = len(x)
-        P = principal_frames(x)
+    def propose(self, x: torch.Tensor, compute_dtype=None,
+                principal: torch.Tensor | None = None) -> Proposal:
+        """The proposal of centred unit clouds x (B, N, 3): in training one random look of the
+        principal frame per cloud (augmentation), in eval all of them (proposal_looks),
+        averaged cell by cell. principal: (B, 3, 3) the principal frames to look from
+        (default principal_frames(x))."""
+        B, K = len(x), len(self.looks)
+        P = principal_frames(x) if principal is None else principal
         sub = _subsample(x, self.cfg.proposal_points)
         if self.training:
-            k = torch.randint(0, 4, (B,), device=x.device)[:, None]
+            k = torch.randint(0, K, (B,), device=x.device)[:, None]
         else:
-            k = torch.arange(4, device=x.device).expand(B, 4)
-        frames = P[:, None] @ _SIGNS.to(x)[k]  # (B, V, 3, 3)
+            k = torch.arange(K, device=x.device).expand(B, K)
+        frames = P[:, None] @ self.looks.to(x)[k]  # (B, V, 3, 3)
         y = torch.einsum("bnj,bvjk->bvnk", sub, frames)
         V = k.shape[1]
         logits, residuals = self.proposal(y.reshape(B * V, *y.shape[2:]), compute_dtype)
