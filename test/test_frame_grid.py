@@ -86,6 +86,29 @@ def test_24_looks_make_the_proposal_independent_of_the_order_of_the_axes(looks, 
         assert gap > 1e-2
 
 
+def test_a_24_look_model_trains_on_every_look_and_keeps_them_in_its_checkpoint(
+        tmp_path, bathtub_records):
+    """In training each cloud gets one look drawn from all 24 (64 copies of a cloud: more
+    than the 4 sign looks' answers); a saved 24-look model loads with its 24 looks and
+    proposes as before saving."""
+    from sc3k_core.inference.model_io import load_model, save_model
+    cfg = Config()
+    cfg.model.canonicalizer, cfg.model.proposal_variants = "grid_learned", 24
+    torch.manual_seed(0)
+    model = KeypointModel(cfg.model)
+    x = _unit(bathtub_records[0].points)[None].expand(64, -1, -1).contiguous()
+    with torch.no_grad():
+        rows = model.canonicalizer.train().propose(x).log_probs
+    assert len(torch.unique(rows, dim=0)) > 4
+    path = tmp_path / "looks24.safetensors"
+    save_model(path, model.eval(), cfg, np.zeros((cfg.model.num_keypoints, 3)) + 0.1)
+    loaded = load_model(path).model
+    assert loaded.cfg.proposal_variants == 24 and len(loaded.canonicalizer.looks) == 24
+    with torch.inference_mode():
+        torch.testing.assert_close(loaded.canonicalizer.propose(x[:1]).log_probs,
+                                   model.canonicalizer.propose(x[:1]).log_probs)
+
+
 def test_the_frame_turns_with_the_cloud_exactly(model, bathtub_records):
     """Whatever signs the eigensolver gives a rotated copy's principal axes, the 4 sign looks
     are averaged cell by cell, so the chosen frame of the rotated copy is the rotation of the
