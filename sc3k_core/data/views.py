@@ -9,7 +9,7 @@ import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
 from sc3k_core.geometry import axis_rotation
-from sc3k_core.preprocess import decimate
+from sc3k_core.preprocess import decimate, normalize
 
 
 # Katz, Tal & Basri 2007 spherical-flip radius, in units of the largest point distance from the
@@ -131,13 +131,11 @@ def any_view(points: np.ndarray, rotation: np.ndarray, rng: np.random.Generator,
 def axis_scaled(points: np.ndarray, axis_scale: float, rng: np.random.Generator) -> np.ndarray:
     """A unit-sphere cloud (N, 3) stretched along x, y and z by factors log-uniform in
     [1 / (1 + axis_scale), 1 + axis_scale], re-centred on its mean and scaled back into the
-    unit sphere. Returns (N, 3) float32. Axis-aligned, so the canonical frame and any
-    180-degree self-symmetry about the axes are kept."""
+    unit sphere (preprocess.normalize, as every cloud). Returns (N, 3) float32. Axis-aligned,
+    so the canonical frame and any 180-degree self-symmetry about the axes are kept."""
     bound = np.log1p(axis_scale)
     factors = np.exp(rng.uniform(-bound, bound, 3))
-    pts = points.astype(np.float64) * factors
-    pts -= pts.mean(axis=0)
-    return (pts / np.linalg.norm(pts, axis=1).max()).astype(np.float32)
+    return normalize(points.astype(np.float64) * factors)[0]
 
 
 def augment_view(points: np.ndarray, rotation: np.ndarray, rng: np.random.Generator,

@@ -59,6 +59,11 @@ _SIGNS = torch.from_numpy(np.stack([np.diag(s) for s in
                                     ((1, 1, 1), (1, -1, -1), (-1, 1, -1), (-1, -1, 1))])).float()
 
 
+def _matrix_key(M: np.ndarray) -> tuple:
+    """A signed permutation matrix (3, 3) as a hashable key (its rounded entries)."""
+    return tuple(np.round(M).astype(int).ravel())
+
+
 def proposal_looks(n: int) -> np.ndarray:
     """(n, 3, 3) the looks D of a principal frame P the proposal rates (the input x @ P @ D):
     n = 4, the sign flips of its axes; n = 24, every signed permutation of them (the sign
@@ -66,8 +71,8 @@ def proposal_looks(n: int) -> np.ndarray:
     signs = _SIGNS.numpy().astype(np.float64)
     if n == len(signs):
         return signs
-    key = lambda D: tuple(np.round(D).astype(int).ravel())  # noqa: E731
-    rest = [D for D in signed_permutations() if key(D) not in {key(S) for S in signs}]
+    taken = {_matrix_key(S) for S in signs}
+    rest = [D for D in signed_permutations() if _matrix_key(D) not in taken]
     looks = np.concatenate([signs, np.stack(rest)])
     if n != len(looks):
         raise ValueError(f"a principal frame has 4 or 24 looks, not {n}")
@@ -112,10 +117,10 @@ def _variant_cells(octa: np.ndarray, n_local: int, looks: np.ndarray | None = No
     """(K, G) long: for look k (looks (K, 3, 3) in O; default the 4 sign flips), the base cell
     of each of the look's cells. Input y D (D = looks[k]) with residual o' l means the frame
     P D o' l of the base cell (D o') l."""
-    index = {tuple(np.round(o).astype(int).ravel()): i for i, o in enumerate(octa)}
+    index = {_matrix_key(o): i for i, o in enumerate(octa)}
     out = []
     for D in (proposal_looks(4) if looks is None else looks):
-        o_base = [index[tuple(np.round(D @ o).astype(int).ravel())] for o in octa]
+        o_base = [index[_matrix_key(D @ o)] for o in octa]
         out.append([o_base[c // n_local] * n_local + c % n_local
                     for c in range(len(octa) * n_local)])
     return np.asarray(out, np.int64)
