@@ -51,6 +51,9 @@ class ModelConfig:
     # order of them as well, so that two extents close enough to swap their axes between
     # instances change nothing (6x the proposal's cost)
     proposal_variants: int = 4
+    # grid_learned: dropout rate on the verifier's head in training (0 = none), against its
+    # memory of the training instances' turns
+    verifier_dropout: float = 0.0
 
 
 @dataclass
@@ -205,6 +208,7 @@ class Config:
              "model.grid_points must be >= 24 and model.proposal_points >= 16"),
             (1 <= m.num_keypoints <= 256, "model.num_keypoints must be in [1, 256]"),
             (m.proposal_variants in (4, 24), "model.proposal_variants must be 4 or 24"),
+            (0 <= m.verifier_dropout < 1, "model.verifier_dropout must be in [0, 1)"),
             (16 <= m.num_points <= 65536, "model.num_points must be in [16, 65536]"),
             (a.rotation in ("so3", "upright", "none"),
              "augment.rotation must be 'so3', 'upright' or 'none'"),

@@ -2,12 +2,15 @@
 in training (batch statistics, gradients) and in eval mode (BatchNorm folded), and the bundled
 checkpoint's weights load into them unchanged."""
 import copy
+import re
 
 import numpy as np
 import pytest
 import torch
 from torch import nn
 
+from sc3k_core.config import ConfigError, load_config
+from sc3k_core.inference.model import KeypointModel
 from sc3k_core.inference.network import (build_network, FrameScorer, macs_per_cloud,
                                          PointwiseSequential, reduced_precision)
 from sc3k_core.inference.precision import bfloat16_support
@@ -75,6 +78,23 @@ def test_frame_scorer_scores_each_candidate_independently():
         alone = scorer(c[1:2, 5:6])
     assert full.shape == (3, 24)
     torch.testing.assert_close(full[1, 5], alone[0, 0])
+
+
+def test_verifier_dropout_acts_in_training_only_and_keeps_the_parameter_names():
+    """model.verifier_dropout: in train mode two passes differ, in eval mode the scorer is the
+    plain one with the same weights, and its parameters are named as every checkpoint's."""
+    torch.manual_seed(0)
+    plain, dropped = FrameScorer(), FrameScorer(0.5)
+    dropped.load_state_dict(plain.state_dict())
+    assert dropped.state_dict().keys() == plain.state_dict().keys()
+    c = torch.randn(3, 4, 64, 3)
+    with torch.no_grad():
+        torch.testing.assert_close(dropped.eval()(c), plain.eval()(c))
+        assert not torch.allclose(dropped.train()(c), dropped(c))  # (moves BatchNorm's stats)
+    with pytest.raises(ConfigError, match=re.escape("model.verifier_dropout must be in [0, 1)")):
+        load_config(None, ["model.verifier_dropout=1"])
+    grid = KeypointModel(load_config(None, ["model.verifier_dropout=0.3"]).model)
+    assert grid.canonicalizer.frame_head.dropout == 0.3
 
 
 def test_bundled_checkpoint_loads_into_the_channel_last_networks(bundled_model_path):

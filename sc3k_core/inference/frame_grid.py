@@ -140,7 +140,7 @@ class GridCanonicalizer(Canonicalizer):
         cells = _variant_cells(O, len(L), looks)
         self.register_buffer("variant_of_base", torch.from_numpy(np.argsort(cells, 1)))
         self.proposal = FrameProposal(len(grid))
-        self.frame_head = FrameScorer()
+        self.frame_head = FrameScorer(cfg.verifier_dropout)
 
     def propose(self, x: torch.Tensor, compute_dtype=None,
                 principal: torch.Tensor | None = None) -> Proposal:

@@ -345,11 +345,23 @@ class FrameScorer(nn.Module):
     function is a better bias than a C-way classifier of one frame (measured: 75 % vs 67 %
     validation accuracy after 4 CPU minutes on the bathtubs)."""
 
-    def __init__(self):
+    def __init__(self, dropout: float = 0.0):
         super().__init__()
         self.features = PointwiseSequential(conv_bn_relu(3, 64), conv_bn_relu(64, 128),
                                             conv_bn_relu(128, 256))
         self.head = nn.Sequential(nn.Linear(256, 128), nn.ReLU(inplace=True), nn.Linear(128, 1))
+        # Dropout on the head's inputs (pooled features and hidden layer) in training only;
+        # applied in _rate rather than as head modules so the parameter names stay those of
+        # every checkpoint.
+        self.dropout = float(dropout)
+
+    def _rate(self, pooled: torch.Tensor) -> torch.Tensor:
+        """The head: pooled features (M, 256) -> logits (M, 1)."""
+        if not (self.training and self.dropout):
+            return self.head(pooled)
+        first, act, last = self.head
+        hidden = act(first(F.dropout(pooled, self.dropout, training=True)))
+        return last(F.dropout(hidden, self.dropout, training=True))
 
     def forward(self, candidates: torch.Tensor, compute_dtype: torch.dtype | None = None
                 ) -> torch.Tensor:
@@ -359,10 +371,10 @@ class FrameScorer(nn.Module):
         if compute_dtype is None and blocked_inference(candidates, *(b[1] for b in blocks)):
             layers = [folded(b[0], b[1]) for b in blocks]
             pooled = mlp_max_blocked(candidates.reshape(B * C, n, 3), layers[:-1], layers[-1])
-            return self.head(pooled).view(B, C)
+            return self._rate(pooled).view(B, C)
         with reduced_precision(candidates, compute_dtype):
             hidden = self.features[:-1](candidates.reshape(B * C, n, 3))
-            logits = self.head(max_pool_block(self.features[-1], hidden))
+            logits = self._rate(max_pool_block(self.features[-1], hidden))
         return logits.float().view(B, C)
 
 
