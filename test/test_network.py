@@ -89,7 +89,9 @@ def test_verifier_dropout_acts_in_training_only_and_keeps_the_parameter_names():
     assert dropped.state_dict().keys() == plain.state_dict().keys()
     c = torch.randn(3, 4, 64, 3)
     with torch.no_grad():
-        torch.testing.assert_close(dropped.eval()(c), plain.eval()(c))
+        torch.testing.assert_close(dropped.eval()(c), plain.eval()(c))  # the blocked path
+    torch.testing.assert_close(dropped(c), plain(c))  # with autograd: the layered path
+    with torch.no_grad():
         assert not torch.allclose(dropped.train()(c), dropped(c))  # (moves BatchNorm's stats)
     with pytest.raises(ConfigError, match=re.escape("model.verifier_dropout must be in [0, 1)")):
         load_config(None, ["model.verifier_dropout=1"])
