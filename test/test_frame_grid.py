@@ -9,7 +9,8 @@ import torch
 from sc3k_core.config import Config
 from sc3k_core.geometry import octahedral_grid, random_rotations, rotation_angle_deg
 from sc3k_core.inference.canonical import principal_frames
-from sc3k_core.inference.frame_grid import _SIGNS, _variant_cells, proposal_looks
+from sc3k_core.inference.frame_grid import (_matrix_key, _SIGNS, _variant_cells,
+                                            proposal_looks)
 from sc3k_core.inference.model import KeypointModel, ModelOutput
 from sc3k_core.preprocess import model_input, prepare_cloud
 from sc3k_core.training.losses import grid_frame_terms
@@ -37,7 +38,7 @@ def test_the_grid_holds_the_24_axis_permutations_and_sign_flips_permute_its_cell
     assert len(O) == 24 and np.allclose(L[0], np.eye(3)) and 40 <= len(L) <= 60
     grid = (O[:, None] @ L[None]).reshape(-1, 3, 3)
     assert np.allclose(grid[::len(L)], O)  # every signed axis permutation is a cell
-    cells = _variant_cells(O, len(L))
+    cells = _variant_cells(O, len(L), proposal_looks(4))
     for k, D in enumerate(_SIGNS.numpy()):
         assert sorted(cells[k]) == list(range(len(grid)))  # a permutation of the cells
         # variant k's cell c' is the frame D @ grid[c'], which is the base cell cells[k][c']
@@ -49,8 +50,7 @@ def test_the_24_looks_are_the_axis_permutations_and_permute_the_cells_too():
     grid = (O[:, None] @ L[None]).reshape(-1, 3, 3)
     looks = proposal_looks(24)
     np.testing.assert_array_equal(looks[:4], _SIGNS.numpy())  # the sign flips first
-    keys = {tuple(np.round(D).astype(int).ravel()) for D in looks}
-    assert keys == {tuple(np.round(o).astype(int).ravel()) for o in O}  # all of O, once each
+    assert {_matrix_key(D) for D in looks} == {_matrix_key(o) for o in O}  # all of O, once each
     cells = _variant_cells(O, len(L), looks)
     for k, D in enumerate(looks):
         assert sorted(cells[k]) == list(range(len(grid)))

@@ -112,14 +112,13 @@ MASS_DEG = 15.0  # the proposal's probability within this angle of its best fram
 CLASS_MASS_DEG = 45.0
 
 
-def _variant_cells(octa: np.ndarray, n_local: int, looks: np.ndarray | None = None
-                   ) -> np.ndarray:
-    """(K, G) long: for look k (looks (K, 3, 3) in O; default the 4 sign flips), the base cell
+def _variant_cells(octa: np.ndarray, n_local: int, looks: np.ndarray) -> np.ndarray:
+    """(K, G) long: for look k (looks (K, 3, 3) in O, proposal_looks), the base cell
     of each of the look's cells. Input y D (D = looks[k]) with residual o' l means the frame
     P D o' l of the base cell (D o') l."""
     index = {_matrix_key(o): i for i, o in enumerate(octa)}
     out = []
-    for D in (proposal_looks(4) if looks is None else looks):
+    for D in looks:
         o_base = [index[_matrix_key(D @ o)] for o in octa]
         out.append([o_base[c // n_local] * n_local + c % n_local
                     for c in range(len(octa) * n_local)])
