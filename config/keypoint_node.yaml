@@ -108,8 +108,9 @@
     # promise: within 10 degrees of the truth modulo the object's symmetry and symmetric_turns)
     # is below it is withheld from pose / poses (counted; its keypoints, hypotheses and an
     # inflated pose_with_covariance still published); -1 = the checkpoint's threshold for the
-    # promise in effect (fitted with its calibration; 0 for a checkpoint without one); 0 =
-    # publish every pose; /diagnostics min_pose_confidence_effective (-1-1)
+    # promise in effect (fitted with its calibration, on views with a gravity prior when
+    # up_axis is set; 0 for a checkpoint without one); 0 = publish every pose; /diagnostics
+    # min_pose_confidence_effective (-1-1)
     min_pose_confidence: -1.0
     # trust gate: a pose whose raw estimate's keypoint alignment residual (unit-sphere units,
     # before tracking and smoothing) is larger is withheld the same way (and feeds no track); 0

@@ -73,6 +73,15 @@ def atomic_write_npz(path: Path, **arrays) -> None:
     atomic_write_bytes(path, buffer.getvalue())
 
 
+FORMAT_KEYS = ("format", "format_version", "tensor_sha256")  # what save_checkpoint writes
+
+
+def content_meta(meta: dict) -> dict:
+    """A checkpoint's metadata without the keys save_checkpoint writes anew: a copy to edit and
+    save again."""
+    return {k: v for k, v in meta.items() if k not in FORMAT_KEYS}
+
+
 def save_checkpoint(path: str | Path, tensors: dict[str, torch.Tensor], meta: dict) -> None:
     tensors = {k: v.detach().contiguous().cpu() for k, v in tensors.items()}
     meta = dict(meta, format=FORMAT, format_version=FORMAT_VERSION,

@@ -13,7 +13,7 @@ from sc3k_core.data.views import dense_resample
 from sc3k_core.evaluation import evaluate as ev
 from sc3k_core.evaluation import metrics
 from sc3k_core.geometry import random_rotations, rotation_angle_deg
-from sc3k_core.inference.estimator import KeypointEstimator
+from sc3k_core.inference.estimator import DEFAULT_MODEL, KeypointEstimator
 
 
 EVAL = "import sys; from sc3k_core.evaluation.cli import main; sys.exit(main(sys.argv[1:]))"
@@ -117,8 +117,12 @@ def test_conditions_run_on_the_nodes_pipeline_with_strict_and_sym_pose_metrics(e
     # same seed, same numbers: a condition's draws depend on its name only
     again = ev.run_condition(est, objects, ev.parse_condition("table_partial_n0.005"), 3, seed=0)
     assert again == part
-    # the node's default gate: the checkpoint's threshold, counted as the sweep's points are
+    # the node's default gate: the checkpoint's threshold, counted as the sweep's points are;
+    # with the up prior, the one fitted on views with it
     assert part["trust_default"]["threshold"] == est.calibrated_threshold > 0.5
+    up = ev.run_condition(est, objects, ev.parse_condition("table_partial_n0.005_up"), 3, seed=0)
+    assert up["trust_default"]["threshold"] == est.threshold_for(up_prior=True)
+    assert est.threshold_for(up_prior=True) != est.calibrated_threshold
     cond = ev.parse_condition("table_partial_n0.005")
     views, R = ev.condition_views(objects, cond, 3, 0)
     answers = ev.view_estimates(est, views, cond.decimation, None)
@@ -325,30 +329,54 @@ def test_fit_trust_writes_a_calibrated_checkpoint_with_its_inference_choices(tmp
     """--fit-trust on real test clouds: the written checkpoint holds the bundled weights, the
     calibration and the min_pose_confidence printed, the ICP choice it was fitted with, and
     its estimator's pose confidence is the calibration's probability (in [0, 1], not the raw
-    frame confidence)."""
-    from sc3k_core.checkpoint import load_checkpoint
+    frame confidence). With a condition that has the gravity prior, each group also has the
+    threshold fitted on those views alone, and an estimator given an up reads it."""
+    from sc3k_core.checkpoint import content_meta, load_checkpoint
+    from sc3k_core.config import Config
+    from sc3k_core.inference.model_io import load_model, save_model
     from sc3k_core.inference.trust import FEATURES, Signals, TrustGate
+    # the bundled model as if trained on the first 6 train clouds (train.max_train_samples)
+    loaded = load_model(DEFAULT_MODEL)
+    meta = content_meta(loaded.meta)
+    meta["config"]["train"]["max_train_samples"] = 6
+    source = tmp_path / "six.safetensors"
+    save_model(source, loaded.model, Config.from_dict(meta["config"]), loaded.reference, meta)
     out = tmp_path / "trusted.safetensors"
-    proc = _sc3k_eval("--split", "test", "--rotations", "2", "--conditions",
-                      "table_partial_n0.005,so3_partial_n0.005", "--icp-iters", "2",
-                      "--fit-trust", out, timeout=600)
+    proc = _sc3k_eval("--model", source, "--split", "test", "--rotations", "2", "--conditions",
+                      "table_partial_n0.005,so3_partial_n0.005,table_partial_n0.005_up",
+                      "--icp-iters", "2", "--fit-trust", out, timeout=600)
     assert proc.returncode == 0, proc.stderr
     tensors, meta = load_checkpoint(out)
-    from sc3k_core.inference.estimator import DEFAULT_MODEL
     bundled, _ = load_checkpoint(DEFAULT_MODEL)
     assert set(tensors) == set(bundled)
     assert all(torch.equal(tensors[k], bundled[k]) for k in tensors)  # weights unchanged
-    # the declaration from the fixtures' 8 train clouds, every group's calibration
-    assert meta["symmetry"]["declared"] == ["y"] and meta["symmetry"]["clouds"] == 8
+    # the declaration from the clouds the model trained on (6 of the fixtures' 8 train
+    # clouds), every group's calibration
+    assert meta["symmetry"]["declared"] == ["y"] and meta["symmetry"]["clouds"] == 6
     gate = TrustGate.from_meta(meta["trust"])
     assert set(gate.calibrations) == {"", "x", "y", "z", "xyz"} and gate.max_risk_pct == 1.0
     assert all(c.model.features == FEATURES and 0.0 <= c.threshold <= 1.0
                for c in gate.calibrations.values())
-    assert f"min_pose_confidence {gate.for_group('y').threshold:g}" in proc.stdout
+    assert all(0.0 <= c.threshold_up <= 1.0 for c in gate.calibrations.values())
+    y = gate.for_group("y")
+    assert (f"min_pose_confidence {y.threshold:g}, {y.threshold_up:g} with a gravity prior"
+            in proc.stdout)
+    # each threshold is the lowest meeting the risk on its own views: the up prior's line
+    # reports the up threshold, the others the one without
+    assert "table_partial_n0.005_up: threshold 0: " in proc.stdout
+    assert f"; threshold {y.threshold_up:g}: published" in proc.stdout.split(
+        "table_partial_n0.005_up:")[1].splitlines()[0]
+    assert f"; threshold {y.threshold:g}: published" in proc.stdout.split(
+        "so3_partial_n0.005:")[1].splitlines()[0]
+    assert meta["trust"]["calibrations"]["y"]["min_pose_confidence_up"] == y.threshold_up
     assert meta["config"]["model"]["icp_iters"] == 2
     est = KeypointEstimator.from_checkpoint(out, device="cpu")
     assert est.model.cfg.icp_iters == 2 and est.symmetric_turns == ("y",)
     assert est.calibrated_threshold == gate.for_group("y").threshold
+    est.configure(up=(0.0, 1.0, 0.0))
+    assert est.calibrated_threshold == est.threshold_for(up_prior=True) == y.threshold_up
+    est.configure(up=None)
+    assert est.threshold_for(up_prior=True) == y.threshold_up
     r = est(bathtub_records[0].points)
     calibration = gate.for_group("y").model
     assert r.pose_confidence == pytest.approx(float(calibration.of(Signals.of([r]), "y")[0]))

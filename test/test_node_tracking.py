@@ -209,7 +209,12 @@ def test_zero_stamps_track_on_arrival_time(live, bathtub_records):
 
 def test_up_axis_maps_the_canonical_up_to_the_given_up(live, bathtub_records):
     """Each cloud turned at random, its true up (R e_y: ShapeNet's up is y) given at run time:
-    the pose maps the canonical up onto it (measured at core level: 0.8-3.5 degrees)."""
+    the pose maps the canonical up onto it (measured at core level: 0.8-3.5 degrees), and the
+    default gate reads the checkpoint's threshold fitted on views with that prior (the one
+    without it once the prior is cleared)."""
+    from sc3k_core.inference.estimator import KeypointEstimator
+    y = KeypointEstimator.from_checkpoint(device="cpu").gate.for_group("y")
+    assert y.threshold_up is not None and y.threshold_up != y.threshold
     node, inbox = live
     c = node.client
     rng = np.random.default_rng(5)
@@ -224,10 +229,16 @@ def test_up_axis_maps_the_canonical_up_to_the_given_up(live, bathtub_records):
             assert d["up_axis"] == " ".join(f"{v:.3f}" for v in up)
             R_est = pose_matrix(inbox.get("pose", h))[0]
             errors.append(float(np.degrees(np.arccos(np.clip(R_est[:, 1] @ up, -1, 1)))))
-    finally:
+        # the file's node publishes every pose (0); the default gate (-1) reads the model's
+        _set(c, min_pose_confidence=-1.0)
+        d = c.diagnostics_when(lambda d: d.get("min_pose_confidence_effective") != "0")
+        assert d["min_pose_confidence_effective"] == f"{y.threshold_up:g}", d["up_axis"]
         _set(c, up_axis=[])
+        d = c.diagnostics_when(lambda d: d.get("up_axis") == "none")
+        assert d["min_pose_confidence_effective"] == f"{y.threshold:g}"
+    finally:
+        _set(c, up_axis=[], min_pose_confidence=0.0)
     assert max(errors) < 5.0, errors
-    assert c.diagnostics_when(lambda d: d.get("up_axis") == "none")["up_axis"] == "none"
 
 
 @pytest.mark.parametrize("value,reason", [

@@ -75,6 +75,54 @@ def test_the_bundled_model_declares_y_and_carries_every_groups_gate(est):
         est.configure(symmetric_turns=None)
 
 
+def test_the_gate_keeps_a_threshold_for_the_up_prior_and_older_gates_read_one(est):
+    """The bundled gate's two thresholds survive its metadata; a gate written before the up
+    prior had its own (no min_pose_confidence_up) reads its one threshold either way."""
+    from sc3k_core.inference.trust import TrustGate
+    meta = est.gate.to_meta()
+    again = TrustGate.from_meta(meta)
+    assert again.calibrations == est.gate.calibrations
+    y = again.for_group("y")
+    assert y.threshold_given(True) == y.threshold_up < y.threshold == y.threshold_given(False)
+    for entry in meta["calibrations"].values():
+        del entry["min_pose_confidence_up"]
+    old = TrustGate.from_meta(meta).for_group("y")
+    assert old.threshold_up is None and old.threshold_given(True) == y.threshold
+    assert est.threshold_for(up_prior=True) == y.threshold_up
+    assert est.threshold_for(up_prior=False) == est.calibrated_threshold == y.threshold
+
+
+def test_each_threshold_is_chosen_on_the_views_it_gates(est, bathtub_records):
+    """The real fixture views from any direction (no prior) and on a table with the up prior:
+    the threshold without the prior is the lowest meeting the risk on the first alone, the
+    one with it on the second alone; a fit on one kind only has that kind's."""
+    from sc3k_core.evaluation.evaluate import parse_condition, prepare_objects
+    from sc3k_core.evaluation.trust_fit import collect, fit_group, lowest_threshold, TrustSamples
+    objects = prepare_objects(bathtub_records, 0)
+    conditions = [parse_condition(n) for n in ("so3_partial_n0.005", "table_partial_n0.005_up")]
+    samples = collect(est, objects, conditions, 2, 0)
+    up = samples.up_prior
+    assert up.tolist() == [False] * (2 * len(objects)) + [True] * (2 * len(objects))
+    calibration, table = fit_group(samples, "y", 1.0)
+    x, errors = samples.group("y")
+    p = calibration.model.probability(x)
+
+    def lowest(views):
+        return lowest_threshold(errors[views], p[views], samples.condition[views], 1.0)
+    assert calibration.threshold == lowest(~up) and calibration.threshold_up == lowest(up)
+    assert calibration.threshold_up < calibration.threshold  # any direction needs more
+    assert f"{calibration.threshold_up:g}" in table["table_partial_n0.005_up"]
+
+    def part(views):
+        return TrustSamples(Signals(*(a[views] for a in samples.signals)),
+                            samples.turn_errors[views], samples.condition[views], up[views])
+    only_up, _ = fit_group(part(up), "y", 1.0, model=calibration.model)
+    assert only_up.threshold == only_up.threshold_up == calibration.threshold_up
+    no_up, _ = fit_group(part(~up), "y", 1.0, model=calibration.model)
+    assert no_up.threshold_up is None and no_up.threshold == calibration.threshold
+    assert no_up.threshold_given(True) == calibration.threshold
+
+
 def test_a_pose_and_its_alternative_are_the_estimate_and_its_turn(est, bathtub_records):
     """Each object's hypotheses: the pose first, then the pose turned 180 degrees about the
     object's own up axis; their probabilities are the scorer's for those frames, normalised

@@ -161,6 +161,26 @@ def held_out(records: list[CloudRecord], val_fraction: float
         f"the first {n_val} of {len(records)} held out, data.val_fraction={val_fraction}"
 
 
+def split_records(data, limit_train: int = 0, limit_val: int = 0
+                  ) -> tuple[list[CloudRecord], list[CloudRecord], str]:
+    """The train and val records of a data config (config.DataConfig) as training reads them
+    -> (train, val, how: one line for the summary): KeypointNet's split files, or a folder's
+    or a bag's first data.val_fraction held out; limit_*: the first N of each (0: all)."""
+    limits = "".join(f", train.{k}={v}" for k, v in (("max_train_samples", limit_train),
+                                                     ("max_val_samples", limit_val)) if v)
+    if data.source == "keypointnet":
+        train = load_records(data.source, data.root, data.train_split, data.category,
+                             limit=limit_train)
+        val = load_records(data.source, data.root, data.val_split, data.category,
+                           limit=limit_val)
+        return train, val, f"keypointnet {data.category}, splits {data.train_split}/" \
+            f"{data.val_split}{limits}"
+    train, val, how = held_out(load_records(data.source, data.root, topic=data.bag_topic),
+                               data.val_fraction)
+    return train[:limit_train or None], val[:limit_val or None], \
+        f"{data.source} {data.root}: {how}{limits}"
+
+
 def source_of(root: str | Path) -> str:
     """What kind of data a path holds: "keypointnet" (annotations/ and splits/), "bag" (a
     rosbag2 folder with metadata.yaml, or an .mcap / .db3 file) or "folder" (of clouds)."""

@@ -11,6 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import NamedTuple
 
+from sc3k_core.checkpoint import content_meta
 from sc3k_core.config import Config
 from sc3k_core.data.readers import CloudRecord, prepare_clouds
 from sc3k_core.evaluation.evaluate import DEPLOYMENT, parse_condition, prepare_objects
@@ -61,7 +62,9 @@ def fit_gate(est, val_records: list[CloudRecord], symmetry: DeclaredSymmetry,
     result = fit(samples, max_risk, fitted_on, weights)
     key = group_key(symmetry.turns)
     chosen = result.gate.for_group(key)
-    lines.append(f"trust gate: min_pose_confidence {chosen.threshold:g} (at most "
+    up = "" if chosen.threshold_up is None else \
+        f", {chosen.threshold_up:g} with a gravity prior (up_axis)"
+    lines.append(f"trust gate: min_pose_confidence {chosen.threshold:g}{up} (at most "
                  f"{max_risk:g} % of the published poses off the promise on every "
                  f"condition of {len(objects)} val objects)")
     for cond, rows in result.tables[key].items():
@@ -77,8 +80,7 @@ def write_gate(source: str | Path, target: str | Path, gate: GateFit,
     the same file: the write is atomic). icp_iters: the ICP steps the gate was fitted with,
     kept in the config (None: unchanged)."""
     loaded = load_model(source)
-    meta = {k: v for k, v in loaded.meta.items()
-            if k not in ("format", "format_version", "tensor_sha256")}
+    meta = content_meta(loaded.meta)
     if icp_iters is not None:
         meta["config"]["model"]["icp_iters"] = int(icp_iters)
     meta["symmetry"] = gate.symmetry.to_meta()

@@ -320,7 +320,8 @@ def _report(args, est, records, objects, up_axis, results, warnings, streams) ->
               "symmetries": symmetry_census(objects),
               "promise": {"turns": list(est.symmetric_turns),
                           "declared": None if est.symmetry is None else est.symmetry.to_meta(),
-                          "min_pose_confidence": est.calibrated_threshold,
+                          "min_pose_confidence": est.threshold_for(up_prior=False),
+                          "min_pose_confidence_up": est.threshold_for(up_prior=True),
                           "calibrated": est.calibration is not None},
               "degenerate": bool(warnings),
               "warnings": warnings, "results": results}
@@ -372,10 +373,14 @@ def fit_trust_job(args, est, records) -> int:
     (the same data's config train split) and every group's trust calibration on these views,
     written into a copy of the checkpoint (its weights unchanged)."""
     from sc3k_core.config import Config
-    from sc3k_core.data.readers import load_records
+    from sc3k_core.data.readers import split_records
     from sc3k_core.evaluation.calibrate import declaration, fit_gate, write_gate
     cfg = Config.from_dict(est.meta.get("config"))
-    train = load_records(args.source, args.data, cfg.data.train_split, args.category, args.topic)
+    # the clouds the model trained on, as training split them (train.max_train_samples; a
+    # folder's or a bag's held-out part is not among them), read from this --data
+    data = dataclasses.replace(cfg.data, source=args.source, root=args.data,
+                               category=args.category, bag_topic=args.topic or cfg.data.bag_topic)
+    train, _, _ = split_records(data, cfg.train.max_train_samples)
     symmetry = declaration(train, cfg.train.seed, f"{len(train)} {cfg.data.train_split} "
                                                   f"clouds of {args.source} {args.category}")
     weights = None

@@ -298,7 +298,8 @@ def run_condition(est: KeypointEstimator, objects: list[EvalObject], cond: Condi
                  for th in MARKING_SWEEP}
         out.update(pair_metrics(kp, R, objects, marked.reshape(n_obj, n_views), sweep,
                                 answers.rotations.reshape(n_obj, n_views, 3, 3)))
-    out.update(view_pose_metrics(answers, R, objects, est.calibrated_threshold,
+    out.update(view_pose_metrics(answers, R, objects,
+                                 est.threshold_for(up_prior=bool(cond.up_prior)),
                                  est.symmetric_turns, offset))
     out.update(degeneracy(back, out))
     return out

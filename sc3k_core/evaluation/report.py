@@ -95,8 +95,15 @@ def promise(data: dict, path: str) -> str:
     L += ["", f"{n} objects ({data.get('dataset', {}).get('split')} split), "
           f"{data.get('rotations_per_object')} views each, seed {data.get('seed')}; promise "
           f"modulo the declared turns: {turns}; default gate min_pose_confidence "
-          f"{p.get('min_pose_confidence', float('nan')):g}. " + _source(data, path)]
+          f"{p.get('min_pose_confidence', float('nan')):g}{_up_threshold(p)}. "
+          + _source(data, path)]
     return "\n".join(L)
+
+
+def _up_threshold(promise: dict) -> str:
+    """The gate's threshold with a gravity prior, where it differs from the one without."""
+    up, plain = promise.get("min_pose_confidence_up"), promise.get("min_pose_confidence")
+    return "" if up is None or up == plain else f" ({up:g} with the up prior)"
 
 
 def trust(data: dict, path: str) -> str:
@@ -106,8 +113,12 @@ def trust(data: dict, path: str) -> str:
     thresholds = [t for t in sweep if float(t) in (0.0, 0.5, 0.8, 0.9, 0.95, 0.99, 0.995)]
     # The checkpoint's own threshold (the node's default gate), where the file has it.
     default = next(iter(r.values())).get("trust_default")
+    # the threshold without the up prior names the column (a file without it: the first row's)
+    promise = data.get("promise", {})
+    plain = promise.get("min_pose_confidence", None if default is None else default["threshold"])
     extra = [] if default is None else \
-        [f"default, conf >= {default['threshold']:g}: published % / > 10 deg off % (count)"]
+        [f"default, conf >= {plain:g}{_up_threshold(promise)}: published % / > 10 deg off % "
+         "(count)"]
     best = next(iter(r.values())).get("trust_best")
     if best is not None:
         extra.append(f"most publishable at <= {best['max_risk']:g} % off, threshold chosen on "

@@ -2,7 +2,10 @@
 --fit-trust): for each group of declared turns (turns.GROUP_KEYS), the calibration of the pose
 confidence (trust.TrustModel of "within 10 degrees of the truth modulo the object's own
 symmetry and the group's turns") and the node's min_pose_confidence, chosen so that at most
-`max_risk` % of the published poses break that promise on every evaluated condition.
+`max_risk` % of the published poses break that promise on every evaluated condition: one
+threshold on the conditions without a gravity prior, another on those with one (the node
+reads the second when `up_axis` is set: an upright object seen from a table is not a view from
+below, and the views from any direction, the hardest, need not hold its threshold up).
 
 The views are the evaluation's own (evaluate.condition_views: the same seeds and protocols),
 through the node's pipeline (evaluate.view_estimates); one pass over them gives every group's
@@ -35,6 +38,7 @@ class TrustSamples(NamedTuple):
     signals: Signals
     turn_errors: np.ndarray  # (V, 4) evaluate.view_turn_errors
     condition: np.ndarray  # (V,) condition name of each view
+    up_prior: np.ndarray  # (V,) bool: the view's estimate had the gravity prior
 
     def group(self, key: str) -> tuple[np.ndarray, np.ndarray]:
         """(features (V, F), errors (V,)) of the promise modulo the group `key`."""
@@ -45,7 +49,7 @@ class TrustSamples(NamedTuple):
 def collect(est, objects: list[EvalObject], conditions: list[Condition], n_views: int,
             seed: int, up_axis: int = 1) -> TrustSamples:
     """The raw trust signals and per-turn pose errors of every view of every condition."""
-    signals, errors, names = [], [], []
+    signals, errors, names, up = [], [], [], []
     for cond in conditions:
         views, R = condition_views(objects, cond, n_views, seed, up_axis)
         answers = view_estimates(est, views, cond.decimation,
@@ -54,8 +58,9 @@ def collect(est, objects: list[EvalObject], conditions: list[Condition], n_views
         signals.append(answers.signals)
         errors.append(view_turn_errors(answers, R, objects))
         names += [cond.name] * len(views)
+        up += [bool(cond.up_prior)] * len(views)
     joined = Signals(*(np.concatenate(parts) for parts in zip(*signals)))
-    return TrustSamples(joined, np.concatenate(errors), np.array(names))
+    return TrustSamples(joined, np.concatenate(errors), np.array(names), np.array(up, bool))
 
 
 def lowest_threshold(errors: np.ndarray, confidence: np.ndarray, condition: np.ndarray,
@@ -72,18 +77,29 @@ def lowest_threshold(errors: np.ndarray, confidence: np.ndarray, condition: np.n
 
 def fit_group(samples: TrustSamples, key: str, max_risk: float, fitted_on: str = "",
               model: TrustModel | None = None) -> tuple[Calibration, dict]:
-    """One group's calibration and threshold -> (Calibration, {condition: {threshold:
-    risk_coverage}} at 0 and at the chosen threshold). model: weights to keep (fitted on
-    other data: only the threshold is chosen here); None: fitted on these samples."""
+    """One group's calibration and thresholds -> (Calibration, {condition: {threshold:
+    risk_coverage}} at 0 and at the threshold in effect for the condition). One calibration
+    on every view; the threshold without a gravity prior is chosen on the views without one
+    (on every view when all have it), the one with the prior on the views with it (None when
+    there are none). model: weights to keep (fitted on other data: only the thresholds are
+    chosen here); None: fitted on these samples."""
     x, errors = samples.group(key)
     if model is None:
         model = TrustModel.fit(x, errors <= WITHIN_DEG, fitted_on=fitted_on)
     p = model.probability(x)
-    chosen = lowest_threshold(errors, p, samples.condition, max_risk)
-    table = {c: {f"{t:g}": metrics.risk_coverage(errors[samples.condition == c],
-                                                 p[samples.condition == c], t)
-                 for t in (0.0, chosen)} for c in np.unique(samples.condition)}
-    return Calibration(model, chosen), table
+    up = samples.up_prior
+
+    def lowest(views):
+        return lowest_threshold(errors[views], p[views], samples.condition[views], max_risk)
+    chosen = Calibration(model, lowest(~up if (~up).any() else np.ones_like(up)),
+                         lowest(up) if up.any() else None)
+    table = {}
+    for c in np.unique(samples.condition):
+        views = samples.condition == c
+        t = chosen.threshold_given(bool(up[views][0]))
+        table[c] = {f"{th:g}": metrics.risk_coverage(errors[views], p[views], th)
+                    for th in (0.0, t)}
+    return chosen, table
 
 
 class TrustFit(NamedTuple):

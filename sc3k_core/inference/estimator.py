@@ -117,12 +117,18 @@ class KeypointEstimator:
         key = group_key(self.turns_for(settings))
         return None if self.gate is None else self.gate.for_group(key)
 
-    def threshold_for(self, settings: EstimatorSettings | None = None) -> float:
+    def threshold_for(self, settings: EstimatorSettings | None = None,
+                      up_prior: bool | None = None) -> float:
         """The min_pose_confidence fitted with the calibration in effect (the lowest meeting
-        the checkpoint's risk on every deployment condition of its val split); 0.0 (publish
-        every pose) without a calibration."""
-        calibration = self.calibration_for(settings)
-        return 0.0 if calibration is None else calibration.threshold
+        the checkpoint's risk on every deployment condition of its val split, those with a
+        gravity prior apart: trust.Calibration); 0.0 (publish every pose) without a
+        calibration. up_prior: whether the clouds have the gravity prior (None: the
+        settings' `up` says)."""
+        s = settings or self.settings
+        calibration = self.calibration_for(s)
+        if calibration is None:
+            return 0.0
+        return calibration.threshold_given(s.up is not None if up_prior is None else up_prior)
 
     @property
     def symmetric_turns(self) -> tuple:

@@ -129,10 +129,18 @@ class TrustModel:
 
 
 class Calibration(NamedTuple):
-    """One group's calibration and the min_pose_confidence fitted with it."""
+    """One group's calibration and the min_pose_confidence fitted with it: one threshold for
+    clouds without a gravity prior, where an object may lie any way up and the views from any
+    direction set it, and one for clouds with one (EstimatorSettings.up: the object stands
+    upright and only its yaw is searched), fitted on the views with that prior alone."""
 
     model: TrustModel
     threshold: float
+    threshold_up: float | None = None  # None: not fitted (sc3k_ros 0.19 and older): threshold
+
+    def threshold_given(self, up_prior: bool) -> float:
+        """The min_pose_confidence of clouds with (True) or without a gravity prior."""
+        return self.threshold if not up_prior or self.threshold_up is None else self.threshold_up
 
 
 @dataclass(frozen=True)
@@ -148,9 +156,13 @@ class TrustGate:
         return self.calibrations.get(key)
 
     def to_meta(self) -> dict:
+        def entry(c: Calibration) -> dict:
+            out = dict(c.model.to_meta(), min_pose_confidence=c.threshold)
+            if c.threshold_up is not None:
+                out["min_pose_confidence_up"] = c.threshold_up
+            return out
         return {"max_risk_pct": float(self.max_risk_pct), "fitted_on": self.fitted_on,
-                "calibrations": {k: dict(c.model.to_meta(), min_pose_confidence=c.threshold)
-                                 for k, c in self.calibrations.items()}}
+                "calibrations": {k: entry(c) for k, c in self.calibrations.items()}}
 
     @classmethod
     def from_meta(cls, meta: dict | None) -> "TrustGate | None":
@@ -164,7 +176,9 @@ class TrustGate:
         for key, entry in entries.items():
             model = TrustModel.from_meta(entry)
             if model is not None and (key == "" or model.features == FEATURES):
+                up = entry.get("min_pose_confidence_up")
                 calibrations[str(key)] = Calibration(
-                    model, float(entry.get("min_pose_confidence", 0.0)))
+                    model, float(entry.get("min_pose_confidence", 0.0)),
+                    None if up is None else float(up))
         return cls(calibrations, float(meta.get("max_risk_pct", 1.0)),
                    str(meta.get("fitted_on", ""))) if calibrations else None

@@ -27,9 +27,9 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, RandomSampler
 from tqdm import tqdm
 
-from sc3k_core.checkpoint import CheckpointError, load_checkpoint
+from sc3k_core.checkpoint import CheckpointError, content_meta, load_checkpoint
 from sc3k_core.config import Config, SELECTIONS, TrainConfig
-from sc3k_core.data.readers import CloudRecord, held_out, load_records, prepare_clouds
+from sc3k_core.data.readers import CloudRecord, prepare_clouds, split_records
 from sc3k_core.data.views import augment_view, axis_scaled, table_training_view
 from sc3k_core.device import DeviceError, resolve_device, use_torch_threads
 from sc3k_core.geometry import random_rotations, small_rotations
@@ -282,8 +282,8 @@ def load_data(run: TrainingRun) -> None:
     """Records of both splits -> model-input clouds, the reference clouds, a one-line summary
     (stdout with progress; always in the checkpoints' data metadata)."""
     cfg, t = run.cfg, run.cfg.train
-    run.train_recs, run.val_recs, how = _split_records(cfg, t.max_train_samples,
-                                                       t.max_val_samples)
+    run.train_recs, run.val_recs, how = split_records(cfg.data, t.max_train_samples,
+                                                      t.max_val_samples)
     run.train_clouds = prepare_clouds(run.train_recs, cfg.model.num_points, t.seed)
     run.val_clouds = prepare_clouds(run.val_recs, cfg.model.num_points, t.seed + 1)
     run.data_summary = (f"data: {len(run.train_recs)} train clouds, {len(run.val_recs)} val "
@@ -702,8 +702,7 @@ def finalise(run: TrainingRun) -> Path:
     if run.command and meta.get("commands", [])[-1:] != [run.command]:
         # an invocation that trained no epoch (a resume that only finalises) is provenance too
         meta["commands"] = list(meta.get("commands", [])) + [run.command]
-    for key in ("format", "format_version", "tensor_sha256"):  # save_model writes them anew
-        meta.pop(key, None)
+    meta = content_meta(meta)  # save_model writes the format keys anew
     save_model(run.best_path, model, Config.from_dict(meta["config"]), ref, meta)
     if run.cfg.train.fit_gate:
         fit_run_gate(run)
@@ -778,22 +777,6 @@ def _reference_clouds(cfg: Config, train_recs: list[CloudRecord], train_clouds: 
         clouds = model_input(prepare_cloud(read_cloud_file(name)), cfg.model.num_points,
                              "fps").points[None]
     return clouds, f"keypoints on reference cloud {name}"
-
-
-def _split_records(cfg: Config, limit_train: int, limit_val: int):
-    """-> (train records, val records, how they were split: one line for the summary)."""
-    d = cfg.data
-    limits = "".join(f", train.{k}={v}" for k, v in (("max_train_samples", limit_train),
-                                                     ("max_val_samples", limit_val)) if v)
-    if d.source == "keypointnet":
-        train = load_records(d.source, d.root, d.train_split, d.category, limit=limit_train)
-        val = load_records(d.source, d.root, d.val_split, d.category, limit=limit_val)
-        return train, val, f"keypointnet {d.category}, splits {d.train_split}/{d.val_split}" \
-            f"{limits}"
-    train, val, how = held_out(load_records(d.source, d.root, topic=d.bag_topic),
-                               d.val_fraction)
-    return train[:limit_train or None], val[:limit_val or None], \
-        f"{d.source} {d.root}: {how}{limits}"
 
 
 def _data_meta(run: TrainingRun) -> dict:

@@ -192,7 +192,8 @@ PARAMETERS = {
                               "pose / poses (counted; its keypoints, hypotheses and an "
                               "inflated pose_with_covariance still published); -1 = the "
                               "checkpoint's threshold for the promise in effect (fitted with "
-                              "its calibration; 0 for a checkpoint without one); 0 = publish "
+                              "its calibration, on views with a gravity prior when up_axis "
+                              "is set; 0 for a checkpoint without one); 0 = publish "
                               "every pose; /diagnostics min_pose_confidence_effective",
                               floating_point_range=_float_range(-1.0, 1.0)),
     "max_pose_residual": _p(0.0, "trust gate: a pose whose raw estimate's keypoint alignment "
