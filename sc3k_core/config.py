@@ -38,8 +38,12 @@ class ModelConfig:
     template_points: int = 256
     icp_iters: int = 3
     score_points: int = 128
-    # The canonical frame's up axis (ShapeNet / KeypointNet: y), for a gravity prior.
+    # The canonical frame's up, for a gravity prior: the axis (ShapeNet / KeypointNet: y)
+    # and its sign (1: +axis is up, -1: -axis is up, 0: the frame has no known up, and the
+    # gravity prior is not used). A dataset's alignment gives it; a model trained on
+    # unaligned clouds reads it from its training views (training/canonical_up.py).
     up_axis: int = 1
+    up_sign: int = 1
     # grid_learned: the super-Fibonacci grid size its cells are cut from (1152 -> 24 x 50
     # cells), points the proposal looks at, and the verifier's training frames: the true
     # frame turned by up to this many degrees (about the proposal's error).
@@ -213,8 +217,13 @@ class Config:
             (a.rotation in ("so3", "upright", "none"),
              "augment.rotation must be 'so3', 'upright' or 'none'"),
             (a.up_axis in (0, 1, 2), "augment.up_axis must be 0, 1 or 2"),
-            (m.up_axis == a.up_axis,
-             "model.up_axis and augment.up_axis name the same axis: set both"),
+            (m.up_axis in (0, 1, 2), "model.up_axis must be 0, 1 or 2"),
+            (m.up_sign in (-1, 0, 1), "model.up_sign must be 1, -1 or 0 (no known up)"),
+            # aligned clouds: the canonical up is the dataset's (augment.up_axis); an unaligned
+            # run's model frame is its own, while augment.up_axis stays the data's up
+            (not self.data.is_aligned() or (m.up_axis == a.up_axis and m.up_sign == 1),
+             "model.up_axis and augment.up_axis name the same axis for aligned clouds: set "
+             "both (and model.up_sign 1)"),
             (t.epochs >= 1, "train.epochs must be >= 1"),
             (t.batch_size >= 1, "train.batch_size must be >= 1"),
             (t.lr > 0, "train.lr must be > 0"),

@@ -118,6 +118,31 @@ def test_a_model_trained_from_the_bag_keeps_one_frame_across_views(trained):
     assert np.mean(errors <= 45.0) >= 2 / 3, np.round(errors, 1)
 
 
+def test_the_model_reads_its_up_from_the_recording_and_the_truth_agrees(trained):
+    """A frame learned from a recording has an up of its own: the run reads it from where the
+    cameras were (they look down on a table's parts) and writes it as model.up_axis /
+    up_sign. Against the generator's truth, most table views' true up lies within 30 degrees
+    of that signed axis in the model's frame (the other sign: the tub read upside down)."""
+    import torch
+    from sc3k_core.data.readers import prepare_clouds
+    from sc3k_core.inference.model_io import load_model
+    loaded = load_model(trained)
+    cfg = loaded.model.cfg
+    assert loaded.meta["canonical_up"].startswith("canonical up: ")
+    assert cfg.up_sign in (1, -1), loaded.meta["canonical_up"]
+    assert f"canonical up: {'+' if cfg.up_sign > 0 else '-'}{'xyz'[cfg.up_axis]} " in \
+        loaded.meta["canonical_up"]
+    truth, views = read_truth(BAG), read_bag(BAG, TOPIC)
+    clouds = prepare_clouds(views, cfg.num_points, 0)
+    with torch.inference_mode():
+        Q = loaded.model(torch.as_tensor(clouds)).rotation.double().numpy()
+    # the true up in the sensor's frame is R e_y (KeypointNet's up); in the model's: @ Q
+    up = np.einsum("vj,vjk->vk", np.stack([t["rotation"][:, 1] for t in truth]), Q)
+    table = np.array([t["kind"] == "table" for t in truth])
+    along = cfg.up_sign * up[table, cfg.up_axis]
+    assert np.mean(along >= np.cos(np.radians(30))) > 0.5, np.round(along, 2)
+
+
 def test_a_resumed_run_applies_the_turns_it_chose(trained, tmp_path):
     """--resume of a cross-fitted run trains no halves again: it applies the saved turns,
     even with train.crossfit_share=0 now, and declares as the run did."""
@@ -170,3 +195,7 @@ def test_the_label_free_check_runs_on_the_recording_and_says_what_it_cannot_meas
     assert report["stream"]["answered"] == 48
     assert "das" in report["not_measured"]
     assert "Not measured" in proc.stdout and "needs annotated keypoints" in proc.stdout
+    # what the model read of its frame's up, as the checkpoint says it
+    from sc3k_core.inference.model_io import load_model
+    said = load_model(trained).meta["canonical_up"]
+    assert report["canonical_up"] == said and f"The model's frame: {said}." in proc.stdout

@@ -14,7 +14,8 @@ from typing import NamedTuple
 from sc3k_core.checkpoint import content_meta
 from sc3k_core.config import Config
 from sc3k_core.data.readers import CloudRecord, prepare_clouds
-from sc3k_core.evaluation.evaluate import DEPLOYMENT, parse_condition, prepare_objects
+from sc3k_core.evaluation.evaluate import (data_up_axis, DEPLOYMENT, parse_condition,
+                                           prepare_objects)
 from sc3k_core.evaluation.trust_fit import collect, fit, TrustFit
 from sc3k_core.inference.model_io import load_model, save_model
 from sc3k_core.symmetry import symmetry_masks
@@ -52,7 +53,7 @@ def fit_gate(est, val_records: list[CloudRecord], symmetry: DeclaredSymmetry,
                      "published with its alternatives)")
         return GateFit(symmetry, None, lines)
     objects = prepare_objects(val_records, seed)
-    up_axis = int(est.model.cfg.up_axis)
+    up_axis = data_up_axis(est)
     conditions = conditions or [parse_condition(n) for n in DEPLOYMENT]
     samples = collect(est, objects, conditions, n_views, seed, up_axis)
     fitted_on = (f"{how}{len(objects)} objects x {n_views} views, conditions "

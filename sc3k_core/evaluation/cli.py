@@ -216,12 +216,12 @@ def _estimator(args):
 
 def run_eval(argv) -> int:
     from sc3k_core.data.readers import load_records
-    from sc3k_core.evaluation.evaluate import prepare_objects
+    from sc3k_core.evaluation.evaluate import data_up_axis, prepare_objects
     args = _checked_args(argv)
     est = _estimator(args)
     records = load_records(args.source, args.data, args.split, args.category, args.topic,
                            args.limit)
-    up_axis = int(est.meta.get("config", {}).get("augment", {}).get("up_axis", 1))
+    up_axis = data_up_axis(est)
     if args.fit_trust:
         return fit_trust_job(args, est, records)
     if args.source in ("folder", "bag") and not args.ceiling:
@@ -265,13 +265,14 @@ def recording_job(args, est, records) -> int:
                           "split": args.split, "clouds": len(held), "how": how},
               "rotations_per_object": args.rotations, "seed": args.seed,
               "machine": cpu_description(), "label_free": True,
-              "not_measured": recording.MISSING, "results": results}
+              "not_measured": recording.MISSING, "results": results,
+              "canonical_up": est.meta.get("canonical_up", "")}
     if stream is not None:
         report["stream"] = stream
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(report, indent=2))
-    text = recording.table(results, stream)
+    text = recording.table(results, stream, report["canonical_up"])
     (out / "results.md").write_text(text + "\n")
     print(text)
     print(f"wrote {out / 'results.json'} and {out / 'results.md'}")
@@ -280,6 +281,7 @@ def recording_job(args, est, records) -> int:
 
 def evaluation_job(args, est, records, objects, up_axis: int) -> int:
     from sc3k_core.evaluation.evaluate import evaluate, warn_degenerate
+    from sc3k_core.inference.estimator import UP_UNKNOWN
     offset = _frame_offset(args, est) if args.frame_offset else None
     try:
         results = evaluate(est, objects, args.rotations, args.sweep_list, args.seed, up_axis,
@@ -289,6 +291,9 @@ def evaluation_job(args, est, records, objects, up_axis: int) -> int:
     except ValueError as exc:  # a condition listed twice
         raise InputError(str(exc)) from None
     warnings = warn_degenerate(results)
+    if not est.model.knows_up and any(c.up_prior for c in args.condition_list or []):
+        warnings.append(f"the conditions with a gravity prior ran without it: {UP_UNKNOWN}")
+        print(f"sc3k-eval: warning: {warnings[-1]}", file=sys.stderr)
     streams = None
     if args.streams:
         from sc3k_core.evaluation.stream_eval import stream_conditions

@@ -557,6 +557,13 @@ def symmetry_census(objects: list[EvalObject]) -> dict:
     return {"objects": len(objects), **counts}
 
 
+def data_up_axis(est) -> int:
+    """The evaluation data's up axis (KeypointNet's y): the checkpoint's augment.up_axis, the
+    up of the clouds it trained on. Not model.up_axis: a model trained on unaligned clouds has
+    a frame of its own, with its own up (model.up_axis, model.up_sign)."""
+    return int(est.meta.get("config", {}).get("augment", {}).get("up_axis", 1))
+
+
 def warn_degenerate(results: dict, prog: str = "sc3k-eval") -> list[str]:
     """Print one stderr line per degenerate condition; returns the messages (for results.json,
     without the program prefix)."""

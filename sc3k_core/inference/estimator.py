@@ -34,6 +34,9 @@ from sc3k_core.turns import DeclaredSymmetry, group_indices, group_key, TURNS
 
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "models" / "sc3k_bathtub.safetensors"
+# Why a gravity prior is not used with some models (their config's model.up_sign 0)
+UP_UNKNOWN = ("the model's frame has no known up (trained on unaligned clouds whose up could "
+              "not be read; its checkpoint's canonical_up says why)")
 
 
 class Estimate(NamedTuple):
@@ -123,12 +126,13 @@ class KeypointEstimator:
         the checkpoint's risk on every deployment condition of its val split, those with a
         gravity prior apart: trust.Calibration); 0.0 (publish every pose) without a
         calibration. up_prior: whether the clouds have the gravity prior (None: the
-        settings' `up` says)."""
+        settings' `up` says); a model whose frame has no known up never uses one."""
         s = settings or self.settings
         calibration = self.calibration_for(s)
         if calibration is None:
             return 0.0
-        return calibration.threshold_given(s.up is not None if up_prior is None else up_prior)
+        with_up = s.up is not None if up_prior is None else up_prior
+        return calibration.threshold_given(with_up and self.model.knows_up)
 
     @property
     def symmetric_turns(self) -> tuple:
@@ -219,10 +223,13 @@ class KeypointEstimator:
         frame) through one batched forward. A cloud whose result is not finite raises
         InputError, or with skip_nonfinite is None in the list. up: gravity direction, (3,)
         for all clouds or (B, 3) per cloud, in the clouds' frames; default: settings.up
-        (None = unknown). settings: the snapshot to run on (default: self.settings)."""
+        (None = unknown; not used by a model whose frame has no known up). settings: the
+        snapshot to run on (default: self.settings)."""
         s, reference = settings or self.settings, self.poses.reference
         if up is None and s.up is not None:
             up = np.asarray(s.up, np.float64)
+        if not self.model.knows_up:
+            up = None
         t1 = time.perf_counter()
         inputs = [self.model_input(c, s) for c in clouds]
         t2 = time.perf_counter()

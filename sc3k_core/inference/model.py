@@ -87,6 +87,11 @@ class KeypointModel(nn.Module):
     def canonicalizes(self) -> bool:
         return self.cfg.canonicalizer != "none"
 
+    @property
+    def knows_up(self) -> bool:
+        """Whether the canonical frame has a known up (a gravity prior can be used)."""
+        return self.cfg.up_sign != 0
+
     def forward(self, points: torch.Tensor, jitter: torch.Tensor | None = None,
                 true_rotation: torch.Tensor | None = None, teacher_forcing: bool = False,
                 up: torch.Tensor | None = None, options: InferenceOptions = InferenceOptions()
@@ -98,12 +103,17 @@ class KeypointModel(nn.Module):
         aligned data); gives the frame head its target, and with teacher_forcing the network
         is fed the true candidate frame instead of the predicted one.
         up: optional (B, 3) gravity direction ("up") in the input frame: the canonicaliser then
-        searches the yaw only (canonical.upright_frames).
+        searches the yaw only (canonical.upright_frames), with the canonical up (cfg.up_axis,
+        signed by cfg.up_sign) along it; ignored when the frame has no known up (up_sign 0).
         options: inference precision and frame re-rating (the estimator's settings).
 
         The model centres and scales each cloud itself (even when the caller already did) and
         maps the keypoints back: that keeps ``keypoints`` in the input frame, where the
         training views' mutual losses compare them."""
+        if up is not None:
+            # the canonicalisers put column up_axis along the up they are given: for a frame
+            # whose up is -axis that is gravity reversed
+            up = None if self.cfg.up_sign == 0 else up * float(self.cfg.up_sign)
         centre = points.mean(1, keepdim=True)
         x = points - centre
         scale = x.norm(dim=2).amax(1).clamp_min(1e-9)[:, None, None]

@@ -47,6 +47,10 @@ def load_model(path: str | Path, device: str | torch.device = "cpu") -> LoadedMo
         cfg = Config.from_dict(meta.get("config"))
     except (ConfigError, TypeError, AttributeError) as exc:
         raise CheckpointError(f"{path}: invalid config in metadata: {exc}") from None
+    if not cfg.data.is_aligned() and "up_sign" not in meta["config"].get("model", {}):
+        # written before the frame's up was read from a recording: an unaligned model's
+        # up_axis is no more than the default, so its frame has no known up
+        cfg.model.up_sign = 0
     model = KeypointModel(cfg.model)
     expected = model.state_dict()
     weights = {k[len("model/"):]: v for k, v in tensors.items() if k.startswith("model/")}

@@ -289,6 +289,9 @@ def load_data(run: TrainingRun) -> None:
     run.data_summary = (f"data: {len(run.train_recs)} train clouds, {len(run.val_recs)} val "
                         f"clouds ({how})")
     run.say(run.data_summary)
+    if not cfg.data.is_aligned():
+        # an unaligned run's frame is its own: its up is read when it is final (finalise)
+        cfg.model.up_sign = 0
     if not cfg.data.is_aligned() and cfg.model.canonicalizer in LEARNED_FRAMES:
         pseudo_align(run)
     symmetry_of_clouds(run)
@@ -695,6 +698,12 @@ def finalise(run: TrainingRun) -> Path:
     clouds = run.reference_clouds
     ref = _reference_keypoints(model, clouds, run.device, limit=len(clouds))
     meta["reference"] = run.reference_note
+    cfg = Config.from_dict(meta["config"])
+    if not run.cfg.data.is_aligned():
+        up = canonical_up(run, model)
+        cfg.model.up_axis, cfg.model.up_sign = up.axis, up.sign
+        meta["canonical_up"] = up.line
+        run.say(up.line)
     if run.last_path.is_file():  # the whole run's provenance, not only the best epoch's
         last = load_checkpoint(run.last_path)[1]
         meta["commands"], meta["run_train_seconds"] = last.get("commands", []), \
@@ -703,10 +712,26 @@ def finalise(run: TrainingRun) -> Path:
         # an invocation that trained no epoch (a resume that only finalises) is provenance too
         meta["commands"] = list(meta.get("commands", [])) + [run.command]
     meta = content_meta(meta)  # save_model writes the format keys anew
-    save_model(run.best_path, model, Config.from_dict(meta["config"]), ref, meta)
+    save_model(run.best_path, model, cfg, ref, meta)
     if run.cfg.train.fit_gate:
         fit_run_gate(run)
     return run.best_path
+
+
+def canonical_up(run: TrainingRun, model: KeypointModel):
+    """An unaligned run's canonical up (training/canonical_up.py), read from where the
+    cameras of its training and val views were in the model's frame: clouds in the sensor's
+    frame only (data.viewpoint sensor), else not known."""
+    from sc3k_core.training.canonical_up import camera_directions, CanonicalUp, read_up
+    why = "model.canonicalizer none: the input's own frame" if not model.canonicalizes else \
+        "data.viewpoint none: no camera to read it from" \
+        if run.cfg.data.viewpoint != "sensor" else ""
+    if why:
+        return CanonicalUp(1, 0, np.zeros(3), 0, f"canonical up: not known ({why}); the "
+                           "node's up_axis is not used with this model")
+    records = run.train_recs + run.val_recs
+    clouds = prepare_clouds(records, run.cfg.model.num_points, run.cfg.train.seed)
+    return read_up(camera_directions(model, clouds, _cameras(records), run.device))
 
 
 def fit_run_gate(run: TrainingRun) -> None:

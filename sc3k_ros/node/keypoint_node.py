@@ -25,7 +25,7 @@ from std_srvs.srv import Trigger
 from msg_tools.cloud_decode import CloudFormatError
 from sc3k_core.checkpoint import CheckpointError
 from sc3k_core.device import DeviceError, use_torch_threads
-from sc3k_core.inference.estimator import KeypointEstimator
+from sc3k_core.inference.estimator import KeypointEstimator, UP_UNKNOWN
 from sc3k_core.inference.settings import SettingsError
 from sc3k_core.preprocess import InputError
 from sc3k_core.tracking.pipeline import FramePipeline
@@ -89,6 +89,7 @@ class KeypointNode(Node):
         self.worker = LatestWorker(lambda job: process_job(self, job), self._on_worker_error,
                                    "sc3k_inference")
         self._warn_precision()
+        self._warn_up()
         est, s = self.estimator, self.config.estimator
         self.get_logger().info(
             f"keypoint_node ready: model {est.model_path} ({est.model.cfg.arch}, "
@@ -110,6 +111,14 @@ class KeypointNode(Node):
         if note:
             self.get_logger().warning(note)
 
+    def _warn_up(self) -> None:
+        """One WARN line when up_axis is set for a model whose frame has no known up (trained
+        on a recording whose up could not be read): the prior is not used, and /diagnostics
+        says so."""
+        if self.config.estimator.up is not None and not self.estimator.model.knows_up:
+            self.get_logger().warning(f"up_axis {vector_text(self.config.estimator.up)} is not "
+                                      f"used: {UP_UNKNOWN}")
+
     # --- parameters and services ----------------------------------------------------------
     def _on_set_parameters(self, params) -> SetParametersResult:
         changes = {q.name: q.value for q in params if q.name in PARAMETERS}
@@ -128,6 +137,8 @@ class KeypointNode(Node):
             self.config = new
         if new.estimator.precision != old.estimator.precision:
             self._warn_precision()
+        if new.estimator.up != old.estimator.up:
+            self._warn_up()
         if new.frame_decision() != old.frame_decision():
             dropped = self._reset_tracking(new)
             names = ", ".join(n for n in TRACK_RESET_PARAMETERS
@@ -236,7 +247,8 @@ class KeypointNode(Node):
                 "symmetric_turns_declared": "none (the model declares nothing)"
                     if est.symmetry is None else est.symmetry.summary(),
                 "trust_calibrated": str(est.calibration_for(config.estimator) is not None).lower(),
-                "up_axis": "none" if up is None else vector_text(up)},
+                "up_axis": "none" if up is None else vector_text(up) + (
+                    "" if est.model.knows_up else f" (not used: {UP_UNKNOWN})")},
             {"tracking": "off"} if tracker is None else
             {"tracking": "on", "tracks_active": sum(map(len, tracker.tracks.values()))})
         msg.header.stamp = self.get_clock().now().to_msg()

@@ -135,8 +135,9 @@ PARAMETERS = {
     "up_axis": _p([], "gravity UP in the cloud's frame, 3 numbers (any length; integers "
                   "allowed), e.g. [0.0, -1.0, 0.0] for a horizontal camera's optical frame, "
                   "[0.0, 0.0, 1.0] for a z-up base frame: the frame search then looks for the "
-                  "yaw about up only; empty = unknown (the full 3D search). Changing it "
-                  "restarts every track", values="3 numbers, not all zero; or []",
+                  "yaw about up only; empty = unknown (the full 3D search). Not used (a "
+                  "WARN line, /diagnostics says so) with a model whose frame has no known up. "
+                  "Changing it restarts every track", values="3 numbers, not all zero; or []",
                   **_UP_DESCRIPTOR),
     "symmetric_turns": _p([MODEL_TURNS], "the 180-degree turns about the object's own axes the "
                           "published pose's promise is modulo, each announced as an "

@@ -1,0 +1,144 @@
+"""The canonical up of a frame learned without alignment (training/canonical_up.py), and how a
+model uses it: read from where a recording's cameras were, it is KeypointNet's +y on the real
+fixture recording in the dataset's own frame and follows that frame when it is turned; views
+from any direction name none; a model whose up is -axis puts -axis along gravity; a model
+with no known up ignores the gravity prior (its poses, its threshold, and over DDS the node
+says so)."""
+import numpy as np
+import pytest
+
+from conftest import FIXTURES, KEYPOINTNET
+from sc3k_core.data.readers import read_keypointnet
+from sc3k_core.data.recording import read_truth, record_views
+from sc3k_core.geometry import axis_rotation, random_rotations
+from sc3k_core.preprocess import normalization_of
+from sc3k_core.training.canonical_up import read_up
+
+BAG = FIXTURES / "recording" / "bathtubs"
+
+
+def _true_camera_directions(truth) -> np.ndarray:
+    """(V, 3) from each recorded object to its camera (the sensor frame's origin), in the
+    object's canonical (KeypointNet) frame: points = radius * canonical @ R.T + offset."""
+    return np.stack([(-t["offset"] / np.linalg.norm(t["offset"])) @ t["rotation"]
+                     for t in truth])
+
+
+def test_cameras_over_a_table_lean_along_the_up_of_any_frame():
+    """The fixture recording (48 views, 36 from a table camera): in KeypointNet's frame the
+    cameras lean along +y; in a frame turned so that up is -z, along -z."""
+    d = _true_camera_directions(read_truth(BAG))
+    up = read_up(d)
+    assert (up.axis, up.sign) == (1, 1) and up.views == 48
+    assert up.mean[1] > 0.4 and "canonical up: +y" in up.line
+    G = axis_rotation(np.pi / 2, 0)[0]  # canonical @ G: y goes to -z
+    assert np.allclose(np.array([0.0, 1.0, 0.0]) @ G, [0.0, 0.0, -1.0])
+    turned = read_up(d @ G)
+    assert (turned.axis, turned.sign) == (2, -1) and "canonical up: -z" in turned.line
+
+
+def test_views_from_any_direction_name_no_up():
+    """The generator's views from any direction (the real val bathtubs, 20 views each): the
+    cameras are all round the object, the mean leans along no axis, no up is named; and
+    too few views name none either."""
+    recs = read_keypointnet(KEYPOINTNET, "bathtub", "val")
+    clouds = [(r.name, normalization_of(r.points).apply(r.points)) for r in recs]
+    views = record_views(clouds, np.random.default_rng(4), views_per_object=20, kinds=("any",))
+    truth = [{"offset": v.offset, "rotation": v.rotation} for v in views]
+    up = read_up(_true_camera_directions(truth))
+    assert up.views == len(views) == 80 and up.sign == 0, up.line
+    assert "canonical up: not known" in up.line and "not used" in up.line
+    table = _true_camera_directions(read_truth(BAG))
+    assert read_up(table[:10]).sign == 0 and "fewer than 20 views" in read_up(table[:10]).line
+
+
+def _with_up(path, out, up_sign: int):
+    """A copy of a real checkpoint whose frame's up is model.up_sign (and, for 0, trained on
+    unaligned clouds: an aligned dataset's up is always +axis)."""
+    from sc3k_core.config import Config
+    from sc3k_core.inference.model_io import load_model, save_model
+    loaded = load_model(path)
+    meta = dict(loaded.meta)
+    config = meta["config"]
+    config["model"]["up_sign"] = up_sign
+    if up_sign != 1:
+        config["data"]["aligned"] = "false"
+    save_model(out, loaded.model, Config.from_dict(config), loaded.reference, meta)
+    return out
+
+
+def test_a_model_puts_its_signed_up_along_gravity(bundled_model_path, bathtub_records,
+                                                  tmp_path):
+    """The bundled model as if its frame's up were -y: given a view's true gravity, its pose
+    puts canonical -y along it (the object read upside down), where the model as shipped puts
+    +y; with no known up the prior is not used (the poses without it)."""
+    from sc3k_core.inference.estimator import KeypointEstimator
+    shipped = KeypointEstimator.from_checkpoint(bundled_model_path, device="cpu")
+    reversed_ = KeypointEstimator.from_checkpoint(
+        _with_up(bundled_model_path, tmp_path / "down.safetensors", -1), device="cpu")
+    unknown = KeypointEstimator.from_checkpoint(
+        _with_up(bundled_model_path, tmp_path / "unknown.safetensors", 0), device="cpu")
+    assert shipped.model.knows_up and reversed_.model.knows_up and not unknown.model.knows_up
+    rng = np.random.default_rng(8)
+    for rec, R in zip(bathtub_records[:3], random_rotations(3, "so3", rng)):
+        view = (rec.points @ R.T).astype(np.float32)
+        gravity = R[:, 1]
+        prepared = [shipped.prepare(view)]
+        y_of = {}
+        for name, est in (("shipped", shipped), ("reversed", reversed_)):
+            pose = est.poses.object_pose(est.estimate_many(prepared, up=gravity)[0]).R
+            y_of[name] = float(pose[:, 1] @ gravity)
+        assert y_of["shipped"] > 0.95 and y_of["reversed"] < -0.95, y_of
+        free = unknown.estimate_many(prepared)[0]
+        ignored = unknown.estimate_many(prepared, up=gravity)[0]
+        np.testing.assert_allclose(ignored.keypoints, free.keypoints, atol=1e-5)
+
+
+def test_an_unaligned_checkpoint_written_before_its_up_was_read_has_none(bundled_model_path,
+                                                                         tmp_path):
+    """A checkpoint of unaligned clouds without model.up_sign (written before the up was
+    read) loads with no known up: its default up_axis says nothing of its frame. Its gate
+    then keeps the threshold without the prior whatever the node's up_axis."""
+    import json
+    from sc3k_core.checkpoint import load_checkpoint, save_checkpoint
+    from sc3k_core.inference.estimator import KeypointEstimator
+    from sc3k_core.inference.settings import EstimatorSettings
+    tensors, meta = load_checkpoint(bundled_model_path)
+    meta["config"]["data"]["aligned"] = "false"
+    meta["config"]["model"].pop("up_sign", None)
+    old = tmp_path / "old_unaligned.safetensors"
+    save_checkpoint(old, tensors, json.loads(json.dumps(meta)))
+    assert "up_sign" not in load_checkpoint(old)[1]["config"]["model"]
+    est = KeypointEstimator.from_checkpoint(old, device="cpu")
+    assert not est.model.knows_up
+    y = est.gate.for_group("y")
+    assert y.threshold_up is not None and y.threshold_up != y.threshold
+    assert est.threshold_for(EstimatorSettings(up=(0.0, 1.0, 0.0))) == y.threshold
+    shipped = KeypointEstimator.from_checkpoint(bundled_model_path, device="cpu")
+    assert shipped.threshold_for(EstimatorSettings(up=(0.0, 1.0, 0.0))) == y.threshold_up
+
+
+@pytest.mark.timeout(180)
+def test_the_node_says_it_does_not_use_up_axis_with_a_model_that_has_no_up(
+        bundled_model_path, tmp_path):
+    """Over DDS: a node given up_axis and a model with no known up warns once at start-up,
+    its /diagnostics say the prior is not used, and the threshold in effect is the one
+    without it."""
+    from sc3k_core.inference.estimator import KeypointEstimator
+    from sc3k_ros.tools.harness import Client, NodeProcess
+    path = _with_up(bundled_model_path, tmp_path / "unknown.safetensors", 0)
+    y = KeypointEstimator.from_checkpoint(path, device="cpu").gate.for_group("y")
+    node = NodeProcess(params={"model_path": str(path), "up_axis": "[0.0,-1.0,0.0]",
+                               "diagnostics_period": 0.2}, name="noup", namespace="/noup")
+    client = Client("noup_client", "/noup", node_name="noup")
+    try:
+        client.watch(node)
+        d = client.diagnostics_when(lambda d: "up_axis" in d, 60.0)
+        assert d["up_axis"].startswith("0.000 -1.000 0.000 (not used: the model's frame has "
+                                       "no known up"), d["up_axis"]
+        assert d["min_pose_confidence_effective"] == f"{y.threshold:g}"
+    finally:
+        client.close()
+        _, _, err = node.stop()
+    assert "up_axis 0.000 -1.000 0.000 is not used: the model's frame has no known up" in err
+    assert "Traceback" not in err, err
