@@ -184,18 +184,14 @@ def test_folded_weights_follow_a_train_mode_forward(bundled_model_path):
 @pytest.mark.skipif(not bfloat16_support("cpu")[0],
                     reason=f"bfloat16 is not native here: {bfloat16_support('cpu')[1]}")
 def test_bfloat16_matmuls_stay_close_to_float32(bundled_model_path):
-    """reduced_precision (model.set_compute_dtype): float32 out, within bfloat16's rounding
-    of the float32 logits; the frame scorer ranks candidates nearly alike."""
+    """reduced_precision (InferenceOptions.compute_dtype): float32 out, within bfloat16's
+    rounding of the float32 logits; the frame scorer ranks candidates nearly alike."""
     model, x, cands = _model_and_inputs(bundled_model_path, 3)
     with torch.inference_mode():
         ref_logits, ref_scores = model.network(x), model.canonicalizer.frame_head(cands)
-        model.set_compute_dtype(torch.bfloat16)
-        try:
-            with reduced_precision(x, torch.bfloat16):  # as KeypointModel.forward runs it
-                logits = model.network(x)
-            scores = model.canonicalizer.frame_head(cands)
-        finally:
-            model.set_compute_dtype(None)
+        with reduced_precision(x, torch.bfloat16):  # as KeypointModel.forward runs it
+            logits = model.network(x)
+        scores = model.canonicalizer.frame_head(cands, torch.bfloat16)
     assert scores.dtype == torch.float32
     scale = ref_logits.abs().max()
     assert (logits.float() - ref_logits).abs().max() < 0.03 * scale
