@@ -142,3 +142,70 @@ def test_the_node_says_it_does_not_use_up_axis_with_a_model_that_has_no_up(
         _, _, err = node.stop()
     assert "up_axis 0.000 -1.000 0.000 is not used: the model's frame has no known up" in err
     assert "Traceback" not in err, err
+
+
+def test_the_up_is_checked_in_the_config():
+    """model.up_sign is 1, -1 or 0; for aligned clouds the model's up is the dataset's
+    (augment.up_axis, sign 1); an unaligned run's frame may name any signed axis."""
+    import re
+    from sc3k_core.config import ConfigError, load_config
+    for bad, message in (
+            (["model.up_sign=2"], "model.up_sign must be 1, -1 or 0 (no known up)"),
+            (["model.up_sign=-1"], "model.up_axis and augment.up_axis name the same axis"),
+            (["model.up_axis=2"], "model.up_axis and augment.up_axis name the same axis")):
+        with pytest.raises(ConfigError, match=re.escape(message)):
+            load_config(None, bad)
+    cfg = load_config(None, ["data.aligned=false", "model.up_axis=2", "model.up_sign=-1"])
+    assert (cfg.model.up_axis, cfg.model.up_sign, cfg.augment.up_axis) == (2, -1, 1)
+
+
+def test_a_view_without_a_finite_direction_is_left_out():
+    """A view whose rotation was not finite says nothing: the up is read from the others."""
+    d = _true_camera_directions(read_truth(BAG))
+    d[5] = np.nan
+    up = read_up(d)
+    assert (up.axis, up.sign, up.views) == (1, 1, 47) and np.isfinite(up.mean).all()
+
+
+def test_camera_directions_are_in_the_model_frame(bundled_model_path, bathtub_records):
+    """A camera straight above a turned real bathtub (along its true up in the cloud's frame)
+    is along the bundled model's canonical +y, as the model's frame puts it: the direction
+    turns with the model's rotation, not against it."""
+    import torch
+    from sc3k_core.inference.model_io import load_model
+    from sc3k_core.training.canonical_up import camera_directions
+    model = load_model(bundled_model_path).model
+    rng = np.random.default_rng(3)
+    Rs = random_rotations(4, "so3", rng)
+    views = [rec.points @ R.T for rec, R in zip(bathtub_records[:4], Rs)]
+    n = model.cfg.num_points
+    clouds = np.stack([normalization_of(v).apply(v)[rng.choice(len(v), n, replace=False)]
+                       for v in views]).astype(np.float32)
+    # above each object, in its normalised cloud's frame (the object's centre at the origin)
+    cameras = np.stack([3.0 * R[:, 1] for R in Rs])
+    d = camera_directions(model, clouds, cameras, torch.device("cpu"))
+    assert d.shape == (4, 3)
+    assert np.all(d[:, 1] >= np.cos(np.radians(15))), np.round(d, 2)
+
+
+def test_a_gate_written_on_an_old_unaligned_checkpoint_keeps_no_up(bundled_model_path,
+                                                                   tmp_path):
+    """sc3k-eval --fit-trust writes the checkpoint again: one of unaligned clouds written
+    before its up was read stays without a known up (not the config's default +y)."""
+    import json
+    from sc3k_core.checkpoint import load_checkpoint, save_checkpoint
+    from sc3k_core.evaluation.calibrate import GateFit, write_gate
+    from sc3k_core.inference.model_io import load_model
+    from sc3k_core.turns import DeclaredSymmetry
+    tensors, meta = load_checkpoint(bundled_model_path)
+    meta["config"]["data"]["aligned"] = "false"
+    meta["config"]["model"].pop("up_sign", None)
+    old = tmp_path / "old_unaligned.safetensors"
+    save_checkpoint(old, tensors, json.loads(json.dumps(meta)))
+    loaded = load_model(old)
+    assert "not known" in loaded.meta["canonical_up"]
+    gated = tmp_path / "gated.safetensors"
+    write_gate(old, gated, GateFit(DeclaredSymmetry.from_meta(meta["symmetry"]), None, []))
+    assert load_checkpoint(gated)[1]["config"]["model"]["up_sign"] == 0
+    again = load_model(gated)
+    assert not again.model.knows_up and "not known" in again.meta["canonical_up"]

@@ -17,6 +17,7 @@ from sc3k_core.data.readers import CloudRecord, prepare_clouds
 from sc3k_core.evaluation.evaluate import (data_up_axis, DEPLOYMENT, parse_condition,
                                            prepare_objects)
 from sc3k_core.evaluation.trust_fit import collect, fit, TrustFit
+from sc3k_core.inference.estimator import UP_UNKNOWN
 from sc3k_core.inference.model_io import load_model, save_model
 from sc3k_core.symmetry import symmetry_masks
 from sc3k_core.turns import declare, DECLARE_POINTS, DeclaredSymmetry, group_key
@@ -64,7 +65,8 @@ def fit_gate(est, val_records: list[CloudRecord], symmetry: DeclaredSymmetry,
     key = group_key(symmetry.turns)
     chosen = result.gate.for_group(key)
     up = "" if chosen.threshold_up is None else \
-        f", {chosen.threshold_up:g} with a gravity prior (up_axis)"
+        f", {chosen.threshold_up:g} with a gravity prior (up_axis)" + \
+        ("" if est.model.knows_up else f" (not used: {UP_UNKNOWN})")
     lines.append(f"trust gate: min_pose_confidence {chosen.threshold:g}{up} (at most "
                  f"{max_risk:g} % of the published poses off the promise on every "
                  f"condition of {len(objects)} val objects)")

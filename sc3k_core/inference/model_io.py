@@ -14,6 +14,9 @@ from sc3k_core.inference.model import KeypointModel
 
 
 _OPTIM_PREFIX = "optim/"
+# What an unaligned checkpoint written without model.up_sign says of its frame's up
+OLD_UNALIGNED_UP = ("canonical up: not known (the checkpoint was written before a run read its "
+                    "frame's up); the node's up_axis is not used with this model")
 
 
 class LoadedModel(NamedTuple):
@@ -49,8 +52,11 @@ def load_model(path: str | Path, device: str | torch.device = "cpu") -> LoadedMo
         raise CheckpointError(f"{path}: invalid config in metadata: {exc}") from None
     if not cfg.data.is_aligned() and "up_sign" not in meta["config"].get("model", {}):
         # written before the frame's up was read from a recording: an unaligned model's
-        # up_axis is no more than the default, so its frame has no known up
+        # up_axis is no more than the default, so its frame has no known up; the metadata
+        # says so too, so a checkpoint written from it (write_gate) keeps none
         cfg.model.up_sign = 0
+        meta["config"].setdefault("model", {})["up_sign"] = 0
+        meta.setdefault("canonical_up", OLD_UNALIGNED_UP)
     model = KeypointModel(cfg.model)
     expected = model.state_dict()
     weights = {k[len("model/"):]: v for k, v in tensors.items() if k.startswith("model/")}

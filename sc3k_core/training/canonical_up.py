@@ -59,6 +59,9 @@ def camera_directions(model, clouds: np.ndarray, cameras: np.ndarray, device,
 def read_up(directions: np.ndarray) -> CanonicalUp:
     """The signed canonical axis the camera directions (V, 3) lean along (see the module
     docstring), or sign 0 when they do not lean clearly along one."""
+    # a view whose rotation was not finite says nothing of where its camera was
+    directions = np.asarray(directions, np.float64).reshape(-1, 3)
+    directions = directions[np.isfinite(directions).all(1)]
     views = len(directions)
     mean = directions.mean(0) if views else np.zeros(3)
     lean = np.abs(mean)

@@ -522,9 +522,12 @@ def train_one_epoch(run: TrainingRun, epoch: int) -> EpochResult:
     bar = tqdm(run.loader, desc=f"epoch {epoch}/{t.epochs}", leave=False, dynamic_ncols=True,
                disable=not run.show_progress or run.rank != 0)
     # Which batches train the gravity-prior path: fixed by seed and epoch, like the views.
+    # None while the frame has no known up (an unaligned run's, until finalise reads it): a
+    # prior along an axis that is not up would teach the wrong thing.
     up_rng = np.random.default_rng([t.seed, epoch, 31])
     for batch in bar:
-        loss = _train_step(run, batch, bool(up_rng.random() < run.cfg.augment.up_prior_prob))
+        with_up = bool(up_rng.random() < run.cfg.augment.up_prior_prob)
+        loss = _train_step(run, batch, with_up and run.model.knows_up)
         if loss is None:
             skipped += 1
             run.bad_streak += 1
