@@ -15,8 +15,9 @@ mean camera direction leans along most, when it leans clearly (at least MIN_LEAN
 MIN_DOMINANCE times its lean along any other axis, over at least MIN_VIEWS views); else the
 frame has no known up and a gravity prior is not used. On the generated recordings (a
 camera 15-75 degrees over the table for 70 % of the views, the rest from any direction) the
-mean leans 0.45-0.66 along the true up and at most half that along another axis
-(docs/RESULTS.md).
+mean leans 0.46-0.53 along the true up in the dataset's frame, 0.33-0.46 along the axis read in
+trained models' frames, and at most about half that along another axis (docs/RESULTS.md,
+"The frame's up").
 """
 from __future__ import annotations
 
