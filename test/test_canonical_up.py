@@ -67,6 +67,19 @@ def _with_up(path, out, up_sign: int):
     return out
 
 
+def _old_unaligned(path, tmp_path):
+    """A copy of a real checkpoint as a run on unaligned clouds wrote it before the frame's up
+    was read: data.aligned false, no model.up_sign."""
+    import json
+    from sc3k_core.checkpoint import load_checkpoint, save_checkpoint
+    tensors, meta = load_checkpoint(path)
+    meta["config"]["data"]["aligned"] = "false"
+    meta["config"]["model"].pop("up_sign", None)
+    old = tmp_path / "old_unaligned.safetensors"
+    save_checkpoint(old, tensors, json.loads(json.dumps(meta)))
+    return old
+
+
 def test_a_model_puts_its_signed_up_along_gravity(bundled_model_path, bathtub_records,
                                                   tmp_path):
     """The bundled model as if its frame's up were -y: given a view's true gravity, its pose
@@ -99,15 +112,10 @@ def test_an_unaligned_checkpoint_written_before_its_up_was_read_has_none(bundled
     """A checkpoint of unaligned clouds without model.up_sign (written before the up was
     read) loads with no known up: its default up_axis says nothing of its frame. Its gate
     then keeps the threshold without the prior whatever the node's up_axis."""
-    import json
-    from sc3k_core.checkpoint import load_checkpoint, save_checkpoint
+    from sc3k_core.checkpoint import load_checkpoint
     from sc3k_core.inference.estimator import KeypointEstimator
     from sc3k_core.inference.settings import EstimatorSettings
-    tensors, meta = load_checkpoint(bundled_model_path)
-    meta["config"]["data"]["aligned"] = "false"
-    meta["config"]["model"].pop("up_sign", None)
-    old = tmp_path / "old_unaligned.safetensors"
-    save_checkpoint(old, tensors, json.loads(json.dumps(meta)))
+    old = _old_unaligned(bundled_model_path, tmp_path)
     assert "up_sign" not in load_checkpoint(old)[1]["config"]["model"]
     est = KeypointEstimator.from_checkpoint(old, device="cpu")
     assert not est.model.knows_up
@@ -192,20 +200,15 @@ def test_a_gate_written_on_an_old_unaligned_checkpoint_keeps_no_up(bundled_model
                                                                    tmp_path):
     """sc3k-eval --fit-trust writes the checkpoint again: one of unaligned clouds written
     before its up was read stays without a known up (not the config's default +y)."""
-    import json
-    from sc3k_core.checkpoint import load_checkpoint, save_checkpoint
+    from sc3k_core.checkpoint import load_checkpoint
     from sc3k_core.evaluation.calibrate import GateFit, write_gate
     from sc3k_core.inference.model_io import load_model
     from sc3k_core.turns import DeclaredSymmetry
-    tensors, meta = load_checkpoint(bundled_model_path)
-    meta["config"]["data"]["aligned"] = "false"
-    meta["config"]["model"].pop("up_sign", None)
-    old = tmp_path / "old_unaligned.safetensors"
-    save_checkpoint(old, tensors, json.loads(json.dumps(meta)))
+    old = _old_unaligned(bundled_model_path, tmp_path)
     loaded = load_model(old)
     assert "not known" in loaded.meta["canonical_up"]
     gated = tmp_path / "gated.safetensors"
-    write_gate(old, gated, GateFit(DeclaredSymmetry.from_meta(meta["symmetry"]), None, []))
+    write_gate(old, gated, GateFit(DeclaredSymmetry.from_meta(loaded.meta["symmetry"]), None, []))
     assert load_checkpoint(gated)[1]["config"]["model"]["up_sign"] == 0
     again = load_model(gated)
     assert not again.model.knows_up and "not known" in again.meta["canonical_up"]

@@ -228,8 +228,6 @@ class KeypointEstimator:
         s, reference = settings or self.settings, self.poses.reference
         if up is None and s.up is not None:
             up = np.asarray(s.up, np.float64)
-        if not self.model.knows_up:
-            up = None
         t1 = time.perf_counter()
         inputs = [self.model_input(c, s) for c in clouds]
         t2 = time.perf_counter()

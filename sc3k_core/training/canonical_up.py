@@ -41,6 +41,13 @@ class CanonicalUp(NamedTuple):
     line: str  # what was read, in words (the run's log and the checkpoint's metadata)
 
 
+def not_known(why: str, mean: np.ndarray | None = None, views: int = 0) -> CanonicalUp:
+    """A frame with no known up, and why (mean (3,): the evidence read, if any)."""
+    return CanonicalUp(1, 0, np.zeros(3) if mean is None else mean, views,
+                       f"canonical up: not known ({why}); the node's up_axis is not used with "
+                       "this model")
+
+
 def camera_directions(model, clouds: np.ndarray, cameras: np.ndarray, device,
                       batch: int = 32) -> np.ndarray:
     """(V, 3) unit directions from each view's object to its camera in the model's canonical
@@ -75,9 +82,7 @@ def read_up(directions: np.ndarray) -> CanonicalUp:
         why = f"fewer than {MIN_VIEWS} views" if views < MIN_VIEWS else \
             f"it leans along no axis clearly (at least {MIN_LEAN} along one and " \
             f"{MIN_DOMINANCE} times any other)"
-        return CanonicalUp(1, 0, mean, views,
-                           f"canonical up: not known ({evidence}: {why}); the node's up_axis "
-                           "is not used with this model")
+        return not_known(f"{evidence}: {why}", mean, views)
     sign = 1 if mean[axis] > 0 else -1
     name = ("+" if sign > 0 else "-") + "xyz"[axis]
     return CanonicalUp(axis, sign, mean, views,

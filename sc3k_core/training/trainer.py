@@ -725,13 +725,13 @@ def canonical_up(run: TrainingRun, model: KeypointModel):
     """An unaligned run's canonical up (training/canonical_up.py), read from where the
     cameras of its training and val views were in the model's frame: clouds in the sensor's
     frame only (data.viewpoint sensor), else not known."""
-    from sc3k_core.training.canonical_up import camera_directions, CanonicalUp, read_up
-    why = "model.canonicalizer none: the input's own frame" if not model.canonicalizes else \
-        "data.viewpoint none: no camera to read it from" \
-        if run.cfg.data.viewpoint != "sensor" else ""
-    if why:
-        return CanonicalUp(1, 0, np.zeros(3), 0, f"canonical up: not known ({why}); the "
-                           "node's up_axis is not used with this model")
+    from sc3k_core.training.canonical_up import camera_directions, not_known, read_up
+    if not model.canonicalizes:
+        return not_known("model.canonicalizer none: the input's own frame")
+    if run.cfg.data.viewpoint != "sensor":
+        return not_known("data.viewpoint none: no camera to read it from")
+    # from the records, not run.train_clouds / val_clouds: those are turned into the consensus
+    # frame, while the cameras (consensus.viewpoints) are in each cloud's sensor frame
     records = run.train_recs + run.val_recs
     clouds = prepare_clouds(records, run.cfg.model.num_points, run.cfg.train.seed)
     return read_up(camera_directions(model, clouds, _cameras(records), run.device))
