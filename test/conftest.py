@@ -44,3 +44,31 @@ def pca_learned_model_path():
     """A real trained checkpoint of the pca_learned frame family (test/fixtures/models)."""
     assert PCA_LEARNED_MODEL.is_file(), f"test checkpoint missing: {PCA_LEARNED_MODEL}"
     return PCA_LEARNED_MODEL
+
+
+# Copies of a real checkpoint with one thing of its metadata changed (tests of what a model
+# declares or knows of its frame, on the real network and gate).
+def with_up_sign(path, out, up_sign: int):
+    """A copy of a real checkpoint whose frame's up is model.up_sign (and, for 0, trained on
+    unaligned clouds: an aligned dataset's up is always +axis)."""
+    from sc3k_core.config import Config
+    from sc3k_core.inference.model_io import load_model, save_model
+    loaded = load_model(path)
+    meta = dict(loaded.meta)
+    config = meta["config"]
+    config["model"]["up_sign"] = up_sign
+    if up_sign != 1:
+        config["data"]["aligned"] = "false"
+    save_model(out, loaded.model, Config.from_dict(config), loaded.reference, meta)
+    return out
+
+
+def declaring(path, out, turns):
+    """A copy of a real checkpoint whose model declares these turns (its gate, fitted for
+    every group, unchanged)."""
+    import json
+    from sc3k_core.checkpoint import load_checkpoint, save_checkpoint
+    tensors, meta = load_checkpoint(path)
+    meta["symmetry"]["declared"] = list(turns)
+    save_checkpoint(out, tensors, json.loads(json.dumps(meta)))
+    return out

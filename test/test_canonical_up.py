@@ -7,7 +7,7 @@ says so)."""
 import numpy as np
 import pytest
 
-from conftest import FIXTURES, KEYPOINTNET
+from conftest import FIXTURES, KEYPOINTNET, with_up_sign
 from sc3k_core.data.readers import read_keypointnet
 from sc3k_core.data.recording import read_truth, record_views
 from sc3k_core.geometry import axis_rotation, random_rotations
@@ -52,21 +52,6 @@ def test_views_from_any_direction_name_no_up():
     assert read_up(table[:10]).sign == 0 and "fewer than 20 views" in read_up(table[:10]).line
 
 
-def _with_up(path, out, up_sign: int):
-    """A copy of a real checkpoint whose frame's up is model.up_sign (and, for 0, trained on
-    unaligned clouds: an aligned dataset's up is always +axis)."""
-    from sc3k_core.config import Config
-    from sc3k_core.inference.model_io import load_model, save_model
-    loaded = load_model(path)
-    meta = dict(loaded.meta)
-    config = meta["config"]
-    config["model"]["up_sign"] = up_sign
-    if up_sign != 1:
-        config["data"]["aligned"] = "false"
-    save_model(out, loaded.model, Config.from_dict(config), loaded.reference, meta)
-    return out
-
-
 def _old_unaligned(path, tmp_path):
     """A copy of a real checkpoint as a run on unaligned clouds wrote it before the frame's up
     was read: data.aligned false, no model.up_sign."""
@@ -88,9 +73,9 @@ def test_a_model_puts_its_signed_up_along_gravity(bundled_model_path, bathtub_re
     from sc3k_core.inference.estimator import KeypointEstimator
     shipped = KeypointEstimator.from_checkpoint(bundled_model_path, device="cpu")
     reversed_ = KeypointEstimator.from_checkpoint(
-        _with_up(bundled_model_path, tmp_path / "down.safetensors", -1), device="cpu")
+        with_up_sign(bundled_model_path, tmp_path / "down.safetensors", -1), device="cpu")
     unknown = KeypointEstimator.from_checkpoint(
-        _with_up(bundled_model_path, tmp_path / "unknown.safetensors", 0), device="cpu")
+        with_up_sign(bundled_model_path, tmp_path / "unknown.safetensors", 0), device="cpu")
     assert shipped.model.knows_up and reversed_.model.knows_up and not unknown.model.knows_up
     rng = np.random.default_rng(8)
     for rec, R in zip(bathtub_records[:3], random_rotations(3, "so3", rng)):
@@ -134,7 +119,7 @@ def test_the_node_says_it_does_not_use_up_axis_with_a_model_that_has_no_up(
     without it."""
     from sc3k_core.inference.estimator import KeypointEstimator
     from sc3k_ros.tools.harness import Client, NodeProcess
-    path = _with_up(bundled_model_path, tmp_path / "unknown.safetensors", 0)
+    path = with_up_sign(bundled_model_path, tmp_path / "unknown.safetensors", 0)
     y = KeypointEstimator.from_checkpoint(path, device="cpu").gate.for_group("y")
     node = NodeProcess(params={"model_path": str(path), "up_axis": "[0.0,-1.0,0.0]",
                                "diagnostics_period": 0.2}, name="noup", namespace="/noup")

@@ -20,7 +20,7 @@ from rcl_interfaces.srv import GetParameters
 from std_srvs.srv import Trigger
 import yaml
 
-from conftest import ROOT
+from conftest import declaring, ROOT
 from sc3k_core.evaluation.streams import stream_pose_errors, turntable_views
 from sc3k_core.geometry import random_rotations, rotation_angle_deg
 from sc3k_ros.tools.harness import (call_service, Client, LiveNode, NodeProcess, pose_matrix,
@@ -239,6 +239,47 @@ def test_up_axis_maps_the_canonical_up_to_the_given_up(live, bathtub_records):
     finally:
         _set(c, up_axis=[], min_pose_confidence=0.0)
     assert max(errors) < 5.0, errors
+
+
+def test_with_up_axis_a_model_declaring_a_horizontal_turn_announces_only_the_turn_about_up(
+        bundled_model_path, bathtub_records, tmp_path):
+    """A node whose model declares the turns about x and y (its up), started with up_axis:
+    its start-up line and /diagnostics give the promise modulo the turn about y, the view's
+    pose_hypotheses carry the pose and its turn about y alone, and the gate in effect is the
+    y calibration's threshold with the prior; with up_axis cleared at run time the promise
+    is modulo x and y again (their group: all three turns announced)."""
+    from msg_tools.hypotheses import hypotheses_of
+    from sc3k_core.inference.estimator import KeypointEstimator
+    path = declaring(bundled_model_path, tmp_path / "xy.safetensors", ("x", "y"))
+    gate = KeypointEstimator.from_checkpoint(path, device="cpu").gate
+    R = random_rotations(1, "so3", np.random.default_rng(6))[0]
+    cloud = (bathtub_records[1].points @ R.T).astype(np.float32)
+    up = [float(v) for v in R[:, 1]]
+    params = dict(TRACK_PARAMS, model_path=str(path), up_axis=str(up).replace(" ", ""),
+                  min_pose_confidence=-1.0)
+    with LiveNode(params, name="xy_node", namespace="/xy", client_name="xy_client") as node:
+        c = node.client
+        inbox = StampedInbox(c, ("pose", "pose_hypotheses"))
+        h = stream_stamped(c, [cloud], "xy_cam", 15.0, inbox, need=("pose_hypotheses",),
+                           lockstep=True, drain_timeout=30.0)[0]
+        rows = hypotheses_of(inbox.get("pose_hypotheses", h))
+        assert [(r["hypothesis"], r["turn"]) for r in rows] == [(0, 0), (1, 2)]
+        d = c.diagnostics_when(lambda d: d.get("last_frame_id") == "xy_cam", 10.0)
+        assert d["symmetric_turns"] == "y"
+        assert d["min_pose_confidence_effective"] == f"{gate.for_group('y').threshold_up:g}"
+        results = set_parameters(c, "/xy/xy_node", {"up_axis": []})
+        assert all(r.successful for r in results), [r.reason for r in results]
+        c.diagnostics_when(lambda d: d.get("up_axis") == "none", 10.0)
+        h = stream_stamped(c, [cloud], "xy_cam", 15.0, inbox, need=("pose_hypotheses",),
+                           lockstep=True)[0]
+        rows = hypotheses_of(inbox.get("pose_hypotheses", h))
+        assert [r["turn"] for r in rows] == [0, 1, 2, 3]
+        d = c.diagnostics_when(lambda d: d.get("symmetric_turns") != "y", 10.0)
+        assert d["symmetric_turns"] == "x,y"
+        assert d["min_pose_confidence_effective"] == f"{gate.for_group('xyz').threshold:g}"
+        _, _, err = node.close()
+    assert "modulo the object's own symmetry and the turn about y (declared: x, y;" in err
+    assert "Traceback" not in err, err
 
 
 @pytest.mark.parametrize("value,reason", [

@@ -4,6 +4,8 @@ core on real KeypointNet bathtubs, and over real DDS against the real node proce
 import numpy as np
 import pytest
 
+from conftest import declaring, with_up_sign
+
 from sc3k_core.data.readers import prepare_clouds
 from sc3k_core.geometry import random_rotations
 from sc3k_core.inference.estimator import KeypointEstimator
@@ -170,3 +172,52 @@ def test_the_default_gate_publishes_most_views_and_keeps_the_promise(est, bathtu
     published = answers.pose_confidence >= est.calibrated_threshold
     assert published.mean() >= 0.75, answers.pose_confidence
     assert (errors[published] <= 10.0).all(), errors[published]
+
+
+def test_with_the_up_prior_only_the_declared_turn_about_up_is_an_alternative(
+        bundled_model_path, bathtub_records, tmp_path):
+    """A model declaring the turns about x and y (its up): on real table views given their
+    true up, every candidate frame stands +y along gravity, so the scorer gives the turns
+    about the horizontal axes no probability, and the promise, the hypotheses and the gate
+    are the ones modulo the turn about y alone; without the prior all are modulo x and y
+    (the group x, y, z). An override is taken as given; a model with no known up keeps its
+    declaration."""
+    from sc3k_core.evaluation.evaluate import condition_views, parse_condition, prepare_objects
+    from sc3k_core.inference.settings import EstimatorSettings
+    path = declaring(bundled_model_path, tmp_path / "xy.safetensors", ("x", "y"))
+    est = KeypointEstimator.from_checkpoint(path, device="cpu")
+    gate = est.gate
+    assert est.turns_for() == ("x", "y") and est.turns_for(up_prior=True) == ("y",)
+    up = EstimatorSettings(up=(0.0, 0.0, 1.0))
+    assert est.turns_for(up) == ("y",) and est.turns_for(up, up_prior=False) == ("x", "y")
+    assert est.threshold_for(up) == gate.for_group("y").threshold_up
+    assert est.threshold_for(up_prior=False) == gate.for_group("xyz").threshold
+    assert est.turns_for(up.replace(symmetric_turns=("x",))) == ("x",)
+
+    objects = prepare_objects(bathtub_records[:4])
+    views, R = condition_views(objects, parse_condition("table_partial_n0.005_up"), 2, 0)
+    clouds = [est.prepare(v) for v in views]
+    with_up = est.estimate_many(clouds, up=R[:, :, 1])
+    probs = np.array([e.turn_probs for e in with_up])
+    assert probs[:, [1, 3]].max() < 1e-6 and (probs[:, 2] > 0).any(), probs
+    np.testing.assert_allclose(
+        [e.pose_confidence for e in with_up],
+        gate.for_group("y").model.of(Signals.of(with_up), "y"))
+    free = est.estimate_many(clouds)
+    np.testing.assert_allclose(
+        [e.pose_confidence for e in free],
+        gate.for_group("xyz").model.of(Signals.of(free), ("x", "y")))
+
+    pipe = FramePipeline(est, None)
+    job = Job(None, "cam", clouds[:1], None, 0.0, 0.0)
+    est.set_settings(EstimatorSettings(up=tuple(R[0, :, 1])))
+    result = pipe.process(job, PipelineConfig(report_symmetries=False))
+    assert result.turns == ("y",)
+    assert [h.turn for h in result.objects[0].hypotheses] == [0, 2]
+    est.set_settings(EstimatorSettings())
+    result = pipe.process(job, PipelineConfig(report_symmetries=False))
+    assert [h.turn for h in result.objects[0].hypotheses] == [0, 1, 2, 3]
+
+    unknown = KeypointEstimator.from_checkpoint(
+        with_up_sign(path, tmp_path / "xy_unknown.safetensors", 0), device="cpu")
+    assert unknown.turns_for(up) == ("x", "y") == unknown.turns_for(up_prior=True)

@@ -300,7 +300,7 @@ def run_condition(est: KeypointEstimator, objects: list[EvalObject], cond: Condi
                                 answers.rotations.reshape(n_obj, n_views, 3, 3)))
     out.update(view_pose_metrics(answers, R, objects,
                                  est.threshold_for(up_prior=bool(cond.up_prior)),
-                                 est.symmetric_turns, offset))
+                                 est.turns_for(up_prior=bool(cond.up_prior)), offset))
     out.update(degeneracy(back, out))
     return out
 

@@ -76,7 +76,6 @@ def promise(data: dict, path: str) -> str:
     (and strictly), what the checkpoint's default gate publishes and how many of those break
     the promise, and the field's metrics (BOP, NOCS, ADD-S)."""
     r, p = data["results"], data.get("promise", {})
-    turns = ", ".join(p.get("turns", [])) or "none"
     L = ["| condition | per view within 10 deg: promise % / strict % | default gate: published "
          "% / off the promise % (count) / strictly off % | BOP MSSD recall % | NOCS-style "
          "5 / 10 deg % | ADD-S < 0.1 d % |", "|---|---|---|---|---|---|"]
@@ -94,10 +93,20 @@ def promise(data: dict, path: str) -> str:
     n = data.get("dataset", {}).get("objects")
     L += ["", f"{n} objects ({data.get('dataset', {}).get('split')} split), "
           f"{data.get('rotations_per_object')} views each, seed {data.get('seed')}; promise "
-          f"modulo the declared turns: {turns}; default gate min_pose_confidence "
+          f"modulo the declared turns: {_turns_text(p)}; default gate min_pose_confidence "
           f"{p.get('min_pose_confidence', float('nan')):g}{_up_threshold(p)}. "
           + _source(data, path)]
     return "\n".join(L)
+
+
+def _turns_text(promise: dict) -> str:
+    """The promise's turns, and those kept under the up prior where they differ (a prior
+    that stands the object upright leaves no turn about a horizontal axis)."""
+    def names(key):
+        return ", ".join(promise.get(key, [])) or "none"
+    plain, up = names("turns"), promise.get("turns_up")
+    return plain if up is None or names("turns_up") == plain else \
+        f"{plain} ({names('turns_up')} with the up prior)"
 
 
 def _up_threshold(promise: dict) -> str:

@@ -30,7 +30,7 @@ from sc3k_core.inference.trust import Calibration, Signals, TrustGate
 from sc3k_core.preprocess import (InputError, model_input, ModelInput, Normalization,
                                   prepare_cloud, PreparedCloud, strided_indices)
 from sc3k_core.symmetry import AXIS_TURNS, DEFAULT_RATIO, turn_ratios
-from sc3k_core.turns import DeclaredSymmetry, group_indices, group_key, TURNS
+from sc3k_core.turns import AXIS_NAMES, DeclaredSymmetry, group_indices, group_key, TURNS
 
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "models" / "sc3k_bathtub.safetensors"
@@ -106,18 +106,33 @@ class KeypointEstimator:
     # --- the promise ----------------------------------------------------------------------
     # Every method that reads settings takes a snapshot (EstimatorSettings) and falls back
     # to self.settings: a caller such as the node passes the one snapshot a message runs on.
-    def turns_for(self, settings: EstimatorSettings | None = None) -> tuple:
+    def turns_for(self, settings: EstimatorSettings | None = None,
+                  up_prior: bool | None = None) -> tuple:
         """The turns the published pose's promise is modulo: the settings' override, else the
-        checkpoint's declaration (none for a checkpoint without one)."""
+        checkpoint's declaration (none for a checkpoint without one). Under a gravity prior
+        (up_prior; None: the settings' `up` says) the declaration keeps only the turn about
+        the frame's up: the prior's frames all stand the canonical up along gravity (only
+        the yaw is searched), so a turn about a horizontal axis, which would stand the
+        object on its head, is no alternative. An override is kept as given."""
         s = settings or self.settings
         if s.symmetric_turns is not None:
             return s.symmetric_turns
-        return self.symmetry.turns if self.symmetry is not None else ()
+        declared = self.symmetry.turns if self.symmetry is not None else ()
+        if self._up_prior_used(s, up_prior):
+            return tuple(t for t in declared if t == AXIS_NAMES[self.model.cfg.up_axis])
+        return declared
 
-    def calibration_for(self, settings: EstimatorSettings | None = None) -> Calibration | None:
+    def _up_prior_used(self, settings: EstimatorSettings, up_prior: bool | None) -> bool:
+        """Whether the clouds have a gravity prior (up_prior; None: the settings' `up` says)
+        that this model uses (its frame has a known up)."""
+        with_up = settings.up is not None if up_prior is None else bool(up_prior)
+        return with_up and self.model.knows_up
+
+    def calibration_for(self, settings: EstimatorSettings | None = None,
+                        up_prior: bool | None = None) -> Calibration | None:
         """The trust calibration of the promise in effect (None: the checkpoint has none for
-        these turns)."""
-        key = group_key(self.turns_for(settings))
+        these turns); up_prior as in turns_for."""
+        key = group_key(self.turns_for(settings, up_prior))
         return None if self.gate is None else self.gate.for_group(key)
 
     def threshold_for(self, settings: EstimatorSettings | None = None,
@@ -128,11 +143,10 @@ class KeypointEstimator:
         calibration. up_prior: whether the clouds have the gravity prior (None: the
         settings' `up` says); a model whose frame has no known up never uses one."""
         s = settings or self.settings
-        calibration = self.calibration_for(s)
+        calibration = self.calibration_for(s, up_prior)
         if calibration is None:
             return 0.0
-        with_up = s.up is not None if up_prior is None else up_prior
-        return calibration.threshold_given(with_up and self.model.knows_up)
+        return calibration.threshold_given(self._up_prior_used(s, up_prior))
 
     @property
     def symmetric_turns(self) -> tuple:
@@ -146,14 +160,15 @@ class KeypointEstimator:
     def calibrated_threshold(self) -> float:
         return self.threshold_for()
 
-    def pose_confidences(self, estimates: list, settings: EstimatorSettings | None = None
-                         ) -> np.ndarray:
+    def pose_confidences(self, estimates: list, settings: EstimatorSettings | None = None,
+                         up_prior: bool | None = None) -> np.ndarray:
         """The estimates' calibrated pose confidences (Estimate.pose_confidence) -> (B,), in
         one evaluation of the trust model (a call's numpy overhead on three scalars is most of
         its cost); without a calibration, the frame scorer's probability of each estimate's
-        class under the promise's turns (the pose and its declared alternatives)."""
-        signals, turns = Signals.of(estimates), self.turns_for(settings)
-        calibration = self.calibration_for(settings)
+        class under the promise's turns (the pose and its declared alternatives). up_prior
+        as in turns_for."""
+        signals, turns = Signals.of(estimates), self.turns_for(settings, up_prior)
+        calibration = self.calibration_for(settings, up_prior)
         if calibration is None:
             return signals.turn_probs[:, list(group_indices(turns))].sum(1)
         return calibration.model.of(signals, turns)
@@ -248,7 +263,8 @@ class KeypointEstimator:
             estimates = [None if e is None else e._replace(rotation=frames[i].copy())
                          for i, e in enumerate(estimates)]
         scored = [i for i, e in enumerate(estimates) if e is not None]
-        for i, c in zip(scored, self.pose_confidences([estimates[i] for i in scored], s)):
+        confidences = self.pose_confidences([estimates[i] for i in scored], s, up is not None)
+        for i, c in zip(scored, confidences):
             estimates[i] = estimates[i]._replace(pose_confidence=float(c))
         t4 = time.perf_counter()
         timings = {"decimate": 1e3 * (t2 - t1), "network": 1e3 * (t3 - t2),

@@ -100,9 +100,15 @@ class KeypointNode(Node):
 
     def _promise_text(self) -> str:
         """The turns the promise forgives, in words (start-up line)."""
-        turns = self.estimator.turns_for(self.config.estimator)
+        est, s = self.estimator, self.config.estimator
+        turns = est.turns_for(s)
         named = ", ".join(f"the turn about {a}" for a in turns)
-        return f"the object's own symmetry and {named}" if turns else "the object's own symmetry"
+        text = f"the object's own symmetry and {named}" if turns else "the object's own symmetry"
+        declared = est.turns_for(s, up_prior=False)
+        if declared != turns:
+            text += (f" (declared: {', '.join(declared)}; with up_axis set, a turn about a "
+                     "horizontal axis is no alternative)")
+        return text
 
     def _warn_precision(self) -> None:
         """One WARN line when the precision asked for does not run natively here (bfloat16 on

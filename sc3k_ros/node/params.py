@@ -143,8 +143,10 @@ PARAMETERS = {
                           "published pose's promise is modulo, each announced as an "
                           "alternative with its probability on pose_hypotheses: ['model'] = "
                           "the model's declaration (from its training clouds), e.g. ['y'] for "
-                          "the turn about up; [] = none (the strict promise: front and back "
-                          "must be right)", values="['model'], [], or names among x, y, z",
+                          "the turn about up, and with up_axis set only its turn about the "
+                          "model's up (the prior rules out the others); [] = none (the strict "
+                          "promise: front and back must be right)",
+                          values="['model'], [], or names among x, y, z",
                           **_TURNS_DESCRIPTOR),
     "tracking": _p(True, "keep each object's frame choice (front / back) consistent from cloud "
                    "to cloud where the cloud leaves it open: a filter over the 180-degree "
