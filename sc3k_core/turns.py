@@ -67,6 +67,13 @@ def group_key(names) -> str:
 GROUP_KEYS = ("", "x", "y", "z", "xyz")  # every subgroup of the Klein four-group
 
 
+def upright_turns(names, up_axis: int) -> tuple[str, ...]:
+    """Of the named turns, those an object standing upright can be in: the turn about its up
+    axis (index 0-2). A gravity prior stands the frame's up along gravity, so a turn about
+    a horizontal axis, which stands the object on its head, is no alternative under it."""
+    return tuple(t for t in parse_turns(names) if t == AXIS_NAMES[up_axis])
+
+
 def turn_index(turn: np.ndarray) -> int:
     """The index into TURNS of a turn matrix (3, 3) (the nearest one)."""
     return int(np.argmin(np.abs(TURNS - np.asarray(turn, np.float64)[None]).sum((1, 2))))

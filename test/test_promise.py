@@ -13,7 +13,7 @@ from sc3k_core.inference.trust import Signals
 from sc3k_core.symmetry import symmetry_masks
 from sc3k_core.tracking.pipeline import FramePipeline, Job, PipelineConfig
 from sc3k_core.turns import (declare, DeclaredSymmetry, group_indices, group_key, GROUP_KEYS,
-                             parse_turns, reindexed, turn_index, TURNS)
+                             parse_turns, reindexed, turn_index, TURNS, upright_turns)
 
 
 def test_turns_form_the_klein_group_and_two_turns_imply_the_third():
@@ -27,6 +27,9 @@ def test_turns_form_the_klein_group_and_two_turns_imply_the_third():
     assert parse_turns(["Y", "y", " z"]) == ("y", "z")
     with pytest.raises(ValueError, match="'q' is not a turn axis"):
         parse_turns(["q"])
+    # an upright object can be turned about its up alone
+    assert upright_turns(("x", "z"), 2) == ("z",) and upright_turns(("x",), 1) == ()
+    assert upright_turns(["Y", "x"], 1) == ("y",)
     # probabilities of a pose's turns, seen from the pose turned about y: its own turn is y
     np.testing.assert_array_equal(reindexed([0.6, 0.1, 0.25, 0.05], 2), [0.25, 0.05, 0.6, 0.1])
 
@@ -221,3 +224,27 @@ def test_with_the_up_prior_only_the_declared_turn_about_up_is_an_alternative(
     unknown = KeypointEstimator.from_checkpoint(
         with_up_sign(path, tmp_path / "xy_unknown.safetensors", 0), device="cpu")
     assert unknown.turns_for(up) == ("x", "y") == unknown.turns_for(up_prior=True)
+
+
+def test_the_gate_fitted_for_a_declaration_reports_the_up_priors_group(
+        bundled_model_path, bathtub_records):
+    """fit_gate on a model declaring x and y, on the real fixture views from any direction
+    and on a table with the up prior: the threshold it reports with the prior, and the rows
+    of the condition with the prior, are those of the group y (what the node reads with
+    up_axis), the rest those of the declared group (x, y, z)."""
+    from sc3k_core.evaluation.calibrate import fit_gate
+    from sc3k_core.evaluation.evaluate import parse_condition
+    est = KeypointEstimator.from_checkpoint(bundled_model_path, device="cpu")
+    conditions = [parse_condition(n) for n in ("so3_partial_n0.005", "table_partial_n0.005_up")]
+    fitted = fit_gate(est, bathtub_records, DeclaredSymmetry(("x", "y"), (0.6, 0.9, 0.1), 9),
+                      n_views=2, conditions=conditions)
+    gate = fitted.trust.gate
+    head = fitted.lines[1]
+    assert head.startswith(f"trust gate: min_pose_confidence {gate.for_group('xyz').threshold:g}, "
+                           f"{gate.for_group('y').threshold_up:g} with a gravity prior (up_axis) "
+                           "modulo y "), head
+    rows = {line.split(":")[0].strip(): line for line in fitted.lines[2:]}
+    assert set(rows) == {"so3_partial_n0.005", "table_partial_n0.005_up modulo y"}
+    y_rows = fitted.trust.tables["y"]["table_partial_n0.005_up"]
+    assert all(f"threshold {t}: published {r['coverage']:.1f} %" in
+               rows["table_partial_n0.005_up modulo y"] for t, r in y_rows.items())

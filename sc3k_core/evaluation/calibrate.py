@@ -20,7 +20,8 @@ from sc3k_core.evaluation.trust_fit import collect, fit, TrustFit
 from sc3k_core.inference.estimator import UP_UNKNOWN
 from sc3k_core.inference.model_io import load_model, save_model
 from sc3k_core.symmetry import symmetry_masks
-from sc3k_core.turns import declare, DECLARE_POINTS, DeclaredSymmetry, group_key
+from sc3k_core.turns import (declare, DECLARE_POINTS, DeclaredSymmetry, group_key,
+                             upright_turns)
 
 
 GATE_VIEWS = 4  # views per val object and deployment condition
@@ -63,17 +64,24 @@ def fit_gate(est, val_records: list[CloudRecord], symmetry: DeclaredSymmetry,
         fitted_on += f"; calibrations kept from {weights.fitted_on}"
     result = fit(samples, max_risk, fitted_on, weights)
     key = group_key(symmetry.turns)
-    chosen = result.gate.for_group(key)
-    up = "" if chosen.threshold_up is None else \
-        f", {chosen.threshold_up:g} with a gravity prior (up_axis)" + \
+    # with a gravity prior the promise is modulo the declared turn about up alone
+    # (turns.upright_turns): its group's threshold and rows are the ones the node reads
+    key_up = group_key(upright_turns(symmetry.turns, est.model.cfg.up_axis)) \
+        if est.model.knows_up else key
+    chosen, chosen_up = result.gate.for_group(key), result.gate.for_group(key_up)
+    modulo = "" if key_up == key else f" modulo {key_up or 'no turn'}"
+    up = "" if chosen_up.threshold_up is None else \
+        f", {chosen_up.threshold_up:g} with a gravity prior (up_axis){modulo}" + \
         ("" if est.model.knows_up else f" (not used: {UP_UNKNOWN})")
     lines.append(f"trust gate: min_pose_confidence {chosen.threshold:g}{up} (at most "
                  f"{max_risk:g} % of the published poses off the promise on every "
                  f"condition of {len(objects)} val objects)")
     for cond, rows in result.tables[key].items():
+        with_up = parse_condition(cond).up_prior and key_up != key
+        rows = result.tables[key_up][cond] if with_up else rows
         cells = "; ".join(f"threshold {t}: published {r['coverage']:.1f} %, risk "
                           f"{r['risk']:.2f} %" for t, r in rows.items())
-        lines.append(f"  {cond}: {cells}")
+        lines.append(f"  {cond}{modulo if with_up else ''}: {cells}")
     return GateFit(symmetry, result, lines)
 
 

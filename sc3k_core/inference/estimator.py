@@ -30,7 +30,8 @@ from sc3k_core.inference.trust import Calibration, Signals, TrustGate
 from sc3k_core.preprocess import (InputError, model_input, ModelInput, Normalization,
                                   prepare_cloud, PreparedCloud, strided_indices)
 from sc3k_core.symmetry import AXIS_TURNS, DEFAULT_RATIO, turn_ratios
-from sc3k_core.turns import AXIS_NAMES, DeclaredSymmetry, group_indices, group_key, TURNS
+from sc3k_core.turns import (DeclaredSymmetry, group_indices, group_key, TURNS,
+                             upright_turns)
 
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "models" / "sc3k_bathtub.safetensors"
@@ -119,7 +120,7 @@ class KeypointEstimator:
             return s.symmetric_turns
         declared = self.symmetry.turns if self.symmetry is not None else ()
         if self._up_prior_used(s, up_prior):
-            return tuple(t for t in declared if t == AXIS_NAMES[self.model.cfg.up_axis])
+            return upright_turns(declared, self.model.cfg.up_axis)
         return declared
 
     def _up_prior_used(self, settings: EstimatorSettings, up_prior: bool | None) -> bool:
