@@ -68,10 +68,11 @@ GROUP_KEYS = ("", "x", "y", "z", "xyz")  # every subgroup of the Klein four-grou
 
 
 def upright_turns(names, up_axis: int) -> tuple[str, ...]:
-    """Of the named turns, those an object standing upright can be in: the turn about its up
-    axis (index 0-2). A gravity prior stands the frame's up along gravity, so a turn about
-    a horizontal axis, which stands the object on its head, is no alternative under it."""
-    return tuple(t for t in parse_turns(names) if t == AXIS_NAMES[up_axis])
+    """Of the group the named turns generate, the turn an object standing upright can be in:
+    the one about its up axis (index 0-2), also where two horizontal turns imply it (x then z
+    is y). A gravity prior stands the frame's up along gravity, so a turn about a horizontal
+    axis, which stands the object on its head, is no alternative under it."""
+    return (AXIS_NAMES[up_axis],) if up_axis + 1 in group_indices(names) else ()
 
 
 def turn_index(turn: np.ndarray) -> int:

@@ -63,12 +63,15 @@ def with_up_sign(path, out, up_sign: int):
     return out
 
 
-def declaring(path, out, turns):
+def declaring(path, out, turns, thresholds_up: dict | None = None):
     """A copy of a real checkpoint whose model declares these turns (its gate, fitted for
-    every group, unchanged)."""
+    every group, unchanged but for the thresholds with the up prior given per group key, so
+    a test can tell which group's is read)."""
     import json
     from sc3k_core.checkpoint import load_checkpoint, save_checkpoint
     tensors, meta = load_checkpoint(path)
     meta["symmetry"]["declared"] = list(turns)
+    for key, value in (thresholds_up or {}).items():
+        meta["trust"]["calibrations"][key]["min_pose_confidence_up"] = float(value)
     save_checkpoint(out, tensors, json.loads(json.dumps(meta)))
     return out

@@ -250,7 +250,8 @@ def test_with_up_axis_a_model_declaring_a_horizontal_turn_announces_only_the_tur
     is modulo x and y again (their group: all three turns announced)."""
     from msg_tools.hypotheses import hypotheses_of
     from sc3k_core.inference.estimator import KeypointEstimator
-    path = declaring(bundled_model_path, tmp_path / "xy.safetensors", ("x", "y"))
+    # the y group's threshold with the prior set apart from every other group's
+    path = declaring(bundled_model_path, tmp_path / "xy.safetensors", ("x", "y"), {"y": 0.77})
     gate = KeypointEstimator.from_checkpoint(path, device="cpu").gate
     R = random_rotations(1, "so3", np.random.default_rng(6))[0]
     cloud = (bathtub_records[1].points @ R.T).astype(np.float32)
@@ -266,7 +267,7 @@ def test_with_up_axis_a_model_declaring_a_horizontal_turn_announces_only_the_tur
         assert [(r["hypothesis"], r["turn"]) for r in rows] == [(0, 0), (1, 2)]
         d = c.diagnostics_when(lambda d: d.get("last_frame_id") == "xy_cam", 10.0)
         assert d["symmetric_turns"] == "y"
-        assert d["min_pose_confidence_effective"] == f"{gate.for_group('y').threshold_up:g}"
+        assert d["min_pose_confidence_effective"] == "0.77"
         results = set_parameters(c, "/xy/xy_node", {"up_axis": []})
         assert all(r.successful for r in results), [r.reason for r in results]
         c.diagnostics_when(lambda d: d.get("up_axis") == "none", 10.0)

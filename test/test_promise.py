@@ -30,6 +30,8 @@ def test_turns_form_the_klein_group_and_two_turns_imply_the_third():
     # an upright object can be turned about its up alone
     assert upright_turns(("x", "z"), 2) == ("z",) and upright_turns(("x",), 1) == ()
     assert upright_turns(["Y", "x"], 1) == ("y",)
+    # two horizontal turns imply the one about up (x then z is y)
+    assert upright_turns(("x", "z"), 1) == ("y",) and upright_turns(("x", "y"), 2) == ("z",)
     # probabilities of a pose's turns, seen from the pose turned about y: its own turn is y
     np.testing.assert_array_equal(reindexed([0.6, 0.1, 0.25, 0.05], 2), [0.25, 0.05, 0.6, 0.1])
 
@@ -187,13 +189,15 @@ def test_with_the_up_prior_only_the_declared_turn_about_up_is_an_alternative(
     declaration."""
     from sc3k_core.evaluation.evaluate import condition_views, parse_condition, prepare_objects
     from sc3k_core.inference.settings import EstimatorSettings
-    path = declaring(bundled_model_path, tmp_path / "xy.safetensors", ("x", "y"))
+    path = declaring(bundled_model_path, tmp_path / "xy.safetensors", ("x", "y"),
+                     {"y": 0.77, "xyz": 0.66})
     est = KeypointEstimator.from_checkpoint(path, device="cpu")
     gate = est.gate
     assert est.turns_for() == ("x", "y") and est.turns_for(up_prior=True) == ("y",)
     up = EstimatorSettings(up=(0.0, 0.0, 1.0))
     assert est.turns_for(up) == ("y",) and est.turns_for(up, up_prior=False) == ("x", "y")
-    assert est.threshold_for(up) == gate.for_group("y").threshold_up
+    assert est.calibration_for(up) == gate.for_group("y") != gate.for_group("xyz")
+    assert est.threshold_for(up) == gate.for_group("y").threshold_up == 0.77
     assert est.threshold_for(up_prior=False) == gate.for_group("xyz").threshold
     assert est.turns_for(up.replace(symmetric_turns=("x",))) == ("x",)
 
@@ -206,7 +210,14 @@ def test_with_the_up_prior_only_the_declared_turn_about_up_is_an_alternative(
     np.testing.assert_allclose(
         [e.pose_confidence for e in with_up],
         gate.for_group("y").model.of(Signals.of(with_up), "y"))
+    assert all(e.upright for e in with_up)
+    # a turned copy of an estimate made with the prior keeps its promise (the settings
+    # hold no up here): its confidence reads the calibration modulo y as well
+    turned = est.poses.turned(with_up[0], TURNS[2])
+    assert turned.upright and turned.pose_confidence == pytest.approx(float(
+        gate.for_group("y").model.of(Signals.of([turned]), "y")[0]))
     free = est.estimate_many(clouds)
+    assert not any(e.upright for e in free)
     np.testing.assert_allclose(
         [e.pose_confidence for e in free],
         gate.for_group("xyz").model.of(Signals.of(free), ("x", "y")))
@@ -245,6 +256,14 @@ def test_the_gate_fitted_for_a_declaration_reports_the_up_priors_group(
                            "modulo y "), head
     rows = {line.split(":")[0].strip(): line for line in fitted.lines[2:]}
     assert set(rows) == {"so3_partial_n0.005", "table_partial_n0.005_up modulo y"}
-    y_rows = fitted.trust.tables["y"]["table_partial_n0.005_up"]
-    assert all(f"threshold {t}: published {r['coverage']:.1f} %" in
-               rows["table_partial_n0.005_up modulo y"] for t, r in y_rows.items())
+
+    def cells(table):
+        return "; ".join(f"threshold {t}: published {r['coverage']:.1f} %, risk "
+                         f"{r['risk']:.2f} %" for t, r in table.items())
+    tables = fitted.trust.tables
+    assert rows["table_partial_n0.005_up modulo y"].endswith(
+        ": " + cells(tables["y"]["table_partial_n0.005_up"]))
+    assert rows["so3_partial_n0.005"].endswith(": " + cells(tables["xyz"]["so3_partial_n0.005"]))
+    # the two groups differ on these views, so the checks above tell which one was read
+    assert tables["y"]["table_partial_n0.005_up"] != tables["xyz"]["table_partial_n0.005_up"] \
+        or gate.for_group("y").threshold_up != gate.for_group("xyz").threshold_up

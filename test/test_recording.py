@@ -199,3 +199,12 @@ def test_the_label_free_check_runs_on_the_recording_and_says_what_it_cannot_meas
     from sc3k_core.inference.model_io import load_model
     said = load_model(trained).meta["canonical_up"]
     assert report["canonical_up"] == said and f"The model's frame: {said}." in proc.stdout
+    # what a published pose promises: modulo the declaration, with up_axis its turn about up
+    from sc3k_core.evaluation.report import promise_line
+    from sc3k_core.turns import upright_turns
+    cfg = load_model(trained).model.cfg
+    declared = report["promise"]["turns"]
+    assert report["promise"]["turns_up"] == list(
+        upright_turns(declared, cfg.up_axis) if cfg.up_sign else declared)
+    assert f"A published pose promises: {promise_line(declared, report['promise']['turns_up'])}." \
+        in proc.stdout

@@ -20,8 +20,7 @@ from sc3k_core.evaluation.trust_fit import collect, fit, TrustFit
 from sc3k_core.inference.estimator import UP_UNKNOWN
 from sc3k_core.inference.model_io import load_model, save_model
 from sc3k_core.symmetry import symmetry_masks
-from sc3k_core.turns import (declare, DECLARE_POINTS, DeclaredSymmetry, group_key,
-                             upright_turns)
+from sc3k_core.turns import declare, DECLARE_POINTS, DeclaredSymmetry, group_key
 
 
 GATE_VIEWS = 4  # views per val object and deployment condition
@@ -63,26 +62,32 @@ def fit_gate(est, val_records: list[CloudRecord], symmetry: DeclaredSymmetry,
     if weights is not None:
         fitted_on += f"; calibrations kept from {weights.fitted_on}"
     result = fit(samples, max_risk, fitted_on, weights)
-    key = group_key(symmetry.turns)
-    # with a gravity prior the promise is modulo the declared turn about up alone
-    # (turns.upright_turns): its group's threshold and rows are the ones the node reads
-    key_up = group_key(upright_turns(symmetry.turns, est.model.cfg.up_axis)) \
-        if est.model.knows_up else key
+    lines += _gate_lines(est, result, max_risk, len(objects))
+    return GateFit(symmetry, result, lines)
+
+
+def _gate_lines(est, result: TrustFit, max_risk: float, n_objects: int) -> list:
+    """What the fitted gate of the estimator's declaration gives: its thresholds and, per
+    condition, the coverage and risk at them. With a gravity prior the promise keeps only
+    the declared turn about up (KeypointEstimator.declared_turns): that group's threshold
+    and rows are the ones the node reads with up_axis."""
+    key = group_key(est.declared_turns())
+    key_up = group_key(est.declared_turns(upright=est.prior_stands_upright))
     chosen, chosen_up = result.gate.for_group(key), result.gate.for_group(key_up)
     modulo = "" if key_up == key else f" modulo {key_up or 'no turn'}"
     up = "" if chosen_up.threshold_up is None else \
         f", {chosen_up.threshold_up:g} with a gravity prior (up_axis){modulo}" + \
         ("" if est.model.knows_up else f" (not used: {UP_UNKNOWN})")
-    lines.append(f"trust gate: min_pose_confidence {chosen.threshold:g}{up} (at most "
-                 f"{max_risk:g} % of the published poses off the promise on every "
-                 f"condition of {len(objects)} val objects)")
+    lines = [f"trust gate: min_pose_confidence {chosen.threshold:g}{up} (at most "
+             f"{max_risk:g} % of the published poses off the promise on every condition of "
+             f"{n_objects} val objects)"]
     for cond, rows in result.tables[key].items():
         with_up = parse_condition(cond).up_prior and key_up != key
         rows = result.tables[key_up][cond] if with_up else rows
         cells = "; ".join(f"threshold {t}: published {r['coverage']:.1f} %, risk "
                           f"{r['risk']:.2f} %" for t, r in rows.items())
         lines.append(f"  {cond}{modulo if with_up else ''}: {cells}")
-    return GateFit(symmetry, result, lines)
+    return lines
 
 
 def write_gate(source: str | Path, target: str | Path, gate: GateFit,

@@ -251,6 +251,7 @@ def recording_job(args, est, records) -> int:
     (evaluation/recording.py), and with --streams the recording played as a stream."""
     from sc3k_core.config import Config
     from sc3k_core.evaluation import recording
+    from sc3k_core.evaluation.report import promise_line
     cfg = Config.from_dict(est.meta.get("config"))
     held, how = recording.part(records, args.split, cfg.data.val_fraction)
     if not args.quiet:
@@ -266,13 +267,17 @@ def recording_job(args, est, records) -> int:
               "rotations_per_object": args.rotations, "seed": args.seed,
               "machine": cpu_description(), "label_free": True,
               "not_measured": recording.MISSING, "results": results,
-              "canonical_up": est.meta.get("canonical_up", "")}
+              "canonical_up": est.meta.get("canonical_up", ""),
+              "promise": {"turns": list(est.turns_for(up_prior=False)),
+                          "turns_up": list(est.turns_for(up_prior=True))}}
     if stream is not None:
         report["stream"] = stream
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(report, indent=2))
-    text = recording.table(results, stream, report["canonical_up"])
+    promise = report["promise"]
+    text = recording.table(results, stream, report["canonical_up"],
+                           promise_line(promise["turns"], promise["turns_up"]))
     (out / "results.md").write_text(text + "\n")
     print(text)
     print(f"wrote {out / 'results.json'} and {out / 'results.md'}")

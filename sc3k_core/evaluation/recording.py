@@ -99,10 +99,10 @@ def stream_stability(est, records: list[CloudRecord], tracking: TrackerSettings 
             "flips": int((j > 90.0).sum())}
 
 
-def table(results: dict, stream: dict | None, up_line: str = "") -> str:
+def table(results: dict, stream: dict | None, up_line: str = "", promise: str = "") -> str:
     """Markdown of the label-free figures: one row per condition, the stream's line, what
-    the model read of its frame's up (up_line, the checkpoint's canonical_up) and what was
-    not measured."""
+    the model read of its frame's up (up_line, the checkpoint's canonical_up), what a
+    published pose promises (report.promise_line) and what was not measured."""
     lines = ["| condition | Inc@0.1 | Cov | ME | pairs: flips % / within 10 deg % / median deg |",
              "|---|---|---|---|---|"]
     for name, r in results.items():
@@ -120,6 +120,8 @@ def table(results: dict, stream: dict | None, up_line: str = "") -> str:
                   f"{stream['steps']} steps, {stream['flips']} over 90 degrees."]
     if up_line:
         lines += ["", f"The model's frame: {up_line}."]
+    if promise:
+        lines += ["", f"A published pose promises: {promise}."]
     lines += ["", "Not measured (they need what a recording does not have): "
               + "; ".join(f"{k}: {v}" for k, v in MISSING.items()) + "."]
     return "\n".join(lines)

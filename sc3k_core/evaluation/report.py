@@ -92,21 +92,29 @@ def promise(data: dict, path: str) -> str:
                  f"{_f(c.get('nocs_10deg'))} | {_f(c.get('adds_01d'))} |")
     n = data.get("dataset", {}).get("objects")
     L += ["", f"{n} objects ({data.get('dataset', {}).get('split')} split), "
-          f"{data.get('rotations_per_object')} views each, seed {data.get('seed')}; promise "
-          f"modulo the declared turns: {_turns_text(p)}; default gate min_pose_confidence "
+          f"{data.get('rotations_per_object')} views each, seed {data.get('seed')}; a "
+          f"published pose is {_promise_of(p)}; default gate min_pose_confidence "
           f"{p.get('min_pose_confidence', float('nan')):g}{_up_threshold(p)}. "
           + _source(data, path)]
     return "\n".join(L)
 
 
-def _turns_text(promise: dict) -> str:
-    """The promise's turns, and those kept under the up prior where they differ (a prior
-    that stands the object upright leaves no turn about a horizontal axis)."""
-    def names(key):
-        return ", ".join(promise.get(key, [])) or "none"
-    plain, up = names("turns"), promise.get("turns_up")
-    return plain if up is None or names("turns_up") == plain else \
-        f"{plain} ({names('turns_up')} with the up prior)"
+def promise_line(turns, turns_up) -> str:
+    """What the node's published pose promises with this model: the turns it is modulo
+    without a gravity prior and, where they differ, with one (up_axis set)."""
+    def modulo(names):
+        turns = " and the turn" + ("s" if len(names) > 1 else "") + " about " + ", ".join(names)
+        return "modulo the object's own symmetry" + (turns if names else "")
+    text = f"within 10 degrees of the truth {modulo(turns)}"
+    if tuple(turns_up) != tuple(turns):
+        text += f"; with up_axis set, {modulo(turns_up)}"
+    return text
+
+
+def _promise_of(promise: dict) -> str:
+    """promise_line of a results.json's promise (one written before turns_up: its turns)."""
+    turns = promise.get("turns", [])
+    return promise_line(turns, promise.get("turns_up", turns))
 
 
 def _up_threshold(promise: dict) -> str:

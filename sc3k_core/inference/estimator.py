@@ -69,6 +69,9 @@ class Estimate(NamedTuple):
     # (4,) grid_learned: the proposal's mass within 45 degrees of the pose turned by TURNS[m]
     # (frame_grid.CLASS_MASS_DEG); None for the other frame families
     proposal_turn_mass: np.ndarray | None = None
+    # Whether a gravity prior stood the frame upright (only the yaw searched): its promise
+    # then keeps only the declared turn about up (KeypointEstimator.turns_for)
+    upright: bool = False
 
 
 class _Forward(NamedTuple):
@@ -109,19 +112,29 @@ class KeypointEstimator:
     # to self.settings: a caller such as the node passes the one snapshot a message runs on.
     def turns_for(self, settings: EstimatorSettings | None = None,
                   up_prior: bool | None = None) -> tuple:
-        """The turns the published pose's promise is modulo: the settings' override, else the
-        checkpoint's declaration (none for a checkpoint without one). Under a gravity prior
-        (up_prior; None: the settings' `up` says) the declaration keeps only the turn about
-        the frame's up: the prior's frames all stand the canonical up along gravity (only
-        the yaw is searched), so a turn about a horizontal axis, which would stand the
-        object on its head, is no alternative. An override is kept as given."""
+        """The turns the published pose's promise is modulo: the settings' override (kept as
+        given), else the checkpoint's declaration (declared_turns) for frames that a gravity
+        prior stands upright or not (up_prior: whether the clouds have one; None: the
+        settings' `up` says)."""
         s = settings or self.settings
         if s.symmetric_turns is not None:
             return s.symmetric_turns
+        return self.declared_turns(self._up_prior_used(s, up_prior) and self.prior_stands_upright)
+
+    def declared_turns(self, upright: bool = False) -> tuple:
+        """The checkpoint's declaration (none for a checkpoint without one); for upright
+        frames only the turns about the frame's up it implies (turns.upright_turns): the
+        prior's frames all stand the canonical up along gravity (only the yaw is searched),
+        so a turn about a horizontal axis, which would stand the object on its head, is no
+        alternative."""
         declared = self.symmetry.turns if self.symmetry is not None else ()
-        if self._up_prior_used(s, up_prior):
-            return upright_turns(declared, self.model.cfg.up_axis)
-        return declared
+        return upright_turns(declared, self.model.cfg.up_axis) if upright else declared
+
+    @property
+    def prior_stands_upright(self) -> bool:
+        """Whether a gravity prior stands this model's frames upright: its frame has a known
+        up and comes from a frame search (a model without a canonicaliser ignores it)."""
+        return self.model.knows_up and self.model.canonicalizes
 
     def _up_prior_used(self, settings: EstimatorSettings, up_prior: bool | None) -> bool:
         """Whether the clouds have a gravity prior (up_prior; None: the settings' `up` says)
@@ -167,7 +180,11 @@ class KeypointEstimator:
         one evaluation of the trust model (a call's numpy overhead on three scalars is most of
         its cost); without a calibration, the frame scorer's probability of each estimate's
         class under the promise's turns (the pose and its declared alternatives). up_prior
-        as in turns_for."""
+        as in turns_for; None: whether the estimates' frames were stood upright by one
+        (Estimate.upright), so a turned copy of an estimate reads the promise it was made
+        under whatever the settings say."""
+        if up_prior is None and estimates:
+            up_prior = any(e.upright for e in estimates)
         signals, turns = Signals.of(estimates), self.turns_for(settings, up_prior)
         calibration = self.calibration_for(settings, up_prior)
         if calibration is None:
@@ -263,7 +280,9 @@ class KeypointEstimator:
         if frames is not None:
             estimates = [None if e is None else e._replace(rotation=frames[i].copy())
                          for i, e in enumerate(estimates)]
+        upright = up is not None and self.prior_stands_upright
         scored = [i for i, e in enumerate(estimates) if e is not None]
+        estimates = [e if e is None else e._replace(upright=upright) for e in estimates]
         confidences = self.pose_confidences([estimates[i] for i in scored], s, up is not None)
         for i, c in zip(scored, confidences):
             estimates[i] = estimates[i]._replace(pose_confidence=float(c))
