@@ -117,9 +117,10 @@ class DataConfig:
     # lay); "true" / "false" say so. Unaligned clouds get a shared frame by consensus before a
     # learned frame family trains (training/consensus.py).
     aligned: str = "auto"
-    # ... and of such a recording, the views are partial already and say nothing of gravity:
-    # its training views are not cut again (augment.partial_prob) nor drawn as table views or
-    # with a gravity prior (augment.table_prob, up_prior_prob), whatever those are set to
+    # ... and of such a recording, the views are partial already: its training views are not
+    # cut again (augment.partial_prob), whatever that is set to; false: cut as aligned clouds
+    # are. Unaligned clouds are never drawn as table views or with a gravity prior
+    # (augment.table_prob, up_prior_prob): their shared frame's up is unknown while they train
     recording_views: bool = True
     # Where the camera was for each unaligned cloud: "sensor" = the clouds are in the sensor's
     # frame (the camera at the origin), as a segmentation pipeline publishes them, and the

@@ -227,6 +227,20 @@ def test_unaligned_clouds_train_in_a_consensus_frame(tmp_path, capsys):
                                          "frame losses for x") == 2
 
 
+def test_views_cut_again_draw_no_gravity_in_a_consensus_frame(tmp_path, capsys):
+    """data.recording_views=false keeps augment.partial_prob (views cut again), but the shared
+    frame's up is unknown while it trains: table views and the gravity prior are off whatever
+    they are set to, and the run says so."""
+    cfg = load_config(None, TINY + ["data.aligned=false", "data.recording_views=false",
+                                    "augment.partial_prob=0.4", "augment.table_prob=0.3",
+                                    "augment.up_prior_prob=0.5", f"train.out_dir={tmp_path}"])
+    load_data(setup_run(cfg))
+    a = cfg.augment
+    assert (a.partial_prob, a.table_prob, a.up_prior_prob) == (0.4, 0.0, 0.0)
+    assert ("views cut again (augment.partial_prob 0.4: a part seen from a random direction), "
+            "no gravity in the shared frame") in capsys.readouterr().out
+
+
 def test_two_process_ddp_on_gloo(tmp_path):
     out = tmp_path / "ddp"
     env = dict(os.environ, OMP_NUM_THREADS="1")

@@ -310,8 +310,9 @@ def pseudo_align(run: TrainingRun) -> None:
     frame family: a shared frame by consensus over instances (training/consensus.py), the
     train clouds turned into it and the val clouds aligned to its template; the rest of the
     run is the aligned recipe on those clouds. A recording's views are partial and carry no
-    gravity (data.recording_views): they are not cut again, nor drawn as table views or with
-    a gravity prior."""
+    gravity (data.recording_views): they are not cut again. Whatever the clouds, the shared
+    frame's up is unknown until the run finalises (canonical_up), so no view is drawn as a
+    table view or with a gravity prior."""
     from sc3k_core.training.consensus import aligned_to, consensus_frames, rotated
     cfg, t = run.cfg, run.cfg.train
     sensor = cfg.data.viewpoint == "sensor"
@@ -333,11 +334,18 @@ def pseudo_align(run: TrainingRun) -> None:
     run.consensus = found
     run.frame_note = (f"a consensus frame over {len(run.train_clouds)} unaligned training "
                       f"clouds ({found.rounds} rounds, median fit {np.median(found.fit):.4f})")
+    a = cfg.augment
+    # a table view stands augment.up_axis along gravity: in the consensus frame that axis is
+    # no more up than any other
+    a.table_prob, a.up_prior_prob = 0.0, 0.0
     if cfg.data.recording_views:
-        a = cfg.augment
-        a.partial_prob, a.table_prob, a.up_prior_prob = 0.0, 0.0, 0.0
+        a.partial_prob = 0.0
         run.say("recorded views: partial already, no gravity in the shared frame "
                 "(augment.partial_prob, table_prob and up_prior_prob set to 0)")
+    else:
+        run.say(f"views cut again (augment.partial_prob {a.partial_prob:g}: a part seen "
+                "from a random direction), no gravity in the shared frame (augment.table_prob "
+                "and up_prior_prob set to 0)")
 
 
 def symmetry_of_clouds(run: TrainingRun) -> None:
