@@ -208,3 +208,35 @@ def test_the_label_free_check_runs_on_the_recording_and_says_what_it_cannot_meas
         upright_turns(declared, cfg.up_axis) if cfg.up_sign else declared)
     assert f"A published pose promises: {promise_line(declared, report['promise']['turns_up'])}." \
         in proc.stdout
+
+
+def test_the_run_fits_its_gate_without_labels_and_sc3k_eval_fits_the_same(trained, tmp_path):
+    """No recorded cloud has a pose in the model's frame: the run's gate is fitted on views
+    of the held-out clouds scored against the model's own pose of each, and sc3k-eval
+    --fit-trust on the bag fits the same gate (the same held-out part, views and seed)."""
+    from sc3k_core.checkpoint import load_checkpoint
+    from sc3k_core.inference.estimator import KeypointEstimator
+    meta = load_checkpoint(trained)[1]
+    gate = meta["trust"]
+    assert gate["fitted_on"].startswith("label-free (each view against the model's pose")
+    # the frame's up was read from the cameras, so the placed clouds stand on a table too
+    est = KeypointEstimator.from_checkpoint(trained, device="cpu")
+    assert est.model.knows_up and "table_partial_n0.005_up" in gate["fitted_on"]
+    assert est.calibration is not None
+    assert 0.5 <= est.threshold_for(up_prior=True) <= est.threshold_for(up_prior=False) < 1.0
+    out = tmp_path / "gated.safetensors"
+    code = "import sys; from sc3k_core.evaluation.cli import main; sys.exit(main(sys.argv[1:]))"
+    proc = subprocess.run([sys.executable, "-c", code, "--model", str(trained), "--data",
+                           str(BAG), "--data-topic", TOPIC, "--fit-trust", str(out)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    assert "trust gate without labels: each view of 5 held-out clouds" in proc.stdout
+    # whole views of a placed cloud keep its pose: none is off at any threshold
+    assert "so3_whole: threshold 0: published 100.0 %, risk 0.00 %" in proc.stdout
+    again = load_checkpoint(out)[1]
+    assert again["symmetry"] == meta["symmetry"]  # the run's declaration, not declared anew
+
+    def fitted(calibrations):  # what the node reads: weights and thresholds, not the note
+        return {k: {f: v for f, v in c.items() if f != "fitted_on"}
+                for k, c in calibrations.items()}
+    assert fitted(again["trust"]["calibrations"]) == fitted(gate["calibrations"])

@@ -207,11 +207,15 @@ def test_unaligned_clouds_train_in_a_consensus_frame(tmp_path, capsys):
     assert meta["data"]["frame"].startswith("a consensus frame over 8 unaligned training")
     aug = meta["config"]["augment"]
     assert (aug["partial_prob"], aug["table_prob"], aug["up_prior_prob"]) == (0.0, 0.0, 0.0)
-    # the val clouds' consensus alignments are no truth: no gate is fitted on them, so the
-    # model's node publishes every pose (with its alternatives) rather than none
-    assert "trust gate: no val views with a true pose, none fitted" in out
+    # the val clouds have no pose in the model's frame: the gate is fitted without labels,
+    # each view against the model's own pose of the val cloud it was drawn from; the frame's
+    # up is not known here, so no view stands on a table
+    assert "trust gate without labels: each view of 4 held-out clouds" in out
     est = KeypointEstimator.from_checkpoint(best, device="cpu")
-    assert est.calibration is None and est.calibrated_threshold == 0.0
+    assert est.calibration is not None and 0.5 <= est.calibrated_threshold < 1.0
+    fitted_on = load_model(best).meta["trust"]["fitted_on"]
+    assert fitted_on.startswith("label-free (each view against the model's pose of the cloud")
+    assert "so3_partial_n0.005" in fitted_on and "table" not in fitted_on
     assert "turns cross-fitted" in meta["data"]["frame"]
     assert meta["symmetry"]["source"].startswith("the consensus views of")
     cfg.train.epochs, cfg.train.out_dir = 1, str(tmp_path / "short")

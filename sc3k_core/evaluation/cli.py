@@ -382,18 +382,35 @@ def ceiling_job(args, est, objects, up_axis: int) -> int:
 def fit_trust_job(args, est, records) -> int:
     """--fit-trust: the gate (calibrate.py): the turns the model's training split declares
     (the same data's config train split) and every group's trust calibration on these views,
-    written into a copy of the checkpoint (its weights unchanged)."""
+    written into a copy of the checkpoint (its weights unchanged). A model of unaligned clouds
+    keeps the turns its run declared and gets a gate without labels (no cloud has a pose in
+    its frame), on a recording's held-out part or on the split's clouds."""
     from sc3k_core.config import Config
     from sc3k_core.data.readers import split_records
     from sc3k_core.evaluation.calibrate import declaration, fit_gate, write_gate
+    from sc3k_core.turns import DeclaredSymmetry
     cfg = Config.from_dict(est.meta.get("config"))
-    # the clouds the model trained on, as training split them (train.max_train_samples; a
-    # folder's or a bag's held-out part is not among them), read from this --data
-    data = dataclasses.replace(cfg.data, source=args.source, root=args.data,
-                               category=args.category, bag_topic=args.topic or cfg.data.bag_topic)
-    train, _, _ = split_records(data, cfg.train.max_train_samples)
-    symmetry = declaration(train, cfg.train.seed, f"{len(train)} {cfg.data.train_split} "
-                                                  f"clouds of {args.source} {args.category}")
+    label_free = not cfg.data.is_aligned()
+    how = f"{args.split} split of {args.category}, "
+    if label_free:
+        if not est.model.canonicalizes:
+            raise InputError(f"--fit-trust: {est.model_path} has no frame of its own "
+                             "(model.canonicalizer none): there is nothing to fit a gate on")
+        symmetry = est.symmetry or DeclaredSymmetry(
+            (), (0.0, 0.0, 0.0), 0, source="none: the checkpoint declares none")
+        if args.source in ("folder", "bag"):
+            from sc3k_core.evaluation import recording
+            records, held = recording.part(records, args.split, cfg.data.val_fraction)
+            how = f"{args.source} {args.data} ({held}): "
+    else:
+        # the clouds the model trained on, as training split them (train.max_train_samples;
+        # a folder's or a bag's held-out part is not among them), read from this --data
+        data = dataclasses.replace(cfg.data, source=args.source, root=args.data,
+                                   category=args.category,
+                                   bag_topic=args.topic or cfg.data.bag_topic)
+        train, _, _ = split_records(data, cfg.train.max_train_samples)
+        symmetry = declaration(train, cfg.train.seed, f"{len(train)} {cfg.data.train_split} "
+                                                      f"clouds of {args.source} {args.category}")
     weights = None
     if args.trust_weights:
         from sc3k_core.checkpoint import load_checkpoint
@@ -402,8 +419,8 @@ def fit_trust_job(args, est, records) -> int:
         if weights is None:
             raise InputError(f"--trust-weights {args.trust_weights}: the checkpoint has no "
                              "trust calibration")
-    gate = fit_gate(est, records, symmetry, args.max_risk, args.rotations, args.seed,
-                    f"{args.split} split of {args.category}, ", args.condition_list, weights)
+    gate = fit_gate(est, records, symmetry, args.max_risk, args.rotations, args.seed, how,
+                    args.condition_list, weights, label_free=label_free)
     write_gate(est.model_path, args.fit_trust, gate, icp_iters=est.model.cfg.icp_iters)
     for line in gate.lines:
         print(line)

@@ -47,8 +47,10 @@ class TrustSamples(NamedTuple):
 
 
 def collect(est, objects: list[EvalObject], conditions: list[Condition], n_views: int,
-            seed: int, up_axis: int = 1) -> TrustSamples:
-    """The raw trust signals and per-turn pose errors of every view of every condition."""
+            seed: int, up_axis: int = 1, offset: np.ndarray | None = None) -> TrustSamples:
+    """The raw trust signals and per-turn pose errors of every view of every condition.
+    offset: (3, 3) the objects' frame against the model's (evaluate.view_turn_errors; None:
+    the same frame)."""
     signals, errors, names, up = [], [], [], []
     for cond in conditions:
         views, R = condition_views(objects, cond, n_views, seed, up_axis)
@@ -56,7 +58,7 @@ def collect(est, objects: list[EvalObject], conditions: list[Condition], n_views
                                  R[:, :, up_axis] if cond.up_prior else None, axes=False)
         R = R.reshape(len(objects), n_views, 3, 3)
         signals.append(answers.signals)
-        errors.append(view_turn_errors(answers, R, objects))
+        errors.append(view_turn_errors(answers, R, objects, offset))
         names += [cond.name] * len(views)
         up += [bool(cond.up_prior)] * len(views)
     joined = Signals(*(np.concatenate(parts) for parts in zip(*signals)))

@@ -754,10 +754,12 @@ def fit_run_gate(run: TrainingRun) -> None:
     tolerate_view_turns measured them against the final template already), and the turns their
     cross-fitted halves' models could not tell apart (crossfit.declaration_with_halves); clouds
     without any shared pose (pca_template, none) declare nothing. Neither gives the gate a
-    truth to fit on, so no gate is fitted and every pose is published with its alternatives:
-    the val clouds' own consensus alignments are no truth (on a generated recording most are
-    off by more than the promise, and a gate fitted on them withholds every pose). A gate for
-    such a model is fitted on labelled views with sc3k-eval --fit-trust."""
+    truth: the val clouds' own consensus alignments are none (on a generated recording most
+    are off by more than the promise, and a gate fitted on them withholds every pose). Such a
+    model's gate is fitted without labels on its val clouds (calibrate.fit_gate label_free:
+    views scored against the model's own pose of the cloud they were drawn from); a model
+    without a frame (model.canonicalizer none) gets none, and publishes every pose with its
+    alternatives."""
     from sc3k_core.evaluation.calibrate import declaration, fit_gate, write_gate
     from sc3k_core.inference.estimator import KeypointEstimator
     from sc3k_core.training.consensus import TURN_FIT_RATIO, view_turn_masks
@@ -776,10 +778,13 @@ def fit_run_gate(run: TrainingRun) -> None:
         symmetry = declaration(run.train_recs, cfg.train.seed, f"the training clouds of {data}")
     else:
         symmetry = declare(np.zeros((0, 3), bool), "none: the clouds share no pose")
-    # only a dataset's own shared pose is a truth for the gate
-    val = run.val_recs if cfg.data.is_aligned() else []
+    # only a dataset's own shared pose is a truth for the gate; without one, the model's own
+    # poses of the val clouds as they were recorded stand in for it
     est = KeypointEstimator.from_checkpoint(run.best_path, str(run.device))
-    gate = fit_gate(est, val, symmetry, how=f"the val clouds of {data}: ")
+    label_free = not cfg.data.is_aligned()
+    val = run.val_recs if not label_free or est.model.canonicalizes else []
+    gate = fit_gate(est, val, symmetry, how=f"the val clouds of {data}: ",
+                    label_free=label_free)
     write_gate(run.best_path, run.best_path, gate)
     for line in gate.lines:
         run.say(line)
