@@ -240,3 +240,21 @@ def test_the_run_fits_its_gate_without_labels_and_sc3k_eval_fits_the_same(traine
         return {k: {f: v for f, v in c.items() if f != "fitted_on"}
                 for k, c in calibrations.items()}
     assert fitted(again["trust"]["calibrations"]) == fitted(gate["calibrations"])
+
+
+def test_an_aligned_model_gets_a_gate_without_labels_on_a_recording(bundled_model_path,
+                                                                    tmp_path):
+    """A recording is never aligned: the bundled (aligned) model's gate fitted on the bag is
+    the label-free one, and its declaration is the checkpoint's, not one read from clouds
+    in their camera frames."""
+    from sc3k_core.checkpoint import load_checkpoint
+    out = tmp_path / "gated.safetensors"
+    code = "import sys; from sc3k_core.evaluation.cli import main; sys.exit(main(sys.argv[1:]))"
+    proc = subprocess.run([sys.executable, "-c", code, "--data", str(BAG), "--data-topic",
+                           TOPIC, "--fit-trust", str(out)], cwd=ROOT, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    assert "trust gate without labels: each view of 5 held-out clouds" in proc.stdout
+    meta = load_checkpoint(out)[1]
+    assert meta["trust"]["fitted_on"].startswith("label-free")
+    assert meta["symmetry"] == load_checkpoint(bundled_model_path)[1]["symmetry"]

@@ -43,3 +43,14 @@ def test_views_of_a_placed_cloud_keep_the_models_pose_of_it(bundled_model_path,
     # read without the offset, the same poses are a quarter turn off: the check can fail
     unread = collect(est, objects, whole, 3, 0, up_axis=1)
     assert np.median(unread.turn_errors[:, 0]) > 45.0
+
+
+def test_a_keypoint_fitted_pose_is_refused_for_the_placement(bundled_model_path,
+                                                             bathtub_records):
+    """A keypoint-fitted pose is against the reference keypoints' frame, where the model's up
+    is not its canonical axis: the placement says so rather than reading the wrong up."""
+    from sc3k_core.preprocess import InputError
+    est = KeypointEstimator.from_checkpoint(bundled_model_path, device="cpu")
+    est.configure(pose_rotation="keypoints")
+    with pytest.raises(InputError, match="pose_rotation frame"):
+        placed_records(est, bathtub_records[:2])

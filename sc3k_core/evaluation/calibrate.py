@@ -23,6 +23,7 @@ from sc3k_core.evaluation.self_truth import placed_records, PLACED_UP_AXIS
 from sc3k_core.evaluation.trust_fit import collect, fit, TrustFit
 from sc3k_core.inference.estimator import UP_UNKNOWN
 from sc3k_core.inference.model_io import load_model, save_model
+from sc3k_core.preprocess import InputError
 from sc3k_core.symmetry import symmetry_masks
 from sc3k_core.turns import declare, DECLARE_POINTS, DeclaredSymmetry, group_key
 
@@ -58,8 +59,9 @@ def fit_gate(est, val_records: list[CloudRecord], symmetry: DeclaredSymmetry,
     est.symmetry = symmetry
     lines = [f"declared turns: {symmetry.summary()}"]
     if not val_records:
-        lines.append("trust gate: no val views with a true pose, none fitted (every pose is "
-                     "published with its alternatives)")
+        what = "no held-out cloud" if label_free else "no val views with a true pose"
+        lines.append(f"trust gate: {what}, none fitted (every pose is published with its "
+                     "alternatives)")
         return GateFit(symmetry, None, lines)
     conditions = conditions or [parse_condition(n) for n in DEPLOYMENT]
     if label_free:
@@ -67,6 +69,9 @@ def fit_gate(est, val_records: list[CloudRecord], symmetry: DeclaredSymmetry,
         up_axis = PLACED_UP_AXIS
         if not est.model.knows_up:
             conditions = [c for c in conditions if c.protocol != "table"]
+            if not conditions:
+                raise InputError("the model's frame has no known up: a table view cannot "
+                                 "stand on it; give a condition of another protocol")
         how = (f"label-free (each view against the model's pose of the cloud it was drawn "
                f"from): {how}")
     else:

@@ -113,7 +113,10 @@ def _job_flags(ap) -> None:
                      "checkpoint with it to OUT: the turns the data's train split declares and, "
                      "for each group of turns, the calibrated pose confidence and the "
                      "min_pose_confidence meeting --max-risk on every condition (default "
-                     "conditions: deployment); what every training run does at its end")
+                     "conditions: deployment); what every training run does at its end. On a "
+                     "bag or a folder, or for a model of unaligned clouds: without labels, "
+                     "each view against the model's own pose of the cloud it was drawn from "
+                     "(a recording's held-out part), keeping the checkpoint's declared turns")
     job.add_argument("--frame-offset", default="", metavar="SPLIT",
                      help="a model trained on unaligned clouds learns a frame of its own: fit "
                      "its rotation against the dataset's canonical frame on this split's whole "
@@ -390,7 +393,9 @@ def fit_trust_job(args, est, records) -> int:
     from sc3k_core.evaluation.calibrate import declaration, fit_gate, write_gate
     from sc3k_core.turns import DeclaredSymmetry
     cfg = Config.from_dict(est.meta.get("config"))
-    label_free = not cfg.data.is_aligned()
+    # a recording is never aligned, and a model of unaligned clouds has a frame of its own:
+    # no cloud there has a pose in the model's frame
+    label_free = not cfg.data.is_aligned() or args.source in ("folder", "bag")
     how = f"{args.split} split of {args.category}, "
     if label_free:
         if not est.model.canonicalizes:

@@ -17,9 +17,11 @@ import numpy as np
 
 from sc3k_core.data.readers import CloudRecord
 from sc3k_core.geometry import axis_rotation
+from sc3k_core.preprocess import InputError
 
 # The up axis of the placed clouds: the evaluation's table views stand an object on +y
 PLACED_UP_AXIS = 1
+BATCH = 32  # clouds per forward (a recording's held-out part may be thousands)
 
 
 def up_to_y(axis: int, sign: int) -> np.ndarray:
@@ -38,10 +40,16 @@ def placed_records(est, records: list[CloudRecord]) -> tuple[list[CloudRecord], 
     has one -> (records, F (3, 3)): a view of a placed cloud turned by R keeps its promise
     when its pose is R S F T (evaluate.view_turn_errors with offset F; S a self-symmetry of
     the placed cloud, T a declared turn)."""
+    if est.settings.pose_rotation != "frame":
+        # a keypoint-fitted pose is against the reference keypoints' frame, where the
+        # model's up is not its canonical axis
+        raise InputError("a gate without labels places the clouds by the model's frame: "
+                         "fit it with pose_rotation frame")
     cfg = est.model.cfg
     F = up_to_y(cfg.up_axis, cfg.up_sign) if est.model.knows_up else np.eye(3)
-    placed = []
-    estimates = est.estimate_many([est.prepare(r.points) for r in records])
+    placed, estimates = [], []
+    for k in range(0, len(records), BATCH):
+        estimates += est.estimate_many([est.prepare(r.points) for r in records[k:k + BATCH]])
     for rec, e in zip(records, estimates, strict=True):
         R = est.poses.object_pose(e).R  # cloud = R @ object (+ t)
         pts = np.asarray(rec.points, np.float64)
