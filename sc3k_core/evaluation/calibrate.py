@@ -23,6 +23,7 @@ from sc3k_core.evaluation.self_truth import placed_records, PLACED_UP_AXIS
 from sc3k_core.evaluation.trust_fit import collect, fit, TrustFit
 from sc3k_core.inference.estimator import UP_UNKNOWN
 from sc3k_core.inference.model_io import load_model, save_model
+from sc3k_core.inference.trust import LABEL_FREE
 from sc3k_core.preprocess import InputError
 from sc3k_core.symmetry import symmetry_masks
 from sc3k_core.turns import declare, DECLARE_POINTS, DeclaredSymmetry, group_key
@@ -72,7 +73,7 @@ def fit_gate(est, val_records: list[CloudRecord], symmetry: DeclaredSymmetry,
             if not conditions:
                 raise InputError("the model's frame has no known up: a table view cannot "
                                  "stand on it; give a condition of another protocol")
-        how = (f"label-free (each view against the model's pose of the cloud it was drawn "
+        how = (f"{LABEL_FREE} (each view against the model's pose of the cloud it was drawn "
                f"from): {how}")
     else:
         records, offset, up_axis = val_records, None, data_up_axis(est)

@@ -143,6 +143,10 @@ class Calibration(NamedTuple):
         return self.threshold if not up_prior or self.threshold_up is None else self.threshold_up
 
 
+# How a gate fitted without labels names what it was fitted on (TrustGate.fitted_on)
+LABEL_FREE = "label-free"
+
+
 @dataclass(frozen=True)
 class TrustGate:
     """The checkpoint's calibrations, one per group of declared turns (turns.group_key)."""
@@ -150,6 +154,12 @@ class TrustGate:
     calibrations: dict  # group key -> Calibration
     max_risk_pct: float = 1.0
     fitted_on: str = ""
+
+    @property
+    def label_free(self) -> bool:
+        """Fitted without labels: each view against the model's own pose of the cloud it was
+        drawn from (evaluation/self_truth.py), not against a true pose."""
+        return self.fitted_on.startswith(LABEL_FREE)
 
     def for_group(self, key: str) -> Calibration | None:
         """The calibration of the promise modulo this group; None when it was not fitted."""

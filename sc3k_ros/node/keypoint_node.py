@@ -90,6 +90,7 @@ class KeypointNode(Node):
                                    "sc3k_inference")
         self._warn_precision()
         self._warn_up()
+        self._warn_label_free_gate()
         est, s = self.estimator, self.config.estimator
         self.get_logger().info(
             f"keypoint_node ready: model {est.model_path} ({est.model.cfg.arch}, "
@@ -124,6 +125,20 @@ class KeypointNode(Node):
         if self.config.estimator.up is not None and not self.estimator.model.knows_up:
             self.get_logger().warning(f"up_axis {vector_text(self.config.estimator.up)} is not "
                                       f"used: {UP_UNKNOWN}")
+
+    def _warn_label_free_gate(self) -> None:
+        """One WARN line when the model's gate was fitted without labels (a model of a
+        recording) and up_axis is not set: without gravity its views from any direction
+        cannot be told from table views, so its threshold withholds most poses."""
+        est, s = self.estimator, self.config.estimator
+        if est.gate is None or not est.gate.label_free or s.up is not None \
+                or not est.model.knows_up:
+            return
+        self.get_logger().warning(
+            "the model's trust gate was fitted without labels; without up_axis, "
+            f"min_pose_confidence {self.pipeline.confidence_threshold(self.config.pipeline):g} "
+            "withholds most poses (a view from any direction cannot be told from a table "
+            "view): give up_axis for a camera over a table")
 
     # --- parameters and services ----------------------------------------------------------
     def _on_set_parameters(self, params) -> SetParametersResult:

@@ -126,6 +126,16 @@ class NodeProcess:
     def stderr_tail(self, lines: int = 5) -> str:
         return "".join(self._err[-lines:]).strip()
 
+    def wait_logged(self, text: str, timeout: float) -> bool:
+        """Wait until the node's stderr (its log) holds text, or it exits, or timeout ->
+        whether it does."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline and self.alive():
+            if text in "".join(self._err):
+                return True
+            time.sleep(0.1)
+        return text in "".join(self._err)
+
     def rss_mb(self) -> float:
         import psutil
         return psutil.Process(self.proc.pid).memory_info().rss / 2 ** 20
