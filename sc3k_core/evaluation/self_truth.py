@@ -16,12 +16,12 @@ from __future__ import annotations
 import numpy as np
 
 from sc3k_core.data.readers import CloudRecord
+from sc3k_core.evaluation.evaluate import view_estimates
 from sc3k_core.geometry import axis_rotation
 from sc3k_core.preprocess import InputError
 
 # The up axis of the placed clouds: the evaluation's table views stand an object on +y
 PLACED_UP_AXIS = 1
-BATCH = 32  # clouds per forward (a recording's held-out part may be thousands)
 
 
 def up_to_y(axis: int, sign: int) -> np.ndarray:
@@ -47,11 +47,10 @@ def placed_records(est, records: list[CloudRecord]) -> tuple[list[CloudRecord], 
                          "fit it with pose_rotation frame")
     cfg = est.model.cfg
     F = up_to_y(cfg.up_axis, cfg.up_sign) if est.model.knows_up else np.eye(3)
-    placed, estimates = [], []
-    for k in range(0, len(records), BATCH):
-        estimates += est.estimate_many([est.prepare(r.points) for r in records[k:k + BATCH]])
-    for rec, e in zip(records, estimates, strict=True):
-        R = est.poses.object_pose(e).R  # cloud = R @ object (+ t)
+    # the node's answer for each cloud as recorded, in batches; rotations: cloud = R @ object
+    poses = view_estimates(est, [r.points for r in records], axes=False).rotations
+    placed = []
+    for rec, R in zip(records, poses, strict=True):
         pts = np.asarray(rec.points, np.float64)
         placed.append(CloudRecord(rec.name, ((pts - pts.mean(0)) @ R @ F.T).astype(np.float32),
                                   meta=dict(rec.meta)))
