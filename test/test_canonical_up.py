@@ -140,23 +140,33 @@ def test_the_node_says_it_does_not_use_up_axis_with_a_model_that_has_no_up(
 @pytest.mark.timeout(180)
 def test_the_node_says_a_gate_without_labels_needs_up_axis(bundled_model_path, tmp_path):
     """Over DDS: a model whose gate was fitted without labels, run without up_axis, warns
-    once at start-up that its threshold withholds most poses; the same model given up_axis
-    does not."""
+    once at start-up that its threshold withholds most poses, and its /diagnostics say how
+    the gate was fitted; the same model given up_axis does not warn."""
     import json
     from sc3k_core.checkpoint import load_checkpoint, save_checkpoint
-    from sc3k_ros.tools.harness import NodeProcess
+    from sc3k_ros.tools.harness import Client, NodeProcess
     tensors, meta = load_checkpoint(bundled_model_path)
     meta["trust"]["fitted_on"] = "label-free (each view against the model's pose of the " \
         "cloud it was drawn from): the held-out part of a recording"
     path = tmp_path / "label_free.safetensors"
     save_checkpoint(path, tensors, json.loads(json.dumps(meta)))
     threshold = meta["trust"]["calibrations"]["y"]["min_pose_confidence"]
-    errs = {}
-    for name, params in (("lf", {}), ("lfup", {"up_axis": "[0.0,-1.0,0.0]"})):
-        node = NodeProcess(params={"model_path": str(path), **params}, name=name,
-                           namespace=f"/{name}")
-        assert node.wait_logged("keypoint_node ready", 60.0), node.stderr_tail()
-        errs[name] = node.stop()[2]
+    errs, fitted = {}, {}
+    for name, model, params in (("lf", path, {}),
+                                ("lfup", path, {"up_axis": "[0.0,-1.0,0.0]"}),
+                                ("lab", bundled_model_path, {})):
+        node = NodeProcess(params={"model_path": str(model), "diagnostics_period": 0.2,
+                                   **params}, name=name, namespace=f"/{name}")
+        client = Client(f"{name}_client", f"/{name}", node_name=name)
+        try:
+            client.watch(node)
+            assert node.wait_logged("keypoint_node ready", 60.0), node.stderr_tail()
+            fitted[name] = client.diagnostics_when(lambda d: "trust_fitted" in d,
+                                                   60.0)["trust_fitted"]
+        finally:
+            client.close()
+            errs[name] = node.stop()[2]
+    assert fitted == {"lf": "without labels", "lfup": "without labels", "lab": "with labels"}
     warning = (f"the model's trust gate was fitted without labels; without up_axis, "
                f"min_pose_confidence {threshold:g} withholds most poses")
     assert warning in errs["lf"], errs["lf"]

@@ -268,6 +268,8 @@ class KeypointNode(Node):
                 "symmetric_turns_declared": "none (the model declares nothing)"
                     if est.symmetry is None else est.symmetry.summary(),
                 "trust_calibrated": str(est.calibration_for(config.estimator) is not None).lower(),
+                "trust_fitted": "none" if est.gate is None else
+                    "without labels" if est.gate.label_free else "with labels",
                 "up_axis": "none" if up is None else vector_text(up) + (
                     "" if est.model.knows_up else f" (not used: {UP_UNKNOWN})")},
             {"tracking": "off"} if tracker is None else
