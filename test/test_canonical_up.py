@@ -144,7 +144,7 @@ def test_the_node_says_a_gate_without_labels_needs_up_axis(bundled_model_path, t
     the gate was fitted; the same model given up_axis does not warn."""
     import json
     from sc3k_core.checkpoint import load_checkpoint, save_checkpoint
-    from sc3k_ros.tools.harness import Client, NodeProcess
+    from sc3k_ros.tools.harness import LiveNode
     tensors, meta = load_checkpoint(bundled_model_path)
     meta["trust"]["fitted_on"] = "label-free (each view against the model's pose of the " \
         "cloud it was drawn from): the held-out part of a recording"
@@ -155,17 +155,15 @@ def test_the_node_says_a_gate_without_labels_needs_up_axis(bundled_model_path, t
     for name, model, params in (("lf", path, {}),
                                 ("lfup", path, {"up_axis": "[0.0,-1.0,0.0]"}),
                                 ("lab", bundled_model_path, {})):
-        node = NodeProcess(params={"model_path": str(model), "diagnostics_period": 0.2,
-                                   **params}, name=name, namespace=f"/{name}")
-        client = Client(f"{name}_client", f"/{name}", node_name=name)
+        node = LiveNode({"model_path": str(model), "diagnostics_period": 0.2, **params},
+                        name=name, namespace=f"/{name}", client_name=f"{name}_client")
         try:
-            client.watch(node)
-            assert node.wait_logged("keypoint_node ready", 60.0), node.stderr_tail()
-            fitted[name] = client.diagnostics_when(lambda d: "trust_fitted" in d,
-                                                   60.0)["trust_fitted"]
+            assert node.process.wait_logged("keypoint_node ready", 60.0), \
+                node.process.stderr_tail()
+            fitted[name] = node.client.diagnostics_when(lambda d: "trust_fitted" in d,
+                                                        60.0)["trust_fitted"]
         finally:
-            client.close()
-            errs[name] = node.stop()[2]
+            errs[name] = node.close()[2]
     assert fitted == {"lf": "without labels", "lfup": "without labels", "lab": "with labels"}
     warning = (f"the model's trust gate was fitted without labels; without up_axis, "
                f"min_pose_confidence {threshold:g} withholds most poses")
