@@ -57,7 +57,7 @@ def test_the_consensus_frame_of_the_recording_matches_the_truth_modulo_turns():
     """The 48 views of the fixture bag (12 bathtubs, table and any-direction views, random
     camera frames) get one frame: each view's consensus rotation against its true rotation
     agrees with the commonest one, modulo a 180-degree turn about one of the frame's axes,
-    within 20 degrees for at least 3/4 of the views (normals toward the camera: 87.5 %;
+    within 20 degrees for at least 3/4 of the views (normals toward the camera: 89.6 %;
     positions only, data.viewpoint none: 66.7 %)."""
     records, truth = read_bag(BAG, TOPIC), read_truth(BAG)
     clouds = prepare_clouds(records, 2048, 0)
@@ -83,3 +83,27 @@ def test_without_a_viewpoint_the_consensus_compares_positions_only():
     assert not found.normals.any()
     np.testing.assert_allclose(np.linalg.det(found.rotations), 1.0, atol=1e-6)
     assert np.isfinite(found.fit).all() and found.template.shape == (6 * 128, 3)  # 0.8 of 8
+
+
+def test_the_score_asks_for_the_side_of_the_template_the_camera_would_see(bathtub_records):
+    """A real bathtub's template holds its side seen from above (the inside) and from below;
+    a view from above, placed where it lies, covers the template's side a camera above would
+    see and not the side one below would: with each placement's camera, the score asks the
+    view for the side its camera sees, so the camera above scores it far better."""
+    from sc3k_core.training.consensus import _score
+    whole = prepare_clouds(bathtub_records[:1], 4096, 0)[0].astype(np.float64)
+    above, below = np.array([0.0, 3.0, 0.0]), np.array([0.0, -3.0, 0.0])  # y is up
+
+    def seen_rows(camera, stride):
+        seen = torch.from_numpy(whole[hidden_point_removal(whole, camera)])
+        pts = seen[::stride]
+        return torch.cat([pts, oriented_normals(pts, seen, torch.from_numpy(camera))], 1)
+
+    template = torch.cat([seen_rows(above, 2), seen_rows(below, 2)])
+    view = seen_rows(above, 8)[None]  # (1, n, 6)
+    cams = torch.from_numpy(np.stack([above, below]))
+    score = _score(view.expand(2, -1, -1), template, cameras=cams)
+    assert score[0] < 0.5 * score[1], score  # measured: 0.030 against 0.189
+    # without cameras: the nearest half of all the template's points, either side
+    blind = _score(view, template)
+    assert torch.isfinite(blind).all() and blind[0] != score[0]

@@ -17,7 +17,9 @@ the sensor's frame, as a segmentation pipeline publishes them: the camera at the
 point's surface normal is turned toward it, and the Chamfer runs on positions and normals
 (NORMAL_WEIGHT). A view of a tub's inside and the same points turned over onto its outside
 then differ, which positions alone cannot tell apart (docs/RESULTS.md: the frame against the
-generator's truth).
+generator's truth). The camera also says which side of the template a view can cover: the
+template's side of the score asks for the template points whose normals face the camera as
+each hypothesis places it (VISIBLE_BACK).
 
 Frames the clouds' shapes make equivalent (a near-symmetric part's front and back) are
 pooled by the training losses, which count a self-symmetric turn as right.
@@ -136,14 +138,43 @@ def _grid() -> torch.Tensor:
     return torch.from_numpy((octa[:, None] @ local[None]).reshape(-1, 3, 3))
 
 
+# Where the camera is known, the template's side of the two-way score counts only the
+# template points a camera placed as the view's was would see (their normal facing it), the
+# nearest VISIBLE_BACK of them: a view from any direction covers its own side of the part, not
+# any half of it. Views within 10 degrees of the truth modulo the turn about up, against the
+# nearest half of all template points (docs/RESULTS.md, "The seen side"): the generated
+# bathtub recordings' views from any direction 40.9-44.0 % against 27.2-34.5 (two
+# recordings, two seeds), table views 78.6-89.6 against 83.6-88.0; airplanes strictly 80.8
+# against 43.3 %. Modulo every turn from any direction, 0.6 of the seen points gave 46.6 % on
+# the 2-view bathtubs (0.8: 49.6; twice the weight: 45.0), all of them 38.2 % on the 4-view
+# ones (0.8: 47.3)
+VISIBLE_BACK = 0.8
+
+
+def _visible(template: torch.Tensor, cameras: torch.Tensor) -> torch.Tensor:
+    """(B, m) bool: the template's points (m, 6) whose normal faces each camera (B, 3)."""
+    return ((cameras[:, None] - template[None, :, :3]) * template[None, :, 3:]).sum(-1) > 0
+
+
 def _score(q: torch.Tensor, template: torch.Tensor, keep: float = 0.8,
-           back: float = 0.5) -> torch.Tensor:
+           back: float = 0.5, cameras: torch.Tensor | None = None) -> torch.Tensor:
     """(B,) trimmed two-way Chamfer of placements q (B, n, 6) against the template (m, 6), on
     positions and weighted normals: the nearest `keep` of the cloud's points to the template
     (a partial view lies on it), and half the weight on the nearest `back` of the template's
-    points to the cloud (it must not squeeze into one corner of it)."""
+    points to the cloud (it must not squeeze into one corner of it). cameras (B, 3): each
+    placement's camera in the template's frame; with them (and template normals) the
+    template's side counts the nearest VISIBLE_BACK of the points that camera would see."""
     d = torch.cdist(_features(q), _features(template)[None].expand(len(q), -1, -1))
     there = d.min(2).values.sort(1).values[:, : max(1, int(keep * q.shape[1]))].mean(1)
+    if cameras is not None and bool(template[:, 3:].any()):
+        seen = _visible(template, cameras)  # (B, m)
+        back_d = torch.where(seen, d.min(1).values, torch.full_like(d[:, 0], float("inf")))
+        order = back_d.sort(1).values
+        count = (VISIBLE_BACK * seen.sum(1)).clamp(min=1).floor()  # (B,)
+        rank = torch.arange(order.shape[1], device=order.device)[None]
+        use = rank < count[:, None]
+        near = torch.where(use, order, torch.zeros_like(order)).sum(1) / count
+        return there + 0.5 * near
     near = d.min(1).values.sort(1).values[:, : max(1, int(back * template.shape[0]))].mean(1)
     return there + 0.5 * near
 
@@ -167,8 +198,10 @@ def _icp(q: torch.Tensor, template: torch.Tensor, iters: int = 5, keep: float = 
     return R, t
 
 
-def _coarse(q: torch.Tensor, template: torch.Tensor) -> torch.Tensor:
-    """(G,) a cheaper first score of placements q (G, n, 6): the two-way score of
+def _coarse(q: torch.Tensor, template: torch.Tensor, cameras: torch.Tensor | None = None
+            ) -> torch.Tensor:
+    """(G,) a cheaper first score of placements q (G, n, 6), cameras (G, 3) as for _score: the
+    two-way score of
     COARSE_POINTS of the cloud's points against COARSE_TEMPLATE of the template's (with
     normals; twice the cloud's points against the whole template without), in float32."""
     normals = bool(template[:, 3:].any())
@@ -176,25 +209,31 @@ def _coarse(q: torch.Tensor, template: torch.Tensor) -> torch.Tensor:
     if normals:
         template = template[torch.from_numpy(np.linspace(0, len(template) - 1, COARSE_TEMPLATE)
                                              .round().astype(np.int64))]
-    return _score(few.float(), template.float()).double()
+    return _score(few.float(), template.float(),
+                  cameras=None if cameras is None else cameras.float()).double()
 
 
-def align(clouds: torch.Tensor, template: torch.Tensor, grid: torch.Tensor
+def align(clouds: torch.Tensor, template: torch.Tensor, grid: torch.Tensor,
+          cameras: torch.Tensor | None = None
           ) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
     """Each cloud's rows (V, n, 6) aligned to the template (m, 6) -> (R (V, 3, 3): cloud @ R
-    in the template's frame, t (V, 3), fit (V,)). Every hypothesis is rated cheaply
+    in the template's frame, t (V, 3), fit (V,)); cameras (V, 3): each cloud's camera in its
+    own frame (viewpoints), for the score's seen side. Every hypothesis is rated cheaply
     (_coarse), the best COARSE_KEEP by the two-way score, the best TOP_K of those refined by
     ICP."""
     frames = principal_frames(clouds[..., :3].float()).double()
     out_R, out_t, out_fit = [], [], []
-    for x, P in zip(clouds, frames):
+    for i, (x, P) in enumerate(zip(clouds, frames)):
         hyps = P[None] @ grid  # (G, 3, 3): x @ H is x in that hypothesis' frame
         q = _turned(x[None].expand(len(hyps), -1, -1), hyps)
-        keep = _coarse(q, template).topk(COARSE_KEEP, largest=False).indices
-        rated = _score(q[keep], template)
+        cam = None if cameras is None else cameras[i][None] @ hyps  # (G, 1, 3)
+        cam = None if cam is None else cam[:, 0]
+        keep = _coarse(q, template, cam).topk(COARSE_KEEP, largest=False).indices
+        rated = _score(q[keep], template, cameras=None if cam is None else cam[keep])
         top = keep[rated.topk(TOP_K, largest=False).indices]
         R, t = _icp(q[top], template)
-        fits = _score(_turned(q[top], R.transpose(1, 2), t), template)
+        camt = None if cam is None else (cam[top][:, None] @ R.transpose(1, 2))[:, 0] + t
+        fits = _score(_turned(q[top], R.transpose(1, 2), t), template, cameras=camt)
         j = int(fits.argmin())
         out_R.append(hyps[top[j]] @ R[j].T)
         out_t.append(t[j])
@@ -227,15 +266,17 @@ def consensus_frames(clouds: np.ndarray, seed: int = 0, rounds: int = ROUNDS,
     start = torch.cat([_turned(c[None], _named_axes(c[:, :3])[None])[0]
                        for c in x[:: max(1, len(x) // 40)]])
     template = _template_of(start, rng)
-    sample = x[:: max(1, -(-len(x) // ROUND_CLOUDS))]
+    step = max(1, -(-len(x) // ROUND_CLOUDS))
+    sample = x[::step]
+    cams = None if cameras is None else torch.from_numpy(np.asarray(cameras, np.float64))
     for r in range(rounds):
-        R, t, fit = align(sample, template, grid)
+        R, t, fit = align(sample, template, grid, None if cams is None else cams[::step])
         placed = _turned(sample, R, t)
         good = torch.from_numpy(fit <= np.quantile(fit, KEEP))
         template = _template_of(placed[good].reshape(-1, 6), rng)
         progress(f"consensus round {r + 1}/{rounds}: median fit {np.median(fit):.4f}")
     template = _turned(template[None], _named_axes(template[:, :3])[None])[0]
-    R, t, fit = align(x, template, grid)
+    R, t, fit = align(x, template, grid, cams)
     return Consensus(R.numpy(), template[:, :3].float().numpy(), fit, rounds,
                      template[:, 3:].float().numpy(), _turned(x, R, t))
 
@@ -268,7 +309,9 @@ def aligned_to(clouds: np.ndarray, consensus: Consensus, seed: int = 0,
     """Other clouds (V, N, 3) aligned to a consensus' template (the val split's), cameras as
     for consensus_frames -> (rotations (V, 3, 3), fit (V,))."""
     x = _decimated(clouds, np.random.default_rng(seed), cameras)
-    R, _, fit = align(x, _template_rows(consensus), _grid().double())
+    R, _, fit = align(x, _template_rows(consensus), _grid().double(),
+                      None if cameras is None else torch.from_numpy(
+                          np.asarray(cameras, np.float64)))
     return R.numpy(), fit
 
 
