@@ -171,6 +171,13 @@ class TrainConfig:
     # forced either way. Off by default: on the generated bathtub recording it turned more
     # whole views than it righted partial ones (docs/RESULTS.md, "Your own objects").
     tolerate_view_turns: bool = False
+    # Unaligned clouds in the sensor's frame: true makes the consensus' template side of its
+    # score ask each placement for the template points its camera would see (consensus.
+    # VISIBLE_BACK). Off by default: on the generated recordings it placed more views right
+    # (bathtubs from any direction 40.9-44.0 against 27.2-34.5 % modulo up, airplanes 80.8
+    # against 43.3 % strictly), but the bathtub model came out level on test by the promise
+    # (docs/RESULTS.md, "The seen side"), and on the 48-view CI fixture its frame reads no up.
+    consensus_seen_side: bool = False
     # Unaligned clouds of a learned frame family: once this share of the run's budget is
     # spent, every training and val view's frame becomes the model's own frame of it, and
     # training continues on those (training/relabel.py). 0: the consensus frames throughout.

@@ -57,12 +57,18 @@ def test_the_consensus_frame_of_the_recording_matches_the_truth_modulo_turns():
     """The 48 views of the fixture bag (12 bathtubs, table and any-direction views, random
     camera frames) get one frame: each view's consensus rotation against its true rotation
     agrees with the commonest one, modulo a 180-degree turn about one of the frame's axes,
-    within 20 degrees for at least 3/4 of the views (normals toward the camera: 89.6 %;
-    positions only, data.viewpoint none: 66.7 %)."""
+    within 20 degrees for at least 3/4 of the views (normals toward the camera: 87.5 %, and
+    89.6 % with the score's seen side; positions only, data.viewpoint none: 66.7 %)."""
     records, truth = read_bag(BAG, TOPIC), read_truth(BAG)
     clouds = prepare_clouds(records, 2048, 0)
     cams = viewpoints([prepare_cloud(r.points).normalization for r in records])
-    found = consensus_frames(clouds, 0, cameras=cams)
+    for seen_side in (False, True):
+        _check_against_truth(consensus_frames(clouds, 0, cameras=cams, seen_side=seen_side),
+                             truth)
+
+
+def _check_against_truth(found, truth):
+    """Assert the consensus frame against the generator's truth, modulo the turns."""
     assert found.rotations.shape == (48, 3, 3) and found.normals.shape == found.template.shape
     # cloud @ R is in the consensus frame, truth: cloud ~ canonical @ T.T -> M = T.T @ R
     offsets = np.stack([t["rotation"].T @ R for t, R in zip(truth, found.rotations)])

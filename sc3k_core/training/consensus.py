@@ -18,8 +18,8 @@ point's surface normal is turned toward it, and the Chamfer runs on positions an
 (NORMAL_WEIGHT). A view of a tub's inside and the same points turned over onto its outside
 then differ, which positions alone cannot tell apart (docs/RESULTS.md: the frame against the
 generator's truth). The camera also says which side of the template a view can cover: the
-template's side of the score asks for the template points whose normals face the camera as
-each hypothesis places it (VISIBLE_BACK).
+template's side of the score can ask for the template points whose normals face the camera
+as each hypothesis places it (seen_side, VISIBLE_BACK; off by default).
 
 Frames the clouds' shapes make equivalent (a near-symmetric part's front and back) are
 pooled by the training losses, which count a self-symmetric turn as right.
@@ -138,16 +138,16 @@ def _grid() -> torch.Tensor:
     return torch.from_numpy((octa[:, None] @ local[None]).reshape(-1, 3, 3))
 
 
-# Where the camera is known, the template's side of the two-way score counts only the
-# template points a camera placed as the view's was would see (their normal facing it), the
-# nearest VISIBLE_BACK of them: a view from any direction covers its own side of the part, not
-# any half of it. Views within 10 degrees of the truth modulo the turn about up, against the
-# nearest half of all template points (docs/RESULTS.md, "The seen side"): the generated
-# bathtub recordings' views from any direction 40.9-44.0 % against 27.2-34.5 (two
-# recordings, two seeds), table views 78.6-89.6 against 83.6-88.0; airplanes strictly 80.8
-# against 43.3 %. Modulo every turn from any direction, 0.6 of the seen points gave 46.6 % on
-# the 2-view bathtubs (0.8: 49.6; twice the weight: 45.0), all of them 38.2 % on the 4-view
-# ones (0.8: 47.3)
+# With seen_side (train.consensus_seen_side) and a known camera, the template's side of the
+# two-way score counts only the template points a camera placed as the view's was would see
+# (their normal facing it), the nearest VISIBLE_BACK of them: a view from any direction covers
+# its own side of the part, not any half of it. Views within 10 degrees of the truth modulo
+# the turn about up, against the nearest half of all template points (docs/RESULTS.md, "The
+# seen side"): the generated bathtub recordings' views from any direction 40.9-44.0 %
+# against 27.2-34.5 (two recordings, two seeds), table views 78.6-89.6 against 83.6-88.0;
+# airplanes strictly 80.8 against 43.3 %. Modulo every turn from any direction, 0.6 of the
+# seen points gave 46.6 % on the 2-view bathtubs (0.8: 49.6; twice the weight: 45.0), all of
+# them 38.2 % on the 4-view ones (0.8: 47.3)
 VISIBLE_BACK = 0.8
 
 
@@ -254,11 +254,13 @@ def _named_axes(template: torch.Tensor) -> torch.Tensor:
 
 
 def consensus_frames(clouds: np.ndarray, seed: int = 0, rounds: int = ROUNDS,
-                     progress=lambda text: None, cameras: np.ndarray | None = None
-                     ) -> Consensus:
+                     progress=lambda text: None, cameras: np.ndarray | None = None,
+                     seen_side: bool = False) -> Consensus:
     """The shared frame of clouds (V, N, 3), each centred in its unit sphere (the model's
     input path) -> Consensus. cameras (V, 3): each cloud's camera in its unit sphere
-    (viewpoints), for normals toward it; None: positions only. Deterministic for a seed."""
+    (viewpoints), for normals toward it; None: positions only. seen_side: the score's
+    template side asks for what each placement's camera would see (train.consensus_seen_side).
+    Deterministic for a seed."""
     rng = np.random.default_rng(seed)
     x = _decimated(clouds, rng, cameras)
     grid = _grid().double()
@@ -268,7 +270,8 @@ def consensus_frames(clouds: np.ndarray, seed: int = 0, rounds: int = ROUNDS,
     template = _template_of(start, rng)
     step = max(1, -(-len(x) // ROUND_CLOUDS))
     sample = x[::step]
-    cams = None if cameras is None else torch.from_numpy(np.asarray(cameras, np.float64))
+    cams = None if cameras is None or not seen_side else torch.from_numpy(
+        np.asarray(cameras, np.float64))
     for r in range(rounds):
         R, t, fit = align(sample, template, grid, None if cams is None else cams[::step])
         placed = _turned(sample, R, t)
@@ -305,12 +308,13 @@ def view_turn_masks(consensus: Consensus) -> np.ndarray:
 
 
 def aligned_to(clouds: np.ndarray, consensus: Consensus, seed: int = 0,
-               cameras: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Other clouds (V, N, 3) aligned to a consensus' template (the val split's), cameras as
-    for consensus_frames -> (rotations (V, 3, 3), fit (V,))."""
+               cameras: np.ndarray | None = None, seen_side: bool = False
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Other clouds (V, N, 3) aligned to a consensus' template (the val split's), cameras and
+    seen_side as for consensus_frames -> (rotations (V, 3, 3), fit (V,))."""
     x = _decimated(clouds, np.random.default_rng(seed), cameras)
     R, _, fit = align(x, _template_rows(consensus), _grid().double(),
-                      None if cameras is None else torch.from_numpy(
+                      None if cameras is None or not seen_side else torch.from_numpy(
                           np.asarray(cameras, np.float64)))
     return R.numpy(), fit
 

@@ -325,11 +325,13 @@ def pseudo_align(run: TrainingRun) -> None:
         # origin within 1.5 radii of most clouds is no camera
         run.say("data.viewpoint sensor: the origin lies within 1.5 radii of most clouds, so "
                 "they are likely not in the sensor's frame (set data.viewpoint=none if so)")
-    found = consensus_frames(run.train_clouds, t.seed, progress=run.say, cameras=cameras)
+    found = consensus_frames(run.train_clouds, t.seed, progress=run.say, cameras=cameras,
+                             seen_side=t.consensus_seen_side)
     run.train_clouds = rotated(run.train_clouds, found.rotations)
     if len(run.val_clouds):
         val_rotations, _ = aligned_to(run.val_clouds, found, t.seed + 1,
-                                      _cameras(run.val_recs) if sensor else None)
+                                      _cameras(run.val_recs) if sensor else None,
+                                      t.consensus_seen_side)
         run.val_clouds = rotated(run.val_clouds, val_rotations)
     run.consensus = found
     run.frame_note = (f"a consensus frame over {len(run.train_clouds)} unaligned training "
