@@ -226,8 +226,8 @@ def align(clouds: torch.Tensor, template: torch.Tensor, grid: torch.Tensor,
     for i, (x, P) in enumerate(zip(clouds, frames)):
         hyps = P[None] @ grid  # (G, 3, 3): x @ H is x in that hypothesis' frame
         q = _turned(x[None].expand(len(hyps), -1, -1), hyps)
-        cam = None if cameras is None else cameras[i][None] @ hyps  # (G, 1, 3)
-        cam = None if cam is None else cam[:, 0]
+        # (G, 3): the cloud's camera in each hypothesis' frame, as its points
+        cam = None if cameras is None else (cameras[i][None, None] @ hyps)[:, 0]
         keep = _coarse(q, template, cam).topk(COARSE_KEEP, largest=False).indices
         rated = _score(q[keep], template, cameras=None if cam is None else cam[keep])
         top = keep[rated.topk(TOP_K, largest=False).indices]
