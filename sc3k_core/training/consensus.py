@@ -151,6 +151,14 @@ def _grid() -> torch.Tensor:
 VISIBLE_BACK = 0.8
 
 
+def _seen_side_cameras(cameras: np.ndarray | None, seen_side: bool) -> torch.Tensor | None:
+    """(V, 3) float64: the cameras (V, 3) for align's seen-side score, or None when it is off
+    or there is no camera."""
+    if cameras is None or not seen_side:
+        return None
+    return torch.from_numpy(np.asarray(cameras, np.float64))
+
+
 def _visible(template: torch.Tensor, cameras: torch.Tensor) -> torch.Tensor:
     """(B, m) bool: the template's points (m, 6) whose normal faces each camera (B, 3)."""
     return ((cameras[:, None] - template[None, :, :3]) * template[None, :, 3:]).sum(-1) > 0
@@ -200,10 +208,10 @@ def _icp(q: torch.Tensor, template: torch.Tensor, iters: int = 5, keep: float = 
 
 def _coarse(q: torch.Tensor, template: torch.Tensor, cameras: torch.Tensor | None = None
             ) -> torch.Tensor:
-    """(G,) a cheaper first score of placements q (G, n, 6), cameras (G, 3) as for _score: the
-    two-way score of
-    COARSE_POINTS of the cloud's points against COARSE_TEMPLATE of the template's (with
-    normals; twice the cloud's points against the whole template without), in float32."""
+    """(G,) a cheaper first score of placements q (G, n, 6), cameras (G, 3) as for _score:
+    the two-way score of COARSE_POINTS of the cloud's points against COARSE_TEMPLATE of the
+    template's (with normals; twice the cloud's points against the whole template without),
+    in float32."""
     normals = bool(template[:, 3:].any())
     few = q[:, :: max(1, q.shape[1] // (COARSE_POINTS if normals else 2 * COARSE_POINTS))]
     if normals:
@@ -270,8 +278,7 @@ def consensus_frames(clouds: np.ndarray, seed: int = 0, rounds: int = ROUNDS,
     template = _template_of(start, rng)
     step = max(1, -(-len(x) // ROUND_CLOUDS))
     sample = x[::step]
-    cams = None if cameras is None or not seen_side else torch.from_numpy(
-        np.asarray(cameras, np.float64))
+    cams = _seen_side_cameras(cameras, seen_side)
     for r in range(rounds):
         R, t, fit = align(sample, template, grid, None if cams is None else cams[::step])
         placed = _turned(sample, R, t)
@@ -314,8 +321,7 @@ def aligned_to(clouds: np.ndarray, consensus: Consensus, seed: int = 0,
     seen_side as for consensus_frames -> (rotations (V, 3, 3), fit (V,))."""
     x = _decimated(clouds, np.random.default_rng(seed), cameras)
     R, _, fit = align(x, _template_rows(consensus), _grid().double(),
-                      None if cameras is None or not seen_side else torch.from_numpy(
-                          np.asarray(cameras, np.float64)))
+                      _seen_side_cameras(cameras, seen_side))
     return R.numpy(), fit
 
 
