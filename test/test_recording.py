@@ -143,6 +143,30 @@ def test_the_model_reads_its_up_from_the_recording_and_the_truth_agrees(trained)
     assert np.mean(along >= np.cos(np.radians(30))) > 0.5, np.round(along, 2)
 
 
+def test_the_frames_the_run_trained_on_are_measured_against_the_bags_truth(trained):
+    """python -m sc3k_core.training.frame_truth --run on the trained run: its 43 training
+    views (the 5 held out first skipped), in the consensus' frame and after the cross-fit's
+    turns, each against the bag's truth.json; every share a percentage, strict within modulo
+    up within modulo every turn, and the table views placed right modulo every turn more
+    often than chance (under 1 % of SO(3) lies within 10 degrees of one of four rotations)."""
+    code = ("import sys; from sc3k_core.training.frame_truth import main; "
+            "sys.exit(main(sys.argv[1:]))")
+    proc = subprocess.run([sys.executable, "-c", code, "--bag", str(BAG), "--run",
+                           str(trained.parent)], cwd=ROOT, capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.strip().splitlines()
+    assert [ln.split(": ")[0] for ln in lines] == [
+        f"{trained.parent} consensus", f"{trained.parent} after the cross-fit's turns"]
+    for ln in lines:
+        assert "all (43) " in ln, ln
+        for part in ln.split(": ", 1)[1].split("; "):
+            strict, up, every = (float(v) for v in part.split(") ")[1].split(" / "))
+            assert 0.0 <= strict <= up <= every <= 100.0, ln
+        table = ln.split("table (")[1].split(") ")[1]
+        assert float(table.split(" / ")[2]) >= 25.0, ln
+
+
 def test_a_resumed_run_applies_the_turns_it_chose(trained, tmp_path):
     """--resume of a cross-fitted run trains no halves again: it applies the saved turns,
     even with train.crossfit_share=0 now, and declares as the run did."""
