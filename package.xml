@@ -2,7 +2,7 @@
 <?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
 <package format="3">
   <name>sc3k_ros</name>
-  <version>0.25.0</version>
+  <version>0.26.0</version>
   <description>Ordered, repeatable 3D keypoints and object poses from point clouds, learned without labels (SC3K, ICCV 2023).</description>
   <maintainer email="sc3k-ros@example.com">sc3k_ros developers</maintainer>
   <license>MIT</license>

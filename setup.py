@@ -25,7 +25,7 @@ def console_scripts(argv: list) -> list:
 
 setup(
     name=package_name,
-    version="0.25.0",
+    version="0.26.0",
     packages=find_packages(include=["sc3k_ros", "sc3k_ros.*", "sc3k_core", "sc3k_core.*",
                                     "msg_tools"]),
     package_data={"sc3k_core": ["models/*.safetensors", "models/*.md"],

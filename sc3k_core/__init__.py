@@ -2,4 +2,4 @@
 
 Imports numpy, scipy, torch and light I/O libraries only; never rclpy or ROS message packages.
 """
-__version__ = "0.25.0"  # the package version (setup.py, package.xml)
+__version__ = "0.26.0"  # the package version (setup.py, package.xml)
