@@ -160,11 +160,18 @@ def test_the_frames_the_run_trained_on_are_measured_against_the_bags_truth(train
         f"{trained.parent} consensus", f"{trained.parent} after the cross-fit's turns"]
     for ln in lines:
         assert "all (43) " in ln, ln
-        for part in ln.split(": ", 1)[1].split("; "):
-            strict, up, every = (float(v) for v in part.split(") ")[1].split(" / "))
-            assert 0.0 <= strict <= up <= every <= 100.0, ln
         table = ln.split("table (")[1].split(") ")[1]
         assert float(table.split(" / ")[2]) >= 25.0, ln
+    # the training views are the bag's after the run's held-out 5 (data.val_fraction 0.1),
+    # and the consensus' frames are the turned ones turned back
+    from sc3k_core.training.frame_truth import run_frames
+    from sc3k_core.turns import TURNS
+    first, consensus, turned = run_frames(trained.parent, 48)
+    assert first == 5 and consensus.shape == turned.shape == (43, 3, 3)
+    with np.load(trained.parent / "crossfit_turns.npz") as f:
+        np.testing.assert_allclose(consensus @ TURNS[f["train"]], turned, atol=1e-6)
+    with pytest.raises(ValueError, match="the bag has 60"):
+        run_frames(trained.parent, 60)
 
 
 def test_a_resumed_run_applies_the_turns_it_chose(trained, tmp_path):

@@ -5,6 +5,8 @@ A user's recording has no truth, but one made by the project's generator
 module measures the pseudo-alignment against it: the consensus' frame of each training view
 (training/consensus.py) and the frame after the cross-fit's 180-degree turns
 (training/crossfit.py, kept in the run's crossfit_turns.npz), or a fresh consensus per seed.
+A run with train.relabel_at trains its last part on its own relabelled frames, which this does
+not read (relabel_frames.npz).
 
 A frame is only defined up to one rotation shared by all views (the consensus names its own
 axes), so each view's frame is compared with its truth through the shared offset most views
@@ -55,19 +57,31 @@ def agreement(frames: np.ndarray, truth: np.ndarray, kinds: np.ndarray) -> dict[
     return out
 
 
-def run_frames(run: str | Path) -> tuple[int, np.ndarray, np.ndarray]:
-    """A cross-fitted run's training-view frames -> (held-out views, consensus frames (T, 3, 3),
-    frames after the turns (T, 3, 3)); the training views follow the held-out ones in message
-    order (data.val_fraction holds out the first)."""
+def run_frames(run: str | Path, views: int) -> tuple[int, np.ndarray, np.ndarray]:
+    """A cross-fitted run's training-view frames, for a bag of `views` messages -> (the index
+    of its first training view, consensus frames (R, 3, 3), frames after the turns (R, 3, 3)).
+    The run held out the bag's first data.val_fraction (readers.held_out, read from the
+    run's checkpoint); its training views follow in message order. Raises FileNotFoundError
+    or ValueError when the run or its turns do not fit the bag."""
+    from sc3k_core.checkpoint import load_checkpoint
     from sc3k_core.training.crossfit import TURNS_FILE
-    path = Path(run) / TURNS_FILE
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: not found (a run of an unaligned recording with the "
-                                "cross-fit keeps its turns there)")
+    folder = Path(run)
+    path, saved = folder / TURNS_FILE, folder / "last.safetensors"
+    for needed in (path, saved):
+        if not needed.is_file():
+            raise FileNotFoundError(f"{needed}: not found (a run of an unaligned recording "
+                                    "with the cross-fit keeps its turns and last checkpoint "
+                                    "there)")
+    config = load_checkpoint(saved)[1]["config"]
+    n_val = max(1, int(round(views * config["data"]["val_fraction"]))) if views > 1 else 0
     with np.load(path) as f:
-        turned, turns, held = f["rotations"], f["train"], len(f["val"])
+        turned, turns = f["rotations"], f["train"]
+    limited = bool(config["train"].get("max_train_samples"))
+    if n_val + len(turned) > views or (not limited and n_val + len(turned) != views):
+        raise ValueError(f"{run}: {len(turned)} training views after {n_val} held out, but "
+                         f"the bag has {views} (a run of another recording?)")
     # a turn is its own inverse: the consensus' frame is the turned one turned back
-    return held, turned @ TURNS[turns], turned
+    return n_val, turned @ TURNS[turns], turned
 
 
 def line(name: str, shares: dict[str, dict]) -> str:
@@ -91,7 +105,8 @@ def main(argv=None) -> int:
                     help="a run folder with crossfit_turns.npz (repeatable)")
     ap.add_argument("--seeds", default="", help="comma list: a fresh consensus per seed over "
                     "the bag's views after the first --held")
-    ap.add_argument("--held", type=int, default=0, help="views held out first (the run's val)")
+    ap.add_argument("--held", type=int, default=0,
+                    help="for --seeds: views left out first (a run holds out its val split)")
     ap.add_argument("--seen-side", action="store_true", help="train.consensus_seen_side")
     ap.add_argument("--points", type=int, default=1024, help="points per cloud for --seeds")
     args = ap.parse_args(argv)
@@ -104,32 +119,37 @@ def main(argv=None) -> int:
         ap.error("nothing to measure: give --run and/or --seeds")
     try:
         seeds = [int(v) for v in args.seeds.split(",")] if args.seeds else []
+        if any(v < 0 for v in seeds):
+            raise ValueError
     except ValueError:
-        ap.error(f"--seeds {args.seeds!r}: a comma list of integers")
+        ap.error(f"--seeds {args.seeds!r}: a comma list of integers of at least 0")
+    from sc3k_core.data.readers import DataError
     from sc3k_core.data.recording import read_truth
-    truth = read_truth(args.bag)
-    if not 0 <= args.held < len(truth):
-        ap.error(f"--held {args.held}: the bag has {len(truth)} views")
-    rotations = np.stack([t["rotation"] for t in truth])
-    kinds = np.array([t["kind"] for t in truth])
-    for run in args.run:
-        try:
-            held, consensus, turned = run_frames(run)
-        except FileNotFoundError as e:
-            ap.error(str(e))
-        part = slice(held, held + len(turned))
-        if part.stop > len(truth):
-            ap.error(f"{run}: {part.stop} views, the bag's truth has {len(truth)}")
-        print(line(f"{run} consensus", agreement(consensus, rotations[part], kinds[part])))
-        print(line(f"{run} after the cross-fit's turns",
-                   agreement(turned, rotations[part], kinds[part])))
-    if seeds:
-        _fresh(args, seeds, rotations[args.held:], kinds[args.held:])
+    try:
+        truth = read_truth(args.bag)
+        rotations = np.stack([t["rotation"] for t in truth]).reshape(len(truth), 3, 3)
+        kinds = np.array([t["kind"] for t in truth])
+    except (KeyError, TypeError, ValueError) as e:
+        ap.error(f"{args.bag}/truth.json: not a generated recording's truth ({e})")
+    if seeds and not 0 <= args.held <= len(truth) - 2:
+        ap.error(f"--held {args.held}: the bag has {len(truth)} views (a consensus needs 2)")
+    try:
+        for run in args.run:
+            first, consensus, turned = run_frames(run, len(truth))
+            part = slice(first, first + len(turned))
+            print(line(f"{run} consensus", agreement(consensus, rotations[part], kinds[part])))
+            print(line(f"{run} after the cross-fit's turns",
+                       agreement(turned, rotations[part], kinds[part])))
+        if seeds:
+            _fresh(args, seeds, rotations[args.held:], kinds[args.held:])
+    except (DataError, OSError, KeyError, ValueError) as e:
+        ap.error(str(e))
     return 0
 
 
 def _fresh(args, seeds: list[int], rotations: np.ndarray, kinds: np.ndarray) -> None:
-    """A fresh consensus per seed over the bag's views after the held-out ones, with its
+    """A fresh consensus per seed over the bag's views after the held-out ones (their true
+    rotations (V, 3, 3) and kinds (V,)), with its
     median fit (the only figure a user has). The clouds are sampled once, at --points with
     seed 0, so the seeds differ in the consensus alone (a run samples its clouds at
     model.num_points with train.seed: its own frames are --run's)."""
@@ -140,6 +160,9 @@ def _fresh(args, seeds: list[int], rotations: np.ndarray, kinds: np.ndarray) -> 
     from sc3k_core.training.trainer import _cameras
     torch.set_num_threads(1)
     records = load_records("bag", args.bag, topic=args.topic)[args.held:]
+    if len(records) != len(rotations):
+        raise ValueError(f"{args.bag}: {len(records) + args.held} messages on {args.topic}, "
+                         f"its truth.json has {len(rotations) + args.held} views")
     clouds, cameras = prepare_clouds(records, args.points, 0), _cameras(records)
     for seed in seeds:
         found = consensus_frames(clouds, seed, cameras=cameras, seen_side=args.seen_side)
