@@ -146,9 +146,10 @@ def test_the_model_reads_its_up_from_the_recording_and_the_truth_agrees(trained)
 def test_the_frames_the_run_trained_on_are_measured_against_the_bags_truth(trained):
     """python -m sc3k_core.training.frame_truth --run on the trained run: its 43 training
     views (the 5 held out first skipped), in the consensus' frame and after the cross-fit's
-    turns, each against the bag's truth.json; every share a percentage, strict within modulo
-    up within modulo every turn, and the table views placed right modulo every turn more
-    often than chance (under 1 % of SO(3) lies within 10 degrees of one of four rotations)."""
+    turns, each against the bag's truth.json: the table views placed right modulo every turn
+    more often than chance (under 1 % of SO(3) lies within 10 degrees of one of four
+    rotations); the held-out count is the run's, and a run that does not fit the bag is
+    refused."""
     code = ("import sys; from sc3k_core.training.frame_truth import main; "
             "sys.exit(main(sys.argv[1:]))")
     proc = subprocess.run([sys.executable, "-c", code, "--bag", str(BAG), "--run",

@@ -150,11 +150,17 @@ def read_bag(path: str | Path, topic: str = "", limit: int = 0) -> list[CloudRec
     return records
 
 
+def held_out_count(count: int, val_fraction: float) -> int:
+    """How many of a folder's or a bag's `count` clouds held_out holds out first: at least
+    one, none of a single cloud (it is used for both training and validation)."""
+    return max(1, int(round(count * val_fraction))) if count > 1 else 0
+
+
 def held_out(records: list[CloudRecord], val_fraction: float
              ) -> tuple[list[CloudRecord], list[CloudRecord], str]:
     """A folder's or a bag's clouds, which have no split files: the first val_fraction of them
     (in their order: a recording's earliest messages) held out -> (train, val, how)."""
-    n_val = max(1, int(round(len(records) * val_fraction))) if len(records) > 1 else 0
+    n_val = held_out_count(len(records), val_fraction)
     if not n_val:
         return records, records, "a single cloud, used for both training and validation"
     return records[n_val:], records[:n_val], \

@@ -64,6 +64,7 @@ def run_frames(run: str | Path, views: int) -> tuple[int, np.ndarray, np.ndarray
     run's checkpoint); its training views follow in message order. Raises FileNotFoundError
     or ValueError when the run or its turns do not fit the bag."""
     from sc3k_core.checkpoint import load_checkpoint
+    from sc3k_core.data.readers import held_out_count
     from sc3k_core.training.crossfit import TURNS_FILE
     folder = Path(run)
     path, saved = folder / TURNS_FILE, folder / "last.safetensors"
@@ -73,7 +74,7 @@ def run_frames(run: str | Path, views: int) -> tuple[int, np.ndarray, np.ndarray
                                     "with the cross-fit keeps its turns and last checkpoint "
                                     "there)")
     config = load_checkpoint(saved)[1]["config"]
-    n_val = max(1, int(round(views * config["data"]["val_fraction"]))) if views > 1 else 0
+    n_val = held_out_count(views, config["data"]["val_fraction"])
     with np.load(path) as f:
         turned, turns = f["rotations"], f["train"]
     limited = bool(config["train"].get("max_train_samples"))
@@ -149,10 +150,10 @@ def main(argv=None) -> int:
 
 def _fresh(args, seeds: list[int], rotations: np.ndarray, kinds: np.ndarray) -> None:
     """A fresh consensus per seed over the bag's views after the held-out ones (their true
-    rotations (V, 3, 3) and kinds (V,)), with its
-    median fit (the only figure a user has). The clouds are sampled once, at --points with
-    seed 0, so the seeds differ in the consensus alone (a run samples its clouds at
-    model.num_points with train.seed: its own frames are --run's)."""
+    rotations (V, 3, 3) and kinds (V,)), with its median fit (the only figure a user has).
+    The clouds are sampled once, at --points with seed 0, so the seeds differ in the
+    consensus alone (a run samples its clouds at model.num_points with train.seed: its own
+    frames are --run's)."""
     import torch
 
     from sc3k_core.data.readers import load_records, prepare_clouds
